@@ -1,0 +1,238 @@
+"""Every constant of the method in one typed tree, with the paper's values as defaults.
+
+Sections follow the stages (ingest -> precompute -> track -> map -> refine -> export).
+A config loads from YAML, takes `section.key=value` overrides, and is saved into
+the run folder; unknown keys and values of the wrong type or range are errors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import yaml
+
+from dlrecon.errors import DlreconError
+
+
+def param(default: Any, *, min: float | None = None, max: float | None = None,
+          choices: tuple | None = None) -> Any:
+    """A config field with an optional allowed range or set of choices."""
+    meta = {"min": min, "max": max, "choices": choices}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class IngestConfig:
+    long_side: int = param(640, min=16)          # working resolution: longest image side in pixels (never upscaled)
+    stride: int = param(1, min=1)                # keep every n-th source frame
+    start: int = param(0, min=0)                 # first source frame index
+    end: Optional[int] = param(None, min=0)      # source frame index to stop before (None: to the end)
+    max_frames: Optional[int] = param(None, min=1)
+    intrinsics: Optional[list[float]] = None     # fx, fy, cx, cy in source pixels; overrides the dataset's
+    fov_deg: float = param(65.0, min=1.0, max=179.0)  # horizontal field of view for the guess (a phone's main camera is ~65-70 deg)
+    fps: float = param(30.0, min=0.001)          # frame rate assumed for image folders
+    depth_factor: float = param(5000.0, min=1e-6)  # TUM depth PNG units per metre
+    max_time_diff: float = param(0.02, min=0.0)  # seconds; TUM association of rgb, depth and ground truth
+
+
+@dataclass
+class PrecomputeConfig:
+    segmenter: str = param("graph", choices=("graph", "dataset", "person", "onnx"))
+    segmenter_model: Optional[str] = None        # model file for segmenter=onnx
+    class_names: Optional[str] = None            # text file of class names for the onnx segmenter
+    embedder: str = param("histogram", choices=("histogram", "reid", "onnx"))
+    embedder_model: Optional[str] = None         # model file for embedder=onnx
+    tau_sim: float = param(0.7, min=0.0, max=1.0)  # tau_sim: fused IoU/appearance score to inherit an id
+    iou_weight: float = param(0.5, min=0.0, max=1.0)  # share of IoU in the fused score (rest: appearance)
+    depth: str = param("auto", choices=("auto", "dataset", "onnx", "none"))
+    depth_model: Optional[str] = None            # model file for depth=onnx
+    workers: int = param(0, min=0)               # worker processes; 0 = by cores and memory
+
+
+@dataclass
+class TrackConfig:
+    use_probability: bool = True                 # ablation switch: weight BA residuals by (1 - P)
+    sigma: float = param(1.0, min=1e-6)          # sigma: Sampson error scale in pixels for the chi-square CDF
+
+
+@dataclass
+class MapConfig:
+    lambda_c: float = param(0.5, min=0.0, max=1.0)     # lambda_c: colour vs depth weight
+    lambda_reg: float = param(10.0, min=0.0)           # lambda_reg: isotropic regulariser weight
+    lambda_ssim: float = param(0.2, min=0.0, max=1.0)  # lambda_ssim: SSIM share of the colour loss
+    tau_var: float = param(0.002, min=0.0)             # tau_var: loss-variance stop of a window
+    delta: float = param(0.3, min=0.0)                 # delta: recency decay of Gaussian weights
+    tau_prune: float = param(0.8, min=0.0, max=1.0)    # tau_prune: object probability that confirms dynamic
+    confirm_keyframes: int = param(3, min=1)           # consecutive keyframes above tau_prune
+    gamma: float = param(0.5, min=0.0)                 # gamma: power scaling of the rendered probability
+    use_pixel_probability: bool = True                 # ablation: (1 - P) weighting of the loss
+    use_pruning: bool = True                           # ablation: object-level pruning
+
+
+@dataclass
+class RefineConfig:
+    enabled: bool = True                               # ablation: semantic label refinement
+    tau_match: float = param(0.8, min=0.0, max=1.0)    # tau_match: mask score for a candidate alias
+    merge_keyframes: int = param(3, min=1)             # consecutive matches that merge two ids
+    tau_grad: int = param(3, min=0, max=4)             # tau_grad: semantic gradient that triggers densification
+
+
+@dataclass
+class ExportConfig:
+    formats: list[str] = param(["ply", "semantic-ply", "objects", "mesh", "exr", "colmap", "tum"])
+
+
+@dataclass
+class Config:
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+    precompute: PrecomputeConfig = field(default_factory=PrecomputeConfig)
+    track: TrackConfig = field(default_factory=TrackConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
+
+    def section(self, name: str) -> Any:
+        """The dataclass of one section, by name."""
+        if name not in section_names():
+            raise DlreconError(f"unknown config section '{name}'")
+        return getattr(self, name)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def section_hash(self, name: str) -> str:
+        """A stable hash of one section's values (what a stage's manifest records)."""
+        blob = json.dumps(dataclasses.asdict(self.section(name)), sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def save(self, path: Path) -> None:
+        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+
+def section_names() -> list[str]:
+    return [f.name for f in dataclasses.fields(Config)]
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp).replace("typing.", ""))
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Check (and gently convert) one value against a field's annotation."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], where)
+    if origin is list:
+        (item,) = typing.get_args(tp)
+        if isinstance(value, str):  # "a,b,c" from the command line
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise DlreconError(f"config {where}: expected a list, got {value!r}")
+        return [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise DlreconError(f"config {where}: expected true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        raise DlreconError(f"config {where}: expected an integer, got {value!r}")
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise DlreconError(f"config {where}: expected a number, got {value!r}")
+    if tp is str:
+        if isinstance(value, (str, int, float)) and not isinstance(value, bool):
+            return str(value)
+        raise DlreconError(f"config {where}: expected a string, got {value!r}")
+    raise DlreconError(f"config {where}: unsupported type {_type_name(tp)}")
+
+
+def _check_range(value: Any, meta: dict, where: str) -> None:
+    lo, hi, choices = meta.get("min"), meta.get("max"), meta.get("choices")
+    if value is None:
+        return
+    values = value if isinstance(value, list) else [value]
+    for v in values:
+        if choices is not None and v not in choices:
+            raise DlreconError(f"config {where}: {v!r} is not one of {', '.join(map(str, choices))}")
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            if lo is not None and v < lo:
+                raise DlreconError(f"config {where}: {v} is below the minimum {lo}")
+            if hi is not None and v > hi:
+                raise DlreconError(f"config {where}: {v} is above the maximum {hi}")
+
+
+def set_value(config: Config, dotted: str, value: Any) -> None:
+    """Set `section.key` to value, checking the key, the type and the range."""
+    if "." not in dotted:
+        raise DlreconError(f"config key '{dotted}' must be section.key (sections: {', '.join(section_names())})")
+    name, key = dotted.split(".", 1)
+    section = config.section(name)
+    fields = {f.name: f for f in dataclasses.fields(section)}
+    if key not in fields:
+        raise DlreconError(f"unknown config key '{dotted}' (known in {name}: {', '.join(fields)})")
+    hints = typing.get_type_hints(type(section))
+    coerced = _coerce(value, hints[key], dotted)
+    _check_range(coerced, dict(fields[key].metadata), dotted)
+    setattr(section, key, coerced)
+
+
+def apply_dict(config: Config, data: Any, origin: str) -> None:
+    """Apply a nested {section: {key: value}} mapping (a YAML file) onto config."""
+    if data is None:
+        return
+    if not isinstance(data, dict):
+        raise DlreconError(f"{origin}: expected a mapping of config sections")
+    for name, values in data.items():
+        if name not in section_names():
+            raise DlreconError(f"{origin}: unknown config section '{name}'")
+        if not isinstance(values, dict):
+            raise DlreconError(f"{origin}: section '{name}' must be a mapping")
+        for key, value in values.items():
+            set_value(config, f"{name}.{key}", value)
+
+
+def load_yaml(path: Path, config: Config | None = None) -> Config:
+    """Read a YAML config file onto `config` (defaults when None)."""
+    config = config if config is not None else Config()
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise DlreconError(f"config file not found: {path}") from None
+    except yaml.YAMLError as exc:
+        raise DlreconError(f"config file {path} is not valid YAML: {str(exc).splitlines()[0]}") from None
+    apply_dict(config, data, str(path))
+    return config
+
+
+def apply_overrides(config: Config, overrides: list[str]) -> Config:
+    """Apply `section.key=value` strings; values are parsed as YAML scalars ("1.5", "true", "[1, 2]")."""
+    for item in overrides:
+        if "=" not in item:
+            raise DlreconError(f"--set expects section.key=value, got '{item}'")
+        key, raw = item.split("=", 1)
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError:
+            value = raw
+        if isinstance(value, str) and value.lower() in ("none", "null"):
+            value = None
+        set_value(config, key.strip(), value)
+    return config

@@ -1,0 +1,1 @@
+"""Geometry: SE(3), pinhole cameras and projection, epipolar geometry."""

@@ -1,0 +1,1 @@
+"""Readers and writers: video and dataset sources, frame sets, EXR, PLY, TUM, COLMAP."""

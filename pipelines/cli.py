@@ -1,0 +1,169 @@
+"""The `dlrecon` command line: process, run, status (and the commands later stages add)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+from typing import Optional
+
+from dlrecon import __version__
+from dlrecon.config import Config, apply_overrides
+from dlrecon.errors import DlreconError
+from dlrecon.progress import set_quiet
+from pipelines.runner import RunFolder, status_table
+from pipelines.stages import STAGES
+
+log = logging.getLogger("dlrecon")
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, but a usage mistake is one line, like every other user error."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"dlrecon: error: {message} (see '{self.prog} --help')\n")
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="only warnings and errors, no progress bars")
+    p.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug messages")
+
+
+def _config_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, help="YAML file with config sections (see dlrecon/config.py)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one config value; repeatable")
+
+
+def build_parser() -> Parser:
+    parser = Parser(prog="dlrecon", description="Camera path and a clean, labelled 3D Gaussian map from a video of a dynamic scene.")
+    parser.add_argument("--version", action="version", version=f"dlrecon {__version__}")
+    _common(parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
+    sub.required = True
+
+    p = sub.add_parser("process", help="run every stage on a video, image folder or TUM-layout folder (resumes)")
+    _common(p)
+    p.add_argument("input", type=Path, help="video file, image folder, or folder with rgb.txt")
+    p.add_argument("-o", "--output", type=Path, required=True, help="run folder")
+    _config_options(p)
+    p.add_argument("--force", action="store_true", help="re-run every stage even if it is up to date")
+    p.add_argument("--until", choices=[s.name for s in STAGES], help="stop after this stage")
+    p.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels of the input (else the dataset's or a field-of-view guess)")
+    p.add_argument("--long-side", type=int, help="working resolution: longest side in pixels (default 640)")
+    p.add_argument("--stride", type=int, help="keep every n-th frame")
+    p.add_argument("--start", type=int, help="first frame index")
+    p.add_argument("--end", type=int, help="frame index to stop before")
+    p.add_argument("--max-frames", type=int, help="at most this many frames")
+
+    p = sub.add_parser("run", help="re-run one stage of a run folder (later stages become stale)")
+    _common(p)
+    p.add_argument("stage", choices=[s.name for s in STAGES])
+    p.add_argument("run_dir", type=Path, metavar="RUN")
+    _config_options(p)
+
+    p = sub.add_parser("status", help="show each stage: done, stale or missing, with time and size")
+    _common(p)
+    p.add_argument("run_dir", type=Path, metavar="RUN")
+    return parser
+
+
+def _ingest_overrides(args: argparse.Namespace) -> list[str]:
+    out = []
+    for opt, key in (("intrinsics", "intrinsics"), ("long_side", "long_side"), ("stride", "stride"),
+                     ("start", "start"), ("end", "end"), ("max_frames", "max_frames")):
+        value = getattr(args, opt, None)
+        if value is not None:
+            out.append(f"ingest.{key}=[{value}]" if opt == "intrinsics" else f"ingest.{key}={value}")
+    return out
+
+
+def _prepare(folder: RunFolder, args: argparse.Namespace, extra: list[str]) -> Config:
+    config = folder.load_config(args.config)
+    apply_overrides(config, list(extra) + list(args.overrides))
+    return config
+
+
+def cmd_process(args: argparse.Namespace) -> int:
+    if not args.input.exists():
+        raise DlreconError(f"input not found: {args.input}")
+    folder = RunFolder(args.output, STAGES)
+    config = _prepare(folder, args, _ingest_overrides(args))  # validate before touching the disk
+    folder.create()
+    with folder.lock():
+        folder.set_source(args.input)
+        folder.save_config(config)
+        for stage in STAGES:
+            st = folder.state(stage.name, config)
+            if st.state == "done" and not args.force:
+                log.info("%s: up to date, skipped", stage.name)
+            else:
+                if st.state == "stale":
+                    log.info("%s: stale (%s), re-running", stage.name, st.reason)
+                folder.run_stage(stage, config)
+            if stage.name == args.until:
+                break
+    log.info("run folder: %s", folder.path)
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    folder = RunFolder(args.run_dir, STAGES)
+    folder.require()
+    config = _prepare(folder, args, [])
+    stage = folder.by_name[args.stage]
+    with folder.lock():
+        folder.save_config(config)
+        folder.run_stage(stage, config)
+    later = [s.name for s in STAGES[STAGES.index(stage) + 1:] if folder.manifest(s.name)]
+    if later:
+        log.info("now stale: %s", ", ".join(later))
+    return 0
+
+
+def _size(n: Optional[int]) -> str:
+    if n is None:
+        return "-"
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return str(n)
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    folder = RunFolder(args.run_dir, STAGES)
+    folder.require()
+    config = folder.load_config()
+    print(f"run {folder.path}  (input {folder.source()})")
+    print(f"{'stage':<12}{'state':<9}{'time':>9}{'size':>11}  note")
+    for row in status_table(folder, config):
+        t = f"{row.wall_time_s:.1f} s" if row.wall_time_s is not None else "-"
+        note = row.reason if row.state != "done" else ""
+        print(f"{row.stage:<12}{row.state:<9}{t:>9}{_size(row.size_bytes):>11}  {note}")
+    return 0
+
+
+COMMANDS = {"process": cmd_process, "run": cmd_run, "status": cmd_status}
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    quiet, verbose = getattr(args, "quiet", False), getattr(args, "verbose", False)
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO,
+                        format="dlrecon: %(message)s", stream=sys.stderr)
+    set_quiet(quiet)
+    try:
+        return COMMANDS[args.command](args)
+    except DlreconError as exc:
+        print(f"dlrecon: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dlrecon: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,331 @@
+"""The run folder: stages, manifests, resume, staleness and the write lock.
+
+`RUN/STAGE/manifest.json` says what made a stage's artifact: the dlrecon version,
+the config section(s) it used and their hash, the ids of its input manifests (or
+the fingerprint of the source video/folder for ingest), every file with size and
+checksum, wall time, peak memory and status. A stage writes into
+`RUN/.tmp-STAGE-PID/` and is renamed into place only when complete, so a killed
+run never leaves an artifact that a resume would trust.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import errno
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import resource
+import shutil
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Optional
+
+from dlrecon import __version__
+from dlrecon.config import Config, load_yaml
+from dlrecon.errors import DlreconError
+
+log = logging.getLogger("dlrecon")
+
+MANIFEST = "manifest.json"
+
+
+@dataclass
+class StageContext:
+    """What a stage's run function gets: where to write, what to read, the config."""
+
+    run_dir: Path
+    out: Path                      # temporary folder to write into; renamed into RUN/<stage> when complete
+    config: Config
+    inputs: dict[str, Path]        # stage name -> its artifact folder
+    source: Optional[Path] = None  # the input video/folder (ingest only)
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    inputs: tuple[str, ...]            # earlier stages whose folders this one reads
+    sections: tuple[str, ...]          # config sections its result depends on
+    run: Callable[[StageContext], Optional[dict]]  # returns a summary stored in the manifest
+    summary: str = ""
+
+
+@dataclass
+class StageState:
+    name: str
+    state: str                 # done | stale | missing
+    reason: str = ""
+    manifest: Optional[dict] = None
+
+
+def file_checksum(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def list_files(folder: Path) -> dict[str, dict]:
+    """Every file under folder (but the manifest) with size and sha256."""
+    files = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file() and p.name != MANIFEST:
+            files[p.relative_to(folder).as_posix()] = {"size": p.stat().st_size, "sha256": file_checksum(p)}
+    return files
+
+
+def source_fingerprint(path: Path) -> dict:
+    """Identify the input without reading it whole: path, and size and mtime of every file."""
+    path = Path(path).resolve()
+    if path.is_file():
+        st = path.stat()
+        return {"path": str(path), "size": st.st_size, "mtime": st.st_mtime_ns}
+    h = hashlib.sha256()
+    for p in sorted(path.rglob("*")):
+        if p.is_file():
+            st = p.stat()
+            h.update(f"{p.relative_to(path)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return {"path": str(path), "tree": h.hexdigest()[:16]}
+
+
+class PeakMemory:
+    """Samples this process's resident memory in a thread; children's peak from getrusage."""
+
+    def __init__(self, interval: float = 0.02):
+        self.interval = interval
+        self.peak = 0
+        self._stop = threading.Event()
+        self._page = os.sysconf("SC_PAGE_SIZE")
+
+    def _rss(self) -> int:
+        try:
+            with open("/proc/self/statm") as f:
+                return int(f.read().split()[1]) * self._page
+        except OSError:
+            return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, self._rss())
+            self._stop.wait(self.interval)
+
+    def __enter__(self) -> "PeakMemory":
+        self.peak = self._rss()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self._rss())
+        self.children_peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
+
+
+class RunFolder:
+    """One run folder: a config, a source and one artifact folder per stage."""
+
+    def __init__(self, path: Path, stages: list[Stage]):
+        self.path = Path(path)
+        self.stages = stages
+        self.by_name = {s.name: s for s in stages}
+
+    # ----- creation, config, lock
+    def create(self) -> None:
+        if self.path.exists() and not self.path.is_dir():
+            raise DlreconError(f"output folder {self.path} is a file")
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            probe = self.path / ".write-test"
+            probe.write_text("")
+            probe.unlink()
+        except OSError as exc:
+            raise DlreconError(f"cannot write output folder {self.path}: {exc.strerror or exc}") from None
+
+    def require(self) -> None:
+        if not self.path.is_dir():
+            raise DlreconError(f"run folder not found: {self.path}")
+        if not (self.path / "run.json").exists():
+            raise DlreconError(f"{self.path} is not a dlrecon run folder (no run.json)")
+
+    def load_config(self, config_file: Optional[Path] = None) -> Config:
+        """Defaults, then the run's saved config, then a user config file."""
+        config = Config()
+        saved = self.path / "config.yaml"
+        if saved.exists():
+            load_yaml(saved, config)
+        if config_file is not None:
+            load_yaml(config_file, config)
+        return config
+
+    def save_config(self, config: Config) -> None:
+        tmp = self.path / ".config.yaml.tmp"
+        config.save(tmp)
+        tmp.replace(self.path / "config.yaml")
+
+    def source(self) -> Optional[Path]:
+        f = self.path / "run.json"
+        if not f.exists():
+            return None
+        return Path(json.loads(f.read_text())["source"])
+
+    def set_source(self, source: Path) -> None:
+        info = {"source": str(Path(source).resolve()), "dlrecon_version": __version__}
+        tmp = self.path / ".run.json.tmp"
+        tmp.write_text(json.dumps(info, indent=1))
+        tmp.replace(self.path / "run.json")
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        """Hold the run folder's write lock; a second writer fails at once with a clear message."""
+        lock_path = self.path / ".lock"
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                if exc.errno not in (errno.EAGAIN, errno.EACCES):
+                    raise
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+                raise DlreconError(f"run folder {self.path} is in use by another dlrecon process (pid {holder})") from None
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, str(os.getpid()).encode(), 0)
+            self._clean_leftovers()
+            yield
+        finally:
+            os.close(fd)
+
+    def _clean_leftovers(self) -> None:
+        """Remove temporary folders of runs that were killed (we hold the lock, so they are dead)."""
+        for p in self.path.glob(".tmp-*"):
+            shutil.rmtree(p, ignore_errors=True)
+        for p in self.path.glob(".old-*"):
+            shutil.rmtree(p, ignore_errors=True)
+
+    # ----- manifests and state
+    def manifest(self, name: str) -> Optional[dict]:
+        f = self.path / name / MANIFEST
+        if not f.exists():
+            return None
+        try:
+            return json.loads(f.read_text())
+        except json.JSONDecodeError:
+            return None
+
+    def expected_inputs(self, stage: Stage) -> dict:
+        """What the stage's manifest must record about its inputs to be current."""
+        if not stage.inputs:
+            source = self.source()
+            return {"source": source_fingerprint(source) if source is not None and source.exists() else None}
+        return {name: (self.manifest(name) or {}).get("id") for name in stage.inputs}
+
+    def states(self, config: Config) -> list[StageState]:
+        """done / stale / missing for every stage, in order (a stage on a stale input is stale)."""
+        out: dict[str, StageState] = {}
+        for stage in self.stages:
+            m = self.manifest(stage.name)
+            if m is None or m.get("status") != "complete":
+                out[stage.name] = StageState(stage.name, "missing", "not run", None)
+                continue
+            reason = ""
+            for f, info in m.get("files", {}).items():
+                p = self.path / stage.name / f
+                if not p.is_file() or p.stat().st_size != info["size"]:
+                    reason = f"file {f} changed or missing"
+                    break
+            if not reason and m.get("config_hash") != self.config_hash(stage, config):
+                reason = "config changed"
+            if not reason:
+                for name in stage.inputs:
+                    if out[name].state != "done":
+                        reason = f"input {name} is {out[name].state}"
+                        break
+            if not reason and m.get("inputs") != self.expected_inputs(stage):
+                reason = "input changed"
+            out[stage.name] = StageState(stage.name, "stale" if reason else "done", reason, m)
+        return [out[s.name] for s in self.stages]
+
+    def state(self, name: str, config: Config) -> StageState:
+        return next(s for s in self.states(config) if s.name == name)
+
+    @staticmethod
+    def config_hash(stage: Stage, config: Config) -> str:
+        return hashlib.sha256("".join(config.section_hash(s) for s in stage.sections).encode()).hexdigest()[:16]
+
+    # ----- running
+    def run_stage(self, stage: Stage, config: Config) -> dict:
+        """Run one stage into a temporary folder, write its manifest, rename it into place."""
+        for name in stage.inputs:
+            st = self.state(name, config)
+            if st.state != "done":
+                raise DlreconError(f"stage {stage.name} needs stage {name}, which is {st.state} ({st.reason}): "
+                                   f"run 'dlrecon run {name} {self.path}' or 'dlrecon process' first")
+        source = self.source()
+        if not stage.inputs and (source is None or not source.exists()):
+            raise DlreconError(f"the input of run {self.path} is gone: {source}")
+        tmp = self.path / f".tmp-{stage.name}-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        ctx = StageContext(self.path, tmp, config, {n: self.path / n for n in stage.inputs}, source)
+        start = time.perf_counter()
+        try:
+            with PeakMemory() as mem:
+                summary = stage.run(ctx) or {}
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        wall = time.perf_counter() - start
+        manifest = {
+            "stage": stage.name,
+            "dlrecon_version": __version__,
+            "config": {s: config.to_dict()[s] for s in stage.sections},
+            "config_hash": self.config_hash(stage, config),
+            "inputs": self.expected_inputs(stage),
+            "files": list_files(tmp),
+            "summary": summary,
+            "wall_time_s": round(wall, 3),
+            "peak_rss_mb": round(mem.peak / 2**20, 1),
+            "children_peak_rss_mb": round(mem.children_peak / 2**20, 1),
+            "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "status": "complete",
+        }
+        ident = json.dumps({k: manifest[k] for k in ("stage", "config_hash", "inputs", "files", "created")}, sort_keys=True)
+        manifest["id"] = hashlib.sha256(ident.encode() + os.urandom(8)).hexdigest()[:16]
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1))
+        final = self.path / stage.name
+        old = self.path / f".old-{stage.name}-{os.getpid()}"
+        if final.exists():
+            final.rename(old)
+        tmp.rename(final)
+        shutil.rmtree(old, ignore_errors=True)
+        log.info("%s: done in %.1f s (peak %.0f MB)", stage.name, wall, manifest["peak_rss_mb"])
+        return manifest
+
+
+def folder_size(path: Path) -> int:
+    return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
+
+
+@dataclass
+class StatusRow:
+    stage: str
+    state: str
+    reason: str
+    wall_time_s: Optional[float] = None
+    size_bytes: Optional[int] = None
+    extra: dict = field(default_factory=dict)
+
+
+def status_table(folder: RunFolder, config: Config) -> list[StatusRow]:
+    rows = []
+    for st in folder.states(config):
+        m = st.manifest or {}
+        size = folder_size(folder.path / st.name) if (folder.path / st.name).is_dir() else None
+        rows.append(StatusRow(st.name, st.state, st.reason, m.get("wall_time_s"), size))
+    return rows
