@@ -8,6 +8,7 @@ Every source yields `SourceFrame`s at its own resolution; ingest resizes them.
 from __future__ import annotations
 
 import json
+import os
 import re
 import abc
 from dataclasses import dataclass
@@ -20,6 +21,9 @@ import numpy as np
 from dlrecon.errors import DlreconError
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.tum import read_tum
+
+# FFmpeg's own log lines ("moov atom not found") would break our one-line errors; a user may still turn them on.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 VIDEO_EXTENSIONS = {".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg"}
 IMAGE_EXTENSIONS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
