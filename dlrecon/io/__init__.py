@@ -1,0 +1,1 @@
+"""Readers and writers for the file formats dlrecon exchanges with other tools."""

@@ -1,0 +1,111 @@
+"""Write a generated scene as a TUM-style folder (layout in docs/ARTIFACTS.md, last section)."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dlrecon.errors import DlreconError
+from dlrecon.io.tum import write_file_list, write_trajectory
+from dlrecon.scenes.dynamic import dynamic_records
+from dlrecon.scenes.layout import Scene, build_scene
+from dlrecon.scenes.render import render_view, sensor_noise, to_uint8
+
+DEPTH_FACTOR = 5000  # depth PNG units per metre (TUM)
+T0 = 1.0  # first timestamp, seconds
+
+_WORK: dict = {}  # the scene and options, shared with forked worker processes
+
+
+def timestamps(frames: int, fps: float) -> np.ndarray:
+    return np.round(T0 + np.arange(frames) / fps, 6)
+
+
+def _write_image(path: Path, rgb: np.ndarray, jpeg_quality: int) -> None:
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if path.suffix == ".jpg" else [cv2.IMWRITE_PNG_COMPRESSION, 6]
+    if not cv2.imwrite(str(path), bgr, params):
+        raise DlreconError(f"could not write {path}")
+
+
+def _render_and_write(i: int) -> np.ndarray:
+    scene: Scene = _WORK["scene"]
+    out: Path = _WORK["out"]
+    view = render_view(scene, i)
+    noise = sensor_noise(scene.seed, i, scene.height, scene.width)
+    rgb = to_uint8(view.rgb + noise)
+    clean = to_uint8(view.clean + noise)
+    name = f"{i:06d}"
+    _write_image(out / "rgb" / f"{name}.{_WORK['rgb_ext']}", rgb, _WORK["jpeg_quality"])
+    _write_image(out / "clean" / f"{name}.{_WORK['clean_ext']}", clean, _WORK["jpeg_quality"])
+    depth = np.clip(np.round(view.depth * DEPTH_FACTOR), 0, 65535).astype(np.uint16)
+    cv2.imwrite(str(out / "depth" / f"{name}.png"), depth)
+    cv2.imwrite(str(out / "labels" / f"{name}.png"), view.labels)
+    return rgb
+
+
+def write_scene(out: Path, preset: str, width: int = 320, height: int = 240, frames: int = 100, fps: float = 15.0,
+                seed: int = 0, rgb_format: str = "png", clean_format: str = "png", jpeg_quality: int = 92,
+                video: bool = True, workers: int | None = None) -> Scene:
+    """Render a preset into `out` (created; must be empty or absent). Returns the Scene.
+
+    rgb_format / clean_format: "png" (lossless) or "jpg" (small; rgb.txt lists the real names).
+    workers: processes rendering frames in parallel (default: up to 2, the CPU count).
+    """
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise DlreconError(f"output folder {out} is not empty")
+    for fmt in (rgb_format, clean_format):
+        if fmt not in ("png", "jpg"):
+            raise DlreconError(f"image format must be png or jpg, got {fmt!r}")
+    scene = build_scene(preset, width, height, frames, fps, seed)
+    for sub in ("rgb", "depth", "labels", "clean"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    stamps = timestamps(frames, fps)
+
+    _WORK.update(scene=scene, out=out, rgb_ext=rgb_format, clean_ext=clean_format, jpeg_quality=jpeg_quality)
+    workers = workers or min(2, os.cpu_count() or 1)
+    writer = None
+    if video:
+        writer = cv2.VideoWriter(str(out / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+    try:
+        if workers > 1 and "fork" in mp.get_all_start_methods():
+            with mp.get_context("fork").Pool(workers) as pool:
+                frames_iter = pool.imap(_render_and_write, range(frames), chunksize=2)
+                for rgb in frames_iter:
+                    if writer is not None:
+                        writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        else:
+            for i in range(frames):
+                rgb = _render_and_write(i)
+                if writer is not None:
+                    writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    finally:
+        if writer is not None:
+            writer.release()
+        _WORK.clear()
+
+    write_file_list(out / "rgb.txt", [(t, f"rgb/{i:06d}.{rgb_format}") for i, t in enumerate(stamps)],
+                    f"color images, dlrecon scene {preset} seed {seed}")
+    write_file_list(out / "depth.txt", [(t, f"depth/{i:06d}.png") for i, t in enumerate(stamps)],
+                    f"depth maps, uint16, metres x {DEPTH_FACTOR}")
+    poses = np.stack([scene.camera(i) for i in range(frames)])
+    write_trajectory(out / "groundtruth.txt", stamps, poses, header="ground truth camera-to-world, OpenCV camera axes")
+    K = scene.K
+    (out / "calibration.json").write_text(json.dumps({
+        "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "width": width, "height": height,
+        "depth_factor": DEPTH_FACTOR}, indent=1))
+    (out / "objects.json").write_text(json.dumps(
+        {str(o.obj_id): {"class": o.cls, "motion": o.motion} for o in scene.objects.values()}, indent=1))
+    (out / "dynamic_poses.json").write_text(json.dumps(dynamic_records(scene)))
+    (out / "scene.json").write_text(json.dumps({
+        "generator": "dlrecon.scenes", "preset": preset, "width": width, "height": height, "frames": frames,
+        "fps": fps, "seed": seed, "rgb_format": rgb_format, "clean_format": clean_format,
+        "jpeg_quality": jpeg_quality, "noise_sigma_8bit": 2.0,
+        "clean_plates": "static objects only, same sensor noise field as the frame"}, indent=1))
+    return scene
