@@ -82,11 +82,11 @@ def shade(prims, origin, dirs, t, idx, light):
         sel = order[bounds[k]:bounds[k + 1]]
         if sel.size == 0:
             continue
-        p = origin[None] + t[sel, None] * dirs[sel]
+        p = (origin[None] + t[sel, None] * dirs[sel]).astype(np.float32)
         normal, albedo, oid = prim.surface(p, dirs[sel])
         flip = np.einsum("ij,ij->i", normal, dirs[sel]) > 0  # face the camera
         normal[flip] *= -1
-        to_light = light[None] - p
+        to_light = light[None].astype(np.float32) - p
         to_light /= np.linalg.norm(to_light, axis=1, keepdims=True)
         lambert = np.clip(np.einsum("ij,ij->i", normal, to_light), 0.0, 1.0)
         colour[sel] = albedo * (AMBIENT + DIFFUSE * lambert)[:, None]

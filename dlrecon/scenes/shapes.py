@@ -52,9 +52,10 @@ class RoomShell:
         return t.min(axis=-1)
 
     def surface(self, points: np.ndarray, dirs: np.ndarray):
-        dist = np.concatenate([np.abs(points - self.lo[None]), np.abs(points - self.hi[None])], axis=1)
-        # order the 6 distances as faces 0..5 (x-lo, x-hi, y-lo, y-hi, z-lo, z-hi)
-        face = dist[:, [0, 3, 1, 4, 2, 5]].argmin(axis=1)
+        lo, hi = self.lo.astype(np.float32), self.hi.astype(np.float32)
+        # distances to the 6 faces in face order (x-lo, x-hi, y-lo, y-hi, z-lo, z-hi)
+        dist = np.abs(np.stack([points - lo[None], points - hi[None]], axis=2)).reshape(len(points), 6)
+        face = dist.argmin(axis=1)
         normal = np.zeros_like(points)
         albedo = np.empty_like(points)
         ids = np.empty(len(points), np.int32)
