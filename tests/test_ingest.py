@@ -148,7 +148,7 @@ def test_broken_calibration_and_ground_truth(tmp_path):
         open_source(src)
     (src / "calibration.json").unlink()
     (src / "groundtruth.txt").write_text("1.0 0 0 0 0 0 0\n")
-    with pytest.raises(DlreconError, match="groundtruth.txt line 1"):
+    with pytest.raises(DlreconError, match="groundtruth.txt:1"):
         open_source(src)
 
 

@@ -1,1 +1,1 @@
-"""Readers and writers: video and dataset sources, frame sets, EXR, PLY, TUM, COLMAP."""
+"""Readers and writers for the file formats dlrecon exchanges with other tools."""

@@ -20,7 +20,7 @@ import numpy as np
 
 from dlrecon.errors import DlreconError
 from dlrecon.geometry.camera import Intrinsics
-from dlrecon.io.tum import read_tum
+from dlrecon.io.tum import read_trajectory
 
 # FFmpeg's own log lines ("moov atom not found") would break our one-line errors; a user may still turn them on.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
@@ -261,7 +261,7 @@ class TumSource(Source):
                 raise DlreconError(f"{path}: no depth image lies within {max_time_diff} s of an rgb image")
         self._gt = None
         if (path / "groundtruth.txt").exists():
-            self._gt = read_tum(path / "groundtruth.txt")
+            self._gt = read_trajectory(path / "groundtruth.txt")
         first = read_image_rgb(self.rgb[0][1])
         self.height, self.width = first.shape[:2]
 
