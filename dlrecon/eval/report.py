@@ -1,0 +1,172 @@
+"""Evaluate a run folder against its ground truth (layout in docs/ARTIFACTS.md) and plot trajectories.
+
+Clean-plate metrics. `clean_psnr_db`: PSNR of the map's render against the clean plate (the
+view without moving objects) over all pixels. `clean_psnr_moving_db`: the same over the pixels
+where a moving or moved object is at that frame -- its label-map ids (objects.json motion !=
+"static") grown by 1 px for anti-aliased borders, or, without labels, where frame and clean plate
+differ by more than 12/255. Squared errors are pooled over all those pixels of all rendered
+frames (a frame with few such pixels weighs little). `psnr_db` and `ssim` compare renders with
+the input frames and are means over the rendered frames.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dlrecon.errors import DlreconError
+from dlrecon.eval.image import difference_mask, moving_mask, psnr, psnr_from_mse, ssim
+from dlrecon.eval.trajectory import associate, ate
+from dlrecon.io.tum import read_trajectory
+
+MAX_DIFF_S = 0.02  # association window, seconds (TUM's default)
+
+
+def _read_rgb(path: Path) -> np.ndarray | None:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _find_image(folder: Path, index: int) -> Path | None:
+    for ext in ("png", "jpg", "jpeg"):
+        p = folder / f"{index:06d}.{ext}"
+        if p.is_file():
+            return p
+    return None
+
+
+def _load_gt(run_dir: Path, gt_dir: Path | None):
+    """(timestamps [N], poses [N,4,4]) of valid ground truth, or None."""
+    if gt_dir is not None:
+        f = Path(gt_dir) / "groundtruth.txt"
+        if not f.is_file():
+            raise DlreconError(f"ground-truth folder {gt_dir} has no groundtruth.txt")
+        return read_trajectory(f)
+    f = run_dir / "ingest" / "gt_poses.npz"
+    if not f.is_file():
+        return None
+    data = np.load(f)
+    valid = data["valid"].astype(bool) if "valid" in data else np.ones(len(data["poses"]), bool)
+    return np.asarray(data["timestamps"], float)[valid], np.asarray(data["poses"], float)[valid]
+
+
+def _load_renders(run_dir: Path, renders: dict | None) -> dict:
+    if renders is not None:
+        return dict(renders)
+    folder = run_dir / "map" / "renders"
+    out = {}
+    if folder.is_dir():
+        for p in sorted(folder.glob("*.png")):
+            if p.stem.isdigit():
+                out[int(p.stem)] = _read_rgb(p)
+    return out
+
+
+def _dynamic_ids(objects_json: Path) -> set[int] | None:
+    if not objects_json.is_file():
+        return None
+    table = json.loads(objects_json.read_text())
+    return {int(k) for k, v in table.items() if v.get("motion", "static") != "static"}
+
+
+def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None = None) -> dict:
+    """Metrics for a run folder. gt_dir: a TUM-style ground-truth folder (groundtruth.txt, clean/,
+    labels/, objects.json) used instead of RUN/ingest; renders: {frame index: RGB [H, W, 3]} instead
+    of RUN/map/renders/NNNNNN.png. Keys (each only when computable): ate_rmse_m, ate_mean_m,
+    ate_median_m, ate_std_m, ate_max_m, ate_pairs, alignment ("se3" with metric depth, else "sim3"),
+    sim3_scale, psnr_db, ssim, clean_psnr_db, clean_psnr_moving_db, rendered_frames."""
+    run_dir = Path(run_dir)
+    out: dict = {}
+    ingest = run_dir / "ingest"
+    gt = _load_gt(run_dir, gt_dir)
+    est_file = run_dir / "track" / "poses.npz"
+    if gt is not None and est_file.is_file():
+        est = np.load(est_file)
+        metric = (ingest / "depth").is_dir() and any((ingest / "depth").glob("*.npy"))
+        if not metric and "metric" in est:
+            metric = bool(est["metric"])
+        mode = "se3" if metric else "sim3"
+        ig, ie = associate(gt[0], np.asarray(est["timestamps"], float), MAX_DIFF_S)
+        if len(ig) >= 3:
+            res = ate(gt[1][ig], np.asarray(est["poses"], float)[ie], mode)
+            out.update(ate_rmse_m=res["rmse"], ate_mean_m=res["mean"], ate_median_m=res["median"],
+                       ate_std_m=res["std"], ate_max_m=res["max"], ate_pairs=res["count"], alignment=mode)
+            if mode == "sim3":
+                out["sim3_scale"] = res["scale"]
+
+    frames = _load_renders(run_dir, renders)
+    gt_root = Path(gt_dir) if gt_dir is not None else ingest
+    dyn_ids = _dynamic_ids(gt_root / "objects.json")
+    psnrs, ssims, clean_psnrs = [], [], []
+    moving_sq, moving_n = 0.0, 0
+    for index, render in sorted(frames.items()):
+        if render is None:
+            continue
+        frame_path = _find_image(ingest / "frames", index)
+        frame = _read_rgb(frame_path) if frame_path else None
+        if frame is not None and frame.shape == render.shape:
+            psnrs.append(psnr(render, frame))
+            ssims.append(ssim(render, frame))
+        clean_path = _find_image(gt_root / "clean", index)
+        clean = _read_rgb(clean_path) if clean_path else None
+        if clean is None or clean.shape != render.shape:
+            continue
+        clean_psnrs.append(psnr(render, clean))
+        label_path = gt_root / "labels" / f"{index:06d}.png"
+        if dyn_ids is not None and label_path.is_file():
+            mask = moving_mask(cv2.imread(str(label_path), cv2.IMREAD_UNCHANGED), dyn_ids)
+        elif frame is not None and frame.shape == clean.shape:
+            mask = difference_mask(frame, clean)
+        else:
+            continue
+        if mask.shape == render.shape[:2] and mask.any():
+            diff = (render.astype(np.float64) - clean.astype(np.float64)) / (255.0 if render.dtype == np.uint8 else 1.0)
+            moving_sq += float((diff[mask] ** 2).sum())
+            moving_n += int(mask.sum()) * diff.shape[-1]
+    if psnrs:
+        out.update(psnr_db=float(np.mean(psnrs)), ssim=float(np.mean(ssims)))
+    if clean_psnrs:
+        out["clean_psnr_db"] = float(np.mean(clean_psnrs))
+        out["rendered_frames"] = len(clean_psnrs)
+    if moving_n:
+        out["clean_psnr_moving_db"] = psnr_from_mse(moving_sq / moving_n)
+    return out
+
+
+def plot_trajectory(est: np.ndarray, gt: np.ndarray, path_png: Path, title: str = "trajectory") -> Path:
+    """Write a PNG: top view (x-y) and x, y, z against pose index, for aligned est and gt
+    positions ([N, 3]) or poses ([N, 4, 4]). Returns the path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def positions(a):
+        a = np.asarray(a, float)
+        return a[:, :3, 3] if a.ndim == 3 else a
+
+    e, g = positions(est), positions(gt)
+    fig = plt.figure(figsize=(10, 5))
+    ax = fig.add_subplot(1, 2, 1)
+    ax.plot(g[:, 0], g[:, 1], "k-", label="ground truth")
+    ax.plot(e[:, 0], e[:, 1], "r--", label="estimate")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend()
+    ax.set_title(f"{title}: top view")
+    for k, name in enumerate("xyz"):
+        axk = fig.add_subplot(3, 2, 2 * (k + 1))
+        axk.plot(g[:, k], "k-")
+        axk.plot(e[:, k], "r--")
+        axk.set_ylabel(f"{name} [m]")
+    fig.axes[-1].set_xlabel("pose index")
+    fig.tight_layout()
+    path_png = Path(path_png)
+    path_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path_png, dpi=100)
+    plt.close(fig)
+    return path_png
