@@ -1,0 +1,172 @@
+"""Evaluation matches evo (ATE, association, RPE) and known values (PSNR, SSIM)."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from evo.core import metrics, sync
+from evo.core.trajectory import PoseTrajectory3D
+from pytorch_msssim import ssim as ms_ssim
+from scipy.spatial.transform import Rotation
+
+from dlrecon.errors import DlreconError
+from dlrecon.eval import associate, ate, evaluate_run, lpips, plot_trajectory, psnr, rpe, ssim
+from dlrecon.io.tum import poses_to_tum, read_trajectory, write_trajectory
+
+
+def make_gt(n=80, seed=0):
+    t = np.linspace(0, 1, n)
+    pos = np.stack([2 * np.cos(3 * t), 1.5 * np.sin(3 * t), 1.4 + 0.2 * np.sin(7 * t)], 1)
+    rot = Rotation.from_euler("zyx", np.stack([2 * t, 0.3 * np.sin(5 * t), 0.2 * t], 1)).as_matrix()
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3], poses[:, :3, 3] = rot, pos
+    return 1.0 + np.arange(n) / 15.0, poses
+
+
+def make_est(gt, stamps, scale, seed=1):
+    rng = np.random.default_rng(seed)
+    S = np.eye(4)
+    S[:3, :3] = Rotation.from_euler("xyz", [0.3, -0.5, 1.1]).as_matrix()
+    S[:3, 3] = [0.4, -2.0, 0.7]
+    est = np.linalg.inv(S)[None] @ gt
+    est[:, :3, 3] *= scale
+    est[:, :3, 3] += rng.normal(0, 0.01, est[:, :3, 3].shape)
+    est[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.01, (len(est), 3))).as_matrix() @ est[:, :3, :3]
+    keep = np.ones(len(est), bool)
+    keep[rng.choice(len(est), 12, replace=False)] = False  # partly missing
+    est_stamps = stamps + rng.uniform(-0.004, 0.004, len(stamps))
+    return est_stamps[keep], est[keep]
+
+
+def evo_traj(stamps, poses):
+    tum = poses_to_tum(poses)
+    return PoseTrajectory3D(positions_xyz=tum[:, :3], orientations_quat_wxyz=tum[:, [6, 3, 4, 5]], timestamps=stamps)
+
+
+@pytest.mark.parametrize("mode,scale", [("se3", 1.0), ("sim3", 0.37)])
+def test_ate_equals_evo(mode, scale):
+    stamps, gt = make_gt()
+    est_stamps, est = make_est(gt, stamps, scale)
+    ref_e, est_e = sync.associate_trajectories(evo_traj(stamps, gt), evo_traj(est_stamps, est), max_diff=0.02)
+    est_e.align(ref_e, correct_scale=(mode == "sim3"))
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref_e, est_e))
+    ev = ape.get_all_statistics()
+
+    ig, ie = associate(stamps, est_stamps, 0.02)
+    np.testing.assert_allclose(stamps[ig], ref_e.timestamps)
+    ours = ate(gt[ig], est[ie], mode)
+    for key in ("rmse", "mean", "median", "std", "max", "min"):
+        assert ours[key] == pytest.approx(ev[key], abs=1e-6), key
+    if mode == "sim3":
+        assert ours["scale"] == pytest.approx(1 / scale, rel=0.05)
+    else:
+        assert ours["rmse"] < 0.03
+
+
+@pytest.mark.parametrize("relation,key", [(metrics.PoseRelation.translation_part, "trans"),
+                                          (metrics.PoseRelation.rotation_angle_deg, "rot")])
+def test_rpe_equals_evo(relation, key):
+    stamps, gt = make_gt()
+    est_stamps, est = make_est(gt, stamps, 1.0)
+    ig, ie = associate(stamps, est_stamps, 0.02)
+    r = metrics.RPE(relation, delta=3, delta_unit=metrics.Unit.frames, all_pairs=True)
+    r.process_data((evo_traj(stamps[ig], gt[ig]), evo_traj(est_stamps[ie], est[ie])))
+    ev = r.get_all_statistics()
+    ours = rpe(gt[ig], est[ie], delta=3)[key]
+    for k in ("rmse", "mean", "median", "std", "max"):
+        assert ours[k] == pytest.approx(ev[k], abs=1e-6), k
+
+
+def test_associate_one_to_one():
+    a = np.array([0.0, 0.01, 0.1, 0.5])
+    b = np.array([0.005, 0.09, 0.3])
+    ia, ib = associate(a, b, 0.02)
+    assert ia.tolist() == [0, 2] and ib.tolist() == [0, 1]  # 0.01 loses 0.005 to the closer 0.0
+
+
+def test_tum_round_trip(tmp_path):
+    stamps, gt = make_gt(10)
+    write_trajectory(tmp_path / "t.txt", stamps, gt)
+    s2, p2 = read_trajectory(tmp_path / "t.txt")
+    np.testing.assert_allclose(s2, stamps, atol=1e-6)
+    np.testing.assert_allclose(p2, gt, atol=1e-8)
+
+
+def test_psnr_known_values():
+    a = np.full((20, 30, 3), 0.5)
+    assert psnr(a, a + 0.1) == pytest.approx(20.0)
+    assert psnr(a, a) == float("inf")
+    b = a.copy()
+    b[:10] += 0.01  # 40 dB on the top half
+    mask = np.zeros((20, 30), bool)
+    mask[:10] = True
+    assert psnr(a, b, mask) == pytest.approx(40.0)
+    assert psnr((a * 255).astype(np.uint8), (a * 255).astype(np.uint8) + 10) == pytest.approx(20 * np.log10(25.5))
+
+
+def test_ssim_known_values():
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur(rng.random((48, 64, 3)), (0, 0), 2.0)
+    noisy = np.clip(img + rng.normal(0, 0.05, img.shape), 0, 1)
+    assert ssim(img, img) == pytest.approx(1.0, abs=1e-6)
+    s = ssim(img, noisy)
+    assert 0.0 < s < 0.99
+    ref = ms_ssim(torch.tensor(img).permute(2, 0, 1)[None].float(), torch.tensor(noisy).permute(2, 0, 1)[None].float(),
+                  data_range=1.0)
+    assert s == pytest.approx(float(ref), abs=1e-6)
+
+
+def test_lpips_refuses_without_weights():
+    with pytest.raises(DlreconError, match="--lpips-weights"):
+        lpips(np.zeros((8, 8, 3)), np.zeros((8, 8, 3)))
+
+
+def _write_rgb(path, img):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+
+
+def test_evaluate_run(tmp_path):
+    stamps, gt = make_gt(30)
+    run = tmp_path / "run"
+    (run / "ingest").mkdir(parents=True)
+    (run / "track").mkdir()
+    np.savez(run / "ingest/gt_poses.npz", poses=gt, valid=np.ones(30, bool), timestamps=stamps)
+    est = gt.copy()
+    est[:, :3, 3] *= 2.0
+    np.savez(run / "track/poses.npz", poses=est, timestamps=stamps, keyframes=np.arange(0, 30, 5), metric=False)
+    rng = np.random.default_rng(0)
+    frames, renders = {}, {}
+    for i in range(3):
+        clean = (rng.random((24, 32, 3)) * 200).astype(np.uint8)
+        frame = clean.copy()
+        frame[5:10, 5:10] = 255  # a mover
+        labels = np.full((24, 32), 1, np.uint16)
+        labels[5:10, 5:10] = 2
+        _write_rgb(run / f"ingest/frames/{i:06d}.png", frame)
+        _write_rgb(run / f"ingest/clean/{i:06d}.png", clean)
+        (run / "ingest/labels").mkdir(exist_ok=True)
+        cv2.imwrite(str(run / f"ingest/labels/{i:06d}.png"), labels)
+        render = clean.copy()
+        render[4:11, 4:11] = np.clip(render[4:11, 4:11].astype(int) + 20, 0, 255)  # artefact where the mover was
+        renders[i] = render
+    (run / "ingest/objects.json").write_text(json.dumps({"1": {"class": "wall", "motion": "static"},
+                                                          "2": {"class": "person", "motion": "moving"}}))
+    res = evaluate_run(run, renders=renders)
+    assert res["alignment"] == "sim3" and res["ate_rmse_m"] < 1e-9 and res["sim3_scale"] == pytest.approx(0.5)
+    assert res["clean_psnr_moving_db"] < res["clean_psnr_db"] < float("inf")
+    assert {"psnr_db", "ssim", "ate_std_m"} <= set(res)
+    (run / "ingest/depth").mkdir()
+    np.save(run / "ingest/depth/000000.npy", np.ones((24, 32), np.float32))
+    res2 = evaluate_run(run)  # metric depth: rigid alignment; no renders: no image metrics
+    assert res2["alignment"] == "se3" and res2["ate_rmse_m"] > 0.1 and "psnr_db" not in res2
+
+
+def test_plot_trajectory(tmp_path):
+    _, gt = make_gt(20)
+    out = plot_trajectory(gt, gt, tmp_path / "plot.png")
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[0] > 100
