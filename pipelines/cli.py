@@ -63,6 +63,11 @@ def build_parser() -> Parser:
     p.add_argument("run_dir", type=Path, metavar="RUN")
     _config_options(p)
 
+    p = sub.add_parser("eval", help="ATE / PSNR / SSIM / clean-plate PSNR against ground truth; writes RUN/eval.json")
+    _common(p)
+    p.add_argument("run_dir", type=Path, metavar="RUN")
+    p.add_argument("--gt", type=Path, help="ground-truth folder (TUM layout; default: what ingest recorded)")
+
     p = sub.add_parser("status", help="show each stage: done, stale or missing, with time and size")
     _common(p)
     p.add_argument("run_dir", type=Path, metavar="RUN")
@@ -145,7 +150,45 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"process": cmd_process, "run": cmd_run, "status": cmd_status}
+def cmd_eval(args: argparse.Namespace) -> int:
+    import json
+
+    import numpy as np
+
+    from dlrecon.eval.report import evaluate_run, load_ground_truth, plot_trajectory
+    from dlrecon.eval.trajectory import align, associate
+
+    folder = RunFolder(args.run_dir, STAGES)
+    folder.require()
+    if args.gt is not None and not args.gt.is_dir():
+        raise DlreconError(f"ground-truth folder not found: {args.gt}")
+    result = evaluate_run(folder.path, args.gt)
+    if not result:
+        raise DlreconError(f"nothing to evaluate in {folder.path}: no ground truth, or no track/map results yet")
+    tmp = folder.path / ".eval.json.tmp"
+    tmp.write_text(json.dumps(result, indent=1))
+    tmp.replace(folder.path / "eval.json")
+    rows = [("ATE RMSE", "ate_rmse_m", "m"), ("ATE S.D.", "ate_std_m", "m"), ("ATE max", "ate_max_m", "m"),
+            ("alignment", "alignment", ""), ("PSNR", "psnr_db", "dB"), ("SSIM", "ssim", ""),
+            ("clean-plate PSNR", "clean_psnr_db", "dB"), ("clean-plate PSNR, moving px", "clean_psnr_moving_db", "dB")]
+    for label, key, unit in rows:
+        if key in result:
+            v = result[key]
+            print(f"{label:<30}{v:>10.4f} {unit}" if isinstance(v, float) else f"{label:<30}{v:>10} {unit}")
+    poses = folder.path / "track" / "poses.npz"
+    if "ate_rmse_m" in result and poses.is_file():
+        gt_stamps, gt_poses = load_ground_truth(folder.path, args.gt)
+        est = np.load(poses)
+        ig, ie = associate(gt_stamps, np.asarray(est["timestamps"], float))
+        aligned, _ = align(np.asarray(est["poses"], float)[ie], gt_poses[ig], result["alignment"])
+        png = plot_trajectory(aligned, gt_poses[ig], folder.path / "eval_trajectory.png",
+                              title=f"ATE {result['ate_rmse_m'] * 100:.2f} cm ({result['alignment']})")
+        print(f"trajectory plot: {png}")
+    print(f"metrics: {folder.path / 'eval.json'}")
+    return 0
+
+
+COMMANDS = {"process": cmd_process, "run": cmd_run, "status": cmd_status, "eval": cmd_eval}
 
 
 def main(argv: Optional[list[str]] = None) -> int:

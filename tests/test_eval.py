@@ -170,3 +170,38 @@ def test_plot_trajectory(tmp_path):
     out = plot_trajectory(gt, gt, tmp_path / "plot.png")
     img = cv2.imread(str(out))
     assert img is not None and img.shape[0] > 100
+
+
+def test_eval_command_reports_evos_ate(tmp_path, cli):
+    """`dlrecon eval` on a run whose trajectory is ground truth plus known noise reports evo's ATE."""
+    from conftest import write_tum_folder
+
+    stamps, gt = make_gt(n=30)
+    scene = write_tum_folder(tmp_path / "scene", n=30, with_depth=False, with_gt=False)
+    lines = (scene / "rgb.txt").read_text().splitlines()
+    stamps = np.array([float(l.split()[0]) for l in lines if not l.startswith("#")])
+    write_trajectory(scene / "groundtruth.txt", stamps, gt)
+    run = tmp_path / "run"
+    cli("process", scene, "-o", run, "--until", "ingest", check=0)
+    est_stamps, est = make_est(gt, stamps, scale=0.5)
+    (run / "track").mkdir()
+    np.savez(run / "track" / "poses.npz", poses=est, timestamps=est_stamps, keyframes=np.arange(3), metric=False)
+    out = cli("eval", run, check=0)
+    result = json.loads((run / "eval.json").read_text())
+    assert result["alignment"] == "sim3"
+    t_ref, t_est = sync.associate_trajectories(evo_traj(stamps, gt), evo_traj(est_stamps, est), max_diff=0.02)
+    t_est.align(t_ref, correct_scale=True)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((t_ref, t_est))
+    assert result["ate_rmse_m"] == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse), abs=1e-6)
+    assert result["ate_std_m"] == pytest.approx(ape.get_statistic(metrics.StatisticsType.std), abs=1e-6)
+    assert "ATE RMSE" in out.stdout and (run / "eval_trajectory.png").stat().st_size > 1000
+
+
+def test_eval_command_errors(tmp_path, cli, video):
+    run = tmp_path / "run"
+    cli("process", video, "-o", run, check=0)
+    out = cli("eval", run)
+    assert out.returncode == 2 and "nothing to evaluate" in out.stderr and "Traceback" not in out.stderr
+    out = cli("eval", run, "--gt", tmp_path / "nowhere")
+    assert out.returncode == 2 and "ground-truth folder not found" in out.stderr

@@ -38,7 +38,7 @@ def _find_image(folder: Path, index: int) -> Path | None:
     return None
 
 
-def _load_gt(run_dir: Path, gt_dir: Path | None):
+def load_ground_truth(run_dir: Path, gt_dir: Path | None):
     """(timestamps [N], poses [N,4,4]) of valid ground truth, or None."""
     if gt_dir is not None:
         f = Path(gt_dir) / "groundtruth.txt"
@@ -81,7 +81,7 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
     run_dir = Path(run_dir)
     out: dict = {}
     ingest = run_dir / "ingest"
-    gt = _load_gt(run_dir, gt_dir)
+    gt = load_ground_truth(run_dir, gt_dir)
     est_file = run_dir / "track" / "poses.npz"
     if gt is not None and est_file.is_file():
         est = np.load(est_file)
