@@ -1,0 +1,68 @@
+"""Instance masks as segmenters return them, and a compact packed form that crosses process boundaries."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, Optional
+
+import numpy as np
+
+UNKNOWN = "unknown"
+
+
+@dataclass
+class Instance:
+    """One segment: mask bool [H, W], a class name ("unknown" when the segmenter knows none), a score in [0, 1]."""
+
+    mask: np.ndarray
+    cls: str = UNKNOWN
+    score: float = 1.0
+
+
+class Segmenter(Protocol):
+    """frame uint8 [H, W, 3] RGB (+ depth float32 [H, W] metres, 0 = none) -> instance masks."""
+
+    def __call__(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0) -> list[Instance]: ...
+
+
+@dataclass
+class Packed:
+    """Instances painted into one map: `labels` uint16 [H, W] with k = instance k-1 (0 = none).
+
+    Overlaps are resolved by score (the higher-scoring instance wins the pixel); an instance left without
+    pixels is dropped.
+    """
+
+    labels: np.ndarray
+    classes: list[str] = field(default_factory=list)
+    scores: list[float] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.classes)
+
+
+def pack(instances: list[Instance], shape: tuple[int, int]) -> Packed:
+    """Paint instances (lowest score first, so the best wins overlaps) into a uint16 map."""
+    labels = np.zeros(shape, np.uint16)
+    order = sorted(range(len(instances)), key=lambda k: instances[k].score)
+    for n, k in enumerate(order):
+        m = instances[k].mask
+        if m.shape != tuple(shape):
+            raise ValueError(f"instance mask has shape {m.shape}, expected {tuple(shape)}")
+        labels[m] = n + 1
+    present = np.zeros(len(instances) + 1, bool)
+    present[np.unique(labels)] = True
+    present[0] = False
+    remap = np.zeros(len(instances) + 1, np.uint16)
+    classes, scores = [], []
+    for n, k in enumerate(order):
+        if present[n + 1]:
+            classes.append(instances[k].cls)
+            scores.append(float(instances[k].score))
+            remap[n + 1] = len(classes)
+    return Packed(remap[labels], classes, scores)
+
+
+def unpack(packed: Packed) -> list[Instance]:
+    """The instances of a packed map, in label order."""
+    return [Instance(packed.labels == k + 1, c, s) for k, (c, s) in enumerate(zip(packed.classes, packed.scores))]
