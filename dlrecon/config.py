@@ -47,14 +47,21 @@ class IngestConfig:
 @dataclass
 class PrecomputeConfig:
     segmenter: str = param("graph", choices=("graph", "dataset", "person", "onnx"))
-    segmenter_model: Optional[str] = None        # model file for segmenter=onnx
-    class_names: Optional[str] = None            # text file of class names for the onnx segmenter
-    embedder: str = param("histogram", choices=("histogram", "reid", "onnx"))
-    embedder_model: Optional[str] = None         # model file for embedder=onnx
+    segmenter_model: Optional[str] = None        # model file for segmenter=onnx (YOLOv8-seg export layout)
+    class_names: Optional[str] = None            # text file of class names for the onnx segmenter (else its metadata)
+    score_threshold: float = param(0.25, min=0.0, max=1.0)  # onnx segmenter: minimum class score of a detection
+    nms_iou: float = param(0.45, min=0.0, max=1.0)  # onnx segmenter: box IoU above which the weaker detection goes
+    embedder: str = param("histogram", choices=("histogram", "onnx"))
+    embedder_model: Optional[str] = None         # model file for embedder=onnx (image -> [1, D] embedding)
     tau_sim: float = param(0.7, min=0.0, max=1.0)  # tau_sim: fused IoU/appearance score to inherit an id
     iou_weight: float = param(0.5, min=0.0, max=1.0)  # share of IoU in the fused score (rest: appearance)
+    tau_reid: float = param(0.9, min=0.0, max=1.0)  # appearance similarity that gives an object out of view its id back
+    graph_k: float = param(400.0, min=1.0)       # graph segmenter: scale of the initial regions (larger: bigger)
+    graph_merge: float = param(20.0, min=0.0)    # graph segmenter: boundary cost under which neighbours merge
+    graph_min_area: float = param(0.002, min=0.0, max=1.0)  # graph segmenter: smallest region, share of the image
+    motion: bool = False                         # graph segmenter: split regions that move against the camera (flow to t+2)
     depth: str = param("auto", choices=("auto", "dataset", "onnx", "none"))
-    depth_model: Optional[str] = None            # model file for depth=onnx
+    depth_model: Optional[str] = None            # model file for depth=onnx (RGB [1,3,H,W] in [0,1] -> metres)
     workers: int = param(0, min=0)               # worker processes; 0 = by cores and memory
 
 

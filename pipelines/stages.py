@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pipelines import ingest
+from pipelines import ingest, precompute
 from pipelines.runner import Stage
 
-STAGES: list[Stage] = [ingest.STAGE]
+STAGES: list[Stage] = [ingest.STAGE, precompute.STAGE]

@@ -2,6 +2,7 @@
 
 Poses are camera-to-world 4x4; quaternions in files are Hamilton (x, y, z, w), as TUM writes them.
 """
+
 from __future__ import annotations
 
 from pathlib import Path

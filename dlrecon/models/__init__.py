@@ -1,0 +1,1 @@
+"""Loading user-supplied model files (ONNX through onnxruntime); nothing is ever downloaded."""

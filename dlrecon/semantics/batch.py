@@ -1,0 +1,206 @@
+"""Precompute over a whole ingest folder: per-frame segmentation (+ depth, + embeddings) in worker processes,
+then sequential association into ids stable over time; writes the `precompute/` artifact of docs/ARTIFACTS.md.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import os
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable, Optional
+
+import cv2
+import numpy as np
+
+from dlrecon.config import PrecomputeConfig
+from dlrecon.depth.providers import make_depth, resolve_depth_kind
+from dlrecon.errors import DlreconError
+from dlrecon.io.exr import write_exr
+from dlrecon.io.frames import FrameSet, frame_name
+from dlrecon.semantics.association import AssociationParams, Associator
+from dlrecon.semantics.dataset import DatasetSegmenter, class_table
+from dlrecon.semantics.embedding import HistogramEmbedder, OnnxEmbedder
+from dlrecon.semantics.graph import GraphParams, GraphSegmenter
+from dlrecon.semantics.instances import Packed, pack
+from dlrecon.semantics.preview import preview_strip
+
+log = logging.getLogger("dlrecon")
+
+Progress = Callable[[Iterable, int, str], Iterable]
+
+
+def make_segmenter(cfg: PrecomputeConfig, frames: FrameSet, threads: int = 1):
+    """The configured segmenter: a callable (rgb, depth, index) -> list[Instance]."""
+    if cfg.segmenter == "dataset":
+        return DatasetSegmenter(frames)
+    if cfg.segmenter == "onnx":
+        from dlrecon.semantics.yolo import YoloSegmenter
+        return YoloSegmenter(cfg.segmenter_model, cfg.class_names, cfg.score_threshold, cfg.nms_iou, threads=threads)
+    params = GraphParams(k=cfg.graph_k, merge_threshold=cfg.graph_merge, min_area=cfg.graph_min_area)
+    next_frame = None
+    if cfg.motion:
+        def next_frame(index: int) -> Optional[np.ndarray]:
+            j = index + 2 if index + 2 < frames.count else index - 2  # the motion cue's later (or earlier) frame
+            return frames.rgb(j) if 0 <= j < frames.count and j != index else None
+    graph = GraphSegmenter(params, next_frame)
+    if cfg.segmenter == "person":
+        from dlrecon.semantics.person import PersonSegmenter
+        return PersonSegmenter(graph)
+    return graph
+
+
+def make_embedder(cfg: PrecomputeConfig, threads: int = 1):
+    if cfg.embedder == "onnx":
+        return OnnxEmbedder(cfg.embedder_model, threads=threads)
+    return HistogramEmbedder()
+
+
+@dataclass
+class FrameResult:
+    index: int
+    packed: Packed
+    embeddings: np.ndarray
+    seconds: float
+
+
+class FrameWorker:
+    """Everything per frame: depth (written as EXR), segmentation, embeddings. Built once per process."""
+
+    def __init__(self, ingest: Path, cfg: PrecomputeConfig, depth_kind: str, depth_dir: Optional[Path]):
+        cv2.setNumThreads(1)
+        self.frames = FrameSet(ingest)
+        self.segment = make_segmenter(cfg, self.frames)
+        self.embed = make_embedder(cfg)
+        self.depth = make_depth(depth_kind, self.frames, cfg.depth_model)
+        self.depth_dir = depth_dir
+
+    def __call__(self, index: int) -> FrameResult:
+        t = time.perf_counter()
+        rgb = self.frames.rgb(index)
+        depth = self.depth(index, rgb) if self.depth is not None else None
+        if depth is not None and self.depth_dir is not None:
+            write_exr(self.depth_dir / frame_name(index, "exr"), {"Z": depth})
+        packed = pack(self.segment(rgb, depth, index), rgb.shape[:2])
+        emb = self.embed(rgb, packed.labels, len(packed))
+        return FrameResult(index, packed, emb, time.perf_counter() - t)
+
+
+_worker: Optional[FrameWorker] = None
+
+
+def _init_worker(*args) -> None:
+    global _worker
+    _worker = FrameWorker(*args)
+
+
+def _run_one(index: int):
+    try:
+        return _worker(index)
+    except DlreconError as exc:
+        return ("error", index, str(exc))
+    except Exception as exc:  # reported with the frame index, never dropped
+        return ("error", index, f"{type(exc).__name__}: {exc} ({traceback.format_exc(limit=-1).strip().splitlines()[-2].strip()})")
+
+
+def auto_workers(requested: int, count: int, per_worker_mb: float) -> int:
+    """Worker processes: the request, or (0) as many as cores and available memory allow, at most `count`."""
+    if requested > 0:
+        return max(1, min(requested, count))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    avail_mb = 4096.0
+    try:
+        with open("/proc/meminfo") as f:
+            info = {ln.split(":")[0]: ln.split()[1] for ln in f}
+        avail_mb = int(info["MemAvailable"]) / 1024
+    except (OSError, KeyError, ValueError):
+        pass
+    by_memory = int(0.5 * avail_mb // per_worker_mb)
+    return max(1, min(cores, by_memory, count))
+
+
+def segment_frames(ingest: Path, cfg: PrecomputeConfig, depth_kind: str, depth_dir: Optional[Path],
+                   workers: int, progress: Progress) -> Iterable[FrameResult]:
+    """Per-frame results in frame order, computed by `workers` processes (1: in this process)."""
+    frames = FrameSet(ingest)
+    indices = range(frames.count)
+    args = (Path(ingest), cfg, depth_kind, depth_dir)
+
+    def check(r):
+        if isinstance(r, tuple):
+            raise DlreconError(f"precompute: frame {r[1]} failed: {r[2]}")
+        return r
+
+    if workers <= 1:
+        _init_worker(*args)
+        for i in progress(indices, frames.count, "precompute"):
+            yield check(_run_one(i))
+        return
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
+    with ctx.Pool(workers, initializer=_init_worker, initargs=args) as pool:
+        for r in progress(pool.imap(_run_one, indices, chunksize=1), frames.count, "precompute"):
+            yield check(r)
+
+
+def _write_label(path: Path, ids: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), ids.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        raise DlreconError(f"cannot write {path}")
+
+
+def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
+                   progress: Progress = lambda it, total, desc: it) -> dict:
+    """Write labels/, objects.json, depth/ (when a provider ran) and preview.png into `out`; return a summary."""
+    frames = FrameSet(ingest)
+    depth_kind = resolve_depth_kind(cfg.depth, frames)
+    # build once here: a bad model path or broken file fails at once, before any worker starts
+    make_segmenter(cfg, frames)
+    make_embedder(cfg)
+    make_depth(depth_kind, frames, cfg.depth_model)
+    uses_model = "onnx" in (cfg.segmenter, cfg.embedder, depth_kind)
+    workers = auto_workers(cfg.workers, frames.count, 1500.0 if uses_model else 400.0)
+
+    (out / "labels").mkdir(parents=True)
+    depth_dir = None
+    if depth_kind != "none":
+        depth_dir = out / "depth"
+        depth_dir.mkdir()
+    dataset_ids = cfg.segmenter == "dataset"
+    assoc = Associator(AssociationParams(tau_sim=cfg.tau_sim, iou_weight=cfg.iou_weight, tau_reid=cfg.tau_reid))
+    classes_of = class_table(frames) if dataset_ids else {}
+    table: dict[int, dict] = {}
+    seg_s, assoc_s = [], []
+    for res in segment_frames(ingest, cfg, depth_kind, depth_dir, workers, progress):
+        t = time.perf_counter()
+        i = res.index
+        if dataset_ids:  # the dataset's ids are already stable: used as they are
+            ids = DatasetSegmenter(frames).ids(i)
+        else:
+            lut = assoc.step(i, frames.rgb(i), res.packed.labels, res.packed.classes, res.embeddings)
+            if lut.max() > np.iinfo(np.uint16).max:
+                raise DlreconError("precompute: more than 65535 objects; raise precompute.graph_merge")
+            ids = lut.astype(np.uint16)[res.packed.labels]
+        _write_label(out / "labels" / frame_name(i, "png"), ids)
+        uniq, counts = np.unique(ids, return_counts=True)
+        for oid, c in zip(uniq.tolist(), counts.tolist()):
+            if oid == 0:
+                continue
+            entry = table.get(oid)
+            if entry is None:
+                cls = classes_of.get(oid, "unknown") if dataset_ids else assoc.tracks[oid].cls
+                entry = table[oid] = {"class": cls, "first_frame": i, "last_frame": i, "frames": 0, "pixels": 0}
+            entry["last_frame"] = i
+            entry["frames"] += 1
+            entry["pixels"] += c
+        assoc_s.append(time.perf_counter() - t)
+        seg_s.append(res.seconds)
+    objects = {str(k): table[k] for k in sorted(table)}
+    (out / "objects.json").write_text(json.dumps(objects, indent=1))
+    preview_strip(frames, out / "labels", out / "preview.png")
+    return {"frames": frames.count, "objects": len(objects), "segmenter": cfg.segmenter, "embedder": cfg.embedder,
+            "depth": depth_kind, "workers": workers,
+            "segment_ms_per_frame": round(1000 * float(np.mean(seg_s)), 1) if seg_s else 0.0,
+            "associate_ms_per_frame": round(1000 * float(np.mean(assoc_s)), 1) if assoc_s else 0.0}

@@ -1,0 +1,92 @@
+"""Appearance embeddings of instance masks, for matching objects across frames.
+
+An embedder maps (frame, masks) to unit vectors [N, D]; the similarity of two objects is their dot product
+clipped to [0, 1]. `HistogramEmbedder` (weights-free) uses colour histograms, whose dot product after a
+square root is the Bhattacharyya coefficient; `OnnxEmbedder` runs a user's CLIP-like image-embedding model on
+the mask's bounding-box crop.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from dlrecon.errors import DlreconError
+from dlrecon.models.onnx import OnnxModel, image_tensor
+
+
+def similarity(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[N, D] x [M, D] unit rows -> [N, M] in [0, 1]."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)), np.float32)
+    return np.clip(a @ b.T, 0.0, 1.0)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+class HistogramEmbedder:
+    """Hue-saturation histogram (16 x 4 bins) + value histogram (8 bins) of the masked pixels, square-rooted."""
+
+    dim = 16 * 4 + 8
+
+    def __init__(self, long_side: int = 320):
+        self.long_side = long_side
+
+    def __call__(self, rgb: np.ndarray, labels: np.ndarray, count: int) -> np.ndarray:
+        """rgb uint8 [H, W, 3], labels uint16 [H, W] (k = instance k-1) -> [count, D] float32 unit rows."""
+        H, W = rgb.shape[:2]
+        s = min(1.0, self.long_side / max(H, W))
+        if s < 1:
+            size = (max(1, round(W * s)), max(1, round(H * s)))
+            rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+            labels = cv2.resize(labels, size, interpolation=cv2.INTER_NEAREST)
+        hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+        h = (hsv[..., 0].astype(np.int64) * 16) // 180
+        sat = (hsv[..., 1].astype(np.int64) * 4) // 256
+        val = (hsv[..., 2].astype(np.int64) * 8) // 256
+        lab = labels.astype(np.int64).ravel()
+        hs = np.bincount(lab * 64 + (h * 4 + sat).ravel(), minlength=(count + 1) * 64).reshape(-1, 64)[1:count + 1]
+        v = np.bincount(lab * 8 + val.ravel(), minlength=(count + 1) * 8).reshape(-1, 8)[1:count + 1]
+        hist = np.concatenate([hs, v], 1).astype(np.float32)
+        hist /= np.maximum(hist.sum(1, keepdims=True), 1)
+        return _unit(np.sqrt(hist)).astype(np.float32)
+
+
+class OnnxEmbedder:
+    """A user's image-embedding model: input [1, 3, S, S] float RGB in [0, 1] (normalisation inside the model),
+    output [1, D]. Each mask's bounding box (padded by 10 %) is cropped and resized to S x S."""
+
+    OPTION = "precompute.embedder_model"
+
+    def __init__(self, model_path: Optional[str], input_size: int = 224, threads: int = 1):
+        self.model = OnnxModel(model_path, self.OPTION, threads)
+        fixed = self.model.fixed_hw()
+        self.size = fixed if fixed else (input_size, input_size)
+
+    def __call__(self, rgb: np.ndarray, labels: np.ndarray, count: int) -> np.ndarray:
+        H, W = rgb.shape[:2]
+        out = []
+        for k in range(1, count + 1):
+            ys, xs = np.nonzero(labels == k)
+            if len(ys) == 0:
+                out.append(None)
+                continue
+            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+            py, px = (y1 - y0) // 10, (x1 - x0) // 10
+            crop = rgb[max(0, y0 - py):min(H, y1 + py), max(0, x0 - px):min(W, x1 + px)]
+            crop = cv2.resize(crop, (self.size[1], self.size[0]), interpolation=cv2.INTER_AREA)
+            y = self.model.run(image_tensor(crop))[0]
+            y = np.asarray(y, np.float32).reshape(-1)
+            if not np.isfinite(y).all():
+                raise DlreconError(f"{self.OPTION}: {self.model.path.name} returned non-finite values")
+            out.append(y)
+        dims = {len(v) for v in out if v is not None}
+        if len(dims) > 1:
+            raise DlreconError(f"{self.OPTION}: {self.model.path.name} returned embeddings of varying size {dims}")
+        dim = dims.pop() if dims else 1
+        arr = np.stack([v if v is not None else np.zeros(dim, np.float32) for v in out]) if out else np.zeros((0, dim))
+        return _unit(arr).astype(np.float32)
