@@ -29,9 +29,11 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 class HistogramEmbedder:
-    """Hue-saturation histogram (16 x 4 bins) + value histogram (8 bins) of the masked pixels, square-rooted."""
+    """Hue-saturation histogram (16 x 4 bins) + value histogram (8 bins) of the masked pixels, square-rooted;
+    the similarity of two embeddings is 0.8 x Bhattacharyya(hue-sat) + 0.2 x Bhattacharyya(value)."""
 
     dim = 16 * 4 + 8
+    value_share = 0.2   # brightness alone says little about identity (shading changes it)
 
     def __init__(self, long_side: int = 320):
         self.long_side = long_side
@@ -51,9 +53,10 @@ class HistogramEmbedder:
         lab = labels.astype(np.int64).ravel()
         hs = np.bincount(lab * 64 + (h * 4 + sat).ravel(), minlength=(count + 1) * 64).reshape(-1, 64)[1:count + 1]
         v = np.bincount(lab * 8 + val.ravel(), minlength=(count + 1) * 8).reshape(-1, 8)[1:count + 1]
-        hist = np.concatenate([hs, v], 1).astype(np.float32)
-        hist /= np.maximum(hist.sum(1, keepdims=True), 1)
-        return _unit(np.sqrt(hist)).astype(np.float32)
+        hs = np.sqrt(hs / np.maximum(hs.sum(1, keepdims=True), 1))
+        v = np.sqrt(v / np.maximum(v.sum(1, keepdims=True), 1))
+        out = np.concatenate([hs * np.sqrt(1 - self.value_share), v * np.sqrt(self.value_share)], 1)
+        return _unit(out).astype(np.float32)
 
 
 class OnnxEmbedder:

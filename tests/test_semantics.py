@@ -1,0 +1,176 @@
+"""Segmenters, embeddings, association and the ONNX adapters, on synthetic frames with known answers."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from dlrecon.depth.providers import OnnxDepth
+from dlrecon.errors import DlreconError
+from dlrecon.semantics.association import AssociationParams, Associator
+from dlrecon.semantics.embedding import HistogramEmbedder, OnnxEmbedder, similarity
+from dlrecon.semantics.graph import GraphSegmenter
+from dlrecon.semantics.instances import Instance, pack, unpack
+from dlrecon.semantics.yolo import YoloSegmenter, letterbox, names_from_metadata, nms
+
+from tests.onnx_models import TinyDepth, TinyEmbedder, TinyYoloSeg, export
+
+
+def iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def textured_background(h, w, seed=0):
+    rng = np.random.default_rng(seed)
+    noise = cv2.resize(rng.integers(60, 200, (h // 8, w // 8, 3), dtype=np.uint8), (w, h), interpolation=cv2.INTER_CUBIC)
+    return cv2.GaussianBlur(noise, (0, 0), 2)
+
+
+def test_pack_keeps_the_best_score_on_overlaps_and_drops_hidden_instances():
+    a = np.zeros((10, 10), bool); a[:, :6] = True
+    b = np.zeros((10, 10), bool); b[:, 4:] = True
+    hidden = np.zeros((10, 10), bool); hidden[:, 5] = True
+    p = pack([Instance(a, "x", 0.3), Instance(b, "y", 0.9), Instance(hidden, "z", 0.1)], (10, 10))
+    assert p.classes == ["x", "y"]
+    inst = unpack(p)
+    assert inst[1].mask[:, 4:].all() and inst[0].mask.sum() == 40
+
+
+def test_graph_segmenter_finds_flat_regions_and_uses_depth_edges():
+    h, w = 120, 160
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[:, :80] = (200, 60, 60)
+    rgb[:, 80:] = (60, 60, 200)
+    rgb = np.clip(rgb + np.random.default_rng(0).normal(0, 4, rgb.shape), 0, 255).astype(np.uint8)
+    regions = GraphSegmenter().label_map(rgb)
+    left = np.zeros((h, w), bool); left[:, :80] = True
+    for half in (left, ~left):
+        assert max(iou(regions == k, half) for k in range(regions.max() + 1)) > 0.95
+    assert regions.max() + 1 <= 4
+    # same colour everywhere: only the depth step (2 m vs 4 m) separates the square
+    flat = np.full((h, w, 3), 128, np.uint8)
+    depth = np.full((h, w), 4.0, np.float32)
+    square = np.zeros((h, w), bool); square[30:90, 40:100] = True
+    depth[square] = 2.0
+    with_depth = GraphSegmenter().label_map(flat, depth)
+    assert max(iou(with_depth == k, square) for k in range(with_depth.max() + 1)) > 0.85
+    assert GraphSegmenter().label_map(flat).max() == 0
+
+
+def _scene(i, h=120, w=160, visible=True, x=None):
+    """A textured background and a red square moving 4 px per frame (or at x), labels 1 (bg) and 2 (square)."""
+    rgb = textured_background(h, w).copy()
+    labels = np.ones((h, w), np.uint16)
+    if visible:
+        x0 = 10 + 4 * i if x is None else x
+        rgb[40:80, x0:x0 + 30] = (220, 30, 30)
+        labels[40:80, x0:x0 + 30] = 2
+    return rgb, labels
+
+
+def test_a_moving_object_keeps_its_id_and_gets_it_back_after_leaving_view():
+    assoc = Associator(AssociationParams())
+    emb = HistogramEmbedder()
+    seen = []
+    plan = [(i, True, None) for i in range(6)] + [(i, False, None) for i in range(6, 9)] + [(9, True, 100), (10, True, 104)]
+    for i, visible, x in plan:
+        rgb, labels = _scene(i, visible=visible, x=x)
+        n = int(labels.max())
+        lut = assoc.step(i, rgb, labels, ["unknown"] * n, emb(rgb, labels, n))
+        seen.append(lut[1:].tolist())
+    background = {s[0] for s in seen}
+    assert background == {1}                       # the background never changes id
+    square_ids = {s[1] for s in seen if len(s) > 1}
+    assert square_ids == {2}                       # moved 4 px per frame, then left and came back elsewhere
+    assert assoc.next_id == 3
+
+
+def test_objects_of_other_classes_or_looks_get_new_ids():
+    assoc = Associator(AssociationParams())
+    emb = HistogramEmbedder()
+    rgb, labels = _scene(0)
+    assoc.step(0, rgb, labels, ["unknown", "box"], emb(rgb, labels, 2))
+    rgb2 = rgb.copy(); rgb2[labels == 2] = (30, 200, 30)   # same place, another colour and class
+    lut = assoc.step(1, rgb2, labels, ["unknown", "person"], emb(rgb2, labels, 2))
+    assert lut[1] == 1 and lut[2] == 3
+
+
+def test_histogram_similarity_separates_colours():
+    rgb = np.zeros((40, 80, 3), np.uint8); rgb[:, :40] = (200, 30, 30); rgb[:, 40:] = (30, 30, 200)
+    labels = np.zeros((40, 80), np.uint16); labels[:, :20] = 1; labels[:, 20:40] = 2; labels[:, 40:] = 3
+    e = HistogramEmbedder()(rgb, labels, 3)
+    s = similarity(e, e)
+    assert s[0, 1] > 0.99 and s[0, 2] < 0.3
+
+
+def test_yolo_layout_model_gives_masks_classes_and_scores(tmp_path):
+    S = 64
+    frame = np.full((48, 96, 3), 90, np.uint8)
+    frame[10:30, 20:50] = (230, 20, 20)  # red box at x 20..50, y 10..30
+    canvas, r, (px, py) = letterbox(frame, S)
+    box = ((20 + 50) / 2 * r + px, (10 + 30) / 2 * r + py, 34 * r, 24 * r)
+    path = export(TinyYoloSeg(S, box), tmp_path / "seg.onnx", (1, 3, S, S), ["output0", "output1"],
+                  metadata={"names": "{0: 'person', 1: 'box'}"})
+    seg = YoloSegmenter(str(path))
+    out = seg(frame)
+    assert len(out) == 1 and out[0].cls == "box" and abs(out[0].score - 0.9) < 1e-6
+    truth = np.zeros(frame.shape[:2], bool); truth[10:30, 20:50] = True
+    assert iou(out[0].mask, truth) > 0.8
+    names = tmp_path / "names.txt"; names.write_text("a\nb\n")
+    assert YoloSegmenter(str(path), str(names))(frame)[0].cls == "b"
+    names.write_text("a\n")
+    with pytest.raises(DlreconError, match="class_names"):
+        YoloSegmenter(str(path), str(names))(frame)
+
+
+def test_nms_and_metadata_parsing():
+    boxes = np.array([[0, 0, 10, 10], [1, 1, 11, 11], [20, 20, 30, 30]], float)
+    assert nms(boxes, np.array([0.5, 0.9, 0.4]), 0.45) == [1, 2]
+    assert names_from_metadata({"names": "{0: 'a', 1: 'b'}"}) == ["a", "b"]
+    assert names_from_metadata({}) is None
+
+
+def test_onnx_depth_and_embedder(tmp_path):
+    depth = OnnxDepth(str(export(TinyDepth(), tmp_path / "d.onnx", (1, 3, 64, 64), ["depth"], dynamic=True)))
+    rgb = np.full((50, 70, 3), 255, np.uint8)
+    d = depth(0, rgb)
+    assert d.shape == (50, 70) and np.allclose(d, 3.0, atol=1e-4)
+    fixed = OnnxDepth(str(export(TinyDepth(), tmp_path / "f.onnx", (1, 3, 32, 32), ["depth"])))
+    assert np.allclose(fixed(0, np.zeros((50, 70, 3), np.uint8)), 1.0)
+
+    emb = OnnxEmbedder(str(export(TinyEmbedder(), tmp_path / "e.onnx", (1, 3, 32, 32), ["emb"])))
+    frame = np.zeros((40, 90, 3), np.uint8)
+    frame[:, :30] = (200, 20, 20); frame[:, 30:60] = (210, 25, 20); frame[:, 60:] = (20, 20, 200)
+    labels = np.repeat(np.repeat(np.array([[1, 2, 3]], np.uint16), 30, 1), 40, 0)
+    e = emb(frame, labels, 3)
+    s = similarity(e, e)
+    assert e.shape == (3, 6) and s[0, 1] > 0.9 and s[0, 1] > s[0, 2] + 0.3
+
+
+def test_bad_model_files_give_one_line_errors(tmp_path):
+    with pytest.raises(DlreconError, match=r"precompute.segmenter_model: file not found: .*nope.onnx"):
+        YoloSegmenter(str(tmp_path / "nope.onnx"))
+    with pytest.raises(DlreconError, match=r"precompute.segmenter_model: no model file given"):
+        YoloSegmenter(None)
+    broken = tmp_path / "broken.onnx"; broken.write_bytes(b"not a model at all" * 10)
+    with pytest.raises(DlreconError, match=r"precompute.depth_model: cannot load ONNX model") as err:
+        OnnxDepth(str(broken))
+    assert "\n" not in str(err.value)
+    depth_model = export(TinyDepth(), tmp_path / "d.onnx", (1, 3, 32, 32), ["depth"])
+    with pytest.raises(DlreconError, match="does not have the YOLOv8-seg outputs"):
+        YoloSegmenter(str(depth_model))
+    with pytest.raises(DlreconError, match="precompute.embedder_model: file not found"):
+        OnnxEmbedder(str(tmp_path / "missing.onnx"))
+
+
+def test_person_segmenter_without_mediapipe_says_how_to_install():
+    pytest.importorskip("numpy")
+    try:
+        import mediapipe  # noqa: F401
+        pytest.skip("mediapipe is installed here")
+    except ImportError:
+        pass
+    from dlrecon.semantics.person import PersonSegmenter
+    with pytest.raises(DlreconError, match=r"dlrecon\[person\]"):
+        PersonSegmenter(GraphSegmenter())
