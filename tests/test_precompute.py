@@ -1,0 +1,117 @@
+"""The precompute stage end to end: dataset labels reproduced exactly, the default path on a generated scene,
+artifacts through the CLI, and a failing frame reported by index."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from dlrecon.config import PrecomputeConfig
+from dlrecon.errors import DlreconError
+from dlrecon.io.exr import read_exr_channel
+from dlrecon.semantics.batch import run_precompute
+
+from tests.conftest import run_cli, write_tum_folder
+
+
+def _add_labels(root, n, width, height):
+    (root / "labels").mkdir()
+    names = sorted(p.name for p in (root / "rgb").iterdir())
+    truth = []
+    for i, name in enumerate(names):
+        lab = np.full((height, width), 3, np.uint16)
+        lab[5:20, 4 + 3 * i:20 + 3 * i] = 7
+        lab[30:, :10] = 0
+        cv2.imwrite(str(root / "labels" / name), lab)
+        truth.append(lab)
+    (root / "objects.json").write_text(json.dumps({"3": {"class": "wall"}, "7": {"class": "person", "motion": "moving"}}))
+    return truth
+
+
+def test_dataset_labels_are_reproduced_exactly_through_the_cli(tmp_path):
+    root = write_tum_folder(tmp_path / "scene", n=5)
+    truth = _add_labels(root, 5, 64, 48)
+    run = tmp_path / "run"
+    run_cli("process", root, "-o", run, "--until", "precompute", "-q", "--set", "precompute.segmenter=dataset", check=0)
+    out = run / "precompute"
+    for i, lab in enumerate(truth):
+        got = cv2.imread(str(out / "labels" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+        assert got.dtype == np.uint16 and np.array_equal(got, lab)
+    objects = json.loads((out / "objects.json").read_text())
+    assert set(objects) == {"3", "7"}
+    assert objects["7"] == {"class": "person", "first_frame": 0, "last_frame": 4, "frames": 5, "pixels": 5 * 15 * 16}
+    assert objects["3"]["class"] == "wall"
+    # depth=auto took the sensor depth: the EXR holds the ingest depth in metres
+    z = read_exr_channel(out / "depth" / "000002.exr", "Z")
+    assert np.allclose(z, np.load(run / "ingest" / "depth" / "000002.npy"))
+    assert (out / "preview.png").is_file()
+
+
+def test_default_segmenter_runs_end_to_end_on_a_plain_video(tmp_path, video):
+    run = tmp_path / "run"
+    proc = run_cli("process", video, "-o", run, "--until", "precompute", "-q", "--set", "precompute.workers=2", check=0)
+    out = run / "precompute"
+    labels = sorted((out / "labels").iterdir())
+    assert len(labels) == 12 and not (out / "depth").exists()  # no depth input, no depth model: none
+    maps = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in labels]
+    assert all(m.dtype == np.uint16 and (m > 0).all() for m in maps)
+    objects = json.loads((out / "objects.json").read_text())
+    assert all(v["class"] == "unknown" and v["first_frame"] <= v["last_frame"] for v in objects.values())
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["summary"]["workers"] == 2 and manifest["summary"]["depth"] == "none"
+    status = run_cli("status", run, check=0).stdout
+    assert "precompute" in status and "done" in status
+
+
+def test_model_errors_name_the_option_on_the_command_line(tmp_path, video):
+    run = tmp_path / "run"
+    proc = run_cli("process", video, "-o", run, "--until", "precompute", "-q",
+                   "--set", "precompute.segmenter=onnx", "--set", f"precompute.segmenter_model={tmp_path}/x.onnx")
+    assert proc.returncode != 0
+    assert f"precompute.segmenter_model: file not found: {tmp_path}/x.onnx" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    proc = run_cli("run", "precompute", run, "--set", "precompute.segmenter=dataset")
+    assert proc.returncode != 0 and "no labels/ folder" in proc.stderr
+
+
+def test_a_failing_frame_is_reported_with_its_index(tmp_path, video):
+    run = tmp_path / "run"
+    run_cli("process", video, "-o", run, "--until", "ingest", "-q", check=0)
+    (run / "ingest" / "frames" / "000005.png").write_bytes(b"garbage")
+    with pytest.raises(DlreconError, match="frame 5 failed"):
+        run_precompute(run / "ingest", tmp_path / "out", PrecomputeConfig(workers=2))
+
+
+@pytest.fixture(scope="module")
+def walk_scene(tmp_path_factory):
+    from dlrecon.scenes import write_scene
+    root = tmp_path_factory.mktemp("walk") / "scene"
+    write_scene(root, "walk", 320, 240, 10, 15.0, 7, workers=2)
+    return root
+
+
+@pytest.mark.slow
+def test_walking_person_keeps_its_ids_with_the_default_segmenter(tmp_path, walk_scene):
+    run = tmp_path / "run"
+    run_cli("process", walk_scene, "-o", run, "--until", "precompute", "-q", check=0, timeout=300)
+    objects = json.loads((walk_scene / "objects.json").read_text())
+    person = [int(k) for k, v in objects.items() if v["class"] == "person"]
+    assert person
+    for pid in person:
+        dominant = []
+        for i in range(10):
+            gt = cv2.imread(str(sorted((run / "ingest" / "labels").iterdir())[i]), cv2.IMREAD_UNCHANGED) == pid
+            if gt.sum() < 200:
+                continue
+            pred = cv2.imread(str(run / "precompute" / "labels" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+            ids, counts = np.unique(pred[gt], return_counts=True)
+            dominant.append(int(ids[counts.argmax()]))
+        # the default segmenter cuts a person into parts (head, torso, legs) whose sizes change as the legs
+        # swing: each part keeps its id, so only a few ids ever dominate, and the top one recurs
+        main = max(set(dominant), key=dominant.count)
+        assert len(dominant) >= 5 and len(set(dominant)) <= 3 and dominant.count(main) >= 0.4 * len(dominant), \
+            str(dominant)
