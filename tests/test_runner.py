@@ -135,10 +135,10 @@ def test_killed_stage_leaves_no_trusted_artifact_and_rerun_matches(tmp_path, cli
     assert not (run / "ingest" / "manifest.json").exists()
     assert "missing" in cli("status", run, check=0).stdout
 
-    cli("process", video, "-o", run, check=0)
+    cli("process", video, "-o", run, "--until", "ingest", check=0)
     assert not list(run.glob(".tmp-*"))
     clean = tmp_path / "clean"
-    cli("process", video, "-o", clean, check=0)
+    cli("process", video, "-o", clean, "--until", "ingest", check=0)
     files = lambda r: {k: v["sha256"] for k, v in json.loads((r / "ingest" / "manifest.json").read_text())["files"].items()}
     assert files(run) == files(clean)
 

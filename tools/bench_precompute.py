@@ -1,0 +1,107 @@
+"""Precompute benchmark: ms/frame of each segmenter and of association at the scene's resolution (640x480
+recommended), and against generator ground truth the mean IoU of matched objects and id switches per 100 frames.
+
+    python tools/bench_precompute.py SCENE [SCENE ...] [--frames 40] [--motion]
+
+SCENE is a folder written by tools/make_scene.py. Matching: for each ground-truth object in each frame (at least
+0.1 % of the image), the predicted id with the largest IoU; "mean IoU" averages those. An id switch is a change of
+an object's matched id (IoU >= 0.3) between consecutive frames where it is matched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dlrecon.semantics.association import AssociationParams, Associator  # noqa: E402
+from dlrecon.semantics.embedding import HistogramEmbedder  # noqa: E402
+from dlrecon.semantics.graph import GraphParams, GraphSegmenter  # noqa: E402
+from dlrecon.semantics.instances import pack  # noqa: E402
+
+
+def load(root: Path, n: int):
+    rgbs = sorted((root / "rgb").iterdir())[:n]
+    depths = sorted((root / "depth").iterdir())[:n]
+    labels = sorted((root / "labels").iterdir())[:n]
+    factor = json.loads((root / "calibration.json").read_text()).get("depth_factor", 5000)
+    for r, d, l in zip(rgbs, depths, labels):
+        yield (cv2.cvtColor(cv2.imread(str(r)), cv2.COLOR_BGR2RGB),
+               cv2.imread(str(d), cv2.IMREAD_UNCHANGED).astype(np.float32) / factor,
+               cv2.imread(str(l), cv2.IMREAD_UNCHANGED))
+
+
+def evaluate(preds: list[np.ndarray], gts: list[np.ndarray], moving: set[int]) -> dict:
+    ious, ious_mov, switches, last = [], [], 0, {}
+    for pred, gt in zip(preds, gts):
+        p = pred.astype(np.int64); g = gt.astype(np.int64)
+        n, m = int(p.max()) + 1, int(g.max()) + 1
+        joint = np.bincount(g.ravel() * n + p.ravel(), minlength=n * m).reshape(m, n)
+        ga, pa = joint.sum(1), joint.sum(0)
+        iou = joint / np.maximum(ga[:, None] + pa[None, :] - joint, 1)
+        iou[:, 0] = 0
+        for o in range(1, m):
+            if ga[o] < 0.001 * g.size:
+                continue
+            j = int(iou[o].argmax())
+            ious.append(iou[o, j])
+            if o in moving:
+                ious_mov.append(iou[o, j])
+            if iou[o, j] >= 0.3:
+                if o in last and last[o] != j:
+                    switches += 1
+                last[o] = j
+    return {"miou": float(np.mean(ious)), "miou_moving": float(np.mean(ious_mov)) if ious_mov else float("nan"),
+            "switches_per_100": 100.0 * switches / len(preds)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("scenes", nargs="+", type=Path)
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--motion", action="store_true", help="also run the graph segmenter with the motion cue")
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    variants = {"graph rgb+depth": (True, False), "graph rgb": (False, False)}
+    if args.motion:
+        variants["graph rgb+depth+motion"] = (True, True)
+    for root in args.scenes:
+        frames = list(load(root, args.frames))
+        objects = json.loads((root / "objects.json").read_text())
+        moving = {int(k) for k, v in objects.items() if v.get("motion") != "static"}
+        h, w = frames[0][0].shape[:2]
+        print(f"\n{root.name}: {len(frames)} frames {w}x{h}")
+        # the dataset reader: ids as given (the reference the others are scored against)
+        ref = evaluate([f[2] for f in frames], [f[2] for f in frames], moving)
+        print(f"  {'dataset labels':24s} miou {ref['miou']:.3f}  (reference)")
+        for name, (use_depth, motion) in variants.items():
+            nxt = (lambda i: frames[min(i + 2, len(frames) - 1)][0] if i + 2 < len(frames) else None) if motion else None
+            seg = GraphSegmenter(GraphParams(), nxt)
+            emb = HistogramEmbedder()
+            assoc = Associator(AssociationParams())
+            preds, t_seg, t_assoc = [], [], []
+            for i, (rgb, depth, _) in enumerate(frames):
+                t = time.perf_counter()
+                p = pack(seg(rgb, depth if use_depth else None, i), rgb.shape[:2])
+                e = emb(rgb, p.labels, len(p))
+                t_seg.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                lut = assoc.step(i, rgb, p.labels, p.classes, e)
+                t_assoc.append(time.perf_counter() - t)
+                preds.append(lut[p.labels])
+            r = evaluate(preds, [f[2] for f in frames], moving)
+            print(f"  {name:24s} segment {1000 * np.median(t_seg):6.1f} ms/frame  associate {1000 * np.median(t_assoc):5.1f} "
+                  f"ms/frame  miou {r['miou']:.3f}  moving {r['miou_moving']:.3f}  id switches/100 frames "
+                  f"{r['switches_per_100']:.1f}  objects {assoc.next_id - 1}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
