@@ -1,0 +1,187 @@
+"""Differentiable rasterization of 3D Gaussians: the public entry point.
+
+`rasterize` projects with `projection.project_gaussians` (torch, autograd) and blends
+the 2D Gaussians with one of three backends, chosen at call time:
+  "cpp"    the C++/OpenMP kernel (csrc/rasterize.cpp) with its hand-written backward,
+  "torch"  the PyTorch twin (reference.py), slow, the definition of the maths,
+  "gsplat" gsplat's CUDA rasterizer, for CUDA tensors when gsplat is installed,
+  "auto"   gsplat for CUDA tensors when importable, else cpp, else torch (with one warning).
+
+Depth, accumulated alpha and the extra channels are blended as extra feature
+channels (depth d_i, a constant 1, extras), so one kernel gives all of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from . import backend as _backend
+from .camera import Camera
+from .projection import project_gaussians
+from .reference import rasterize_2d_reference
+
+
+@dataclass
+class RasterOutput:
+    """What `rasterize` returns. Images are [H, W, ...]; per-Gaussian tensors are [N]."""
+
+    color: Tensor  # [H, W, 3] blended colour over the background
+    depth: Tensor  # [H, W] sum_i d_i a_i T_i (camera z, not normalised by alpha)
+    alpha: Tensor  # [H, W] sum_i a_i T_i
+    extras: Tensor | None  # [H, W, C] blended extra channels (no background)
+    label: Tensor | None  # [H, W] int64 label with the largest summed a_i T_i, 0 where none (labels given)
+    top_index: Tensor | None  # [H, W] int64 index of the most-contributing Gaussian, -1 where none
+    contributors: Tensor | None  # [H, W] int32 number of Gaussians blended at each pixel
+    means2d: Tensor  # [N, 2] screen-space means (pixels); .grad holds dL/dmeans2d after backward
+    radii: Tensor  # [N] int64 3-sigma screen radius (pixels), 0 if behind the near plane
+    visible: Tensor  # [N] bool, Gaussian contributed to at least one pixel
+
+
+class _RasterizeCpp(torch.autograd.Function):
+    """C++ forward and hand-written backward of the 2D blending."""
+
+    @staticmethod
+    def forward(ctx, means2d, conics, opacities, features, order, labels, width, height):
+        ext = _backend.load_extension()
+        nt = torch.get_num_threads()
+        (feat, trans, last, ncon, top, label, visible, boxes, tile_start, tile_gauss, gauss_start, gauss_pair) = (
+            ext.forward(means2d, conics, opacities, features, order, labels, width, height, nt)
+        )
+        ctx.save_for_backward(
+            means2d, conics, opacities, features, boxes, tile_start, tile_gauss, gauss_start, gauss_pair, trans, last
+        )
+        ctx.size = (width, height)
+        ctx.mark_non_differentiable(trans, ncon, top, label, visible)
+        return feat, trans, ncon, top, label, visible
+
+    @staticmethod
+    def backward(ctx, grad_feat, *_):
+        width, height = ctx.size
+        ext = _backend.load_extension()
+        g_means, g_conics, g_opac, g_feat = ext.backward(
+            *ctx.saved_tensors, grad_feat.contiguous(), width, height, torch.get_num_threads()
+        )
+        return g_means, g_conics, g_opac, g_feat, None, None, None, None
+
+
+def _blend_2d(means2d, conics, opacities, features, depths, width, height, labels, backend):
+    """Dispatch the 2D blending to the C++ kernel or the twin; same outputs either way."""
+    if backend == "torch":
+        out = rasterize_2d_reference(means2d, conics, opacities, features, depths, width, height, labels)
+        return out["features"], out["contributors"], out["top_index"], out.get("label"), out["visible"]
+    order = torch.argsort(depths.detach(), stable=True)
+    lab = labels.long().contiguous() if labels is not None else torch.empty(0, dtype=torch.int64)
+    feat, _, ncon, top, label, visible = _RasterizeCpp.apply(
+        means2d.contiguous(), conics.contiguous(), opacities.contiguous(), features.contiguous(), order, lab,
+        width, height,
+    )
+    return feat, ncon, top, (label if labels is not None else None), visible
+
+
+def _check(t: Tensor | None, name: str, shape: tuple, n: int | None = None) -> None:
+    if t is None:
+        return
+    want = tuple(n if s == "N" else s for s in shape)
+    got = tuple(t.shape)
+    if len(got) != len(want) or any(w is not None and w != g for w, g in zip(want, got)):
+        raise ValueError(f"{name} must have shape {list(shape)}, got {list(got)}")
+
+
+def rasterize(
+    means: Tensor,  # [N, 3] world (metres)
+    log_scales: Tensor,  # [N, 3]
+    quats: Tensor,  # [N, 4] (w, x, y, z), normalised inside
+    opacity_logits: Tensor,  # [N]
+    colors: Tensor,  # [N, 3]
+    cam: Camera,
+    extras: Tensor | None = None,  # [N, C]
+    labels: Tensor | None = None,  # [N] int
+    background: Tensor | None = None,  # [3]
+    backend: str = "auto",
+) -> RasterOutput:
+    """Render one view of the Gaussians; differentiable in every float input and in cam.viewmat.
+
+    The densification signal is `out.means2d.grad` ([N, 2], pixels) after `backward()`.
+    """
+    n = means.shape[0]
+    _check(means, "means", (None, 3))
+    _check(log_scales, "log_scales", ("N", 3), n)
+    _check(quats, "quats", ("N", 4), n)
+    _check(opacity_logits, "opacity_logits", ("N",), n)
+    _check(colors, "colors", ("N", 3), n)
+    _check(extras, "extras", ("N", None), n)
+    _check(labels, "labels", ("N",), n)
+    _check(background, "background", (3,))
+    if backend not in ("auto", "cpp", "torch", "gsplat"):
+        raise ValueError(f"backend must be auto, cpp, torch or gsplat, got {backend!r}")
+    if backend == "auto":
+        if means.is_cuda and _backend.gsplat_available():
+            backend = "gsplat"
+        else:
+            backend = "cpp" if (means.device.type == "cpu" and _backend.cpp_available()) else "torch"
+    if backend == "gsplat":
+        return _rasterize_gsplat(means, log_scales, quats, opacity_logits, colors, cam, extras, labels, background)
+
+    proj = project_gaussians(means, log_scales, quats, opacity_logits, cam)
+    means2d = proj.means2d
+    if means2d.requires_grad:
+        means2d.retain_grad()
+    n_extra = 0 if extras is None else extras.shape[1]
+    features = torch.cat(
+        [colors, proj.depths[:, None], torch.ones_like(proj.depths[:, None])]
+        + ([extras.to(colors)] if extras is not None else []),
+        dim=1,
+    )  # [N, 5 + C]
+    feat, ncon, top, label, visible = _blend_2d(
+        means2d, proj.conics, proj.opacities, features, proj.depths, cam.width, cam.height, labels, backend
+    )
+    alpha = feat[..., 4]
+    color = feat[..., :3]
+    if background is not None:
+        color = color + (1.0 - alpha)[..., None] * background.to(color)
+    return RasterOutput(
+        color=color,
+        depth=feat[..., 3],
+        alpha=alpha,
+        extras=feat[..., 5 : 5 + n_extra] if extras is not None else None,
+        label=label,
+        top_index=top,
+        contributors=ncon,
+        means2d=means2d,
+        radii=proj.radii,
+        visible=visible,
+    )
+
+
+def _rasterize_gsplat(means, log_scales, quats, opacity_logits, colors, cam, extras, labels, background):
+    """CUDA path through gsplat (untested here: no GPU). No label vote, top index or contributor count."""
+    from gsplat import rasterization
+
+    if labels is not None:
+        raise NotImplementedError("label voting is not available on the gsplat backend")
+    feats = colors if extras is None else torch.cat([colors, extras.to(colors)], dim=1)
+    d = feats.shape[1]
+    K = torch.tensor([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]], device=means.device)
+    bg = None
+    if background is not None:
+        bg = torch.cat([background.to(feats), feats.new_zeros(d - 3)])[None]
+    render, alphas, meta = rasterization(
+        means, quats, torch.exp(log_scales), torch.sigmoid(opacity_logits), feats,
+        cam.viewmat.to(means)[None], K[None].to(means), cam.width, cam.height,
+        near_plane=cam.near, render_mode="RGB+D", backgrounds=bg, packed=False,
+    )
+    render, alphas = render[0], alphas[0, ..., 0]
+    means2d = meta["means2d"]
+    if means2d.requires_grad:
+        means2d.retain_grad()
+    radii = meta["radii"][0]
+    radii = radii.max(dim=-1).values if radii.dim() == 2 else radii
+    return RasterOutput(
+        color=render[..., :3], depth=render[..., d], alpha=alphas,
+        extras=render[..., 3:d] if extras is not None else None,
+        label=None, top_index=None, contributors=None,
+        means2d=means2d[0] if means2d.dim() == 3 else means2d, radii=radii.long(), visible=radii > 0,
+    )

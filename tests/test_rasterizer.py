@@ -1,0 +1,171 @@
+"""The C++ rasterizer against its PyTorch twin, and the twin against the maths."""
+
+import math
+import warnings
+
+import pytest
+import torch
+
+from dlrecon.gaussians import Camera, rasterize
+from dlrecon.gaussians import backend as gbackend
+
+W, H = 41, 35  # several tiles, ragged edges
+
+
+def make_camera(dtype, width=W, height=H, viewmat=None):
+    if viewmat is None:
+        viewmat = torch.eye(4, dtype=dtype)
+        viewmat[:3, 3] = torch.tensor([0.05, -0.03, 0.1], dtype=dtype)
+    return Camera(viewmat=viewmat, fx=40.0, fy=42.0, cx=width / 2 + 0.3, cy=height / 2 - 0.2,
+                  width=width, height=height, near=0.01)
+
+
+def random_scene(n, dtype, seed=0, extras=2):
+    g = torch.Generator().manual_seed(seed)
+    z = 2.0 + 3.0 * torch.rand(n, generator=g, dtype=dtype)
+    xy = (torch.rand(n, 2, generator=g, dtype=dtype) - 0.5) * 2.4 * z[:, None] * 0.5
+    means = torch.cat([xy, z[:, None]], 1)
+    log_scales = torch.log(0.04 + 0.12 * torch.rand(n, 3, generator=g, dtype=dtype))
+    quats = torch.randn(n, 4, generator=g, dtype=dtype)
+    logits = -1.0 + 4.0 * torch.rand(n, generator=g, dtype=dtype)
+    logits[: n // 8] = 6.0  # a few nearly opaque ones: occlusion, the 0.99 clamp, T < 1e-4 stops
+    colors = torch.rand(n, 3, generator=g, dtype=dtype)
+    ex = torch.rand(n, extras, generator=g, dtype=dtype) if extras else None
+    labels = torch.randint(0, 4, (n,), generator=g) * 7 - 3
+    return dict(means=means, log_scales=log_scales, quats=quats, opacity_logits=logits, colors=colors, extras=ex), labels
+
+
+def render(params, cam, backend, labels=None, background=None):
+    p = {k: (v.clone().requires_grad_(True) if v is not None else None) for k, v in params.items()}
+    viewmat = cam.viewmat.clone().requires_grad_(True)
+    cam = Camera(viewmat=viewmat, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
+                 width=cam.width, height=cam.height, near=cam.near)
+    out = rasterize(p["means"], p["log_scales"], p["quats"], p["opacity_logits"], p["colors"], cam,
+                    extras=p["extras"], labels=labels, background=background, backend=backend)
+    g = torch.Generator().manual_seed(1)
+    loss = (out.color * torch.rand(out.color.shape, generator=g, dtype=out.color.dtype)).sum()
+    loss = loss + (out.depth * torch.rand(out.depth.shape, generator=g, dtype=out.depth.dtype)).sum()
+    loss = loss + (out.alpha * torch.rand(out.alpha.shape, generator=g, dtype=out.alpha.dtype)).sum()
+    if out.extras is not None:
+        loss = loss + (out.extras * torch.rand(out.extras.shape, generator=g, dtype=out.extras.dtype)).sum()
+    loss.backward()
+    grads = {k: v.grad for k, v in p.items() if v is not None}
+    grads["viewmat"] = viewmat.grad
+    grads["means2d"] = out.means2d.grad
+    return out, grads
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cpp_matches_twin(dtype):
+    params, labels = random_scene(300, dtype)
+    cam = make_camera(dtype)
+    bg = torch.tensor([0.2, 0.5, 0.9], dtype=dtype)
+    out_c, g_c = render(params, cam, "cpp", labels, bg)
+    out_t, g_t = render(params, cam, "torch", labels, bg)
+    tol = dict(rtol=1e-4, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-9, atol=1e-10)
+    assert out_t.contributors.float().mean() > 5, "scene should overlap"
+    assert (out_t.alpha > 0.999).any(), "scene should saturate some pixels"
+    for name in ["color", "depth", "alpha", "extras"]:
+        torch.testing.assert_close(getattr(out_c, name), getattr(out_t, name), **tol, msg=name)
+    for name in ["label", "top_index", "contributors", "visible"]:
+        assert torch.equal(getattr(out_c, name), getattr(out_t, name)), name
+    assert out_c.label.dtype == torch.int64 and out_c.top_index.dtype == torch.int64
+    gtol = dict(rtol=1e-3, atol=1e-4) if dtype == torch.float32 else dict(rtol=1e-8, atol=1e-9)
+    for name in g_t:
+        scale = g_t[name].abs().max().clamp(min=1.0)
+        torch.testing.assert_close(g_c[name] / scale, g_t[name] / scale, **gtol, msg=name)
+
+
+def test_means2d_gradient_matches_twin():
+    params, _ = random_scene(200, torch.float64, seed=3, extras=0)
+    cam = make_camera(torch.float64)
+    _, g_c = render(params, cam, "cpp")
+    _, g_t = render(params, cam, "torch")
+    assert g_c["means2d"].shape == (200, 2) and g_c["means2d"].abs().sum() > 0
+    torch.testing.assert_close(g_c["means2d"], g_t["means2d"], rtol=1e-8, atol=1e-10)
+
+
+def test_twin_gradients_match_finite_differences():
+    dtype = torch.float64
+    means = torch.tensor([[0.0, 0.0, 2.0], [0.05, 0.03, 2.5], [-0.04, 0.02, 3.0]], dtype=dtype)
+    log_scales = torch.log(torch.tensor([[0.05, 0.04, 0.06], [0.06, 0.05, 0.04], [0.08, 0.07, 0.05]], dtype=dtype))
+    quats = torch.tensor([[1.0, 0.1, 0.2, 0.0], [0.9, -0.2, 0.1, 0.3], [1.0, 0.0, 0.0, 0.4]], dtype=dtype)
+    logits = torch.tensor([0.5, 1.0, -0.2], dtype=dtype)
+    colors = torch.tensor([[1.0, 0.2, 0.1], [0.1, 0.9, 0.3], [0.3, 0.2, 0.8]], dtype=dtype)
+    extras = torch.tensor([[0.9], [0.1], [0.5]], dtype=dtype)
+    viewmat = torch.eye(4, dtype=dtype)
+    viewmat[:3, 3] = torch.tensor([0.01, 0.02, 0.0], dtype=dtype)
+    bg = torch.tensor([0.3, 0.3, 0.3], dtype=dtype)
+
+    def f(means, log_scales, quats, logits, colors, extras, viewmat):
+        cam = Camera(viewmat=viewmat, fx=30.0, fy=30.0, cx=8.3, cy=7.6, width=16, height=15)
+        out = rasterize(means, log_scales, quats, logits, colors, cam, extras=extras, background=bg, backend="torch")
+        return out.color, out.depth, out.alpha, out.extras
+
+    inputs = [t.clone().requires_grad_(True) for t in (means, log_scales, quats, logits, colors, extras, viewmat)]
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_single_gaussian_is_the_analytic_gaussian():
+    dtype = torch.float64
+    z, s, fx, op = 2.0, 0.05, 40.0, 0.8
+    cam = Camera(viewmat=torch.eye(4, dtype=dtype), fx=fx, fy=fx, cx=16.0, cy=12.0, width=32, height=24)
+    args = (torch.tensor([[0.0, 0.0, z]], dtype=dtype), torch.full((1, 3), math.log(s), dtype=dtype),
+            torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=dtype), torch.tensor([math.log(op / (1 - op))], dtype=dtype),
+            torch.tensor([[1.0, 0.5, 0.25]], dtype=dtype), cam)
+    for backend in ("cpp", "torch"):
+        out = rasterize(*args, backend=backend)
+        var = (fx * s / z) ** 2 + 0.3  # EWA plus the low-pass
+        v, u = torch.meshgrid(torch.arange(24, dtype=dtype) + 0.5, torch.arange(32, dtype=dtype) + 0.5, indexing="ij")
+        alpha = op * torch.exp(-0.5 * ((u - 16.0) ** 2 + (v - 12.0) ** 2) / var)
+        alpha = torch.where(alpha >= 1 / 255, alpha, torch.zeros_like(alpha))
+        torch.testing.assert_close(out.alpha, alpha)
+        torch.testing.assert_close(out.color[..., 1], 0.5 * alpha)
+        torch.testing.assert_close(out.depth, z * alpha)
+        assert (out.top_index == torch.where(alpha > 0, 0, -1)).all()
+
+
+def test_vote_picks_the_front_gaussian():
+    dtype = torch.float32
+    cam = Camera(viewmat=torch.eye(4, dtype=dtype), fx=40.0, fy=40.0, cx=16.0, cy=16.0, width=32, height=32)
+    means = torch.tensor([[0.0, 0.0, 3.0], [0.0, 0.0, 2.0]], dtype=dtype)  # second one is in front
+    args = (means, torch.full((2, 3), math.log(0.1), dtype=dtype), torch.tensor([[1.0, 0, 0, 0]] * 2, dtype=dtype),
+            torch.tensor([2.0, 2.0], dtype=dtype), torch.rand(2, 3, dtype=dtype), cam)
+    labels = torch.tensor([5, 9])
+    for backend in ("cpp", "torch"):
+        out = rasterize(*args, labels=labels, backend=backend)
+        assert out.label[16, 16] == 9 and out.top_index[16, 16] == 1
+        assert out.label[0, 0] == 0 and out.top_index[0, 0] == -1
+
+
+@pytest.mark.parametrize("backend", ["cpp", "torch"])
+def test_empty_and_behind_camera_render_background(backend):
+    dtype = torch.float32
+    cam = make_camera(dtype)
+    bg = torch.tensor([0.1, 0.2, 0.3])
+    for n, z in [(0, 1.0), (5, -2.0)]:
+        means = torch.zeros(n, 3)
+        means[:, 2] = z
+        p = [means, torch.zeros(n, 3), torch.tensor([[1.0, 0, 0, 0]] * n).reshape(n, 4), torch.zeros(n),
+             torch.rand(n, 3)]
+        p = [t.requires_grad_(True) for t in p]
+        out = rasterize(*p, cam, extras=torch.zeros(n, 1), labels=torch.zeros(n, dtype=torch.long),
+                        background=bg, backend=backend)
+        assert torch.equal(out.color, bg.expand(H, W, 3))
+        assert (out.alpha == 0).all() and (out.top_index == -1).all() and (out.label == 0).all()
+        out.color.sum().backward()
+        for t in p:
+            assert t.grad is None or (t.grad == 0).all()  # the twin may leave unused inputs without grad
+
+
+def test_auto_falls_back_to_twin_without_compiler(monkeypatch):
+    monkeypatch.setattr(gbackend, "_module", None)
+    monkeypatch.setattr(gbackend, "_failed", "no compiler (simulated)")
+    monkeypatch.setattr(gbackend.cpp_available, "_warned", False, raising=False)
+    params, _ = random_scene(20, torch.float32, extras=0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = rasterize(*[params[k] for k in ["means", "log_scales", "quats", "opacity_logits", "colors"]],
+                        make_camera(torch.float32))
+    assert any("falling back" in str(w.message) for w in caught)
+    assert out.color.shape == (H, W, 3)
