@@ -67,13 +67,11 @@ def project_gaussians(
         [cam.fx / z_safe, zero, -cam.fx * ux / z_safe, zero, cam.fy / z_safe, -cam.fy * uy / z_safe], dim=-1
     ).reshape(-1, 2, 3)  # [N, 2, 3]
 
-    rs = quat_to_rotmat(quats) * torch.exp(log_scales)[:, None, :]  # [N, 3, 3] R diag(s)
-    cov_world = rs @ rs.transpose(1, 2)
-    t = jac @ viewmat[:3, :3]  # [N, 2, 3]
-    cov2d = t @ cov_world @ t.transpose(1, 2)  # [N, 2, 2]
-    a = cov2d[:, 0, 0] + LOW_PASS
-    b = cov2d[:, 0, 1]
-    c = cov2d[:, 1, 1] + LOW_PASS
+    # cov2d = M M^T with M = J W R S [N, 2, 3]: one small batched product instead of four.
+    m = (jac @ viewmat[:3, :3]) @ quat_to_rotmat(quats) * torch.exp(log_scales)[:, None, :]
+    a = (m[:, 0] * m[:, 0]).sum(-1) + LOW_PASS
+    b = (m[:, 0] * m[:, 1]).sum(-1)
+    c = (m[:, 1] * m[:, 1]).sum(-1) + LOW_PASS
     det = a * c - b * b
     conics = torch.stack([c / det, -b / det, a / det], dim=-1)
 

@@ -110,6 +110,13 @@ torch::Tensor to_tensor(const std::vector<T>& v, torch::ScalarType type) {
   return t;
 }
 
+// Below this power, o exp(power) < 1/255 for sure (margin 1e-3 >> rounding): skip the exp.
+// Pixels above it still take the exact alpha test, so decisions match the twin's.
+template <typename scalar_t>
+inline scalar_t power_floor(scalar_t o) {
+  return (scalar_t)(std::log(ALPHA_MIN / (double)o) - 1e-3);
+}
+
 // Pixel box of Gaussian g clipped to the tile at (px0, py0); false when they miss.
 inline bool clip(const Box& b, int px0, int py0, int width, int height, int& x0, int& x1, int& y0, int& y1) {
   x0 = std::max(b.x0, px0);
@@ -179,6 +186,7 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
         const scalar_t mx = means2d[2 * g], my = means2d[2 * g + 1];
         const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2], o = opac[g];
         const scalar_t* f = feat + (int64_t)g * k;
+        const scalar_t pmin = power_floor<scalar_t>(o);
         const int j = (int)(s - s0);
         bool any = false;
         for (int y = y0; y <= y1; ++y) {
@@ -189,7 +197,7 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
             if (done[p]) continue;
             const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
             const scalar_t power = scalar_t(-0.5) * (a * dx * dx + c * dy * dy) - b * dx * dy;
-            if (power > 0) continue;
+            if (power > 0 || power < pmin) continue;
             const scalar_t alpha = std::min(scalar_t(ALPHA_MAX), o * std::exp(power));
             if (alpha < scalar_t(ALPHA_MIN)) continue;
             const scalar_t test_T = T[p] * (scalar_t(1) - alpha);
@@ -329,6 +337,7 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
         const scalar_t mx = means2d[2 * g], my = means2d[2 * g + 1];
         const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2], o = opac[g];
         const scalar_t* f = feat + (int64_t)g * k;
+        const scalar_t pmin = power_floor<scalar_t>(o);
         std::fill(gsum.begin(), gsum.end(), scalar_t(0));
         bool any = false;
         for (int y = y0; y <= y1; ++y) {
@@ -339,7 +348,7 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
             if (j > last[p]) continue;
             const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
             const scalar_t power = scalar_t(-0.5) * (a * dx * dx + c * dy * dy) - b * dx * dy;
-            if (power > 0) continue;
+            if (power > 0 || power < pmin) continue;
             const scalar_t G_ = std::exp(power);
             const scalar_t raw = o * G_;
             const scalar_t alpha = std::min(scalar_t(ALPHA_MAX), raw);
@@ -451,6 +460,9 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &rasterize_forward, "Rasterize 2D Gaussians (forward)");
-  m.def("backward", &rasterize_backward, "Rasterize 2D Gaussians (backward)");
+  // The kernels touch no Python object: let other Python threads run meanwhile.
+  m.def("forward", &rasterize_forward, "Rasterize 2D Gaussians (forward)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("backward", &rasterize_backward, "Rasterize 2D Gaussians (backward)",
+        py::call_guard<py::gil_scoped_release>());
 }
