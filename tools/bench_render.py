@@ -130,7 +130,7 @@ def time_backend(params, extras, labels, cam, backend, repeats):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer repeats, no twin at 640x480")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats; the twin only on the 320x240/50k row")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     args = ap.parse_args()
     if args.threads:
@@ -147,9 +147,11 @@ def main() -> None:
             row = f"{w}x{h:<4} {n:>7} {mean_c:>7.1f} | {cf:>8.1f} {cb:>8.1f} {cm:>7.0f} | "
             need_gb = twin_pixel_pairs(params, cam) * TWIN_BYTES_PER_PIXEL_PAIR / 2**30
             must = (w, h, n) == (320, 240, 50_000)
-            if must or (need_gb < TWIN_LIMIT_GB and not (args.quick and w > 320)):
+            if must or (need_gb < TWIN_LIMIT_GB and not args.quick):
                 tf, tb, tm = time_backend(params, extras, labels, cam, "torch", reps_t)
                 row += f"{tf:>8.0f} {tb:>8.0f} {tm:>7.0f} | {tb / cb:>8.1f}x"
+            elif args.quick:
+                row += "skipped (--quick)"
             else:
                 row += f"skipped: would need ~{need_gb:.1f} GB"
             print(row, flush=True)

@@ -207,7 +207,7 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
               continue;
             }
             const scalar_t w = alpha * T[p];
-            scalar_t* ap = acc.data() + p * k;
+            scalar_t* __restrict__ ap = acc.data() + p * k;
             for (int ch = 0; ch < k; ++ch) ap[ch] += w * f[ch];
             T[p] = test_T;
             last[p] = j;
@@ -216,7 +216,13 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
               topw[p] = w;
               top[p] = g;
             }
-            if (vote) votes[p].emplace_back(labels[g], w);
+            if (vote) {  // few distinct labels per pixel: a linear scan beats sorting
+              auto& v = votes[p];
+              const int64_t lab = labels[g];
+              auto it = std::find_if(v.begin(), v.end(), [lab](const auto& e) { return e.first == lab; });
+              if (it == v.end()) v.emplace_back(lab, w);
+              else it->second += w;
+            }
             any = true;
           }
         }
@@ -233,20 +239,13 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
           out_top[q] = top[p];
           if (vote) {
             // Label with the largest summed weight; ties go to the smaller label; 0 if none.
-            auto& v = votes[p];
-            std::sort(v.begin(), v.end(), [](const auto& l, const auto& r) { return l.first < r.first; });
             int64_t best = 0;
             scalar_t best_w = 0;
-            for (size_t i = 0; i < v.size();) {
-              scalar_t sum = 0;
-              size_t e = i;
-              for (; e < v.size() && v[e].first == v[i].first; ++e) sum += v[e].second;
-              if (sum > best_w) {
-                best_w = sum;
-                best = v[i].first;
+            for (const auto& e : votes[p])
+              if (e.second > best_w || (e.second == best_w && best_w > 0 && e.first < best)) {
+                best_w = e.second;
+                best = e.first;
               }
-              i = e;
-            }
             out_label[q] = best;
           }
         }
@@ -357,9 +356,9 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
             T[p] = T[p] / (scalar_t(1) - alpha);  // transmittance in front of g
             const scalar_t w = alpha * T[p];
             scalar_t dL_dalpha = 0;
-            scalar_t* accp = accum.data() + p * k;
-            scalar_t* lfp = last_f.data() + p * k;
-            const scalar_t* dlp = dL.data() + p * k;
+            scalar_t* __restrict__ accp = accum.data() + p * k;
+            scalar_t* __restrict__ lfp = last_f.data() + p * k;
+            const scalar_t* __restrict__ dlp = dL.data() + p * k;
             const scalar_t la = last_alpha[p];
             for (int ch = 0; ch < k; ++ch) {
               // accum: what the Gaussians behind g add, relative to T just behind g
