@@ -125,7 +125,9 @@ def time_backend(params, extras, labels, cam, backend, repeats):
         t0 = time.perf_counter()
         fwd_bwd()
         tb.append(time.perf_counter() - t0)
-    return statistics.median(tf) * 1e3, statistics.median(tb) * 1e3, (mem.peak - mem.base) / 2**20
+    # min next to the median: on a shared machine the min is the least disturbed run
+    return (f"{statistics.median(tf) * 1e3:.0f} ({min(tf) * 1e3:.0f})", f"{statistics.median(tb) * 1e3:.0f} ({min(tb) * 1e3:.0f})",
+            (mem.peak - mem.base) / 2**20, statistics.median(tb))
 
 
 def main() -> None:
@@ -136,20 +138,20 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     reps_c, reps_t = (3, 1) if args.quick else (9, 3)
-    print(f"threads={torch.get_num_threads()}  float32  (times: median ms; mem: peak RSS rise of one fwd+bwd, MB)")
-    head = f"{'size':>8} {'N':>7} {'contrib':>7} | {'cpp fwd':>8} {'cpp f+b':>8} {'cpp MB':>7} | "
-    head += f"{'twin fwd':>8} {'twin f+b':>8} {'twin MB':>7} | {'ratio f+b':>9}"
+    print(f"threads={torch.get_num_threads()}  float32  (times: median (min) ms; mem: peak RSS rise of one fwd+bwd, MB)")
+    head = f"{'size':>8} {'N':>7} {'contrib':>7} | {'cpp fwd':>11} {'cpp f+b':>11} {'cpp MB':>7} | "
+    head += f"{'twin fwd':>13} {'twin f+b':>13} {'twin MB':>7} | {'ratio f+b':>9}"
     print(head)
     for (w, h) in [(320, 240), (640, 480)]:
         for n in [10_000, 50_000, 200_000]:
             params, extras, labels, cam, mean_c = calibrated_scene(n, w, h)
-            cf, cb, cm = time_backend(params, extras, labels, cam, "cpp", reps_c)
-            row = f"{w}x{h:<4} {n:>7} {mean_c:>7.1f} | {cf:>8.1f} {cb:>8.1f} {cm:>7.0f} | "
+            cf, cb, cm, cmed = time_backend(params, extras, labels, cam, "cpp", reps_c)
+            row = f"{w}x{h:<4} {n:>7} {mean_c:>7.1f} | {cf:>11} {cb:>11} {cm:>7.0f} | "
             need_gb = twin_pixel_pairs(params, cam) * TWIN_BYTES_PER_PIXEL_PAIR / 2**30
             must = (w, h, n) == (320, 240, 50_000)
             if must or (need_gb < TWIN_LIMIT_GB and not args.quick):
-                tf, tb, tm = time_backend(params, extras, labels, cam, "torch", reps_t)
-                row += f"{tf:>8.0f} {tb:>8.0f} {tm:>7.0f} | {tb / cb:>8.1f}x"
+                tf, tb, tm, tmed = time_backend(params, extras, labels, cam, "torch", reps_t)
+                row += f"{tf:>13} {tb:>13} {tm:>7.0f} | {tmed / cmed:>8.1f}x"
             elif args.quick:
                 row += "skipped (--quick)"
             else:
