@@ -1,0 +1,1 @@
+"""Optical flow plug-ins (OpenCV DIS by default) with forward-backward confidence."""

@@ -1,0 +1,57 @@
+"""Dense optical flow with OpenCV's DIS (weights-free) and forward-backward consistency as confidence."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from dlrecon.errors import DlreconError
+
+PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+           "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
+
+def to_gray(rgb: np.ndarray) -> np.ndarray:
+    """uint8 [H, W, 3] RGB (or already [H, W]) -> uint8 [H, W]."""
+    return rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+
+
+def warp(field: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """Sample `field` [H, W, C] at x + flow(x) (bilinear; outside the image -> NaN)."""
+    H, W = flow.shape[:2]
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    mx, my = xs + flow[..., 0], ys + flow[..., 1]
+    out = cv2.remap(field.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+    out = out.reshape(H, W, -1)
+    out[~inside] = np.nan
+    return out
+
+
+def forward_backward_confidence(forward: np.ndarray, backward: np.ndarray, tau: float) -> np.ndarray:
+    """exp(-|f(x) + b(x + f(x))|^2 / (2 tau^2)) per pixel, [H, W] in [0, 1]; 0 where x + f(x) leaves the image.
+
+    forward, backward: [H, W, 2] pixels (image 1 -> 2 and 2 -> 1); tau in pixels.
+    """
+    back = warp(backward, forward)
+    err2 = np.sum((forward + back) ** 2, -1)
+    conf = np.exp(-err2 / (2 * tau * tau))
+    return np.where(np.isfinite(conf), conf, 0.0).astype(np.float32)
+
+
+class DisFlow:
+    """OpenCV DIS flow at a given preset; `__call__(gray1, gray2)` -> flow [H, W, 2] float32 pixels, 1 -> 2."""
+
+    def __init__(self, preset: str = "medium"):
+        if preset not in PRESETS:
+            raise DlreconError(f"track.flow_preset: unknown DIS preset '{preset}' (one of {', '.join(PRESETS)})")
+        self.dis = cv2.DISOpticalFlow.create(PRESETS[preset])
+
+    def __call__(self, gray1: np.ndarray, gray2: np.ndarray) -> np.ndarray:
+        return self.dis.calc(gray1, gray2, None)
+
+    def pair(self, gray1: np.ndarray, gray2: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(forward [H, W, 2], backward [H, W, 2], forward confidence [H, W]) between two grey images."""
+        f = self(gray1, gray2)
+        b = self(gray2, gray1)
+        return f, b, forward_backward_confidence(f, b, tau)

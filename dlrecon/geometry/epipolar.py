@@ -1,0 +1,61 @@
+"""Epipolar geometry from dense correspondences: a robust fundamental matrix and per-pixel Sampson errors."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import cv2
+import numpy as np
+
+
+def sampson_error(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Sampson distance (pixels) of correspondences x1 [N, 2] -> x2 [N, 2] under F (x2^T F x1 = 0).
+
+    e = (x2^T F x1) / sqrt((F x1)_1^2 + (F x1)_2^2 + (F^T x2)_1^2 + (F^T x2)_2^2): the first-order
+    distance of the 4-D point (x1, x2) to the variety of exact correspondences.
+    """
+    x1 = np.asarray(x1, np.float64)
+    x2 = np.asarray(x2, np.float64)
+    assert x1.shape == x2.shape and x1.shape[-1] == 2, f"x1, x2: expected [N, 2], got {x1.shape}, {x2.shape}"
+    h1 = np.concatenate([x1, np.ones_like(x1[:, :1])], 1)
+    h2 = np.concatenate([x2, np.ones_like(x2[:, :1])], 1)
+    Fx1 = h1 @ F.T          # rows: F x1
+    Ftx2 = h2 @ F           # rows: F^T x2
+    num = np.sum(h2 * Fx1, 1)
+    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
+    return np.abs(num) / np.sqrt(np.maximum(den, 1e-30))
+
+
+def fundamental_from_flow(flow: np.ndarray, weight: Optional[np.ndarray] = None, samples: int = 8000,
+                          threshold: float = 1.0, seed: int = 0) -> Optional[np.ndarray]:
+    """A robust F (3x3, x2^T F x1 = 0) from a dense flow field [H, W, 2] (pixels) mapping image 1 -> image 2.
+
+    Fits OpenCV's USAC_MAGSAC on up to `samples` random pixels whose weight [H, W] exceeds 0.5;
+    `threshold` is the inlier distance in pixels. None when too few points or no model.
+    """
+    H, W = flow.shape[:2]
+    ys, xs = np.mgrid[0:H, 0:W]
+    ok = np.isfinite(flow).all(-1)
+    if weight is not None:
+        ok &= weight > 0.5
+    idx = np.flatnonzero(ok.ravel())
+    if len(idx) < 16:
+        return None
+    rng = np.random.default_rng(seed)
+    if len(idx) > samples:
+        idx = rng.choice(idx, samples, replace=False)
+    x1 = np.stack([xs.ravel()[idx], ys.ravel()[idx]], 1).astype(np.float64)
+    x2 = x1 + flow.reshape(-1, 2)[idx]
+    F, _ = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, threshold, 0.999, 2000)
+    if F is None or F.shape != (3, 3) or not np.isfinite(F).all():
+        return None
+    return F
+
+
+def dense_sampson(F: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """Sampson error (pixels) of every pixel's flow correspondence, [H, W]."""
+    H, W = flow.shape[:2]
+    ys, xs = np.mgrid[0:H, 0:W]
+    x1 = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    x2 = x1 + flow.reshape(-1, 2)
+    return sampson_error(F, x1, x2).reshape(H, W)

@@ -1,0 +1,1 @@
+"""Dynamic probability: pixel level (chi-square of epipolar errors, object aggregation)."""

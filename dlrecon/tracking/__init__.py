@@ -1,0 +1,1 @@
+"""Tracking: keyframe selection, the keyframe graph, dense bundle adjustment, the trajectory filler."""

@@ -1,0 +1,310 @@
+"""Dense bundle adjustment over a keyframe graph (DROID-SLAM style), in plain PyTorch.
+
+Unknowns: world-to-camera poses T_k [K, 4, 4] and inverse depths d_k [K, P] on a grid of P pixels per
+keyframe. Each edge (i, j) says where i's grid pixels land in j (flow targets u~_ij [P, 2]) and how much
+to trust each (w_ij [P] = flow confidence x (1 - P_i)). Residual and cost:
+
+    p_ij   = R_ji r + t_ji d_i          (homogeneous point of i's pixel ray r = K^-1 [u, 1] seen from j)
+    r_ij   = u~_ij - pi(p_ij)           (pixels)
+    cost   = sum_ij sum_u w_ij(u) rho(|r_ij(u)|) + lambda_D sum_k sum_u m_k(u) (d_k(u) - 1/D~_k(u))^2
+
+with rho the Cauchy loss of width c, minimised by Levenberg-Marquardt with IRLS weights
+w rho'(|r|) / |r| = w / (1 + |r|^2 / c^2). Updates are left: T <- exp(xi) T, d <- d + delta.
+
+The normal equations split into a small dense pose block B, a diagonal inverse-depth block C and the
+coupling E; the Schur complement (B - E C^-1 E^T) xi = v - E C^-1 w gives the poses, back-substitution
+the depths. E is kept per keyframe ("slots": the keyframe's own pose and the poses its edges point to),
+so memory grows with edges x pixels, never keyframes^2 x pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import torch
+
+from dlrecon.geometry import se3
+
+
+@dataclass
+class Camera:
+    """Pinhole intrinsics at the tracking resolution (pixels)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def rays(self, uv: torch.Tensor) -> torch.Tensor:
+        """Pixel coordinates [..., 2] -> rays K^-1 [u, v, 1] [..., 3] (z = 1)."""
+        x = (uv[..., 0] - self.cx) / self.fx
+        y = (uv[..., 1] - self.cy) / self.fy
+        return torch.stack([x, y, torch.ones_like(x)], -1)
+
+
+@dataclass
+class Reprojection:
+    uv: torch.Tensor                  # [E, P, 2] projections of i's grid pixels into j (pixels)
+    valid: torch.Tensor               # [E, P] bool: in front of camera j, finite
+    Ji: Optional[torch.Tensor] = None  # [E, P, 2, 6] d uv / d xi_i
+    Jj: Optional[torch.Tensor] = None  # [E, P, 2, 6] d uv / d xi_j
+    Jd: Optional[torch.Tensor] = None  # [E, P, 2]    d uv / d d_i
+
+
+def reproject(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor,
+              cam: Camera, jacobians: bool = True) -> Reprojection:
+    """Project keyframe ii's grid pixels (rays [P, 3], inverse depths disps[ii] [E, P]) into keyframes jj.
+
+    poses: [K, 4, 4] world-to-camera. Jacobians are for left updates exp(xi) T and d + delta.
+    """
+    T_ji = poses[jj] @ se3.inverse(poses[ii])                       # [E, 4, 4]
+    R, t = T_ji[:, :3, :3], T_ji[:, :3, 3]                           # [E, 3, 3], [E, 3]
+    d = disps[ii]                                                    # [E, P]
+    p = rays[None] @ R.transpose(1, 2) + t[:, None] * d[..., None]   # [E, P, 3] homogeneous point in j
+    x, y, z = p.unbind(-1)
+    valid = (z > 1e-6 * d.abs().clamp(min=1e-9)) & (z > 0) & (d > 0)
+    iz = 1.0 / torch.where(valid, z, torch.ones_like(z))
+    X, Y = x * iz, y * iz                                            # normalised image coordinates
+    uv = torch.stack([cam.fx * X + cam.cx, cam.fy * Y + cam.cy], -1)
+    out = Reprojection(uv, valid & torch.isfinite(uv).all(-1))
+    if not jacobians:
+        return out
+    fx, fy, zero = cam.fx, cam.fy, torch.zeros_like(X)
+    # J_j = d pi / d p . [d I, -[p]x]   (exp(xi_j) p = p + d rho + phi x p), written out
+    Ju = torch.stack([fx * d * iz, zero, -fx * d * iz * X, -fx * X * Y, fx * (1 + X * X), -fx * Y], -1)
+    Jv = torch.stack([zero, fy * d * iz, -fy * d * iz * Y, -fy * (1 + Y * Y), fy * X * Y, fy * X], -1)
+    out.Jj = torch.stack([Ju, Jv], -2)                                                  # [E, P, 2, 6]
+    # p = T_ji exp(-xi_i) [r; d] = exp(-Ad(T_ji) xi_i) p  ->  J_i = -J_j Ad(T_ji)
+    out.Ji = -(out.Jj.reshape(len(ii), -1, 6) @ se3.adjoint(T_ji)).reshape(out.Jj.shape)
+    # d p / d d = t_ji
+    out.Jd = torch.stack([fx * iz * (t[:, None, 0] - X * t[:, None, 2]), fy * iz * (t[:, None, 1] - Y * t[:, None, 2])], -1)
+    return out
+
+
+def cauchy_cost(r: torch.Tensor, w: torch.Tensor, width: float) -> torch.Tensor:
+    """sum w c^2 / 2 log(1 + |r|^2 / c^2) over residuals r [..., 2] (pixels) with weights w [...]."""
+    s2 = (r * r).sum(-1)
+    return (w * (0.5 * width * width) * torch.log1p(s2 / (width * width))).sum()
+
+
+def cauchy_weights(r: torch.Tensor, width: float) -> torch.Tensor:
+    """IRLS weights rho'(s) / s = 1 / (1 + s^2 / c^2) for residuals r [..., 2]."""
+    return 1.0 / (1.0 + (r * r).sum(-1) / (width * width))
+
+
+@dataclass
+class Schur:
+    """The per-keyframe slot layout of the pose-depth coupling E (see the module docstring)."""
+
+    slot_pose: torch.Tensor     # [K, S] pose index of each slot (K = none)
+    edge_slot: torch.Tensor     # [E] the slot of edge e in its source keyframe ii[e]
+
+    @staticmethod
+    def layout(ii: torch.Tensor, jj: torch.Tensor, K: int) -> "Schur":
+        E = len(ii)
+        order = torch.argsort(ii * (K + 1) + jj)
+        counts = torch.bincount(ii, minlength=K)
+        start = torch.cumsum(counts, 0) - counts
+        rank = torch.empty(E, dtype=torch.long)
+        rank[order] = torch.arange(E) - start[ii[order]]
+        S = 1 + int(counts.max()) if E else 1
+        slot_pose = torch.full((K, S), K, dtype=torch.long)
+        slot_pose[:, 0] = torch.arange(K)
+        edge_slot = rank + 1
+        slot_pose[ii, edge_slot] = jj
+        return Schur(slot_pose, edge_slot)
+
+
+@dataclass
+class DepthPrior:
+    inv_depth: torch.Tensor     # [K, P] 1 / D~ (1/metres)
+    mask: torch.Tensor          # [K, P] float 1 where D~ is valid
+    weight: float               # lambda_D (pixels^2 per (1/m)^2)
+
+
+@dataclass
+class ScaleGauge:
+    """Fixes the monocular scale: a stiff prior holding |t_k| of one keyframe at `norm`."""
+
+    index: int
+    norm: float
+    weight: float = 1e8
+
+
+@dataclass
+class BAResult:
+    poses: torch.Tensor
+    disps: torch.Tensor
+    log: list = field(default_factory=list)   # per-iteration {"iter", "cost", "rmse", "lambda", "accepted"}
+
+
+def flat(J: torch.Tensor) -> torch.Tensor:
+    """[E, P, 2, 6] -> [E, 2P, 6]: the two coordinates of every pixel as rows of one edge's Jacobian."""
+    return J.reshape(J.shape[0], -1, 6)
+
+
+def _solve_spd(A: torch.Tensor, b: torch.Tensor) -> Optional[torch.Tensor]:
+    """Cholesky solve of A x = b; None when A is not positive definite."""
+    L, info = torch.linalg.cholesky_ex(A)
+    if int(info) != 0:
+        return None
+    return torch.cholesky_solve(b[:, None], L)[:, 0]
+
+
+def _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior, gauge) -> tuple[float, float]:
+    """(robust cost, weighted RMS residual in pixels) of a state."""
+    rep = reproject(poses, disps, rays, ii, jj, cam, jacobians=False)
+    r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
+    w = weights * rep.valid
+    cost = cauchy_cost(r, w, width)
+    if prior is not None:
+        cost = cost + prior.weight * (prior.mask * (disps - prior.inv_depth) ** 2).sum()
+    if gauge is not None:
+        cost = cost + gauge.weight * (poses[gauge.index, :3, 3].norm() - gauge.norm) ** 2
+    rmse = torch.sqrt((w * (r * r).sum(-1)).sum() / w.sum().clamp(min=1e-12))
+    return float(cost), float(rmse)
+
+
+def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, cam: Camera,
+                  ii: torch.Tensor, jj: torch.Tensor, targets: torch.Tensor, weights: torch.Tensor,
+                  fixed: torch.Tensor, iters: int = 8, width: float = 0.5, prior: Optional[DepthPrior] = None,
+                  gauge: Optional[ScaleGauge] = None, lam: float = 1e-4, min_disp: float = 1e-6) -> BAResult:
+    """Levenberg-Marquardt on poses [K, 4, 4] (world-to-camera) and inverse depths disps [K, P].
+
+    Edges ii, jj [E] (long), flow targets [E, P, 2] (pixels) for ii's grid pixels (rays [P, 3]) in jj,
+    weights [E, P] >= 0; fixed [K] bool marks poses held constant (their depths still move).
+    A failed Cholesky or a step that raises the cost raises the damping and tries again.
+    """
+    K, P = disps.shape
+    E = len(ii)
+    assert poses.shape == (K, 4, 4), f"poses: expected [{K}, 4, 4], got {tuple(poses.shape)}"
+    assert rays.shape == (P, 3), f"rays: expected [{P}, 3], got {tuple(rays.shape)}"
+    assert targets.shape == (E, P, 2) and weights.shape == (E, P), "targets [E, P, 2] and weights [E, P]"
+    poses, disps = poses.clone(), disps.clone()
+    free = torch.nonzero(~fixed)[:, 0]
+    nfree = len(free)
+    layout = Schur.layout(ii, jj, K)
+    S = layout.slot_pose.shape[1]
+    log = []
+    cost, rmse = _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior, gauge)
+    for it in range(iters):
+        # ---- residuals, Jacobians, IRLS weights
+        rep = reproject(poses, disps, rays, ii, jj, cam)
+        r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))   # [E, P, 2]
+        w = weights * rep.valid * cauchy_weights(r, width)                                    # [E, P]
+        Ji = torch.where(rep.valid[..., None, None], rep.Ji, 0)
+        Jj = torch.where(rep.valid[..., None, None], rep.Jj, 0)
+        Jd = torch.where(rep.valid[..., None], rep.Jd, 0)
+        wJi, wJj, wJd = Ji * w[..., None, None], Jj * w[..., None, None], Jd * w[..., None]
+
+        # ---- normal equations: pose block B [K, K, 6, 6], gradient v [K, 6]
+        B = torch.zeros(K * K, 6, 6, dtype=poses.dtype)
+        B.index_add_(0, ii * K + ii, flat(wJi).transpose(1, 2) @ flat(Ji))
+        B.index_add_(0, ii * K + jj, flat(wJi).transpose(1, 2) @ flat(Jj))
+        B.index_add_(0, jj * K + ii, flat(wJj).transpose(1, 2) @ flat(Ji))
+        B.index_add_(0, jj * K + jj, flat(wJj).transpose(1, 2) @ flat(Jj))
+        v = torch.zeros(K, 6, dtype=poses.dtype)
+        v.index_add_(0, ii, (flat(wJi).transpose(1, 2) @ r.reshape(E, P * 2, 1))[..., 0])
+        v.index_add_(0, jj, (flat(wJj).transpose(1, 2) @ r.reshape(E, P * 2, 1))[..., 0])
+        # depth block C [K, P] (diagonal), its gradient g [K, P], coupling E in slots Y [K, S, P, 6]
+        C = torch.zeros(K, P, dtype=poses.dtype).index_add_(0, ii, (wJd * Jd).sum(-1))
+        g = torch.zeros(K, P, dtype=poses.dtype).index_add_(0, ii, (wJd * r).sum(-1))
+        Y = torch.zeros(K, S, P, 6, dtype=poses.dtype)
+        Y[:, 0].index_add_(0, ii, (wJi * Jd[..., None]).sum(-2))
+        Y[ii, layout.edge_slot] = (wJj * Jd[..., None]).sum(-2)
+        if prior is not None:
+            C = C + prior.weight * prior.mask
+            g = g + prior.weight * prior.mask * (prior.inv_depth - disps)
+        B = B.view(K, K, 6, 6)
+        if gauge is not None:  # d|t| / d xi = [t^T / |t|, 0]
+            t = poses[gauge.index, :3, 3]
+            Jg = torch.cat([t / t.norm(), torch.zeros(3, dtype=t.dtype)])
+            B[gauge.index, gauge.index] += gauge.weight * torch.outer(Jg, Jg)
+            v[gauge.index] += gauge.weight * Jg * (gauge.norm - t.norm())
+
+        accepted = False
+        for _attempt in range(8):
+            # ---- damping, Schur complement, solve, back-substitution
+            Bd = B.clone()
+            idx = torch.arange(K)
+            diag = torch.diagonal(Bd[idx, idx], dim1=-2, dim2=-1)
+            diag += lam * diag + 1e-9
+            Cd = C * (1 + lam) + 1e-9
+            Cinv = 1.0 / Cd
+            Yp = Y.permute(0, 2, 1, 3).reshape(K, P, S * 6)
+            M = (Yp * Cinv[..., None]).transpose(1, 2) @ Yp                       # [K, 6S, 6S]  E C^-1 E^T
+            M = M.view(K, S, 6, S, 6).permute(0, 1, 3, 2, 4)                       # [K, S, S, 6, 6]
+            pair = layout.slot_pose[:, :, None] * (K + 1) + layout.slot_pose[:, None, :]
+            reduced = torch.zeros((K + 1) * (K + 1), 6, 6, dtype=poses.dtype)
+            reduced.index_add_(0, pair.reshape(-1), M.reshape(-1, 6, 6))
+            reduced = reduced.view(K + 1, K + 1, 6, 6)[:K, :K]
+            rhs_c = torch.zeros(K + 1, 6, dtype=poses.dtype)
+            rhs_c.index_add_(0, layout.slot_pose.reshape(-1), (Y * (Cinv * g)[:, None, :, None]).sum(2).reshape(-1, 6))
+            Sm = (Bd - reduced)[free][:, free].permute(0, 2, 1, 3).reshape(nfree * 6, nfree * 6)
+            rhs = (v - rhs_c[:K])[free].reshape(-1)
+            xi = torch.zeros(K + 1, 6, dtype=poses.dtype)
+            if nfree:
+                sol = _solve_spd(Sm, rhs)
+                if sol is None or not torch.isfinite(sol).all():
+                    lam *= 10
+                    continue
+                xi[free] = sol.view(nfree, 6)
+            delta = Cinv * (g - (Y * xi[layout.slot_pose][:, :, None, :]).sum((1, 3)))   # [K, P]
+
+            new_poses = poses.clone()
+            new_poses[free] = se3.exp(xi[free]) @ poses[free]
+            new_disps = (disps + delta).clamp(min=min_disp)
+            new_cost, new_rmse = _total_cost(new_poses, new_disps, rays, ii, jj, cam, targets, weights, width, prior, gauge)
+            if new_cost <= cost and torch.isfinite(torch.tensor(new_cost)):
+                poses, disps, cost, rmse = new_poses, new_disps, new_cost, new_rmse
+                lam = max(lam / 3, 1e-7)
+                accepted = True
+                break
+            lam *= 4
+        log.append({"iter": it, "cost": cost, "rmse": rmse, "lambda": lam, "accepted": accepted})
+        if not accepted:
+            break
+    return BAResult(poses, disps, log)
+
+
+def motion_only(src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Tensor, cam: Camera,
+                targets: torch.Tensor, weights: torch.Tensor, init: torch.Tensor, iters: int = 10,
+                width: float = 0.5, lam: float = 1e-4) -> tuple[torch.Tensor, float]:
+    """One pose (world-to-camera [4, 4]) from M source keyframes' grid points seen in it.
+
+    src_poses [M, 4, 4], src_disps [M, P], targets [M, P, 2] (where each source pixel lands in the
+    frame), weights [M, P]. Returns (pose, weighted RMS residual in pixels).
+    """
+    M, P = src_disps.shape
+    poses = torch.cat([src_poses, init[None]], 0)
+    disps = torch.cat([src_disps, torch.ones(1, P, dtype=src_disps.dtype)], 0)
+    ii = torch.arange(M)
+    jj = torch.full((M,), M)
+    cost, rmse = _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, None, None)
+    for _ in range(iters):
+        rep = reproject(poses, disps, rays, ii, jj, cam)
+        r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
+        w = weights * rep.valid * cauchy_weights(r, width)
+        J = torch.where(rep.valid[..., None, None], rep.Jj, 0).reshape(-1, 6)
+        wJ = J * w.reshape(-1).repeat_interleave(2)[:, None]
+        H = wJ.T @ J
+        b = wJ.T @ r.reshape(-1)
+        accepted = False
+        for _attempt in range(8):
+            Hd = H + torch.diag(lam * torch.diagonal(H) + 1e-9)
+            sol = _solve_spd(Hd, b)
+            if sol is None or not torch.isfinite(sol).all():
+                lam *= 10
+                continue
+            cand = poses.clone()
+            cand[M] = se3.exp(sol) @ poses[M]
+            new_cost, new_rmse = _total_cost(cand, disps, rays, ii, jj, cam, targets, weights, width, None, None)
+            if new_cost <= cost:
+                poses, cost, rmse, accepted = cand, new_cost, new_rmse, True
+                lam = max(lam / 3, 1e-7)
+                break
+            lam *= 4
+        if not accepted:
+            break
+    return poses[M], rmse
