@@ -62,6 +62,25 @@ class PrecomputeConfig:
 class TrackConfig:
     use_probability: bool = True                 # ablation switch: weight BA residuals by (1 - P)
     sigma: float = param(1.0, min=1e-6)          # sigma: Sampson error scale in pixels for the chi-square CDF
+    use_feedback: bool = True                    # use RUN/map/prob_post/*.exr (P_post) as BA weight where present
+    use_depth: bool = True                       # use precompute's metric depth D~ as a prior when present
+    long_side: int = param(320, min=32)          # tracking resolution: longest side in pixels (flow, BA grid)
+    flow_preset: str = param("medium", choices=("ultrafast", "fast", "medium"))  # OpenCV DIS preset
+    fb_tau: float = param(1.0, min=1e-3)         # forward-backward error scale (pixels) of the flow confidence
+    keyframe_flow: float = param(8.0, min=0.0)   # median flow (pixels at tracking resolution) that makes a keyframe
+    keyframe_max_gap: int = param(10, min=1)     # frames after which a keyframe is made regardless of flow
+    grid_factor: int = param(8, min=1)           # BA grid: one inverse depth per factor x factor pixels
+    graph_previous: int = param(3, min=1)        # edges from each keyframe to this many previous keyframes
+    proximity_edges: int = param(2, min=0)       # extra global-BA edges per keyframe to close-by older keyframes
+    proximity_radius: float = param(2.0, min=0.0)  # "close": centre distance in median keyframe steps
+    proximity_angle: float = param(30.0, min=0.0, max=180.0)  # "close": viewing directions within degrees
+    window: int = param(8, min=2)                # keyframes in the sliding local BA window
+    window_iters: int = param(4, min=1)          # LM iterations per local window BA
+    global_iters: int = param(10, min=0)         # LM iterations of the final global BA
+    cauchy_width: float = param(0.5, min=1e-3)   # Cauchy robust loss width c in pixels (tracking resolution)
+    depth_weight: float = param(10.0, min=0.0)   # lambda_D: weight of the inverse-depth prior (px^2 per (1/m)^2)
+    fundamental_samples: int = param(8000, min=16)  # flow correspondences sampled for the robust F
+    fundamental_threshold: float = param(1.0, min=1e-3)  # MAGSAC inlier distance in pixels (tracking resolution)
 
 
 @dataclass

@@ -59,3 +59,50 @@ def dense_sampson(F: np.ndarray, flow: np.ndarray) -> np.ndarray:
     x1 = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
     x2 = x1 + flow.reshape(-1, 2)
     return sampson_error(F, x1, x2).reshape(H, W)
+
+
+def relative_pose_from_flow(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, weight: Optional[np.ndarray] = None,
+                            threshold: float = 1.0, seed: int = 0) -> Optional[tuple[np.ndarray, np.ndarray, int]]:
+    """Camera 2 from camera 1 (x_2 = R x_1 + t, |t| = 1) from pixel correspondences x1, x2 [N, 2].
+
+    Essential matrix by RANSAC, then the cheirality test of cv2.recoverPose with a large distance
+    threshold (its default of 50 rejects every point on a short baseline). Returns (R [3, 3], t [3],
+    inliers) or None.
+    """
+    x1 = np.asarray(x1, np.float64)
+    x2 = np.asarray(x2, np.float64)
+    if weight is not None:
+        keep = weight > 0.5
+        x1, x2 = x1[keep], x2[keep]
+    if len(x1) < 16:
+        return None
+    cv2.setRNGSeed(seed)
+    E, mask = cv2.findEssentialMat(x1, x2, K, cv2.RANSAC, 0.999, threshold)
+    if E is None or E.shape != (3, 3):
+        return None
+    inliers, R, t, _mask, _pts = cv2.recoverPose(E, x1, x2, K, distanceThresh=1e6, mask=mask.copy())
+    if inliers < 8 or not np.isfinite(t).all():
+        return None
+    return R, t[:, 0] / max(np.linalg.norm(t), 1e-12), int(inliers)
+
+
+def triangulate_inverse_depth(rays: np.ndarray, targets: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                              min_parallax: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse depths d [N] of camera-1 rays r [N, 3] (z = 1) seen at pixels targets [N, 2] in camera 2.
+
+    Camera 2 sees p = R r + t d; d solves m x (R r + t d) = 0 (m = K^-1 [u, 1]) in least squares.
+    Returns (d, ok) with ok where d > 0 and the point's parallax against infinity exceeds
+    `min_parallax` pixels.
+    """
+    m = np.concatenate([targets, np.ones_like(targets[:, :1])], 1) @ np.linalg.inv(K).T
+    a = np.cross(m, rays @ R.T)
+    b = np.cross(m, np.broadcast_to(t, m.shape))
+    d = -np.sum(a * b, 1) / np.maximum(np.sum(b * b, 1), 1e-18)
+    p_inf = rays @ R.T
+    p = p_inf + t[None] * d[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u_inf = p_inf[:, :2] / p_inf[:, 2:3]
+        u = p[:, :2] / p[:, 2:3]
+        parallax = np.linalg.norm((u - u_inf) * np.array([K[0, 0], K[1, 1]]), axis=1)
+    ok = (d > 0) & (p[:, 2] > 0) & (p_inf[:, 2] > 0) & np.isfinite(parallax) & (parallax > min_parallax)
+    return d, ok

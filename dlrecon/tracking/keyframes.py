@@ -1,0 +1,30 @@
+"""Keyframe selection by flow magnitude against the last keyframe."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def flow_magnitude(flow: np.ndarray, confidence: np.ndarray, min_confidence: float = 0.5) -> float:
+    """The median flow length (pixels) over confident pixels of flow [H, W, 2].
+
+    The median, not the mean: a large object moving alone in front of a still camera moves less
+    than half of the image and so does not trigger a keyframe.
+    """
+    mag = np.linalg.norm(flow, axis=-1)
+    keep = confidence > min_confidence
+    if keep.sum() < 0.05 * keep.size:  # flow confident almost nowhere: the view changed a lot
+        return float("inf")
+    return float(np.median(mag[keep]))
+
+
+class KeyframeSelector:
+    """A frame becomes a keyframe when its median flow from the last keyframe exceeds `threshold` pixels,
+    or `max_gap` frames have passed (so slow scenes still get keyframes)."""
+
+    def __init__(self, threshold: float, max_gap: int):
+        self.threshold = threshold
+        self.max_gap = max_gap
+
+    def is_keyframe(self, frame: int, last_keyframe: int, magnitude: float) -> bool:
+        return magnitude > self.threshold or frame - last_keyframe >= self.max_gap

@@ -1,0 +1,324 @@
+"""Tracking a frame sequence: keyframes, pixel-level probability, sliding-window and global dense BA, filling.
+
+Frames arrive in order. Each is matched by DIS flow against the last keyframe; a frame whose median
+flow exceeds the threshold (or that comes `keyframe_max_gap` frames later) becomes a keyframe, linked
+to its previous `graph_previous` keyframes. A new keyframe gets P_k from its flow to the previous
+keyframe (fundamental matrix, Sampson error, chi-square, object aggregation), an initial pose (motion-only
+BA against the previous keyframe) and initial inverse depths (triangulation, or the metric depth prior),
+then a local window BA runs. At the end: proximity edges between close keyframes, a global BA, and
+motion-only BA for every non-keyframe.
+
+Poses inside are world-to-camera (the BA's convention); the result is camera-to-world, world = the
+first keyframe's camera, in metres when the depth prior was used, else with |t| of the second keyframe = 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Optional
+
+import cv2
+import numpy as np
+import torch
+
+from dlrecon.config import TrackConfig
+from dlrecon.flow.dis import DisFlow, forward_backward_confidence, to_gray
+from dlrecon.geometry import se3
+from dlrecon.geometry.camera import Intrinsics
+from dlrecon.geometry.epipolar import (dense_sampson, fundamental_from_flow, relative_pose_from_flow,
+                                       triangulate_inverse_depth)
+from dlrecon.io.frames import working_size
+from dlrecon.probability.pixel import aggregate_objects, chi2_probability
+from dlrecon.tracking.ba import Camera, DepthPrior, ScaleGauge, bundle_adjust, motion_only
+from dlrecon.tracking.filler import interpolated_world_to_cam
+from dlrecon.tracking.graph import Edge, KeyframeGraph, proximity_pairs
+from dlrecon.tracking.grid import Grid
+from dlrecon.tracking.keyframes import KeyframeSelector, flow_magnitude
+
+MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
+MAX_FILL_RMSE = 5.0      # pixels: a motion-only fit worse than this falls back to interpolation
+
+
+@dataclass
+class TrackInputs:
+    """What tracking reads, per frame index (images at the ingest resolution W x H)."""
+
+    count: int
+    timestamps: np.ndarray                                    # [N] seconds
+    intrinsics: Intrinsics                                    # at W x H
+    rgb: Callable[[int], np.ndarray]                          # uint8 [H, W, 3]
+    labels: Callable[[int], Optional[np.ndarray]] = lambda i: None    # uint16 [H, W] object ids, 0 = none
+    depth: Callable[[int], Optional[np.ndarray]] = lambda i: None     # float32 [H, W] metres, 0 = none
+    feedback: Callable[[int], Optional[np.ndarray]] = lambda i: None  # P_post [H, W] from the map stage
+
+
+@dataclass
+class TrackResult:
+    cam_to_world: np.ndarray                    # [N, 4, 4] float64
+    keyframes: list[int]                        # frame indices
+    edges: list[list[int]]                      # keyframe ordinal pairs (i, j)
+    prob: dict[int, np.ndarray]                 # frame -> P_k float32 [H, W]
+    object_prob: dict[int, dict[int, float]]    # frame -> {object id: p_o}
+    depth: dict[int, np.ndarray]                # frame -> BA depth float32 [gh, gw] (pose units)
+    residuals: list[dict]                       # per-iteration BA log
+    metric: bool
+    feedback_used: list[int] = field(default_factory=list)   # keyframe frames whose BA weight was P_post
+    fill_fallbacks: int = 0                     # non-keyframes whose pose was interpolated
+
+
+def _identity(it: Iterable, total: int, desc: str) -> Iterable:
+    return it
+
+
+class Tracker:
+    def __init__(self, cfg: TrackConfig, inputs: TrackInputs,
+                 progress: Callable[[Iterable, int, str], Iterable] = _identity):
+        self.cfg, self.inputs, self.progress = cfg, inputs, progress
+        intr = inputs.intrinsics
+        self.W, self.H = intr.width, intr.height
+        self.tw, self.th = working_size(self.W, self.H, cfg.long_side)
+        ti = intr.scaled(self.tw, self.th)
+        self.K = ti.K
+        self.camera = Camera(ti.fx, ti.fy, ti.cx, ti.cy)
+        self.grid = Grid(self.tw, self.th, cfg.grid_factor)
+        self.rays = self.camera.rays(torch.from_numpy(self.grid.coords))
+        self.flow = DisFlow(cfg.flow_preset)
+        self.selector = KeyframeSelector(cfg.keyframe_flow, cfg.keyframe_max_gap)
+        self.graph = KeyframeGraph()
+        self.kf_frames: list[int] = []
+        self.kf_gray: list[np.ndarray] = []
+        self.poses: list[torch.Tensor] = []        # world-to-camera [4, 4] per keyframe
+        self.disps: list[torch.Tensor] = []        # inverse depth [P] per keyframe
+        self.prob_grid: dict[int, np.ndarray] = {}  # keyframe ordinal -> BA probability on the grid [P]
+        self.priors: list[Optional[tuple[np.ndarray, np.ndarray]]] = []  # (1/D~ [P], mask [P]) per keyframe
+        self.links: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}  # frame -> (keyframe, targets, conf)
+        self.result_prob: dict[int, np.ndarray] = {}
+        self.result_objects: dict[int, dict[int, float]] = {}
+        self.feedback_used: list[int] = []
+        self.log: list[dict] = []
+
+    # ----- per-frame inputs at the tracking resolution
+    def _gray(self, frame: int) -> np.ndarray:
+        rgb = self.inputs.rgb(frame)
+        if (rgb.shape[1], rgb.shape[0]) != (self.tw, self.th):
+            rgb = cv2.resize(rgb, (self.tw, self.th), interpolation=cv2.INTER_AREA)
+        return to_gray(rgb)
+
+    def _prior(self, frame: int) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        if not self.cfg.use_depth:
+            return None
+        depth = self.inputs.depth(frame)
+        if depth is None:
+            return None
+        depth = cv2.resize(depth.astype(np.float32), (self.tw, self.th), interpolation=cv2.INTER_NEAREST)
+        valid = np.isfinite(depth) & (depth > 0)
+        inv, frac = self.grid.pool_valid(np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0), valid)
+        return inv, (frac > 0.5).astype(np.float64)
+
+    @property
+    def metric(self) -> bool:
+        return bool(self.priors) and all(p is not None for p in self.priors)
+
+    def _weight_of(self) -> dict[int, np.ndarray]:
+        ones = np.ones(self.grid.size)
+        if not self.cfg.use_probability:
+            return {k: ones for k in range(len(self.kf_frames))}
+        return {k: 1.0 - self.prob_grid.get(k, np.zeros(self.grid.size)) for k in range(len(self.kf_frames))}
+
+    # ----- the sequential pass
+    def run(self) -> TrackResult:
+        tau = self.cfg.fb_tau
+        for t in self.progress(range(self.inputs.count), self.inputs.count, "track"):
+            gray = self._gray(t)
+            if t == 0:
+                self._add_keyframe(t, gray, None)
+                continue
+            last = len(self.kf_frames) - 1
+            f, b, conf = self.flow.pair(self.kf_gray[last], gray, tau)
+            self.links[t] = (last, self.grid.targets(f), self.grid.pool(conf))
+            if self.selector.is_keyframe(t, self.kf_frames[last], flow_magnitude(f, conf)):
+                self._add_keyframe(t, gray, (f, conf, b, forward_backward_confidence(b, f, tau)))
+        if len(self.kf_frames) == 1:  # a single keyframe: nothing to adjust, every frame at the origin
+            return self._result(np.tile(np.eye(4), (self.inputs.count, 1, 1)), 0)
+        self._global_ba()
+        poses, fallbacks = self._fill()
+        return self._result(poses, fallbacks)
+
+    def _link(self, a: int, b: int, kind: str) -> float:
+        """Flow both ways between keyframes a and b -> edges (a, b) and (b, a); returns the mean confidence."""
+        f, back, conf = self.flow.pair(self.kf_gray[a], self.kf_gray[b], self.cfg.fb_tau)
+        conf_b = forward_backward_confidence(back, f, self.cfg.fb_tau)
+        ca, cb = self.grid.pool(conf), self.grid.pool(conf_b)
+        self.graph.add(Edge(a, b, self.grid.targets(f), ca, kind))
+        self.graph.add(Edge(b, a, self.grid.targets(back), cb, kind))
+        return float(0.5 * (ca.mean() + cb.mean()))
+
+    def _probability(self, k: int, flow: np.ndarray, conf: np.ndarray) -> None:
+        """P_k of keyframe k from its flow [h, w, 2] to the previous keyframe; the BA weight map on the grid."""
+        frame = self.kf_frames[k]
+        F = fundamental_from_flow(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, seed=frame)
+        if F is None:
+            p_tilde = np.zeros(flow.shape[:2], np.float32)
+        else:  # Sampson error in ingest pixels, where sigma is defined
+            p_tilde = chi2_probability(dense_sampson(F, flow) * (self.W / self.tw), self.cfg.sigma)
+        p_full = cv2.resize(p_tilde, (self.W, self.H), interpolation=cv2.INTER_LINEAR)
+        p_k, per_object = aggregate_objects(np.clip(p_full, 0.0, 1.0), self.inputs.labels(frame))
+        self.result_prob[frame] = p_k
+        self.result_objects[frame] = per_object
+        used = p_k
+        if self.cfg.use_feedback:
+            post = self.inputs.feedback(frame)
+            if post is not None:
+                used = np.clip(post.astype(np.float32), 0.0, 1.0)
+                self.feedback_used.append(frame)
+        self.prob_grid[k] = self._pool_full(used)
+
+    def _pool_full(self, field_full: np.ndarray) -> np.ndarray:
+        """An ingest-resolution map [H, W] pooled onto the BA grid [P]."""
+        small = cv2.resize(field_full.astype(np.float32), (self.tw, self.th), interpolation=cv2.INTER_AREA)
+        return self.grid.pool(small)
+
+    def _median_fill(self, d: np.ndarray, ok: np.ndarray, fallback: float) -> np.ndarray:
+        fill = float(np.median(d[ok])) if ok.sum() >= 10 else fallback
+        return np.where(ok, d, fill)
+
+    def _add_keyframe(self, frame: int, gray: np.ndarray, pair) -> None:
+        k = len(self.kf_frames)
+        self.kf_frames.append(frame)
+        self.kf_gray.append(gray)
+        prior = self._prior(frame)
+        self.priors.append(prior)
+        P = self.grid.size
+        if k == 0:
+            self.poses.append(torch.eye(4, dtype=torch.float64))
+            d0 = self._median_fill(prior[0], prior[1] > 0, 1.0) if prior is not None else np.ones(P)
+            self.disps.append(torch.from_numpy(d0))
+            return
+        f, conf, back, conf_b = pair
+        self.graph.add(Edge(k - 1, k, self.grid.targets(f), self.grid.pool(conf)))
+        self.graph.add(Edge(k, k - 1, self.grid.targets(back), self.grid.pool(conf_b)))
+        for m in range(2, self.cfg.graph_previous + 1):
+            if k - m >= 0:
+                self._link(k - m, k, "sequential")
+        self._probability(k, back, conf_b)
+        if k == 1:
+            self._probability(0, f, conf)
+        self._initialise(k, prior)
+        self._window_ba(k)
+
+    def _initialise(self, k: int, prior) -> None:
+        """Initial pose and inverse depths of new keyframe k."""
+        weight_of = self._weight_of()
+        fwd = self.graph.edges[(k - 1, k)]
+        bwd = self.graph.edges[(k, k - 1)]
+        P = self.grid.size
+        if k == 1 and self.priors[0] is None:
+            # monocular start: essential matrix between keyframes 0 and 1, |t| = 1, triangulated depths
+            w = fwd.confidence * weight_of[0]
+            rel = relative_pose_from_flow(self.grid.coords, fwd.target, self.K, w, threshold=1.0, seed=0)
+            R, t = (rel[0], rel[1]) if rel is not None else (np.eye(3), np.array([1.0, 0.0, 0.0]))
+            T1 = np.eye(4)
+            T1[:3, :3], T1[:3, 3] = R, t
+            rays = self.rays.numpy()
+            d0, ok0 = triangulate_inverse_depth(rays, fwd.target, self.K, R, t)
+            d1, ok1 = triangulate_inverse_depth(rays, bwd.target, self.K, R.T, -R.T @ t)
+            ok0 &= fwd.confidence > 0.5
+            ok1 &= bwd.confidence > 0.5
+            self.disps[0] = torch.from_numpy(self._median_fill(d0, ok0, 0.1))
+            self.poses.append(torch.from_numpy(T1))
+            self.disps.append(torch.from_numpy(self._median_fill(d1, ok1, float(self.disps[0].median()))))
+            return
+        w = torch.from_numpy(fwd.confidence * weight_of[k - 1])
+        T, _ = motion_only(self.poses[k - 1][None], self.disps[k - 1][None], self.rays, self.camera,
+                           torch.from_numpy(fwd.target)[None], w[None], self.poses[k - 1], iters=10,
+                           width=self.cfg.cauchy_width)
+        self.poses.append(T)
+        if prior is not None:
+            self.disps.append(torch.from_numpy(self._median_fill(prior[0], prior[1] > 0, float(self.disps[k - 1].median()))))
+            return
+        rel = (self.poses[k - 1] @ se3.inverse(T)).numpy()    # camera k-1 from camera k
+        d, ok = triangulate_inverse_depth(self.rays.numpy(), bwd.target, self.K, rel[:3, :3], rel[:3, 3])
+        ok &= bwd.confidence > 0.5
+        self.disps.append(torch.from_numpy(self._median_fill(d, ok, float(self.disps[k - 1].median()))))
+
+    # ----- bundle adjustment
+    def _solve(self, members: list[int], iters: int, label: str, keyframe: int) -> None:
+        ii, jj, targets, weights = self.graph.tensors(members, self._weight_of())
+        n = len(members)
+        fixed = torch.zeros(n, dtype=torch.bool)
+        fixed[0] = True
+        gauge = None
+        metric = all(self.priors[m] is not None for m in members)
+        if not metric:
+            if members[0] == 0:
+                gauge = ScaleGauge(1, float(self.poses[1][:3, 3].norm()))
+            else:
+                fixed[1] = True
+        prior = None
+        if any(self.priors[m] is not None for m in members):
+            inv = torch.zeros(n, self.grid.size, dtype=torch.float64)
+            mask = torch.zeros_like(inv)
+            for a, m in enumerate(members):
+                if self.priors[m] is not None:
+                    inv[a] = torch.from_numpy(self.priors[m][0])
+                    mask[a] = torch.from_numpy(self.priors[m][1])
+            prior = DepthPrior(inv, mask, self.cfg.depth_weight)
+        res = bundle_adjust(torch.stack([self.poses[m] for m in members]), torch.stack([self.disps[m] for m in members]),
+                            self.rays, self.camera, ii, jj, targets, weights, fixed, iters=iters,
+                            width=self.cfg.cauchy_width, prior=prior, gauge=gauge)
+        for a, m in enumerate(members):
+            self.poses[m] = res.poses[a]
+            self.disps[m] = res.disps[a]
+        for entry in res.log:
+            self.log.append({"ba": label, "keyframe": keyframe, "keyframes": n, "edges": len(ii), **entry})
+
+    def _window_ba(self, k: int) -> None:
+        members = list(range(max(0, k - self.cfg.window + 1), k + 1))
+        self._solve(members, self.cfg.window_iters, "window", self.kf_frames[k])
+
+    def _global_ba(self) -> None:
+        K = len(self.kf_frames)
+        if self.cfg.proximity_edges > 0:
+            c2w = se3.inverse(torch.stack(self.poses)).numpy()
+            pairs = proximity_pairs(c2w, set(self.graph.edges), self.cfg.graph_previous, self.cfg.proximity_radius,
+                                    self.cfg.proximity_angle, self.cfg.proximity_edges)
+            for a, b in pairs:
+                if self._link(b, a, "proximity") < 0.3:  # the views barely overlap: drop the pair again
+                    del self.graph.edges[(a, b)], self.graph.edges[(b, a)]
+        if self.cfg.global_iters > 0:
+            self._solve(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
+
+    # ----- non-keyframes
+    def _fill(self) -> tuple[np.ndarray, int]:
+        stamps = torch.from_numpy(np.asarray(self.inputs.timestamps, np.float64))
+        kf_poses = torch.stack(self.poses)
+        kf_index = {f: k for k, f in enumerate(self.kf_frames)}
+        weight_of = self._weight_of()
+        out = np.zeros((self.inputs.count, 4, 4))
+        fallbacks = 0
+        for t in range(self.inputs.count):
+            if t in kf_index:
+                out[t] = se3.inverse(self.poses[kf_index[t]]).numpy()
+                continue
+            init = interpolated_world_to_cam(stamps, self.kf_frames, kf_poses, t)
+            a, target, conf = self.links[t]
+            w = torch.from_numpy(conf * weight_of[a])
+            T = init
+            if float(w.sum()) >= MIN_FILL_WEIGHT:
+                T, rmse = motion_only(self.poses[a][None], self.disps[a][None], self.rays, self.camera,
+                                      torch.from_numpy(target)[None], w[None], init, iters=8, width=self.cfg.cauchy_width)
+                if not (np.isfinite(rmse) and rmse < MAX_FILL_RMSE and torch.isfinite(T).all()):
+                    T = init
+            if T is init:
+                fallbacks += 1
+            out[t] = se3.inverse(T).numpy()
+        return out, fallbacks
+
+    def _result(self, poses: np.ndarray, fallbacks: int) -> TrackResult:
+        gh, gw = self.grid.gh, self.grid.gw
+        depth = {f: (1.0 / self.disps[k].clamp(min=1e-9)).numpy().reshape(gh, gw).astype(np.float32)
+                 for k, f in enumerate(self.kf_frames)}
+        for f in self.kf_frames:  # a lone keyframe has no P_k: call it static
+            self.result_prob.setdefault(f, np.zeros((self.H, self.W), np.float32))
+        return TrackResult(poses, list(self.kf_frames), self.graph.pairs(), self.result_prob, self.result_objects,
+                           depth, self.log, self.metric, self.feedback_used, fallbacks)
