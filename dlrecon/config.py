@@ -67,6 +67,7 @@ class TrackConfig:
     long_side: int = param(320, min=32)          # tracking resolution: longest side in pixels (flow, BA grid)
     flow_preset: str = param("medium", choices=("ultrafast", "fast", "medium"))  # OpenCV DIS preset
     fb_tau: float = param(1.0, min=1e-3)         # forward-backward error scale (pixels) of the flow confidence
+    photo_tau: float = param(12.0, min=1e-3)     # grey-level error scale of the one-way confidence of non-keyframes
     keyframe_flow: float = param(8.0, min=0.0)   # median flow (pixels at tracking resolution) that makes a keyframe
     keyframe_max_gap: int = param(10, min=1)     # frames after which a keyframe is made regardless of flow
     grid_factor: int = param(8, min=1)           # BA grid: one inverse depth per factor x factor pixels

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
-from pipelines import ingest
+import dataclasses
+
+from pipelines import ingest, track
 from pipelines.runner import Stage
 
 STAGES: list[Stage] = [ingest.STAGE]
+if not any(s.name == "precompute" for s in STAGES):
+    # until the precompute stage is on the list, track reads RUN/precompute only if a complete one is there
+    STAGES.append(dataclasses.replace(track.STAGE, inputs=("ingest",)))
+else:
+    STAGES.append(track.STAGE)

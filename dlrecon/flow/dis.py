@@ -39,6 +39,17 @@ def forward_backward_confidence(forward: np.ndarray, backward: np.ndarray, tau: 
     return np.where(np.isfinite(conf), conf, 0.0).astype(np.float32)
 
 
+def photometric_confidence(gray1: np.ndarray, gray2: np.ndarray, flow: np.ndarray, tau: float) -> np.ndarray:
+    """exp(-(I1(x) - I2(x + f(x)))^2 / (2 tau^2)) per pixel, [H, W] in [0, 1]; 0 outside image 2.
+
+    The cheap confidence (one flow field) used for frames that are not keyframes; tau in grey levels.
+    """
+    warped = warp(gray2[..., None], flow)[..., 0]
+    diff = gray1.astype(np.float32) - warped
+    conf = np.exp(-diff * diff / (2 * tau * tau))
+    return np.where(np.isfinite(conf), conf, 0.0).astype(np.float32)
+
+
 class DisFlow:
     """OpenCV DIS flow at a given preset; `__call__(gray1, gray2)` -> flow [H, W, 2] float32 pixels, 1 -> 2."""
 

@@ -17,12 +17,14 @@ def sampson_error(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     x1 = np.asarray(x1, np.float64)
     x2 = np.asarray(x2, np.float64)
     assert x1.shape == x2.shape and x1.shape[-1] == 2, f"x1, x2: expected [N, 2], got {x1.shape}, {x2.shape}"
-    h1 = np.concatenate([x1, np.ones_like(x1[:, :1])], 1)
-    h2 = np.concatenate([x2, np.ones_like(x2[:, :1])], 1)
-    Fx1 = h1 @ F.T          # rows: F x1
-    Ftx2 = h2 @ F           # rows: F^T x2
-    num = np.sum(h2 * Fx1, 1)
-    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
+    u1, v1, u2, v2 = x1[:, 0], x1[:, 1], x2[:, 0], x2[:, 1]
+    a = F[0, 0] * u1 + F[0, 1] * v1 + F[0, 2]        # F x1
+    b = F[1, 0] * u1 + F[1, 1] * v1 + F[1, 2]
+    c = F[2, 0] * u1 + F[2, 1] * v1 + F[2, 2]
+    at = F[0, 0] * u2 + F[1, 0] * v2 + F[2, 0]       # F^T x2
+    bt = F[0, 1] * u2 + F[1, 1] * v2 + F[2, 1]
+    num = u2 * a + v2 * b + c
+    den = a * a + b * b + at * at + bt * bt
     return np.abs(num) / np.sqrt(np.maximum(den, 1e-30))
 
 

@@ -169,12 +169,14 @@ def _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior,
 def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, cam: Camera,
                   ii: torch.Tensor, jj: torch.Tensor, targets: torch.Tensor, weights: torch.Tensor,
                   fixed: torch.Tensor, iters: int = 8, width: float = 0.5, prior: Optional[DepthPrior] = None,
-                  gauge: Optional[ScaleGauge] = None, lam: float = 1e-4, min_disp: float = 1e-6) -> BAResult:
+                  gauge: Optional[ScaleGauge] = None, lam: float = 1e-4, min_disp: float = 1e-6,
+                  rel_tol: float = 1e-6, max_attempts: int = 6) -> BAResult:
     """Levenberg-Marquardt on poses [K, 4, 4] (world-to-camera) and inverse depths disps [K, P].
 
     Edges ii, jj [E] (long), flow targets [E, P, 2] (pixels) for ii's grid pixels (rays [P, 3]) in jj,
     weights [E, P] >= 0; fixed [K] bool marks poses held constant (their depths still move).
-    A failed Cholesky or a step that raises the cost raises the damping and tries again.
+    A failed Cholesky or a step that raises the cost raises the damping and tries again (up to
+    `max_attempts` times); iterations stop early when the cost falls by less than `rel_tol` (relative).
     """
     K, P = disps.shape
     E = len(ii)
@@ -223,8 +225,8 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
             B[gauge.index, gauge.index] += gauge.weight * torch.outer(Jg, Jg)
             v[gauge.index] += gauge.weight * Jg * (gauge.norm - t.norm())
 
-        accepted = False
-        for _attempt in range(8):
+        accepted, gain = False, 0.0
+        for _attempt in range(max_attempts):
             # ---- damping, Schur complement, solve, back-substitution
             Bd = B.clone()
             idx = torch.arange(K)
@@ -257,20 +259,22 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
             new_disps = (disps + delta).clamp(min=min_disp)
             new_cost, new_rmse = _total_cost(new_poses, new_disps, rays, ii, jj, cam, targets, weights, width, prior, gauge)
             if new_cost <= cost and torch.isfinite(torch.tensor(new_cost)):
+                gain = cost - new_cost
                 poses, disps, cost, rmse = new_poses, new_disps, new_cost, new_rmse
                 lam = max(lam / 3, 1e-7)
                 accepted = True
                 break
             lam *= 4
         log.append({"iter": it, "cost": cost, "rmse": rmse, "lambda": lam, "accepted": accepted})
-        if not accepted:
+        if not accepted or gain <= rel_tol * max(cost, 1e-300):
             break
     return BAResult(poses, disps, log)
 
 
 def motion_only(src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Tensor, cam: Camera,
                 targets: torch.Tensor, weights: torch.Tensor, init: torch.Tensor, iters: int = 10,
-                width: float = 0.5, lam: float = 1e-4) -> tuple[torch.Tensor, float]:
+                width: float = 0.5, lam: float = 1e-4, rel_tol: float = 1e-6,
+                max_attempts: int = 6) -> tuple[torch.Tensor, float]:
     """One pose (world-to-camera [4, 4]) from M source keyframes' grid points seen in it.
 
     src_poses [M, 4, 4], src_disps [M, P], targets [M, P, 2] (where each source pixel lands in the
@@ -290,8 +294,8 @@ def motion_only(src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Te
         wJ = J * w.reshape(-1).repeat_interleave(2)[:, None]
         H = wJ.T @ J
         b = wJ.T @ r.reshape(-1)
-        accepted = False
-        for _attempt in range(8):
+        accepted, gain = False, 0.0
+        for _attempt in range(max_attempts):
             Hd = H + torch.diag(lam * torch.diagonal(H) + 1e-9)
             sol = _solve_spd(Hd, b)
             if sol is None or not torch.isfinite(sol).all():
@@ -301,10 +305,11 @@ def motion_only(src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Te
             cand[M] = se3.exp(sol) @ poses[M]
             new_cost, new_rmse = _total_cost(cand, disps, rays, ii, jj, cam, targets, weights, width, None, None)
             if new_cost <= cost:
+                gain = cost - new_cost
                 poses, cost, rmse, accepted = cand, new_cost, new_rmse, True
                 lam = max(lam / 3, 1e-7)
                 break
             lam *= 4
-        if not accepted:
+        if not accepted or gain <= rel_tol * max(cost, 1e-300):
             break
     return poses[M], rmse

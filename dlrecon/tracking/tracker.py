@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from dlrecon.config import TrackConfig
-from dlrecon.flow.dis import DisFlow, forward_backward_confidence, to_gray
+from dlrecon.flow.dis import DisFlow, forward_backward_confidence, photometric_confidence, to_gray
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.geometry.epipolar import (dense_sampson, fundamental_from_flow, relative_pose_from_flow,
@@ -134,10 +134,13 @@ class Tracker:
                 self._add_keyframe(t, gray, None)
                 continue
             last = len(self.kf_frames) - 1
-            f, b, conf = self.flow.pair(self.kf_gray[last], gray, tau)
+            f = self.flow(self.kf_gray[last], gray)
+            conf = photometric_confidence(self.kf_gray[last], gray, f, self.cfg.photo_tau)
             self.links[t] = (last, self.grid.targets(f), self.grid.pool(conf))
             if self.selector.is_keyframe(t, self.kf_frames[last], flow_magnitude(f, conf)):
-                self._add_keyframe(t, gray, (f, conf, b, forward_backward_confidence(b, f, tau)))
+                b = self.flow(gray, self.kf_gray[last])  # keyframe edges get the forward-backward confidence
+                self._add_keyframe(t, gray, (f, forward_backward_confidence(f, b, tau), b,
+                                             forward_backward_confidence(b, f, tau)))
         if len(self.kf_frames) == 1:  # a single keyframe: nothing to adjust, every frame at the origin
             return self._result(np.tile(np.eye(4), (self.inputs.count, 1, 1)), 0)
         self._global_ba()
