@@ -229,8 +229,7 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
         for _attempt in range(max_attempts):
             # ---- damping, Schur complement, solve, back-substitution
             Bd = B.clone()
-            idx = torch.arange(K)
-            diag = torch.diagonal(Bd[idx, idx], dim1=-2, dim2=-1)
+            diag = torch.diagonal(torch.diagonal(Bd, dim1=0, dim2=1), dim1=0, dim2=1)   # [K, 6] view
             diag += lam * diag + 1e-9
             Cd = C * (1 + lam) + 1e-9
             Cinv = 1.0 / Cd

@@ -1,0 +1,142 @@
+"""Dense BA on synthetic scenes with exact correspondences: Jacobians, convergence, the (1 - P) weighting."""
+
+import pytest
+import torch
+
+from dlrecon.geometry import se3
+from dlrecon.tracking.ba import (Camera, DepthPrior, ScaleGauge, Schur, _solve_spd, bundle_adjust, motion_only,
+                                 reproject)
+
+CAM = Camera(200.0, 200.0, 79.5, 59.5)
+
+
+def _scene(K=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    ys, xs = torch.meshgrid(torch.arange(15) * 8 + 3.5, torch.arange(20) * 8 + 3.5, indexing="ij")
+    rays = CAM.rays(torch.stack([xs, ys], -1).reshape(-1, 2).double())
+    c2w = [torch.eye(4, dtype=torch.float64)]
+    for k in range(1, K):
+        xi = torch.tensor([0.12 * k, 0.03 * k, 0.05 * k, 0.01 * k, 0.04 * k, -0.01 * k], dtype=torch.float64)
+        c2w.append(se3.exp(xi))
+    poses = se3.inverse(torch.stack(c2w))                       # world-to-camera
+    disps = 1.0 / (2.0 + 3.0 * torch.rand(K, rays.shape[0], generator=g, dtype=torch.float64))
+    pairs = [(i, j) for i in range(K) for j in range(K) if i != j and abs(i - j) <= 3]
+    ii = torch.tensor([p[0] for p in pairs])
+    jj = torch.tensor([p[1] for p in pairs])
+    targets = reproject(poses, disps, rays, ii, jj, CAM, jacobians=False).uv
+    return rays, poses, disps, ii, jj, targets
+
+
+def _perturbed(poses, disps, seed=1, rot=0.02, depth=0.1):
+    g = torch.Generator().manual_seed(seed)
+    p = poses.clone()
+    p[1:] = se3.exp(rot * torch.randn(len(poses) - 1, 6, generator=g, dtype=torch.float64)) @ poses[1:]
+    d = disps * (1 + depth * torch.randn(disps.shape, generator=g, dtype=torch.float64))
+    return p, d
+
+
+def test_jacobians_match_finite_differences():
+    rays, poses, disps, ii, jj, _ = _scene(K=3)
+    rep = reproject(poses, disps, rays, ii, jj, CAM)
+    eps = 1e-6
+    for which, J in (("i", rep.Ji), ("j", rep.Jj)):
+        for k in range(6):
+            e = torch.zeros(6, dtype=torch.float64)
+            e[k] = eps
+            num = []
+            for sign in (1, -1):
+                moved = poses.clone()
+                idx = int((ii if which == "i" else jj)[0])
+                moved[idx] = se3.exp(sign * e) @ poses[idx]
+                num.append(reproject(moved, disps, rays, ii[:1], jj[:1], CAM, jacobians=False).uv[0])
+            torch.testing.assert_close((num[0] - num[1]) / (2 * eps), J[0, :, :, k], atol=1e-4, rtol=1e-5)
+    d_plus, d_minus = disps.clone(), disps.clone()
+    d_plus[ii[0]] += eps
+    d_minus[ii[0]] -= eps
+    num = (reproject(poses, d_plus, rays, ii[:1], jj[:1], CAM, False).uv
+           - reproject(poses, d_minus, rays, ii[:1], jj[:1], CAM, False).uv)[0] / (2 * eps)
+    torch.testing.assert_close(num, rep.Jd[0], atol=1e-4, rtol=1e-5)
+
+
+def test_schur_layout_gives_every_edge_its_own_slot():
+    ii = torch.tensor([0, 0, 1, 2, 2, 2])
+    jj = torch.tensor([1, 2, 0, 0, 1, 3])
+    lay = Schur.layout(ii, jj, 4)
+    assert lay.slot_pose.shape == (4, 4)
+    for e in range(6):
+        assert int(lay.slot_pose[ii[e], lay.edge_slot[e]]) == int(jj[e])
+    assert lay.slot_pose[:, 0].tolist() == [0, 1, 2, 3]
+
+
+@pytest.mark.parametrize("with_prior", [False, True])
+def test_converges_to_ground_truth_from_perturbed_start(with_prior):
+    rays, poses, disps, ii, jj, targets = _scene()
+    init_p, init_d = _perturbed(poses, disps)
+    fixed = torch.zeros(len(poses), dtype=torch.bool)
+    fixed[0] = True
+    weights = torch.ones(targets.shape[:2], dtype=torch.float64)
+    if with_prior:  # metric depth fixes the scale: no gauge needed
+        prior, gauge = DepthPrior(disps.clone(), torch.ones_like(disps), 10.0), None
+    else:
+        prior, gauge = None, ScaleGauge(1, float(poses[1, :3, 3].norm()))
+    res = bundle_adjust(init_p, init_d, rays, CAM, ii, jj, targets, weights, fixed, iters=25, width=0.5,
+                        prior=prior, gauge=gauge)
+    assert res.log[0]["cost"] > 1.0
+    assert (res.poses - poses).abs().max() < 1e-4
+    assert (res.disps - disps).abs().max() < 1e-4
+    assert all(e["cost"] <= prev["cost"] for prev, e in zip(res.log, res.log[1:]))
+
+
+def _planted(P_region: float):
+    """Keyframe 0..K: a block of pixels of every keyframe moves with its own rigid motion between views."""
+    rays, poses, disps, ii, jj, targets = _scene(K=4, seed=2)
+    region = torch.zeros(rays.shape[0], dtype=torch.bool)
+    region[: int(0.4 * len(region))] = True   # the top 40% of the grid: a big moving object
+    # the object's points are seen through a camera that is off by a small extra motion per unit of frame gap
+    shift = se3.exp(torch.tensor([0.01, 0.004, 0.0, 0.0, 0.002, 0.0], dtype=torch.float64))
+    moved = []
+    for e in range(len(ii)):
+        gap = int(jj[e] - ii[e])
+        P = poses.clone()
+        P[jj[e]] = torch.linalg.matrix_power(shift, abs(gap)) @ poses[jj[e]] if gap > 0 else \
+            se3.inverse(torch.linalg.matrix_power(shift, abs(gap))) @ poses[jj[e]]
+        moved.append(reproject(P, disps, rays, ii[e:e + 1], jj[e:e + 1], CAM, False).uv[0])
+    moved = torch.stack(moved)
+    targets = torch.where(region[None, :, None], moved, targets)
+    prob = torch.where(region, P_region, 0.0).double()
+    weights = (1 - prob)[None].expand(len(ii), -1).clone()
+    fixed = torch.zeros(len(poses), dtype=torch.bool)
+    fixed[0] = True
+    init_p, init_d = _perturbed(poses, disps, seed=3, rot=0.01)
+    res = bundle_adjust(init_p, init_d, rays, CAM, ii, jj, targets, weights, fixed, iters=30, width=0.5,
+                        gauge=ScaleGauge(1, float(poses[1, :3, 3].norm())))
+    return float((se3.log(res.poses @ se3.inverse(poses))).abs().max())
+
+
+def test_a_moving_region_biases_the_poses_unless_its_probability_is_one():
+    biased = _planted(0.0)
+    clean = _planted(1.0)
+    assert clean < 1e-4
+    assert biased > 1e-3, biased
+
+
+def test_motion_only_recovers_a_pose():
+    rays, poses, disps, ii, jj, _ = _scene(K=3)
+    target = reproject(poses, disps, rays, torch.tensor([0]), torch.tensor([2]), CAM, False).uv
+    init = se3.exp(torch.tensor([0.05, -0.02, 0.03, 0.02, -0.01, 0.01], dtype=torch.float64)) @ poses[2]
+    T, rmse = motion_only(poses[:1], disps[:1], rays, CAM, target, torch.ones(1, rays.shape[0], dtype=torch.float64),
+                          init, iters=20)
+    assert (T - poses[2]).abs().max() < 1e-6 and rmse < 1e-4
+
+
+def test_failed_cholesky_is_reported_and_an_unconstrained_pose_raises_damping_not_nan():
+    A = torch.tensor([[1.0, 2.0], [2.0, 1.0]], dtype=torch.float64)  # indefinite
+    assert _solve_spd(A, torch.ones(2, dtype=torch.float64)) is None
+    rays, poses, disps, ii, jj, targets = _scene(K=3)
+    weights = torch.ones(targets.shape[:2], dtype=torch.float64)
+    weights[(ii == 2) | (jj == 2)] = 0  # nothing constrains keyframe 2
+    fixed = torch.tensor([True, False, False])
+    res = bundle_adjust(poses, disps * 1.05, rays, CAM, ii, jj, targets, weights, fixed, iters=5,
+                        gauge=ScaleGauge(1, float(poses[1, :3, 3].norm())))
+    assert torch.isfinite(res.poses).all() and torch.isfinite(res.disps).all()
+    assert res.log[0]["accepted"]

@@ -1,0 +1,92 @@
+"""Sampson errors, the chi-square probability and the first-quartile / median object rule, by hand."""
+
+import cv2
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from dlrecon.flow.dis import DisFlow, forward_backward_confidence, photometric_confidence
+from dlrecon.geometry.epipolar import dense_sampson, fundamental_from_flow, sampson_error
+from dlrecon.probability.pixel import aggregate_objects, chi2_probability, object_probability
+
+# A camera moving along x: epipolar lines are the image rows, x2^T F x1 = v1 - v2.
+F_SIDEWAYS = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def test_sampson_error_by_hand():
+    x1 = np.array([[10.0, 20.0], [50.0, 7.0], [3.0, 3.0]])
+    x2 = np.array([[14.0, 23.0], [40.0, 7.0], [3.0, 1.0]])
+    # |v1 - v2| / sqrt((F x1)_1^2 + (F x1)_2^2 + (F^T x2)_1^2 + (F^T x2)_2^2) = |v1 - v2| / sqrt(0 + 1 + 0 + 1)
+    np.testing.assert_allclose(sampson_error(F_SIDEWAYS, x1, x2), [3 / np.sqrt(2), 0.0, 2 / np.sqrt(2)])
+    F = np.array([[0.0, -0.2, 0.1], [0.3, 0.0, -2.0], [-0.1, 2.1, 0.05]])
+    a, b = np.array([4.0, 5.0, 1.0]), np.array([6.0, 2.0, 1.0])
+    Fa, Ftb = F @ a, F.T @ b
+    expected = abs(b @ F @ a) / np.sqrt(Fa[0] ** 2 + Fa[1] ** 2 + Ftb[0] ** 2 + Ftb[1] ** 2)
+    np.testing.assert_allclose(sampson_error(F, a[None, :2], b[None, :2]), [expected])
+
+
+def test_chi_square_probability_matches_the_cdf():
+    e = np.array([0.0, 0.5, 1.0, 2.0, 5.0])
+    for sigma in (1.0, 2.5):
+        np.testing.assert_allclose(chi2_probability(e, sigma), chi2.cdf(e ** 2 / sigma ** 2, df=2), rtol=1e-6)
+    assert chi2_probability(np.array([1.0]), 1.0)[0] == pytest.approx(1 - np.exp(-0.5), rel=1e-6)
+
+
+def test_object_probability_first_quartile_and_median_of_the_descending_list():
+    # descending: 0.9 0.7 0.5 0.3 0.1 -> a quarter down: 0.7, median: 0.5
+    assert object_probability([0.9, 0.1, 0.5, 0.3, 0.7]) == pytest.approx(0.6)
+    # 8 values 0.8..0.1: a quarter down is rank 1.75 -> 0.625; the median is rank 3.5 -> 0.45
+    assert object_probability(np.arange(1, 9) / 10) == pytest.approx((0.625 + 0.45) / 2)
+    assert object_probability([0.3]) == pytest.approx(0.3)
+
+
+def test_aggregation_writes_p_o_over_each_mask_and_keeps_unlabelled_pixels():
+    prob = np.array([[0.9, 0.1, 0.2], [0.5, 0.3, 0.7], [0.7, 0.0, 1.0]], np.float32)
+    labels = np.array([[1, 1, 0], [1, 1, 2], [1, 0, 2]], np.uint16)
+    out, per = aggregate_objects(prob, labels)
+    assert per[1] == pytest.approx(0.6) and per[2] == pytest.approx((0.925 + 0.85) / 2)
+    assert np.allclose(out[labels == 1], 0.6) and np.allclose(out[labels == 2], per[2])
+    np.testing.assert_array_equal(out[labels == 0], prob[labels == 0])
+    same, none = aggregate_objects(prob, None)
+    np.testing.assert_array_equal(same, prob) and not none
+
+
+def _textured(seed, shape=(120, 160)):
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.integers(0, 255, shape).astype(np.uint8), (0, 0), 1.5)
+    return cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX)
+
+
+def test_fundamental_from_a_rigid_flow_and_a_planted_mover():
+    H, W = 120, 160
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    # a bumpy surface (not a plane: a plane leaves F undetermined) seen by a camera moving sideways and forward
+    f, cx, cy = 150.0, 79.5, 59.5
+    inv_depth = 0.3 + 0.15 * np.sin(xs / 13) * np.cos(ys / 11) + 0.1 * xs / W
+    t = np.array([0.2, 0.0, 0.1])
+    X, Y = (xs - cx) / f, (ys - cy) / f
+    z2 = 1 + t[2] * inv_depth
+    u2 = f * (X + t[0] * inv_depth) / z2 + cx
+    v2 = f * (Y + t[1] * inv_depth) / z2 + cy
+    flow = np.stack([u2 - xs, v2 - ys], -1)
+    mover = (ys > 40) & (ys < 80) & (xs > 100) & (xs < 140)
+    flow[mover, 1] += 6.0  # moves across the epipolar lines
+    F = fundamental_from_flow(flow, np.ones((H, W)), samples=4000, threshold=0.5)
+    e = dense_sampson(F, flow)
+    assert np.median(e[~mover]) < 0.05
+    assert np.median(e[mover]) > 2.0
+    p = chi2_probability(e, 1.0)
+    assert p[mover].mean() > 0.8 and p[~mover].mean() < 0.05
+
+
+def test_flow_confidences_are_high_where_flow_is_consistent():
+    img1 = _textured(0)
+    img2 = np.roll(img1, 3, axis=1)  # everything moves 3 px right (the left border is new)
+    dis = DisFlow("medium")
+    f, b, conf = dis.pair(img1, img2, tau=1.0)
+    inner = (slice(10, -10), slice(10, -10))
+    assert np.median(f[inner][..., 0]) == pytest.approx(3.0, abs=0.2)
+    assert np.median(conf[inner]) > 0.8
+    assert conf[:, -2:].max() == 0.0  # these pixels leave image 2
+    assert np.median(photometric_confidence(img1, img2, f, 12.0)[inner]) > 0.8
+    np.testing.assert_allclose(forward_backward_confidence(f, -f * 0 - 10, 1.0)[inner].max(), 0.0, atol=1e-6)
