@@ -70,6 +70,7 @@ class TrackConfig:
     photo_tau: float = param(12.0, min=1e-3)     # grey-level error scale of the one-way confidence of non-keyframes
     keyframe_flow: float = param(8.0, min=0.0)   # median flow (pixels at tracking resolution) that makes a keyframe
     keyframe_max_gap: int = param(10, min=1)     # frames after which a keyframe is made regardless of flow
+    keyframe_min_confident: float = param(0.6, min=0.0, max=1.0)  # a keyframe when less of the image has confident flow
     grid_factor: int = param(8, min=1)           # BA grid: one inverse depth per factor x factor pixels
     graph_previous: int = param(3, min=1)        # edges from each keyframe to this many previous keyframes
     proximity_edges: int = param(2, min=0)       # extra global-BA edges per keyframe to close-by older keyframes

@@ -5,6 +5,11 @@ from __future__ import annotations
 import numpy as np
 
 
+def confident_fraction(confidence: np.ndarray, min_confidence: float = 0.5) -> float:
+    """The share of pixels whose flow confidence exceeds min_confidence."""
+    return float((confidence > min_confidence).mean())
+
+
 def flow_magnitude(flow: np.ndarray, confidence: np.ndarray, min_confidence: float = 0.5) -> float:
     """The median flow length (pixels) over confident pixels of flow [H, W, 2].
 
@@ -20,11 +25,13 @@ def flow_magnitude(flow: np.ndarray, confidence: np.ndarray, min_confidence: flo
 
 class KeyframeSelector:
     """A frame becomes a keyframe when its median flow from the last keyframe exceeds `threshold` pixels,
-    or `max_gap` frames have passed (so slow scenes still get keyframes)."""
+    when the flow is confident on less than `min_fraction` of the image (the view has changed too much
+    for the flow to follow), or when `max_gap` frames have passed (so slow scenes still get keyframes)."""
 
-    def __init__(self, threshold: float, max_gap: int):
+    def __init__(self, threshold: float, max_gap: int, min_fraction: float):
         self.threshold = threshold
         self.max_gap = max_gap
+        self.min_fraction = min_fraction
 
-    def is_keyframe(self, frame: int, last_keyframe: int, magnitude: float) -> bool:
-        return magnitude > self.threshold or frame - last_keyframe >= self.max_gap
+    def is_keyframe(self, frame: int, last_keyframe: int, magnitude: float, fraction: float = 1.0) -> bool:
+        return magnitude > self.threshold or fraction < self.min_fraction or frame - last_keyframe >= self.max_gap

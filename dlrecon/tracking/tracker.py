@@ -33,7 +33,7 @@ from dlrecon.tracking.ba import Camera, DepthPrior, ScaleGauge, bundle_adjust, m
 from dlrecon.tracking.filler import interpolated_world_to_cam
 from dlrecon.tracking.graph import Edge, KeyframeGraph, proximity_pairs
 from dlrecon.tracking.grid import Grid
-from dlrecon.tracking.keyframes import KeyframeSelector, flow_magnitude
+from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flow_magnitude
 
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
 MAX_FILL_RMSE = 5.0      # pixels: a motion-only fit worse than this falls back to interpolation
@@ -83,7 +83,7 @@ class Tracker:
         self.grid = Grid(self.tw, self.th, cfg.grid_factor)
         self.rays = self.camera.rays(torch.from_numpy(self.grid.coords))
         self.flow = DisFlow(cfg.flow_preset)
-        self.selector = KeyframeSelector(cfg.keyframe_flow, cfg.keyframe_max_gap)
+        self.selector = KeyframeSelector(cfg.keyframe_flow, cfg.keyframe_max_gap, cfg.keyframe_min_confident)
         self.graph = KeyframeGraph()
         self.kf_frames: list[int] = []
         self.kf_gray: list[np.ndarray] = []
@@ -137,7 +137,7 @@ class Tracker:
             f = self.flow(self.kf_gray[last], gray)
             conf = photometric_confidence(self.kf_gray[last], gray, f, self.cfg.photo_tau)
             self.links[t] = (last, self.grid.targets(f), self.grid.pool(conf))
-            if self.selector.is_keyframe(t, self.kf_frames[last], flow_magnitude(f, conf)):
+            if self.selector.is_keyframe(t, self.kf_frames[last], flow_magnitude(f, conf), confident_fraction(conf)):
                 b = self.flow(gray, self.kf_gray[last])  # keyframe edges get the forward-backward confidence
                 self._add_keyframe(t, gray, (f, forward_backward_confidence(f, b, tau), b,
                                              forward_backward_confidence(b, f, tau)))
