@@ -108,7 +108,7 @@ def _planted(P_region: float):
     fixed = torch.zeros(len(poses), dtype=torch.bool)
     fixed[0] = True
     init_p, init_d = _perturbed(poses, disps, seed=3, rot=0.01)
-    res = bundle_adjust(init_p, init_d, rays, CAM, ii, jj, targets, weights, fixed, iters=30, width=0.5,
+    res = bundle_adjust(init_p, init_d, rays, CAM, ii, jj, targets, weights, fixed, iters=15, width=0.5,
                         gauge=ScaleGauge(1, float(poses[1, :3, 3].norm())))
     return float((se3.log(res.poses @ se3.inverse(poses))).abs().max())
 
