@@ -1,8 +1,8 @@
 """Poses of the frames between keyframes.
 
 Each non-keyframe was matched by flow against the keyframe before it while keyframes were chosen;
-its pose is a motion-only BA against that keyframe's final pose and BA depth. Where that fails (too
-few confident pixels, a non-finite or poor fit), the documented fallback is SE(3) interpolation
+its pose is a motion-only BA against that keyframe's final pose and BA depth, started from the
+interpolated pose. Where that fails (too few confident pixels, a non-finite fit), the documented fallback is SE(3) interpolation
 between the neighbouring keyframes by timestamp.
 """
 

@@ -36,7 +36,6 @@ from dlrecon.tracking.grid import Grid
 from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flow_magnitude
 
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
-MAX_FILL_RMSE = 5.0      # pixels: a motion-only fit worse than this falls back to interpolation
 
 
 @dataclass
@@ -310,7 +309,9 @@ class Tracker:
             if float(w.sum()) >= MIN_FILL_WEIGHT:
                 T, rmse = motion_only(self.poses[a][None], self.disps[a][None], self.rays, self.camera,
                                       torch.from_numpy(target)[None], w[None], init, iters=8, width=self.cfg.cauchy_width)
-                if not (np.isfinite(rmse) and rmse < MAX_FILL_RMSE and torch.isfinite(T).all()):
+                # LM only accepts steps that lower the robust cost, so the fit is never worse than its
+                # interpolated start; only a non-finite result falls back
+                if not (np.isfinite(rmse) and torch.isfinite(T).all()):
                     T = init
             if T is init:
                 fallbacks += 1
