@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pipelines import ingest, precompute
+from pipelines import ingest, precompute, track
 from pipelines.runner import Stage
 
-STAGES: list[Stage] = [ingest.STAGE, precompute.STAGE]
+STAGES: list[Stage] = [ingest.STAGE, precompute.STAGE, track.STAGE]
