@@ -86,9 +86,23 @@ class RefineConfig:
     tau_grad: int = param(3, min=0, max=4)             # tau_grad: semantic gradient that triggers densification
 
 
+EXPORT_FORMATS = ("ply", "semantic-ply", "objects", "mesh", "exr", "colmap", "tum")
+
+
 @dataclass
 class ExportConfig:
-    formats: list[str] = param(["ply", "semantic-ply", "objects", "mesh", "exr", "colmap", "tum"])
+    formats: list[str] = param(list(EXPORT_FORMATS), choices=EXPORT_FORMATS)
+    min_alpha: float = param(0.5, min=0.0, max=1.0)     # rendered opacity a pixel needs for its depth (mesh, EXR Z)
+    mesh_voxel: Optional[float] = param(None, min=0.0)  # TSDF voxel edge in map units; None: from the depth
+    mesh_voxel_fraction: float = param(0.01, min=1e-5, max=0.5)  # auto voxel: this share of the median depth
+    mesh_trunc_voxels: float = param(4.0, min=1.0)      # TSDF truncation distance in voxels
+    mesh_objects: bool = True                           # one mesh per object from the label renders
+    mesh_object_min_pixels: int = param(50, min=1)      # an object's pixels in a view before its depth is fused
+    colmap_frames: str = param("keyframes", choices=("keyframes", "all"))
+    colmap_max_points: int = param(100000, min=1)       # Gaussian centres written as COLMAP points (subsampled)
+    colmap_min_opacity: float = param(0.5, min=0.0, max=1.0)
+    copy_images: bool = True                            # copy the frames into colmap/images/ (for trainers)
+    report_thumbnails: int = param(6, min=1)            # keyframes shown in the report
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The `dlrecon` command line: process, run, status (and the commands later stages add)."""
+"""The `dlrecon` command line: process, run, status, export, edit, report (and the commands later stages add)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Optional
 
 from dlrecon import __version__
-from dlrecon.config import Config, apply_overrides
+from dlrecon.config import EXPORT_FORMATS, Config, apply_overrides
 from dlrecon.errors import DlreconError
 from dlrecon.progress import set_quiet
 from pipelines.runner import RunFolder, status_table
@@ -66,7 +66,48 @@ def build_parser() -> Parser:
     p = sub.add_parser("status", help="show each stage: done, stale or missing, with time and size")
     _common(p)
     p.add_argument("run_dir", type=Path, metavar="RUN")
+
+    formats = ",".join(EXPORT_FORMATS)
+    p = sub.add_parser("export", help="(re)write the exports of a run into RUN/export (see docs/EXPORTS.md)")
+    _common(p)
+    p.add_argument("run_dir", type=Path, metavar="RUN")
+    p.add_argument("--format", dest="formats", metavar="LIST", help=f"comma-separated, from {formats} (default: all)")
+    _config_options(p)
+
+    p = sub.add_parser("edit", help="a new map version without (or with only) some objects, in RUN/edits/NAME")
+    _common(p)
+    p.add_argument("run_dir", type=Path, metavar="RUN")
+    p.add_argument("--remove-label", type=int, action="append", default=[], metavar="ID", help="remove object ID; repeatable")
+    p.add_argument("--remove-class", action="append", default=[], metavar="NAME", help="remove every object of class NAME; repeatable")
+    p.add_argument("--keep-label", type=int, action="append", default=[], metavar="ID", help="keep only object ID; repeatable")
+    p.add_argument("--name", help="name of the edit folder (default: a timestamp)")
+    p.add_argument("--format", dest="formats", metavar="LIST", help=f"exports of the edited map, from {formats} (default: the run's)")
+
+    p = sub.add_parser("report", help="(re)write RUN/report.html")
+    _common(p)
+    p.add_argument("run_dir", type=Path, metavar="RUN")
     return parser
+
+
+def _formats(value: Optional[str]) -> Optional[list[str]]:
+    """--format a,b -> [a, b], each checked against the known formats."""
+    if value is None:
+        return None
+    items = [v.strip() for v in value.split(",") if v.strip()]
+    bad = [v for v in items if v not in EXPORT_FORMATS]
+    if bad or not items:
+        raise DlreconError(f"--format: unknown format {', '.join(bad) or '(empty)'} (choose from {', '.join(EXPORT_FORMATS)})")
+    return items
+
+
+def _write_run_report(folder: RunFolder) -> None:
+    """RUN/report.html, once the export stage's folder is in place (a stage writes only its own folder)."""
+    if folder.manifest("export") is None:
+        return
+    from pipelines.report import write_report
+
+    path = write_report(folder.path, folder.path / "report.html", folder.path / "export")
+    log.info("report: %s", path)
 
 
 def _ingest_overrides(args: argparse.Namespace) -> list[str]:
@@ -104,6 +145,7 @@ def cmd_process(args: argparse.Namespace) -> int:
                 folder.run_stage(stage, config)
             if stage.name == args.until:
                 break
+        _write_run_report(folder)
     log.info("run folder: %s", folder.path)
     return 0
 
@@ -116,6 +158,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     with folder.lock():
         folder.save_config(config)
         folder.run_stage(stage, config)
+        if stage.name == "export":
+            _write_run_report(folder)
     later = [s.name for s in STAGES[STAGES.index(stage) + 1:] if folder.manifest(s.name)]
     if later:
         log.info("now stale: %s", ", ".join(later))
@@ -145,7 +189,46 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"process": cmd_process, "run": cmd_run, "status": cmd_status}
+def cmd_export(args: argparse.Namespace) -> int:
+    formats = _formats(args.formats)
+    folder = RunFolder(args.run_dir, STAGES)
+    folder.require()
+    config = _prepare(folder, args, [f"export.formats=[{','.join(formats)}]"] if formats else [])
+    with folder.lock():
+        folder.save_config(config)
+        folder.run_stage(folder.by_name["export"], config)
+        _write_run_report(folder)
+    return 0
+
+
+def cmd_edit(args: argparse.Namespace) -> int:
+    from dlrecon.editing import EditRequest
+    from pipelines.edit import run_edit
+
+    formats = _formats(args.formats)
+    folder = RunFolder(args.run_dir, STAGES)
+    folder.require()
+    config = folder.load_config()
+    request = EditRequest(args.remove_label, args.remove_class, args.keep_label)
+    with folder.lock():
+        out = run_edit(folder, config, request, args.name, formats)
+    print(out)
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    folder = RunFolder(args.run_dir, STAGES)
+    folder.require()
+    if folder.manifest("export") is None:
+        raise DlreconError(f"run {folder.path} has no export yet: run 'dlrecon export {folder.path}' first")
+    with folder.lock():
+        _write_run_report(folder)
+    print(folder.path / "report.html")
+    return 0
+
+
+COMMANDS = {"process": cmd_process, "run": cmd_run, "status": cmd_status, "export": cmd_export, "edit": cmd_edit,
+            "report": cmd_report}
 
 
 def main(argv: Optional[list[str]] = None) -> int:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from pipelines import ingest
+from pipelines import export, ingest
 from pipelines.runner import Stage
 
 STAGES: list[Stage] = [ingest.STAGE]
+# export comes last and reads every earlier stage on the list (refine included, when it is there)
+STAGES.append(export.make_stage(s.name for s in STAGES))

@@ -1,0 +1,83 @@
+"""The Gaussian map file `gaussians.npz` (map/ and refine/ artifacts, docs/ARTIFACTS.md), as numpy arrays.
+
+A plain-numpy view of the map for readers that do not optimise it (export, edit,
+report): no torch needed to load, subset or save one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from dlrecon.errors import DlreconError
+
+
+@dataclass
+class GaussianMap:
+    """N Gaussians; every array's first axis is N."""
+
+    means: np.ndarray           # [N, 3] float32 world position (metres, or map units)
+    log_scales: np.ndarray      # [N, 3] float32 log of the standard deviations along the local axes
+    quats: np.ndarray           # [N, 4] float32 rotation (w, x, y, z), unit
+    opacity_logits: np.ndarray  # [N] float32 logit of the opacity
+    colors: np.ndarray          # [N, 3] float32 RGB in [0, 1]
+    prob: np.ndarray            # [N] float32 dynamic probability p_i in [0, 1]
+    label: np.ndarray           # [N] int32 object id, 0 = none
+    created_kf: np.ndarray      # [N] int32 keyframe ordinal that created the Gaussian
+
+    DTYPES = {"means": np.float32, "log_scales": np.float32, "quats": np.float32, "opacity_logits": np.float32,
+              "colors": np.float32, "prob": np.float32, "label": np.int32, "created_kf": np.int32}
+    SHAPES = {"means": (3,), "log_scales": (3,), "quats": (4,), "opacity_logits": (), "colors": (3,),
+              "prob": (), "label": (), "created_kf": ()}
+
+    def __post_init__(self) -> None:
+        n = None
+        for f in fields(self):
+            arr = np.asarray(getattr(self, f.name), dtype=self.DTYPES[f.name])
+            if arr.shape[1:] != self.SHAPES[f.name] or arr.ndim != 1 + len(self.SHAPES[f.name]):
+                raise ValueError(f"{f.name}: expected [N{''.join(f', {s}' for s in self.SHAPES[f.name])}], "
+                                 f"got {list(arr.shape)}")
+            if n is not None and len(arr) != n:
+                raise ValueError(f"{f.name}: {len(arr)} rows, expected {n}")
+            n = len(arr)
+            setattr(self, f.name, arr)
+
+    def __len__(self) -> int:
+        return len(self.means)
+
+    @property
+    def opacity(self) -> np.ndarray:
+        """[N] opacity in (0, 1)."""
+        return 1.0 / (1.0 + np.exp(-self.opacity_logits.astype(np.float64)))
+
+    def subset(self, keep: np.ndarray) -> "GaussianMap":
+        """The Gaussians where the boolean mask [N] (or index array) `keep` selects."""
+        return GaussianMap(**{f.name: getattr(self, f.name)[keep] for f in fields(self)})
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def read_gaussians(path: Path) -> GaussianMap:
+    """Read a `gaussians.npz`; a missing file or field is a one-line error."""
+    path = Path(path)
+    if not path.is_file():
+        raise DlreconError(f"Gaussian map not found: {path}")
+    try:
+        data = np.load(path)
+    except (OSError, ValueError) as exc:
+        raise DlreconError(f"cannot read Gaussian map {path}: {exc}") from None
+    missing = [f.name for f in fields(GaussianMap) if f.name not in data.files]
+    if missing:
+        raise DlreconError(f"Gaussian map {path} lacks {', '.join(missing)}")
+    try:
+        return GaussianMap(**{f.name: data[f.name] for f in fields(GaussianMap)})
+    except ValueError as exc:
+        raise DlreconError(f"Gaussian map {path}: {exc}") from None
+
+
+def write_gaussians(path: Path, gmap: GaussianMap) -> None:
+    """Write a `gaussians.npz` (uncompressed, like the map stage)."""
+    np.savez(Path(path), **gmap.arrays())

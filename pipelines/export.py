@@ -1,0 +1,300 @@
+"""Stage `export`: the static map and the run's results as files other tools open, and the HTML report.
+
+Reads the newest map (refine/ when that stage ran, else map/), the poses and P_k
+of track, P_post of map, the frames and intrinsics of ingest and the object table
+of precompute. Writes into the export folder (see docs/EXPORTS.md):
+`map.ply`, `map_3dgs.ply`, `map_semantic.ply`, `objects/`, `mesh/`, `exr/`,
+`colmap/`, `trajectory.tum`, `renders/` and `report.html`.
+`export_run` is shared with `dlrecon edit`, which exports an edited map.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Optional
+
+import cv2
+import numpy as np
+
+from dlrecon.config import ExportConfig
+from dlrecon.errors import DlreconError
+from dlrecon.export.objects import iter_objects, object_class, object_stem
+from dlrecon.export.palette import label_colors, label_image
+from dlrecon.export.ply import write_gaussian_ply
+from dlrecon.geometry.camera import Intrinsics
+from dlrecon.io.exr import read_exr_channel
+from dlrecon.io.frames import FrameSet, frame_name
+from dlrecon.io.gaussians import GaussianMap, read_gaussians
+from dlrecon.io.tum import write_tum
+from dlrecon.progress import progress
+from pipelines.runner import Stage, StageContext
+
+log = logging.getLogger("dlrecon")
+
+# the stages export reads, in order; "refine" only where it is on the stage list
+READS = ("ingest", "precompute", "track", "map", "refine")
+
+
+@dataclass
+class RunInputs:
+    """Everything export reads from the earlier artifact folders."""
+
+    frames: FrameSet
+    intrinsics: Intrinsics
+    gmap: GaussianMap
+    map_file: Path
+    poses: np.ndarray          # [N, 4, 4] camera-to-world, every frame
+    timestamps: np.ndarray     # [N] seconds
+    keyframes: np.ndarray      # [K] frame indices
+    objects: dict              # precompute objects.json: "<id>" -> {"class", ...}
+    prob_dir: Optional[Path]   # track/prob (P_k EXRs)
+    post_dir: Optional[Path]   # map/prob_post (P_post EXRs)
+    dynamic_objects: list = field(default_factory=list)
+
+
+def newest_map(inputs: dict[str, Path]) -> Path:
+    """refine/gaussians.npz when the refine stage is an input and wrote one, else map/gaussians.npz."""
+    for name in ("refine", "map"):
+        folder = inputs.get(name)
+        if folder is not None and (folder / "gaussians.npz").is_file():
+            return folder / "gaussians.npz"
+    if "map" not in inputs:
+        raise DlreconError("export needs the map stage, which is not on this build's stage list")
+    raise DlreconError(f"no Gaussian map in {inputs['map']} (gaussians.npz missing)")
+
+
+def load_inputs(inputs: dict[str, Path], map_file: Optional[Path] = None) -> RunInputs:
+    """Read the artifacts export needs; `map_file` overrides the newest map (an edited one)."""
+    for name in ("ingest", "track", "map"):
+        if name not in inputs:
+            raise DlreconError(f"export needs the {name} stage, which is not on this build's stage list")
+    frames = FrameSet(inputs["ingest"])
+    map_file = Path(map_file) if map_file is not None else newest_map(inputs)
+    gmap = read_gaussians(map_file)
+    poses_file = inputs["track"] / "poses.npz"
+    if not poses_file.is_file():
+        raise DlreconError(f"no camera poses in {inputs['track']} (poses.npz missing)")
+    track = np.load(poses_file)
+    poses = np.asarray(track["poses"], np.float64)
+    if len(poses) != frames.count:
+        raise DlreconError(f"{poses_file} has {len(poses)} poses for {frames.count} frames")
+    stamps = np.asarray(track["timestamps"], np.float64) if "timestamps" in track.files else frames.timestamps
+    keyframes = np.asarray(track["keyframes"], np.int64) if "keyframes" in track.files else np.arange(len(poses))
+    objects_file = inputs["precompute"] / "objects.json" if "precompute" in inputs else None
+    objects = json.loads(objects_file.read_text()) if objects_file is not None and objects_file.is_file() else {}
+    dyn_file = inputs["map"] / "dynamic_objects.json"
+    dynamic = json.loads(dyn_file.read_text()) if dyn_file.is_file() else []
+    prob_dir, post_dir = inputs["track"] / "prob", inputs["map"] / "prob_post"
+    return RunInputs(frames, frames.intrinsics, gmap, map_file, poses, stamps, keyframes, objects,
+                     prob_dir if prob_dir.is_dir() else None, post_dir if post_dir.is_dir() else None, dynamic)
+
+
+def _plane(folder: Optional[Path], index: int, shape: tuple[int, int]) -> Optional[np.ndarray]:
+    """Channel P of folder/NNNNNN.exr at the render size [H, W], or None when absent."""
+    if folder is None:
+        return None
+    path = folder / frame_name(index, "exr")
+    if not path.is_file():
+        return None
+    plane = read_exr_channel(path, "P")
+    if plane.shape != shape:
+        plane = cv2.resize(plane, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
+    return plane
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if rgb.dtype != np.uint8:
+        rgb = np.round(np.clip(rgb, 0.0, 1.0) * 255).astype(np.uint8)
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if rgb.ndim == 3 else rgb):
+        raise DlreconError(f"cannot write {path}")
+
+
+def depth_picture(depth: np.ndarray) -> np.ndarray:
+    """A depth map [H, W] (0 = none) as a uint8 RGB picture [H, W, 3] (near bright, none black)."""
+    valid = depth > 0
+    out = np.zeros(depth.shape + (3,), np.uint8)
+    if valid.any():
+        lo, hi = np.percentile(depth[valid], [2, 98])
+        t = np.clip((depth - lo) / max(hi - lo, 1e-9), 0.0, 1.0)
+        gray = np.round(255 * (1.0 - 0.85 * t)).astype(np.uint8)
+        out[valid] = cv2.applyColorMap(gray[valid][:, None], cv2.COLORMAP_INFERNO)[:, 0, ::-1]
+    return out
+
+
+def thumbnail_keyframes(keyframes: np.ndarray, count: int) -> list[int]:
+    """Up to `count` keyframe indices spread evenly over the sequence."""
+    if len(keyframes) == 0:
+        return []
+    picks = np.unique(np.round(np.linspace(0, len(keyframes) - 1, min(count, len(keyframes)))).astype(int))
+    return [int(keyframes[i]) for i in picks]
+
+
+class Timer:
+    """Seconds spent per export part, accumulated over the keyframe loop."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    def add(self, part: str, start: float) -> None:
+        self.seconds[part] += time.perf_counter() - start
+
+
+def _export_plys(inp: RunInputs, out: Path, formats: list[str], timer: Timer) -> dict:
+    info = {}
+    if "ply" in formats:
+        t = time.perf_counter()
+        write_gaussian_ply(out / "map.ply", inp.gmap)
+        write_gaussian_ply(out / "map_3dgs.ply", inp.gmap, extras=False)
+        timer.add("ply", t)
+    if "semantic-ply" in formats:
+        t = time.perf_counter()
+        write_gaussian_ply(out / "map_semantic.ply", inp.gmap, colors=label_colors(inp.gmap.label))
+        timer.add("semantic-ply", t)
+    if "objects" in formats:
+        t = time.perf_counter()
+        (out / "objects").mkdir()
+        table = []
+        for label, mask in iter_objects(inp.gmap):
+            cls = object_class(inp.objects, label)
+            name = f"{object_stem(label, cls)}.ply"
+            write_gaussian_ply(out / "objects" / name, inp.gmap.subset(mask))
+            table.append({"id": label, "class": cls, "gaussians": int(mask.sum()), "file": name})
+        (out / "objects" / "objects.json").write_text(json.dumps(table, indent=1))
+        info["objects"] = len(table)
+        timer.add("objects", t)
+    return info
+
+
+def _export_views(inp: RunInputs, out: Path, cfg: ExportConfig, formats: list[str], timer: Timer) -> dict:
+    """Render the map at the keyframes; feed the TSDF volumes, the EXR files and the preview pictures."""
+    from dlrecon.export.views import render_views
+
+    want_mesh, want_exr = "mesh" in formats, "exr" in formats
+    thumbs = set(thumbnail_keyframes(inp.keyframes, cfg.report_thumbnails))
+    frames = [int(k) for k in inp.keyframes] if (want_mesh or want_exr) else sorted(thumbs)
+    info: dict = {"rendered_views": len(frames)}
+    if not frames:
+        return info
+    fusion = None
+    object_fusion: dict = {}
+    object_ids = [label for label, _ in iter_objects(inp.gmap)] if (want_mesh and cfg.mesh_objects) else []
+    if want_mesh:
+        from dlrecon.export.mesh import TSDFFusion, auto_voxel
+    if want_exr:
+        from dlrecon.export.exr import write_keyframe_exr
+        (out / "exr").mkdir()
+    shape = (inp.intrinsics.height, inp.intrinsics.width)
+    views = render_views(inp.gmap, (inp.poses[k] for k in frames), inp.intrinsics, cfg.min_alpha)
+    t = time.perf_counter()
+    for k, view in progress(zip(frames, views), len(frames), "export views"):
+        timer.add("render", t)
+        if want_mesh:
+            t = time.perf_counter()
+            if fusion is None and (view.depth > 0).any():
+                voxel = cfg.mesh_voxel or auto_voxel([view.depth], inp.intrinsics.fx, cfg.mesh_voxel_fraction)
+                trunc, depth_max = cfg.mesh_trunc_voxels * voxel, 1e4 * voxel
+                info["mesh_voxel"] = voxel
+                fusion = TSDFFusion(inp.intrinsics, voxel, trunc, depth_max)
+                object_fusion = {o: TSDFFusion(inp.intrinsics, voxel, trunc, depth_max) for o in object_ids}
+            if fusion is not None:
+                fusion.integrate(view.depth, view.color, inp.poses[k])
+                ids, counts = np.unique(view.label, return_counts=True)
+                for o, c in zip(ids, counts):
+                    if int(o) in object_fusion and c >= cfg.mesh_object_min_pixels:
+                        object_fusion[int(o)].integrate(view.depth, view.color, inp.poses[k], view.label == o)
+            timer.add("mesh", t)
+        if want_exr:
+            t = time.perf_counter()
+            write_keyframe_exr(out / "exr" / frame_name(k, "exr"), _plane(inp.prob_dir, k, shape),
+                               _plane(inp.post_dir, k, shape), view.depth, view.alpha)
+            timer.add("exr", t)
+        if k in thumbs:
+            t = time.perf_counter()
+            _write_png(out / "renders" / f"color_{frame_name(k, 'png')}", view.color)
+            _write_png(out / "renders" / f"label_{frame_name(k, 'png')}", label_image(view.label))
+            _write_png(out / "renders" / f"depth_{frame_name(k, 'png')}", depth_picture(view.depth))
+            timer.add("renders", t)
+        t = time.perf_counter()
+    if want_mesh:
+        from dlrecon.export.mesh import write_mesh
+
+        t = time.perf_counter()
+        mesh_dir = out / "mesh"
+        mesh_dir.mkdir()
+        if fusion is None:
+            log.warning("export: the map covers no pixel of any keyframe; the mesh is empty")
+        scene = fusion.mesh() if fusion is not None else None
+        if scene is not None and len(scene.faces):
+            write_mesh(scene, mesh_dir, "mesh")
+            info["mesh_triangles"] = int(len(scene.faces))
+        meshes = []
+        for o, f in object_fusion.items():
+            m = f.mesh()
+            if len(m.faces):
+                stem = object_stem(o, object_class(inp.objects, o))
+                write_mesh(m, mesh_dir / "objects", stem)
+                meshes.append({"id": o, "class": object_class(inp.objects, o), "triangles": int(len(m.faces)),
+                               "files": [f"objects/{stem}.{ext}" for ext in ("ply", "obj", "glb")]})
+        (mesh_dir / "objects.json").write_text(json.dumps(meshes, indent=1))
+        info["object_meshes"] = len(meshes)
+        timer.add("mesh", t)
+    return info
+
+
+def _export_colmap(inp: RunInputs, out: Path, cfg: ExportConfig, timer: Timer) -> dict:
+    from dlrecon.export.colmap import map_points, write_colmap
+
+    t = time.perf_counter()
+    frames = [int(k) for k in inp.keyframes] if cfg.colmap_frames == "keyframes" else list(range(inp.frames.count))
+    names = [frame_name(k, "png") for k in frames]
+    points, colors = map_points(inp.gmap, cfg.colmap_max_points, cfg.colmap_min_opacity)
+    files = [inp.frames.folder / "frames" / n for n in names] if cfg.copy_images else None
+    write_colmap(out / "colmap", inp.intrinsics, names, inp.poses[frames], points, colors, files)
+    timer.add("colmap", t)
+    return {"colmap_images": len(frames), "colmap_points": int(len(points))}
+
+
+def export_run(inp: RunInputs, out: Path, cfg: ExportConfig, formats: Optional[Iterable[str]] = None) -> dict:
+    """Write the chosen formats (default: cfg.formats) of `inp` into the folder `out`; returns a summary."""
+    formats = list(cfg.formats if formats is None else formats)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    timer = Timer()
+    summary: dict = {"formats": formats, "map": str(inp.map_file), "gaussians": len(inp.gmap)}
+    summary.update(_export_plys(inp, out, formats, timer))
+    summary.update(_export_views(inp, out, cfg, formats, timer))
+    if "colmap" in formats:
+        summary.update(_export_colmap(inp, out, cfg, timer))
+    if "tum" in formats:
+        t = time.perf_counter()
+        write_tum(out / "trajectory.tum", inp.timestamps, inp.poses)
+        kf = inp.keyframes
+        write_tum(out / "trajectory_keyframes.tum", inp.timestamps[kf], inp.poses[kf])
+        timer.add("tum", t)
+    summary["timings_s"] = {k: round(v, 3) for k, v in timer.seconds.items()}
+    return summary
+
+
+def run(ctx: StageContext) -> dict:
+    from pipelines.report import write_report
+
+    inp = load_inputs(ctx.inputs)
+    cfg = ctx.config.export
+    summary = export_run(inp, ctx.out, cfg)
+    log.info("export: %s from %d Gaussians into %s (%s)", ", ".join(summary["formats"]), summary["gaussians"],
+             ctx.run_dir / "export", ", ".join(f"{k} {v:.1f} s" for k, v in summary["timings_s"].items()))
+    write_report(ctx.run_dir, ctx.out / "report.html", export_dir=ctx.out, export_summary=summary)
+    return summary
+
+
+def make_stage(available: Iterable[str]) -> Stage:
+    """The export stage reading every stage of READS that is on the stage list (`available` names)."""
+    names = set(available)
+    return Stage("export", inputs=tuple(n for n in READS if n in names), sections=("export",), run=run,
+                 summary="3DGS PLY, semantic and per-object PLY, mesh, EXR maps, COLMAP model, TUM, report")
