@@ -100,6 +100,12 @@ def _formats(value: Optional[str]) -> Optional[list[str]]:
     return items
 
 
+def _export_stage(folder: RunFolder):
+    if "export" not in folder.by_name:
+        raise DlreconError("this build has no export stage (it needs the map stage)")
+    return folder.by_name["export"]
+
+
 def _write_run_report(folder: RunFolder) -> None:
     """RUN/report.html, once the export stage's folder is in place (a stage writes only its own folder)."""
     if folder.manifest("export") is None:
@@ -196,7 +202,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     config = _prepare(folder, args, [f"export.formats=[{','.join(formats)}]"] if formats else [])
     with folder.lock():
         folder.save_config(config)
-        folder.run_stage(folder.by_name["export"], config)
+        folder.run_stage(_export_stage(folder), config)
         _write_run_report(folder)
     return 0
 
@@ -210,6 +216,7 @@ def cmd_edit(args: argparse.Namespace) -> int:
     folder.require()
     config = folder.load_config()
     request = EditRequest(args.remove_label, args.remove_class, args.keep_label)
+    _export_stage(folder)
     with folder.lock():
         out = run_edit(folder, config, request, args.name, formats)
     print(out)

@@ -6,5 +6,7 @@ from pipelines import export, ingest
 from pipelines.runner import Stage
 
 STAGES: list[Stage] = [ingest.STAGE]
-# export comes last and reads every earlier stage on the list (refine included, when it is there)
-STAGES.append(export.make_stage(s.name for s in STAGES))
+# export comes last and reads every earlier stage on the list (refine included, when it is there);
+# it joins the list once there is a map to export
+if "map" in {s.name for s in STAGES}:
+    STAGES.append(export.make_stage(s.name for s in STAGES))

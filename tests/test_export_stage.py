@@ -1,0 +1,173 @@
+"""The export stage on a run of a box room with known geometry: every format read back and checked against the map."""
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from dlrecon.config import Config
+from dlrecon.export.colmap import read_colmap
+from dlrecon.export.ply import read_gaussian_ply
+from dlrecon.io.exr import read_exr
+from dlrecon.io.tum import read_tum
+from export_world import BOXES, box_distance, make_run, make_world, surface_distance
+from pipelines import cli
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    root = tmp_path_factory.mktemp("export")
+    (root / "source").mkdir()
+    (root / "source" / "clip.mp4").write_bytes(b"stand-in")
+    world = make_world(spacing=0.06, frames=8, width=160, height=120)
+    folder, stages = make_run(root / "run", world, root / "source")
+    with folder.lock():
+        manifest = folder.run_stage(stages[-1], Config())
+    return world, folder, stages, manifest
+
+
+def test_stage_writes_every_format(exported):
+    _, folder, _, manifest = exported
+    out = folder.path / "export"
+    for f in ("map.ply", "map_3dgs.ply", "map_semantic.ply", "objects/objects.json", "mesh/mesh.ply",
+              "mesh/mesh.obj", "mesh/mesh.glb", "colmap/sparse/0/images.bin", "trajectory.tum", "report.html"):
+        assert (out / f).is_file(), f
+    assert manifest["summary"]["formats"] == Config().export.formats
+    assert set(manifest["summary"]["timings_s"]) >= {"ply", "mesh", "exr", "colmap", "tum", "render"}
+    assert folder.state("export", Config()).state == "done"
+
+
+def test_ply_equals_the_map(exported):
+    world, folder, _, _ = exported
+    back = read_gaussian_ply(folder.path / "export" / "map.ply")
+    g = world.gmap
+    np.testing.assert_array_equal(back.means, g.means)
+    np.testing.assert_array_equal(back.log_scales, g.log_scales)
+    np.testing.assert_array_equal(back.quats, g.quats)
+    np.testing.assert_array_equal(back.opacity_logits, g.opacity_logits)
+    np.testing.assert_allclose(back.colors, g.colors, atol=1e-6)
+    np.testing.assert_array_equal(back.prob, g.prob)
+    np.testing.assert_array_equal(back.label, g.label)
+    strict = read_gaussian_ply(folder.path / "export" / "map_3dgs.ply")
+    np.testing.assert_array_equal(strict.means, g.means)
+
+
+def test_object_plys_partition_the_labelled_gaussians(exported):
+    world, folder, _, _ = exported
+    out = folder.path / "export" / "objects"
+    table = json.loads((out / "objects.json").read_text())
+    assert {o["file"] for o in table} == {"0001_wall.ply", "0002_floor.ply", "0003_table.ply", "0007_chair.ply"}
+    for o in table:
+        part = read_gaussian_ply(out / o["file"])
+        assert (part.label == o["id"]).all() and len(part) == (world.gmap.label == o["id"]).sum() == o["gaussians"]
+        np.testing.assert_array_equal(part.means, world.gmap.means[world.gmap.label == o["id"]])
+
+
+def test_mesh_lies_on_the_true_surfaces(exported):
+    _, folder, _, manifest = exported
+    mesh = trimesh.load(folder.path / "export" / "mesh" / "mesh.ply")
+    d = surface_distance(np.asarray(mesh.vertices))
+    assert len(d) > 5000
+    assert np.median(d) < 0.01 and np.percentile(d, 95) < 0.03, np.percentile(d, [50, 95, 99])
+    # the other two formats hold the same surface
+    for ext in ("obj", "glb"):
+        other = trimesh.load(folder.path / "export" / "mesh" / f"mesh.{ext}", force="mesh")
+        assert len(other.faces) == len(mesh.faces)
+        assert abs(other.area - mesh.area) < 1e-3 * mesh.area
+    assert manifest["summary"]["mesh_triangles"] == len(mesh.faces)
+
+
+def test_object_meshes_from_label_renders(exported):
+    _, folder, _, _ = exported
+    mesh_dir = folder.path / "export" / "mesh"
+    table = {o["id"]: o for o in json.loads((mesh_dir / "objects.json").read_text())}
+    for oid in BOXES:
+        assert oid in table
+        m = trimesh.load(mesh_dir / table[oid]["files"][0])
+        d = box_distance(np.asarray(m.vertices), oid)
+        assert np.median(d) < 0.01 and np.percentile(d, 90) < 0.03, (oid, np.percentile(d, [50, 90]))
+
+
+def test_keyframe_exrs_hold_p_ppost_and_depth(exported):
+    world, folder, _, _ = exported
+    exr_dir = folder.path / "export" / "exr"
+    assert sorted(p.stem for p in exr_dir.glob("*.exr")) == [f"{k:06d}" for k in world.keyframes]
+    for k in world.keyframes:
+        ch = read_exr(exr_dir / f"{k:06d}.exr")
+        assert set(ch) == {"P", "P_post", "Z", "A"}
+        np.testing.assert_array_equal(ch["P"], read_exr(folder.path / "track" / "prob" / f"{k:06d}.exr")["P"])
+        np.testing.assert_array_equal(ch["P_post"], read_exr(folder.path / "map" / "prob_post" / f"{k:06d}.exr")["P"])
+        # rendered depth, back-projected, lies on the room
+        K = world.intrinsics
+        z = ch["Z"]
+        v, u = np.nonzero(z > 0)
+        pc = np.stack([(u - K.cx) / K.fx * z[v, u], (v - K.cy) / K.fy * z[v, u], z[v, u]], 1)
+        T = world.poses[k]
+        assert np.median(surface_distance(pc @ T[:3, :3].T + T[:3, 3])) < 0.005
+
+
+def test_colmap_has_the_poses_intrinsics_and_images(exported):
+    world, folder, _, _ = exported
+    root = folder.path / "export" / "colmap"
+    model = read_colmap(root / "sparse" / "0")
+    assert model.names == [f"{k:06d}.png" for k in world.keyframes]
+    np.testing.assert_allclose(model.poses_c2w, world.poses[world.keyframes], atol=1e-9)
+    k = world.intrinsics
+    assert (model.intrinsics.fx, model.intrinsics.fy, model.intrinsics.cx, model.intrinsics.cy) == \
+        pytest.approx((k.fx, k.fy, k.cx, k.cy))
+    assert len(model.points) == len(world.gmap)  # fewer than colmap_max_points, all opaque
+    for name in model.names:
+        assert (root / "images" / name).read_bytes() == (folder.path / "ingest" / "frames" / name).read_bytes()
+
+
+def test_tum_trajectory(exported):
+    world, folder, _, _ = exported
+    t, poses = read_tum(folder.path / "export" / "trajectory.tum")
+    np.testing.assert_allclose(poses, world.poses, atol=1e-8)
+    np.testing.assert_allclose(t, 1.0 + np.arange(len(world.poses)) / 10)
+    _, kf = read_tum(folder.path / "export" / "trajectory_keyframes.tum")
+    np.testing.assert_allclose(kf, world.poses[world.keyframes], atol=1e-8)
+
+
+def _check_self_contained(html: str) -> None:
+    assert "<img" in html
+    srcs = re.findall(r'src="([^"]*)"', html)
+    assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert "http://" not in html and "https://" not in html and "<link" not in html and "<script" not in html
+
+
+def test_stage_report_is_self_contained_with_relative_links(exported):
+    _, folder, _, _ = exported
+    path = folder.path / "export" / "report.html"
+    html = path.read_text()
+    _check_self_contained(html)
+    for title in ("Stages", "Trajectory", "Keyframes", "Removed dynamic objects", "person", "map renders",
+                  "pixel probability P_k", "rendered labels", "segment labels"):
+        assert title in html, title
+    hrefs = re.findall(r'href="([^"]*)"', html)
+    assert "map.ply" in hrefs and "colmap/" in hrefs
+    for href in hrefs:
+        assert not href.startswith("/") and (path.parent / href).exists(), href
+
+
+def test_cli_export_report_and_formats(exported, monkeypatch, capsys):
+    _, folder, stages, _ = exported
+    monkeypatch.setattr(cli, "STAGES", stages)
+    assert cli.main(["-q", "export", str(folder.path), "--format", "ply,tum"]) == 0
+    out = folder.path / "export"
+    assert (out / "map.ply").is_file() and (out / "trajectory.tum").is_file()
+    assert not (out / "mesh").exists()  # the stage folder is replaced whole
+    report = folder.path / "report.html"
+    html = report.read_text()
+    _check_self_contained(html)
+    hrefs = re.findall(r'href="([^"]*)"', html)
+    assert "export/map.ply" in hrefs
+    assert all((report.parent / h).exists() for h in hrefs)
+    assert "ply" in html and "export" in html
+    assert cli.main(["-q", "export", str(folder.path), "--format", "ply,gltf"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--format: unknown format gltf" in err[0]
+    assert cli.main(["-q", "report", str(folder.path)]) == 0
