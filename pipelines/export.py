@@ -29,7 +29,7 @@ from dlrecon.export.ply import write_gaussian_ply
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.exr import read_exr_channel
 from dlrecon.io.frames import FrameSet, frame_name
-from dlrecon.io.gaussians import GaussianMap, read_gaussians
+from dlrecon.io.gaussians import GaussianArrays, read_gaussians
 from dlrecon.io.tum import write_tum
 from dlrecon.progress import progress
 from pipelines.runner import Stage, StageContext
@@ -46,7 +46,7 @@ class RunInputs:
 
     frames: FrameSet
     intrinsics: Intrinsics
-    gmap: GaussianMap
+    gmap: GaussianArrays
     map_file: Path
     poses: np.ndarray          # [N, 4, 4] camera-to-world, every frame
     timestamps: np.ndarray     # [N] seconds

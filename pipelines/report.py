@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import tempfile
 from pathlib import Path
 from typing import Optional
 
@@ -84,6 +85,33 @@ def _trajectory_picture(run_dir: Path) -> Optional[np.ndarray]:
     img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
     plt.close(fig)
     return img
+
+
+def _ground_truth_section(rep: HtmlReport, run_dir: Path) -> bool:
+    """ATE and the aligned trajectory against ingest's ground truth (dlrecon.eval); False when there is none."""
+    gt_file, est_file = run_dir / "ingest" / "gt_poses.npz", run_dir / "track" / "poses.npz"
+    if not (gt_file.is_file() and est_file.is_file()):
+        return False
+    try:
+        from dlrecon.eval import align, associate, evaluate_run, plot_trajectory
+    except ImportError:
+        return False
+    metrics = evaluate_run(run_dir)
+    if "ate_rmse_m" not in metrics:
+        return False
+    rep.table(["metric", "value"], [[k, v if isinstance(v, (int, str)) else float(v)] for k, v in metrics.items()])
+    gt, est = np.load(gt_file), np.load(est_file)
+    valid = gt["valid"].astype(bool)
+    ig, ie = associate(np.asarray(gt["timestamps"], float)[valid], np.asarray(est["timestamps"], float))
+    gt_poses = np.asarray(gt["poses"], float)[valid][ig]
+    aligned, _ = align(np.asarray(est["poses"], float)[ie], gt_poses, metrics.get("alignment", "se3"))
+    with tempfile.TemporaryDirectory() as tmp:
+        png = plot_trajectory(aligned, gt_poses, Path(tmp) / "trajectory.png",
+                              title=f"ATE {metrics['ate_rmse_m'] * 100:.2f} cm ({metrics['alignment']})")
+        picture = _read_rgb(png)
+    if picture is not None:
+        rep.images([("estimate (aligned) against ground truth", picture)], width=picture.shape[1])
+    return True
 
 
 def _thumb_frames(run_dir: Path, export_dir: Path, count: int) -> list[int]:
@@ -169,12 +197,10 @@ def write_report(run_dir: Path, path: Path, export_dir: Optional[Path] = None,
     rep.table(["stage", "status", "wall time (s)", "peak memory (MB)", "finished"], _stage_rows(run_dir, export_summary))
 
     rep.heading("Trajectory")
-    traj = _trajectory_picture(run_dir)
-    if traj is not None:
-        rep.images([("camera path", traj)], width=traj.shape[1])
-    ingest_m = _manifest(run_dir / "ingest") or {}
-    if (ingest_m.get("summary") or {}).get("ground_truth") or (run_dir / "ingest" / "gt_poses.npz").is_file():
-        rep.paragraph("Ground truth is present: 'dlrecon eval RUN' reports the ATE against it.", note=True)
+    if not _ground_truth_section(rep, run_dir):
+        traj = _trajectory_picture(run_dir)
+        if traj is not None:
+            rep.images([("camera path", traj)], width=traj.shape[1])
 
     frames = _thumb_frames(run_dir, export_dir, thumbnails)
     if frames:

@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.exr import write_exr
 from dlrecon.io.frames import frame_name
-from dlrecon.io.gaussians import GaussianMap, write_gaussians
+from dlrecon.io.gaussians import GaussianArrays, write_gaussians
 from pipelines.runner import RunFolder, Stage
 
 ROOM_LO = np.array([-2.0, -1.25, -2.0])
@@ -60,7 +60,7 @@ def _box_faces(c: np.ndarray, h: np.ndarray, inward: bool, skip_bottom: bool):
     return faces
 
 
-def box_room(spacing: float = 0.06, seed: int = 0) -> GaussianMap:
+def box_room(spacing: float = 0.06, seed: int = 0) -> GaussianArrays:
     """The room and its two boxes as Gaussians (about 72 m^2 / spacing^2 of them)."""
     rng = np.random.default_rng(seed)
     parts = []
@@ -83,7 +83,7 @@ def box_room(spacing: float = 0.06, seed: int = 0) -> GaussianMap:
             means=pts, log_scales=np.log(np.tile([0.75 * spacing, 0.75 * spacing, 0.1 * spacing], (m, 1))),
             quats=np.tile(_quat_wxyz_for_normal(n), (m, 1)), opacity_logits=np.full(m, 4.0),
             colors=colors, prob=rng.uniform(0, 0.2, m), label=np.full(m, label), created_kf=rng.integers(0, 5, m)))
-    return GaussianMap(**{k: np.concatenate([p[k] for p in parts]) for k in parts[0]})
+    return GaussianArrays(**{k: np.concatenate([p[k] for p in parts]) for k in parts[0]})
 
 
 def surface_distance(points: np.ndarray) -> np.ndarray:
@@ -137,7 +137,7 @@ def room_intrinsics(width: int = 96, height: int = 72) -> Intrinsics:
 
 @dataclass
 class World:
-    gmap: GaussianMap
+    gmap: GaussianArrays
     poses: np.ndarray
     intrinsics: Intrinsics
     keyframes: np.ndarray

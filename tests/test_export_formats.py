@@ -12,14 +12,14 @@ from dlrecon.export.palette import label_colors
 from dlrecon.export.ply import SH_C0, STANDARD, read_gaussian_ply, rgb_to_sh, sh_to_rgb, write_gaussian_ply
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.exr import read_exr
-from dlrecon.io.gaussians import GaussianMap, read_gaussians, write_gaussians
+from dlrecon.io.gaussians import GaussianArrays, read_gaussians, write_gaussians
 from dlrecon.io.tum import read_tum, write_tum
 
 
-def random_map(n=500, seed=0) -> GaussianMap:
+def random_map(n=500, seed=0) -> GaussianArrays:
     rng = np.random.default_rng(seed)
     q = rng.normal(size=(n, 4))
-    return GaussianMap(means=rng.normal(size=(n, 3)) * 2, log_scales=rng.uniform(-5, -1, (n, 3)),
+    return GaussianArrays(means=rng.normal(size=(n, 3)) * 2, log_scales=rng.uniform(-5, -1, (n, 3)),
                        quats=q / np.linalg.norm(q, axis=1, keepdims=True), opacity_logits=rng.normal(size=n) * 3,
                        colors=rng.uniform(0, 1, (n, 3)), prob=rng.uniform(0, 1, n),
                        label=rng.choice([0, 3, 7, 12], n), created_kf=rng.integers(0, 9, n))

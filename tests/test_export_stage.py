@@ -144,7 +144,7 @@ def test_stage_report_is_self_contained_with_relative_links(exported):
     path = folder.path / "export" / "report.html"
     html = path.read_text()
     _check_self_contained(html)
-    for title in ("Stages", "Trajectory", "Keyframes", "Removed dynamic objects", "person", "map renders",
+    for title in ("Stages", "Trajectory", "ate_rmse_m", "estimate (aligned) against ground truth", "Keyframes", "Removed dynamic objects", "person", "map renders",
                   "pixel probability P_k", "rendered labels", "segment labels"):
         assert title in html, title
     hrefs = re.findall(r'href="([^"]*)"', html)

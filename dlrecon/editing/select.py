@@ -8,7 +8,7 @@ import numpy as np
 
 from dlrecon.errors import DlreconError
 from dlrecon.export.objects import object_class
-from dlrecon.io.gaussians import GaussianMap
+from dlrecon.io.gaussians import GaussianArrays
 
 
 @dataclass
@@ -25,13 +25,13 @@ class EditRequest:
         return ", ".join(parts)
 
 
-def _inventory(gmap: GaussianMap, objects: dict) -> dict[int, tuple[str, int]]:
+def _inventory(gmap: GaussianArrays, objects: dict) -> dict[int, tuple[str, int]]:
     """Object id -> (class, Gaussian count) for every object present in the map (id > 0)."""
     ids, counts = np.unique(gmap.label, return_counts=True)
     return {int(i): (object_class(objects, int(i)), int(c)) for i, c in zip(ids, counts) if i > 0}
 
 
-def select_gaussians(gmap: GaussianMap, objects: dict, request: EditRequest) -> tuple[np.ndarray, dict]:
+def select_gaussians(gmap: GaussianArrays, objects: dict, request: EditRequest) -> tuple[np.ndarray, dict]:
     """The keep mask [N] bool of an edit and a summary {"removed": {id: {"class", "gaussians"}}, "kept": int}.
 
     `objects` is the objects.json table (id -> {"class": ...}). A label or class that no

@@ -21,7 +21,7 @@ import pycolmap
 
 from dlrecon.errors import DlreconError
 from dlrecon.geometry.camera import Intrinsics
-from dlrecon.io.gaussians import GaussianMap
+from dlrecon.io.gaussians import GaussianArrays
 
 CAMERA_ID = 1
 
@@ -37,7 +37,7 @@ class ColmapModel:
     colors: np.ndarray      # [P, 3] uint8 RGB
 
 
-def map_points(gmap: GaussianMap, max_points: int, min_opacity: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def map_points(gmap: GaussianArrays, max_points: int, min_opacity: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Centres [P, 3] and uint8 colours [P, 3] of up to `max_points` Gaussians at least `min_opacity` opaque."""
     idx = np.flatnonzero(gmap.opacity >= min_opacity)
     if len(idx) > max_points:

@@ -7,7 +7,7 @@ from typing import Iterator
 
 import numpy as np
 
-from dlrecon.io.gaussians import GaussianMap
+from dlrecon.io.gaussians import GaussianArrays
 
 
 def object_class(objects: dict, label: int) -> str:
@@ -22,7 +22,7 @@ def object_stem(label: int, cls: str) -> str:
     return f"{int(label):04d}_{safe}"
 
 
-def iter_objects(gmap: GaussianMap, min_gaussians: int = 1) -> Iterator[tuple[int, np.ndarray]]:
+def iter_objects(gmap: GaussianArrays, min_gaussians: int = 1) -> Iterator[tuple[int, np.ndarray]]:
     """(label, boolean mask [N]) for every object id > 0 in the map with at least `min_gaussians` Gaussians."""
     ids, counts = np.unique(gmap.label, return_counts=True)
     for label, count in zip(ids, counts):

@@ -19,7 +19,7 @@ import numpy as np
 from plyfile import PlyData, PlyElement
 
 from dlrecon.errors import DlreconError
-from dlrecon.io.gaussians import GaussianMap
+from dlrecon.io.gaussians import GaussianArrays
 
 SH_C0 = 0.28209479177387814  # the degree-0 real spherical harmonic, 1 / (2 sqrt(pi))
 N_REST = 45                  # SH degree 3: 15 coefficients x 3 colours
@@ -40,7 +40,7 @@ def sh_to_rgb(sh: np.ndarray) -> np.ndarray:
     return np.asarray(sh, np.float32) * SH_C0 + 0.5
 
 
-def gaussian_vertices(gmap: GaussianMap, colors: Optional[np.ndarray] = None, extras: bool = True) -> np.ndarray:
+def gaussian_vertices(gmap: GaussianArrays, colors: Optional[np.ndarray] = None, extras: bool = True) -> np.ndarray:
     """The PLY vertex records [N] (a numpy structured array) of a map; `colors` [N, 3] replaces its RGB."""
     rgb = gmap.colors if colors is None else np.asarray(colors, np.float32)
     if rgb.shape != (len(gmap), 3):
@@ -62,14 +62,14 @@ def gaussian_vertices(gmap: GaussianMap, colors: Optional[np.ndarray] = None, ex
     return v
 
 
-def write_gaussian_ply(path: Path, gmap: GaussianMap, colors: Optional[np.ndarray] = None,
+def write_gaussian_ply(path: Path, gmap: GaussianArrays, colors: Optional[np.ndarray] = None,
                        extras: bool = True) -> None:
     """Write a 3DGS PLY of `gmap` (binary little-endian); see the module docstring for the layout."""
     element = PlyElement.describe(gaussian_vertices(gmap, colors, extras), "vertex")
     PlyData([element], text=False, byte_order="<").write(str(path))
 
 
-def read_gaussian_ply(path: Path) -> GaussianMap:
+def read_gaussian_ply(path: Path) -> GaussianArrays:
     """Read a 3DGS PLY back into a map (RGB from f_dc; prob 0 and label 0 when the file has no extras)."""
     path = Path(path)
     try:
@@ -82,7 +82,7 @@ def read_gaussian_ply(path: Path) -> GaussianMap:
         raise DlreconError(f"{path} is not a 3DGS PLY (no {', '.join(missing)})")
     n = len(v)
     stack = lambda names: np.stack([v[k] for k in names], 1).astype(np.float32)  # noqa: E731
-    return GaussianMap(
+    return GaussianArrays(
         means=stack(["x", "y", "z"]),
         log_scales=stack([f"scale_{i}" for i in range(3)]),
         quats=stack([f"rot_{i}" for i in range(4)]),

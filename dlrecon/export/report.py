@@ -70,7 +70,7 @@ class HtmlReport:
     def table(self, header: Sequence[str], rows: Sequence[Sequence[object]]) -> None:
         def cell(v: object) -> str:
             if isinstance(v, float):
-                return f'<td class="n">{v:.3f}</td>' if abs(v) < 100 else f'<td class="n">{v:.1f}</td>'
+                return f'<td class="n">{v:.4g}</td>' if abs(v) < 1e4 else f'<td class="n">{v:.0f}</td>'
             if isinstance(v, int):
                 return f'<td class="n">{v}</td>'
             return f"<td>{html.escape('-' if v is None else str(v))}</td>"

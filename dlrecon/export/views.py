@@ -10,7 +10,7 @@ import torch
 
 from dlrecon.gaussians import Camera, rasterize
 from dlrecon.geometry.camera import Intrinsics
-from dlrecon.io.gaussians import GaussianMap
+from dlrecon.io.gaussians import GaussianArrays
 
 
 @dataclass
@@ -41,38 +41,44 @@ def _quat_matrices(quats: np.ndarray) -> np.ndarray:
         np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], 1)
 
 
-def surface_depth(gmap: GaussianMap, top: np.ndarray, pose_c2w: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+def whitening(gmap: GaussianArrays) -> np.ndarray:
+    """Per Gaussian, W = diag(1/s) R^T [N, 3, 3] float32, so that Sigma^-1 = W^T W."""
+    rot = _quat_matrices(gmap.quats.astype(np.float64))
+    return (np.swapaxes(rot, 1, 2) * np.exp(-gmap.log_scales.astype(np.float64))[:, :, None]).astype(np.float32)
+
+
+def surface_depth(gmap: GaussianArrays, top: np.ndarray, pose_c2w: np.ndarray, intrinsics: Intrinsics,
+                  white: np.ndarray | None = None) -> np.ndarray:
     """Camera z [H, W] of the density peak along each pixel's ray of its most-contributing Gaussian (-1: none -> 0).
 
     Along the ray o + t d (d with camera z = 1) the Gaussian (mu, Sigma) peaks at
     t* = d^T Sigma^-1 (mu - o) / d^T Sigma^-1 d; for a flat Gaussian that is the
     ray's intersection with its plane. The blended centre depth is biased towards
     the camera on slanted surfaces by a good part of a Gaussian's radius, t* is not.
+    `white` is `whitening(gmap)`, computed once when the caller renders many views of one map.
     """
     h, w = top.shape
-    valid = top >= 0
-    idx = top[valid]
-    vv, uu = np.nonzero(valid)
+    vv, uu = np.nonzero(top >= 0)
+    idx = top[vv, uu]
+    wi = (white if white is not None else whitening(gmap))[idx]
+    pose = np.asarray(pose_c2w, np.float64)
     rays_c = np.stack([(uu - intrinsics.cx) / intrinsics.fx, (vv - intrinsics.cy) / intrinsics.fy,
                        np.ones(len(uu))], 1)
-    rot_c2w = np.asarray(pose_c2w, np.float64)[:3, :3]
-    rays_w = rays_c @ rot_c2w.T
-    origin = np.asarray(pose_c2w, np.float64)[:3, 3]
-    rot = _quat_matrices(gmap.quats[idx].astype(np.float64))
-    inv_s = np.exp(-gmap.log_scales[idx].astype(np.float64))
-    a = np.einsum("mji,mj->mi", rot, rays_w) * inv_s          # Sigma^-1/2 d in the Gaussian's frame
-    b = np.einsum("mji,mj->mi", rot, gmap.means[idx] - origin) * inv_s
+    rays_w = (rays_c @ pose[:3, :3].T).astype(np.float32)
+    offset = gmap.means[idx] - pose[:3, 3].astype(np.float32)  # mu - o, float32 (3-4x faster than float64)
+    a = np.einsum("mij,mj->mi", wi, rays_w)          # Sigma^-1/2 d, in the Gaussian's whitened frame
+    b = np.einsum("mij,mj->mi", wi, offset)          # Sigma^-1/2 (mu - o)
     t = (a * b).sum(1) / np.maximum((a * a).sum(1), 1e-30)
     # a ray grazing a flat Gaussian could peak far from it: stay within 3 sigma of the centre's depth
-    centre_z = (gmap.means[idx] - origin) @ rot_c2w[:, 2]
-    reach = 3.0 * np.exp(gmap.log_scales[idx].astype(np.float64)).max(1)
+    centre_z = offset @ pose[:3, 2].astype(np.float32)
+    reach = 3.0 * np.exp(gmap.log_scales[idx].max(1))
     t = np.clip(t, centre_z - reach, centre_z + reach)
     depth = np.zeros((h, w), np.float32)
     depth[vv, uu] = np.maximum(t, 0.0)
     return depth
 
 
-def render_views(gmap: GaussianMap, poses_c2w: Iterable[np.ndarray], intrinsics: Intrinsics,
+def render_views(gmap: GaussianArrays, poses_c2w: Iterable[np.ndarray], intrinsics: Intrinsics,
                  min_alpha: float = 0.5, backend: str = "auto", depth_mode: str = "surface") -> Iterator[View]:
     """Render `gmap` at each camera-to-world pose [4, 4]; yields one View per pose, in order.
 
@@ -83,6 +89,7 @@ def render_views(gmap: GaussianMap, poses_c2w: Iterable[np.ndarray], intrinsics:
         raise ValueError(f"depth_mode must be surface or blend, got {depth_mode!r}")
     t = {k: torch.from_numpy(v) for k, v in gmap.arrays().items()}
     labels = t["label"].long()
+    white = whitening(gmap) if depth_mode == "surface" and len(gmap) else None
     with torch.no_grad():
         for pose in poses_c2w:
             if len(gmap) == 0:
@@ -94,7 +101,7 @@ def render_views(gmap: GaussianMap, poses_c2w: Iterable[np.ndarray], intrinsics:
                             camera_for(pose, intrinsics), labels=labels, backend=backend)
             alpha = out.alpha.numpy().astype(np.float32)
             if depth_mode == "surface":
-                depth = surface_depth(gmap, out.top_index.numpy(), pose, intrinsics)
+                depth = surface_depth(gmap, out.top_index.numpy(), pose, intrinsics, white)
             else:
                 depth = out.depth.numpy() / np.maximum(alpha, 1e-6)
             depth = np.where(alpha >= min_alpha, depth, 0.0)

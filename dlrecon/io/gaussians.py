@@ -15,7 +15,7 @@ from dlrecon.errors import DlreconError
 
 
 @dataclass
-class GaussianMap:
+class GaussianArrays:
     """N Gaussians; every array's first axis is N."""
 
     means: np.ndarray           # [N, 3] float32 world position (metres, or map units)
@@ -52,15 +52,15 @@ class GaussianMap:
         """[N] opacity in (0, 1)."""
         return 1.0 / (1.0 + np.exp(-self.opacity_logits.astype(np.float64)))
 
-    def subset(self, keep: np.ndarray) -> "GaussianMap":
+    def subset(self, keep: np.ndarray) -> "GaussianArrays":
         """The Gaussians where the boolean mask [N] (or index array) `keep` selects."""
-        return GaussianMap(**{f.name: getattr(self, f.name)[keep] for f in fields(self)})
+        return GaussianArrays(**{f.name: getattr(self, f.name)[keep] for f in fields(self)})
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def read_gaussians(path: Path) -> GaussianMap:
+def read_gaussians(path: Path) -> GaussianArrays:
     """Read a `gaussians.npz`; a missing file or field is a one-line error."""
     path = Path(path)
     if not path.is_file():
@@ -69,15 +69,15 @@ def read_gaussians(path: Path) -> GaussianMap:
         data = np.load(path)
     except (OSError, ValueError) as exc:
         raise DlreconError(f"cannot read Gaussian map {path}: {exc}") from None
-    missing = [f.name for f in fields(GaussianMap) if f.name not in data.files]
+    missing = [f.name for f in fields(GaussianArrays) if f.name not in data.files]
     if missing:
         raise DlreconError(f"Gaussian map {path} lacks {', '.join(missing)}")
     try:
-        return GaussianMap(**{f.name: data[f.name] for f in fields(GaussianMap)})
+        return GaussianArrays(**{f.name: data[f.name] for f in fields(GaussianArrays)})
     except ValueError as exc:
         raise DlreconError(f"Gaussian map {path}: {exc}") from None
 
 
-def write_gaussians(path: Path, gmap: GaussianMap) -> None:
+def write_gaussians(path: Path, gmap: GaussianArrays) -> None:
     """Write a `gaussians.npz` (uncompressed, like the map stage)."""
     np.savez(Path(path), **gmap.arrays())
