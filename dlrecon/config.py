@@ -102,7 +102,7 @@ class ExportConfig:
     colmap_max_points: int = param(100000, min=1)       # Gaussian centres written as COLMAP points (subsampled)
     colmap_min_opacity: float = param(0.5, min=0.0, max=1.0)
     copy_images: bool = True                            # copy the frames into colmap/images/ (for trainers)
-    report_thumbnails: int = param(6, min=1)            # keyframes shown in the report
+    report_thumbnails: int = param(6, min=0)            # keyframes rendered for the report (0: no renders)
 
 
 @dataclass

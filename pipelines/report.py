@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from dlrecon import __version__
+from dlrecon.errors import DlreconError
 from dlrecon.export.palette import label_image
 from dlrecon.export.report import HtmlReport, probability_picture
 from dlrecon.io.exr import read_exr_channel
@@ -96,7 +97,11 @@ def _ground_truth_section(rep: HtmlReport, run_dir: Path) -> bool:
         from dlrecon.eval import align, associate, evaluate_run, plot_trajectory
     except ImportError:
         return False
-    metrics = evaluate_run(run_dir)
+    try:
+        metrics = evaluate_run(run_dir)
+    except DlreconError as exc:  # odd ground truth must not cost the run its exports
+        rep.paragraph(f"no evaluation against the ground truth: {exc}", note=True)
+        return False
     if "ate_rmse_m" not in metrics:
         return False
     rep.table(["metric", "value"], [[k, v if isinstance(v, (int, str)) else float(v)] for k, v in metrics.items()])

@@ -2,7 +2,6 @@
 
 import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -171,3 +170,11 @@ def test_cli_export_report_and_formats(exported, monkeypatch, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--format: unknown format gltf" in err[0]
     assert cli.main(["-q", "report", str(folder.path)]) == 0
+    assert (folder.path / "export" / "renders").is_dir()
+    assert cli.main(["-q", "export", str(folder.path), "--format", "ply", "--set", "export.report_thumbnails=0"]) == 0
+    assert not (folder.path / "export" / "renders").exists()
+    assert manifest_rendered(folder) == 0
+
+
+def manifest_rendered(folder) -> int:
+    return json.loads((folder.path / "export" / "manifest.json").read_text())["summary"]["rendered_views"]
