@@ -30,7 +30,7 @@ from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.exr import read_exr_channel
 from dlrecon.io.frames import FrameSet, frame_name
 from dlrecon.io.gaussians import GaussianArrays, read_gaussians
-from dlrecon.io.tum import write_tum
+from dlrecon.io.tum import write_trajectory
 from dlrecon.progress import progress
 from pipelines.runner import Stage, StageContext
 
@@ -273,9 +273,9 @@ def export_run(inp: RunInputs, out: Path, cfg: ExportConfig, formats: Optional[I
         summary.update(_export_colmap(inp, out, cfg, timer))
     if "tum" in formats:
         t = time.perf_counter()
-        write_tum(out / "trajectory.tum", inp.timestamps, inp.poses)
+        write_trajectory(out / "trajectory.tum", inp.timestamps, inp.poses)
         kf = inp.keyframes
-        write_tum(out / "trajectory_keyframes.tum", inp.timestamps[kf], inp.poses[kf])
+        write_trajectory(out / "trajectory_keyframes.tum", inp.timestamps[kf], inp.poses[kf])
         timer.add("tum", t)
     summary["timings_s"] = {k: round(v, 3) for k, v in timer.seconds.items()}
     return summary

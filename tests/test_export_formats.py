@@ -13,7 +13,7 @@ from dlrecon.export.ply import SH_C0, STANDARD, read_gaussian_ply, rgb_to_sh, sh
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.exr import read_exr
 from dlrecon.io.gaussians import GaussianArrays, read_gaussians, write_gaussians
-from dlrecon.io.tum import read_tum, write_tum
+from dlrecon.io.tum import read_trajectory, write_trajectory
 
 
 def random_map(n=500, seed=0) -> GaussianArrays:
@@ -199,7 +199,7 @@ def test_keyframe_exr_round_trips_exactly(tmp_path):
 def test_tum_round_trip(tmp_path):
     poses = random_poses(6)
     stamps = np.arange(6) * 0.1 + 3.0
-    write_tum(tmp_path / "t.tum", stamps, poses)
-    t, back = read_tum(tmp_path / "t.tum")
+    write_trajectory(tmp_path / "t.tum", stamps, poses)
+    t, back = read_trajectory(tmp_path / "t.tum")
     np.testing.assert_allclose(t, stamps)
     np.testing.assert_allclose(back, poses, atol=1e-8)

@@ -11,7 +11,7 @@ from dlrecon.config import Config
 from dlrecon.export.colmap import read_colmap
 from dlrecon.export.ply import read_gaussian_ply
 from dlrecon.io.exr import read_exr
-from dlrecon.io.tum import read_tum
+from dlrecon.io.tum import read_trajectory
 from export_world import BOXES, box_distance, make_run, make_world, surface_distance
 from pipelines import cli
 
@@ -124,10 +124,10 @@ def test_colmap_has_the_poses_intrinsics_and_images(exported):
 
 def test_tum_trajectory(exported):
     world, folder, _, _ = exported
-    t, poses = read_tum(folder.path / "export" / "trajectory.tum")
+    t, poses = read_trajectory(folder.path / "export" / "trajectory.tum")
     np.testing.assert_allclose(poses, world.poses, atol=1e-8)
     np.testing.assert_allclose(t, 1.0 + np.arange(len(world.poses)) / 10)
-    _, kf = read_tum(folder.path / "export" / "trajectory_keyframes.tum")
+    _, kf = read_trajectory(folder.path / "export" / "trajectory_keyframes.tum")
     np.testing.assert_allclose(kf, world.poses[world.keyframes], atol=1e-8)
 
 
