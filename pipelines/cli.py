@@ -67,6 +67,9 @@ def build_parser() -> Parser:
     _common(p)
     p.add_argument("run_dir", type=Path, metavar="RUN")
     p.add_argument("--gt", type=Path, help="ground-truth folder (TUM layout; default: what ingest recorded)")
+    p.add_argument("--offset", type=float, help="seconds added to the run's timestamps before association "
+                   "(default: 0, or, for a video input against --gt, the shift that puts the first frame on the "
+                   "first ground-truth stamp)")
 
     p = sub.add_parser("status", help="show each stage: done, stale or missing, with time and size")
     _common(p)
@@ -212,7 +215,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     folder.require()
     if args.gt is not None and not args.gt.is_dir():
         raise DlreconError(f"ground-truth folder not found: {args.gt}")
-    result = evaluate_run(folder.path, args.gt)
+    offset = args.offset
+    frames_meta = folder.path / "ingest" / "frames.json"
+    if offset is None and args.gt is not None and frames_meta.is_file() and \
+            json.loads(frames_meta.read_text()).get("source_kind") == "video":
+        gt_stamps = load_ground_truth(folder.path, args.gt)[0]
+        offset = float(gt_stamps[0]) if len(gt_stamps) else 0.0  # video frames are stamped from 0
+        log.info("video input: its timestamps are shifted by %.6f s onto the ground truth (override with --offset)", offset)
+    offset = offset or 0.0
+    result = evaluate_run(folder.path, args.gt, time_offset=offset)
     if not result:
         raise DlreconError(f"nothing to evaluate in {folder.path}: no ground truth, or no track/map results yet")
     tmp = folder.path / ".eval.json.tmp"
@@ -229,7 +240,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if "ate_rmse_m" in result and poses.is_file():
         gt_stamps, gt_poses = load_ground_truth(folder.path, args.gt)
         est = np.load(poses)
-        ig, ie = associate(gt_stamps, np.asarray(est["timestamps"], float))
+        ig, ie = associate(gt_stamps, np.asarray(est["timestamps"], float) + offset)
         aligned, _ = align(np.asarray(est["poses"], float)[ie], gt_poses[ig], result["alignment"])
         png = plot_trajectory(aligned, gt_poses[ig], folder.path / "eval_trajectory.png",
                               title=f"ATE {result['ate_rmse_m'] * 100:.2f} cm ({result['alignment']})")

@@ -72,10 +72,12 @@ def _dynamic_ids(objects_json: Path) -> set[int] | None:
     return {int(k) for k, v in table.items() if v.get("motion", "static") != "static"}
 
 
-def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None = None) -> dict:
+def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None = None,
+                 time_offset: float = 0.0) -> dict:
     """Metrics for a run folder. gt_dir: a TUM-style ground-truth folder (groundtruth.txt, clean/,
     labels/, objects.json) used instead of RUN/ingest; renders: {frame index: RGB [H, W, 3]} instead
-    of RUN/map/renders/NNNNNN.png. Keys (each only when computable): ate_rmse_m, ate_mean_m,
+    of RUN/map/renders/NNNNNN.png; time_offset: seconds added to the estimate's timestamps before
+    association (a video's frames are stamped from 0, its ground truth may not be). Keys (each only when computable): ate_rmse_m, ate_mean_m,
     ate_median_m, ate_std_m, ate_max_m, ate_pairs, alignment ("se3" with metric depth, else "sim3"),
     sim3_scale, psnr_db, ssim, clean_psnr_db, clean_psnr_moving_db, rendered_frames."""
     run_dir = Path(run_dir)
@@ -89,7 +91,7 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
         if not metric and "metric" in est:
             metric = bool(est["metric"])
         mode = "se3" if metric else "sim3"
-        ig, ie = associate(gt[0], np.asarray(est["timestamps"], float), MAX_DIFF_S)
+        ig, ie = associate(gt[0], np.asarray(est["timestamps"], float) + time_offset, MAX_DIFF_S)
         if len(ig) >= 3:
             res = ate(gt[1][ig], np.asarray(est["poses"], float)[ie], mode)
             out.update(ate_rmse_m=res["rmse"], ate_mean_m=res["mean"], ate_median_m=res["median"],
@@ -151,10 +153,12 @@ def plot_trajectory(est: np.ndarray, gt: np.ndarray, path_png: Path, title: str 
     e, g = positions(est), positions(gt)
     fig = plt.figure(figsize=(10, 5))
     ax = fig.add_subplot(1, 2, 1)
-    ax.plot(g[:, 0], g[:, 1], "k-", label="ground truth")
-    ax.plot(e[:, 0], e[:, 1], "r--", label="estimate")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+    # the plane of largest extent: the floor plane whether the world is z-up or y-down (first camera)
+    a, b = sorted(np.argsort(np.ptp(g, axis=0))[-2:])
+    ax.plot(g[:, a], g[:, b], "k-", label="ground truth")
+    ax.plot(e[:, a], e[:, b], "r--", label="estimate")
+    ax.set_xlabel(f"{'xyz'[a]} [m]")
+    ax.set_ylabel(f"{'xyz'[b]} [m]")
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend()
     ax.set_title(f"{title}: top view")
