@@ -205,3 +205,22 @@ def test_eval_command_errors(tmp_path, cli, video):
     assert out.returncode == 2 and "nothing to evaluate" in out.stderr and "Traceback" not in out.stderr
     out = cli("eval", run, "--gt", tmp_path / "nowhere")
     assert out.returncode == 2 and "ground-truth folder not found" in out.stderr
+
+
+def test_eval_shifts_a_videos_timestamps_onto_the_ground_truth(tmp_path, cli):
+    from conftest import write_video
+
+    video = write_video(tmp_path / "v.mp4", 30, fps=15.0)
+    run = tmp_path / "run"
+    cli("process", video, "-o", run, "--until", "ingest", check=0)
+    stamps, gt = make_gt(n=30)  # ground truth stamped from 1.0 s at 15 Hz
+    gt_dir = tmp_path / "gt"
+    gt_dir.mkdir()
+    write_trajectory(gt_dir / "groundtruth.txt", stamps, gt)
+    (run / "track").mkdir()
+    np.savez(run / "track" / "poses.npz", poses=gt, timestamps=np.arange(30) / 15.0, keyframes=np.arange(3), metric=True)
+    cli("eval", run, "--gt", gt_dir, check=0)
+    result = json.loads((run / "eval.json").read_text())
+    assert result["ate_pairs"] == 30 and result["ate_rmse_m"] < 1e-9  # frame i pairs with ground-truth pose i
+    cli("eval", run, "--gt", gt_dir, "--offset", "0", check=0)
+    assert json.loads((run / "eval.json").read_text())["ate_rmse_m"] > 0.01  # unshifted pairs are wrong
