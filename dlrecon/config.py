@@ -62,6 +62,7 @@ class PrecomputeConfig:
 class TrackConfig:
     use_probability: bool = True                 # ablation switch: weight BA residuals by (1 - P)
     sigma: float = param(1.0, min=1e-6)          # sigma: Sampson error scale in pixels for the chi-square CDF
+    use_feedback: bool = False                   # read RUN/map/prob_post (the map's P_post) instead of the flow-based P (dlrecon process --feedback)
 
 
 @dataclass
@@ -76,6 +77,28 @@ class MapConfig:
     gamma: float = param(0.5, min=0.0)                 # gamma: power scaling of the rendered probability
     use_pixel_probability: bool = True                 # ablation: (1 - P) weighting of the loss
     use_pruning: bool = True                           # ablation: object-level pruning
+    # --- not in the paper: how this CPU implementation runs the map stage
+    resolution_scale: float = param(0.5, min=0.05, max=1.0)  # mapping resolution as a share of the working resolution
+    depth_source: str = param("auto", choices=("auto", "ingest", "precompute", "track"))  # auto: metric first, else BA depth
+    seed_stride: int = param(2, min=1)                 # new Gaussians on every n-th mapping pixel
+    seed_alpha: float = param(0.5, min=0.0, max=1.0)   # seed where the map renders alpha below this ...
+    seed_depth_ratio: float = param(0.9, min=0.0, max=1.0)  # ... or where the observed depth < ratio x rendered depth
+    init_opacity: float = param(0.5, min=0.01, max=0.99)
+    window_size: int = param(3, min=1)                 # covisible keyframes optimised together
+    min_iters: int = param(5, min=1)                   # per window, before the tau_var stop may fire
+    max_iters: int = param(20, min=1)                  # per window: iteration cap
+    var_history: int = param(5, min=2)                 # recent losses whose relative variance is tested against tau_var
+    final_iters: int = param(60, min=0)                # final pass over all keyframes (window_size random keyframes each)
+    densify_every: int = param(10, min=1)              # iterations between densify/prune rounds
+    densify_grad: float = param(0.0002, min=0.0)       # 3DGS screen-space gradient threshold
+    min_opacity: float = param(0.005, min=0.0, max=1.0)
+    max_gaussians: int = param(300000, min=1)
+    lr_means: float = param(0.0005, min=0.0)           # metres per step (scaled by the scene's depth)
+    lr_log_scales: float = param(0.005, min=0.0)
+    lr_quats: float = param(0.001, min=0.0)
+    lr_opacity: float = param(0.05, min=0.0)
+    lr_colors: float = param(0.01, min=0.0)
+    threads: int = param(0, min=0)                     # torch threads; 0 = all cores
 
 
 @dataclass

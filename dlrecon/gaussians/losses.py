@@ -1,0 +1,71 @@
+"""The mapping loss of DL-SLAM (SPEC.md, stage map):
+
+    (1 - P) (lambda_c L_color + (1 - lambda_c) L_depth) + lambda_reg L_iso
+    L_color = (1 - lambda_ssim) |C^ - C|_1 + lambda_ssim (1 - SSIM(C^, C))
+    L_depth = |D^ - D~|_1,   L_iso = mean_i |s_i - mean(s_i)|_1
+
+The photometric and depth terms are per-pixel maps, weighted by (1 - P) and
+averaged over the image; the depth term counts only pixels with a measurement.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+SSIM_WINDOW = 11  # Gaussian window of the usual SSIM (Wang et al. 2004)
+SSIM_SIGMA = 1.5
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
+
+
+def _gauss_window(dtype: torch.dtype) -> Tensor:
+    x = torch.arange(SSIM_WINDOW, dtype=dtype) - (SSIM_WINDOW - 1) / 2
+    g = torch.exp(-(x**2) / (2 * SSIM_SIGMA**2))
+    g = g / g.sum()
+    return g
+
+
+def ssim_map(a: Tensor, b: Tensor) -> Tensor:  # [H, W, 3], [H, W, 3] in [0, 1] -> [H, W]
+    """Per-pixel SSIM averaged over the channels (separable Gaussian window, replicate borders)."""
+    if a.shape != b.shape or a.dim() != 3:
+        raise ValueError(f"ssim_map needs two [H, W, C] images, got {list(a.shape)} and {list(b.shape)}")
+    c = a.shape[2]
+    g = _gauss_window(a.dtype)
+    x = torch.stack([a, b, a * a, b * b, a * b]).permute(0, 3, 1, 2).reshape(1, 5 * c, *a.shape[:2])
+    pad = SSIM_WINDOW // 2
+    x = F.pad(x, (pad, pad, pad, pad), mode="replicate")
+    x = F.conv2d(x, g.view(1, 1, 1, -1).expand(5 * c, 1, 1, -1), groups=5 * c)
+    x = F.conv2d(x, g.view(1, 1, -1, 1).expand(5 * c, 1, -1, 1), groups=5 * c)
+    mu_a, mu_b, e_aa, e_bb, e_ab = x.reshape(5, c, *a.shape[:2])
+    var_a, var_b, cov = e_aa - mu_a**2, e_bb - mu_b**2, e_ab - mu_a * mu_b
+    s = ((2 * mu_a * mu_b + SSIM_C1) * (2 * cov + SSIM_C2)) / ((mu_a**2 + mu_b**2 + SSIM_C1) * (var_a + var_b + SSIM_C2))
+    return s.mean(0)
+
+
+def iso_loss(log_scales: Tensor) -> Tensor:  # [N, 3] -> scalar
+    """L_iso: mean over Gaussians of |s_i - mean(s_i)|_1 (scales in metres; MonoGS's isotropy term)."""
+    if log_scales.shape[0] == 0:
+        return log_scales.sum()
+    s = torch.exp(log_scales)
+    return (s - s.mean(dim=1, keepdim=True)).abs().sum(dim=1).mean()
+
+
+def mapping_loss(
+    color: Tensor,  # [H, W, 3] rendered
+    depth: Tensor,  # [H, W] rendered (sum d_i a_i T_i)
+    target_color: Tensor,  # [H, W, 3]
+    target_depth: Tensor | None,  # [H, W], 0 = no measurement; None = no depth term
+    weight: Tensor,  # [H, W] the (1 - P) weight (ones for the ablation)
+    lambda_c: float,
+    lambda_ssim: float,
+) -> Tensor:
+    """The image part of the loss (everything but lambda_reg L_iso), a scalar."""
+    l1 = (color - target_color).abs().mean(dim=2)
+    l_color = (1 - lambda_ssim) * l1 + lambda_ssim * (1 - ssim_map(color, target_color))
+    if target_depth is None:
+        return (weight * l_color).mean()
+    valid = (target_depth > 0).to(depth.dtype)
+    l_depth = (depth - target_depth).abs() * valid
+    return (weight * (lambda_c * l_color + (1 - lambda_c) * l_depth)).mean()

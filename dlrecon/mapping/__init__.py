@@ -1,0 +1,1 @@
+"""Mapping: keyframe inputs, seeding, the window optimiser, object-level pruning and the feedback loop."""

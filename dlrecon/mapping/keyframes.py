@@ -1,0 +1,134 @@
+"""What the map stage reads: keyframes with pose, colour, depth, P_k and L_k, at the mapping resolution.
+
+Artifacts (docs/ARTIFACTS.md): `ingest/` (frames, intrinsics, optional metric depth),
+`precompute/` (labels, objects.json, optional depth EXR) and `track/` (poses.npz,
+prob/*.exr, depth/*.exr at the BA grid).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+from dlrecon.errors import DlreconError
+from dlrecon.geometry.camera import Intrinsics
+from dlrecon.gaussians import Camera
+from dlrecon.io.exr import read_exr_channel
+from dlrecon.io.frames import FrameSet, frame_name
+
+log = logging.getLogger("dlrecon")
+
+
+@dataclass
+class Keyframe:
+    """One keyframe. Mapping-resolution tensors are [h, w]; `*_full` arrays are at the working resolution [H, W]."""
+
+    ordinal: int  # k, position in the keyframe list
+    frame: int  # ingested frame index
+    c2w: np.ndarray  # [4, 4] float64 camera-to-world
+    rgb: Tensor  # [h, w, 3] float32 in [0, 1]
+    depth: Tensor  # [h, w] float32, 0 = no depth (units of the poses)
+    prob: Tensor  # [h, w] float32 P_k
+    label: Tensor  # [h, w] int64 L_k (0 = none)
+    prob_full: np.ndarray  # [H, W] float32 P_k
+    label_full: np.ndarray  # [H, W] int64
+
+
+@dataclass
+class MapInputs:
+    keyframes: list[Keyframe]
+    intrinsics: Intrinsics  # working resolution
+    map_intrinsics: Intrinsics  # mapping resolution
+    depth_source: str  # ingest | precompute | track
+    metric: bool
+    classes: dict[int, str] = field(default_factory=dict)
+
+
+def camera_for(c2w: np.ndarray, intr: Intrinsics) -> Camera:
+    """Rasterizer camera of a pose (camera-to-world) and OpenCV intrinsics (centres at integers -> +0.5)."""
+    w2c = torch.from_numpy(np.linalg.inv(c2w)).float()
+    return Camera(viewmat=w2c, fx=intr.fx, fy=intr.fy, cx=intr.cx + 0.5, cy=intr.cy + 0.5,
+                  width=intr.width, height=intr.height)
+
+
+def _read_label(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DlreconError(f"cannot read label map {path}")
+    return img.astype(np.int64)
+
+
+def choose_depth_source(wanted: str, frames: FrameSet, precompute_dir: Path, track_dir: Path, metric: bool) -> str:
+    """The depth the map uses: `auto` takes measured depth (ingest), then a depth model's (precompute),
+    when the poses are metric; otherwise the BA depth of the track stage, which shares the poses' scale."""
+    have = {
+        "ingest": frames.has_depth,
+        "precompute": (precompute_dir / "depth").is_dir(),
+        "track": (track_dir / "depth").is_dir(),
+    }
+    if wanted != "auto":
+        if not have[wanted]:
+            raise DlreconError(f"map.depth_source={wanted}: the {wanted} stage wrote no depth")
+        if wanted != "track" and not metric:
+            log.warning("map: %s depth is metric but the track poses are up to scale", wanted)
+        return wanted
+    order = ["ingest", "precompute", "track"] if metric else ["track"]
+    for name in order:
+        if have[name]:
+            return name
+    raise DlreconError("map: no depth available (no ingest/precompute depth and no track/depth)")
+
+
+def load_inputs(ingest_dir: Path, precompute_dir: Path, track_dir: Path, scale: float,
+                depth_source: str = "auto") -> MapInputs:
+    """Read every keyframe, resized to `scale` x the working resolution."""
+    frames = FrameSet(ingest_dir)
+    try:
+        poses_npz = np.load(track_dir / "poses.npz")
+    except FileNotFoundError:
+        raise DlreconError(f"{track_dir} has no poses.npz: run the track stage first") from None
+    poses = poses_npz["poses"]
+    kf_frames = [int(i) for i in poses_npz["keyframes"]]
+    metric = bool(poses_npz["metric"]) if "metric" in poses_npz else False
+    source = choose_depth_source(depth_source, frames, precompute_dir, track_dir, metric)
+    intr = frames.intrinsics
+    w, h = max(8, round(frames.width * scale)), max(8, round(frames.height * scale))
+    mintr = intr.scaled(w, h)
+    classes = {}
+    obj_file = precompute_dir / "objects.json"
+    if obj_file.exists():
+        classes = {int(k): str(v.get("class", "unknown")) for k, v in json.loads(obj_file.read_text()).items()}
+
+    kfs = []
+    for k, f in enumerate(kf_frames):
+        rgb = cv2.resize(frames.rgb(f), (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+        if source == "ingest":
+            depth = frames.depth(f)
+        elif source == "precompute":
+            depth = read_exr_channel(precompute_dir / "depth" / frame_name(f, "exr"), "Z")
+        else:
+            depth = read_exr_channel(track_dir / "depth" / frame_name(f, "exr"), "Z")
+        depth = np.nan_to_num(depth.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+        if depth.shape != (h, w):
+            interp = cv2.INTER_LINEAR if depth.shape[0] < h else cv2.INTER_NEAREST
+            valid = cv2.resize((depth > 0).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+            depth = cv2.resize(depth, (w, h), interpolation=interp) * valid
+        prob_path = track_dir / "prob" / frame_name(f, "exr")
+        prob_full = read_exr_channel(prob_path, "P") if prob_path.exists() else np.zeros((frames.height, frames.width), np.float32)
+        prob_full = np.clip(np.nan_to_num(prob_full), 0.0, 1.0).astype(np.float32)
+        label_path = precompute_dir / "labels" / frame_name(f, "png")
+        label_full = _read_label(label_path) if label_path.exists() else np.zeros((frames.height, frames.width), np.int64)
+        prob = cv2.resize(prob_full, (w, h), interpolation=cv2.INTER_LINEAR)
+        label = cv2.resize(label_full.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST).astype(np.int64)
+        kfs.append(Keyframe(k, f, poses[f].astype(np.float64), torch.from_numpy(rgb), torch.from_numpy(depth),
+                            torch.from_numpy(prob), torch.from_numpy(label), prob_full, label_full))
+    if not kfs:
+        raise DlreconError(f"{track_dir}/poses.npz lists no keyframes")
+    return MapInputs(kfs, intr, mintr, source, metric, classes)

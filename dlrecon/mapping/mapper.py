@@ -1,0 +1,235 @@
+"""The incremental mapper: for each keyframe, grow, optimise a covisible window, feed the map's
+probability back to the pixels and the Gaussians, and prune confirmed dynamic objects; then a final
+pass over all keyframes.
+
+Per keyframe k (poses stay as tracked):
+1. render the map at k; seed Gaussians where it is empty or behind the observation (`seeding`);
+2. optimise k and its most covisible earlier keyframes with the DL-SLAM loss until the relative
+   variance of the recent window losses drops below tau_var (or the iteration cap);
+3. feedback: P^_k rendered, P' = P^_k ** gamma, P_post = Bayes(P', P_k); visible Gaussians whose
+   centres are not occluded take p_i = P_post at their pixel; pixels of objects already in the
+   global dynamic set get P_post = 1 (the map removed them as dynamic, so it renders none there);
+4. object level: p_o from recency weights; confirmed objects lose all their Gaussians and seed no more.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+from dlrecon.config import MapConfig
+from dlrecon.gaussians import rasterize
+from dlrecon.gaussians.densify import DensifyRule, GradientStats, densify_and_prune
+from dlrecon.gaussians.losses import iso_loss, mapping_loss
+from dlrecon.gaussians.model import GaussianMap
+from dlrecon.probability.object_level import DynamicObjectSet, bayes_fuse, object_probabilities, power_scale
+
+from .keyframes import Keyframe, MapInputs, camera_for
+from .seeding import covisibility, sample_points, seed_gaussians, seed_mask
+
+log = logging.getLogger("dlrecon")
+
+COVIS_POINTS = 300  # depth samples per keyframe for the covisibility test
+OCCLUSION_SLACK = 1.1  # a Gaussian centre within 10% of the rendered surface depth counts as seen
+
+
+@dataclass
+class Removal:
+    id: int
+    cls: str
+    confirmed_keyframe: int  # keyframe ordinal
+    confirmed_frame: int
+    gaussians_removed: int
+
+
+@dataclass
+class MapResult:
+    gmap: GaussianMap
+    prob_post: dict[int, np.ndarray]  # frame -> [H, W] P_post
+    removals: list[Removal]
+    losses: list[dict]  # {"keyframe", "iter", "loss"}
+    object_probs: list[dict]  # {"keyframe", "p": {id: p_o}}
+    seconds_per_keyframe: list[float]
+    final_seconds: float
+    stats: dict = field(default_factory=dict)
+
+
+class Mapper:
+    def __init__(self, inputs: MapInputs, cfg: MapConfig, seed: int = 0):
+        self.inputs = inputs
+        self.cfg = cfg
+        self.intr = inputs.map_intrinsics
+        depths = torch.cat([kf.depth[kf.depth > 0] for kf in inputs.keyframes[:1]])
+        self.scene_scale = float(depths.median()) if depths.numel() else 1.0
+        s = self.scene_scale
+        self.gmap = GaussianMap({
+            "means": cfg.lr_means * s, "log_scales": cfg.lr_log_scales, "quats": cfg.lr_quats,
+            "opacity_logits": cfg.lr_opacity, "colors": cfg.lr_colors,
+        })
+        self.rule = DensifyRule(grad_threshold=cfg.densify_grad, dense_extent=0.01 * s, min_opacity=cfg.min_opacity,
+                                max_scale=0.2 * s, max_gaussians=cfg.max_gaussians)
+        self.dynamic = DynamicObjectSet(cfg.tau_prune, cfg.confirm_keyframes)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.points = [sample_points(kf, self.intr, COVIS_POINTS) for kf in inputs.keyframes]
+        self.result = MapResult(self.gmap, {}, [], [], [], [], 0.0)
+
+    # ----- rendering
+    def render(self, kf: Keyframe, intr=None, extras: bool = False, labels: bool = False, grad: bool = False):
+        g = self.gmap.params
+        cam = camera_for(kf.c2w, intr or self.intr)
+        with torch.set_grad_enabled(grad):
+            return rasterize(g["means"], g["log_scales"], g["quats"], g["opacity_logits"], g["colors"], cam,
+                             extras=self.gmap.attrs["prob"][:, None] if extras else None,
+                             labels=self.gmap.attrs["label"] if labels else None)
+
+    # ----- steps
+    def grow(self, kf: Keyframe) -> int:
+        alpha = depth = None
+        if len(self.gmap):
+            out = self.render(kf)
+            alpha, depth = out.alpha, out.depth
+        skip = set(self.dynamic.confirmed) if self.cfg.use_pruning else set()
+        mask = seed_mask(kf, alpha, depth, self.cfg.seed_stride, self.cfg.seed_alpha, self.cfg.seed_depth_ratio, skip)
+        new = seed_gaussians(kf, self.intr, mask, self.cfg.seed_stride, self.cfg.init_opacity)
+        self.gmap.add(**new)
+        return int(mask.sum())
+
+    def window(self, k: int) -> list[Keyframe]:
+        """Keyframe k and its window_size - 1 most covisible earlier keyframes."""
+        kfs = self.inputs.keyframes
+        scores = [(covisibility(self.points[k], kfs[j].c2w, self.intr), j) for j in range(k)]
+        scores = sorted((s for s in scores if s[0] > 0), key=lambda t: (-t[0], -t[1]))
+        return [kfs[k]] + [kfs[j] for _, j in scores[: self.cfg.window_size - 1]]
+
+    def _weight(self, kf: Keyframe) -> Tensor:
+        return (1.0 - kf.prob) if self.cfg.use_pixel_probability else torch.ones_like(kf.prob)
+
+    def optimise(self, window: list[Keyframe], max_iters: int, min_iters: int, tag, densify_until: int | None = None,
+                 resample: bool = False) -> int:
+        """Adam steps on the summed window loss; returns the number of iterations run."""
+        cfg = self.cfg
+        stats = GradientStats(len(self.gmap))
+        recent: list[float] = []
+        densify_until = max_iters if densify_until is None else densify_until
+        it = 0
+        for it in range(1, max_iters + 1):
+            if not len(self.gmap):
+                break
+            views = window
+            if resample:  # final pass: a random batch of all keyframes
+                pick = self.rng.choice(len(window), min(cfg.window_size, len(window)), replace=False)
+                views = [window[i] for i in pick]
+            self.gmap.optimizer.zero_grad(set_to_none=True)
+            total = 0.0
+            for kf in views:
+                out = self.render(kf, grad=True)
+                loss = mapping_loss(out.color, out.depth, kf.rgb, kf.depth, self._weight(kf),
+                                    cfg.lambda_c, cfg.lambda_ssim) / len(views)
+                loss.backward()
+                stats.add(out.means2d.grad, out.visible, self.intr.width, self.intr.height)
+                total += float(loss)
+            reg = cfg.lambda_reg * iso_loss(self.gmap.params["log_scales"])
+            reg.backward()
+            total += float(reg)
+            self.gmap.optimizer.step()
+            self.result.losses.append({"keyframe": tag, "iter": it, "loss": total})
+            recent.append(total)
+            if it % cfg.densify_every == 0 and it <= densify_until:
+                densify_and_prune(self.gmap, stats, self.rule, self.generator)
+            if it >= min_iters and len(recent) >= cfg.var_history:
+                r = np.array(recent[-cfg.var_history:])
+                if r.var() / max(r.mean() ** 2, 1e-12) < cfg.tau_var:
+                    break
+        return it
+
+    def feedback(self, kf: Keyframe) -> np.ndarray:
+        """P_post at the working resolution ([H, W]); also updates p_i of the Gaussians seen at kf."""
+        cfg = self.cfg
+        confirmed = sorted(self.dynamic.confirmed) if cfg.use_pruning else []
+        if len(self.gmap):
+            out = self.render(kf, extras=True)
+            p_map = power_scale(out.extras[..., 0], cfg.gamma)
+        else:
+            out, p_map = None, torch.zeros_like(kf.prob)
+        post = bayes_fuse(p_map, kf.prob)
+        if confirmed:
+            post = torch.where(torch.isin(kf.label, torch.tensor(confirmed)), torch.ones_like(post), post)
+        if out is not None:
+            self._update_gaussian_probs(kf, out, post)
+        full_h, full_w = kf.prob_full.shape
+        p_full = cv2.resize(p_map.numpy().astype(np.float32), (full_w, full_h), interpolation=cv2.INTER_LINEAR)
+        post_full = bayes_fuse(p_full, kf.prob_full).astype(np.float32)
+        if confirmed:
+            post_full[np.isin(kf.label_full, confirmed)] = 1.0
+        return post_full
+
+    def _update_gaussian_probs(self, kf: Keyframe, out, post: Tensor) -> None:
+        """p_i <- P_post at the pixel of each visible, unoccluded Gaussian centre."""
+        h, w = post.shape
+        means = self.gmap.params["means"].detach()
+        w2c = torch.from_numpy(np.linalg.inv(kf.c2w)).float()
+        p = means @ w2c[:3, :3].T + w2c[:3, 3]
+        z = p[:, 2]
+        ok = out.visible & (z > 1e-3)
+        zs = torch.where(ok, z, torch.ones_like(z))
+        u = torch.floor(self.intr.fx * p[:, 0] / zs + self.intr.cx + 0.5).long()
+        v = torch.floor(self.intr.fy * p[:, 1] / zs + self.intr.cy + 0.5).long()
+        ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        idx = torch.nonzero(ok).squeeze(1)
+        uu, vv = u[idx], v[idx]
+        surface = (out.depth / out.alpha.clamp(min=1e-6))[vv, uu]
+        front = z[idx] <= surface * OCCLUSION_SLACK
+        idx, uu, vv = idx[front], uu[front], vv[front]
+        self.gmap.attrs["prob"][idx] = post[vv, uu].float()
+
+    def prune_objects(self, kf: Keyframe) -> None:
+        a = self.gmap.attrs
+        p_o = object_probabilities(a["prob"], a["label"], a["created_kf"], kf.ordinal, self.cfg.delta)
+        self.result.object_probs.append({"keyframe": kf.ordinal, "frame": kf.frame, "p": {str(o): round(p, 4) for o, p in p_o.items()}})
+        if not self.cfg.use_pruning:
+            return
+        for o in self.dynamic.update(kf.ordinal, p_o):
+            removed = self.gmap.remove(self.gmap.attrs["label"] == o)
+            cls = self.inputs.classes.get(o, "unknown")
+            self.result.removals.append(Removal(o, cls, kf.ordinal, kf.frame, removed))
+            log.info("map: object %d (%s) confirmed dynamic at keyframe %d (frame %d); %d Gaussians removed",
+                     o, cls, kf.ordinal, kf.frame, removed)
+
+    # ----- the whole run
+    def run(self, progress: Callable[[Iterable, int, str], Iterable] = lambda it, total, desc: it) -> MapResult:
+        cfg = self.cfg
+        kfs = self.inputs.keyframes
+        for kf in progress(kfs, len(kfs), "map"):
+            t0 = time.perf_counter()
+            self.grow(kf)
+            self.optimise(self.window(kf.ordinal), cfg.max_iters, cfg.min_iters, kf.ordinal)
+            self.result.prob_post[kf.frame] = self.feedback(kf)
+            self.prune_objects(kf)
+            self.result.seconds_per_keyframe.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        if cfg.final_iters and len(kfs):
+            self.optimise(kfs, cfg.final_iters, cfg.final_iters, "final", densify_until=(2 * cfg.final_iters) // 3,
+                          resample=True)
+            if len(self.gmap):  # a last opacity prune; nothing is densified after it
+                self.gmap.remove(self.gmap.opacities < cfg.min_opacity)
+        self.result.final_seconds = time.perf_counter() - t0
+        self.result.stats = {"gaussians": len(self.gmap), "scene_scale": self.scene_scale}
+        return self.result
+
+
+def label_colors(labels: np.ndarray) -> np.ndarray:
+    """[H, W] int ids -> [H, W, 3] uint8 colours (0 black), stable per id."""
+    ids = labels.astype(np.int64)
+    rng = (ids * 2654435761) % (2**32)
+    rgb = np.stack([(rng >> 0) & 255, (rng >> 8) & 255, (rng >> 16) & 255], -1).astype(np.uint8)
+    rgb[ids == 0] = 0
+    return rgb

@@ -1,0 +1,1 @@
+"""Dynamic probability: pixel level (track) and object level, Bayesian fusion (map)."""
