@@ -98,7 +98,7 @@ class MapConfig:
     lr_quats: float = param(0.001, min=0.0)
     lr_opacity: float = param(0.05, min=0.0)
     lr_colors: float = param(0.01, min=0.0)
-    threads: int = param(0, min=0)                     # torch threads; 0 = all cores
+    threads: int = param(1, min=0)                     # torch + OpenMP threads; 0 = all cores (1 was ~10x faster on a busy 2-core machine)
 
 
 @dataclass

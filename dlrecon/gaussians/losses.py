@@ -11,7 +11,6 @@ averaged over the image; the depth term counts only pixels with a measurement.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 SSIM_WINDOW = 11  # Gaussian window of the usual SSIM (Wang et al. 2004)
@@ -20,25 +19,38 @@ SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
 
 
-def _gauss_window(dtype: torch.dtype) -> Tensor:
-    x = torch.arange(SSIM_WINDOW, dtype=dtype) - (SSIM_WINDOW - 1) / 2
+def _blur_matrix(n: int, dtype: torch.dtype) -> Tensor:  # [n, n]
+    """The 1D Gaussian window as a banded matrix, replicate borders folded in: blur(x) = B @ x."""
+    x = torch.arange(SSIM_WINDOW, dtype=torch.float64) - (SSIM_WINDOW - 1) / 2
     g = torch.exp(-(x**2) / (2 * SSIM_SIGMA**2))
     g = g / g.sum()
-    return g
+    rows = torch.arange(n)[:, None].expand(n, SSIM_WINDOW)
+    cols = (rows + torch.arange(SSIM_WINDOW)[None] - SSIM_WINDOW // 2).clamp(0, n - 1)
+    b = torch.zeros((n, n), dtype=torch.float64)
+    b.index_put_((rows.reshape(-1), cols.reshape(-1)), g.repeat(n), accumulate=True)
+    return b.to(dtype)
+
+
+_BLUR_CACHE: dict[tuple, Tensor] = {}
+
+
+def _blur(n: int, dtype: torch.dtype) -> Tensor:
+    key = (n, dtype)
+    if key not in _BLUR_CACHE:
+        _BLUR_CACHE[key] = _blur_matrix(n, dtype)
+    return _BLUR_CACHE[key]
 
 
 def ssim_map(a: Tensor, b: Tensor) -> Tensor:  # [H, W, 3], [H, W, 3] in [0, 1] -> [H, W]
-    """Per-pixel SSIM averaged over the channels (separable Gaussian window, replicate borders)."""
+    """Per-pixel SSIM averaged over the channels (separable Gaussian window as two matrix products,
+    replicate borders)."""
     if a.shape != b.shape or a.dim() != 3:
         raise ValueError(f"ssim_map needs two [H, W, C] images, got {list(a.shape)} and {list(b.shape)}")
-    c = a.shape[2]
-    g = _gauss_window(a.dtype)
-    x = torch.stack([a, b, a * a, b * b, a * b]).permute(0, 3, 1, 2).reshape(1, 5 * c, *a.shape[:2])
-    pad = SSIM_WINDOW // 2
-    x = F.pad(x, (pad, pad, pad, pad), mode="replicate")
-    x = F.conv2d(x, g.view(1, 1, 1, -1).expand(5 * c, 1, 1, -1), groups=5 * c)
-    x = F.conv2d(x, g.view(1, 1, -1, 1).expand(5 * c, 1, -1, 1), groups=5 * c)
-    mu_a, mu_b, e_aa, e_bb, e_ab = x.reshape(5, c, *a.shape[:2])
+    h, w, c = a.shape
+    by, bx = _blur(h, a.dtype), _blur(w, a.dtype)
+    x = torch.stack([a, b, a * a, b * b, a * b]).permute(0, 3, 1, 2)  # [5, C, H, W]
+    x = by @ x @ bx.T
+    mu_a, mu_b, e_aa, e_bb, e_ab = x
     var_a, var_b, cov = e_aa - mu_a**2, e_bb - mu_b**2, e_ab - mu_a * mu_b
     s = ((2 * mu_a * mu_b + SSIM_C1) * (2 * cov + SSIM_C2)) / ((mu_a**2 + mu_b**2 + SSIM_C1) * (var_a + var_b + SSIM_C2))
     return s.mean(0)

@@ -60,6 +60,7 @@ class MapResult:
     seconds_per_keyframe: list[float]
     final_seconds: float
     stats: dict = field(default_factory=dict)
+    mapper: "Mapper | None" = None  # the mapper that made it (renders the final map)
 
 
 class Mapper:
@@ -80,7 +81,7 @@ class Mapper:
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.points = [sample_points(kf, self.intr, COVIS_POINTS) for kf in inputs.keyframes]
-        self.result = MapResult(self.gmap, {}, [], [], [], [], 0.0)
+        self.result = MapResult(self.gmap, {}, [], [], [], [], 0.0, mapper=self)
 
     # ----- rendering
     def render(self, kf: Keyframe, intr=None, extras: bool = False, labels: bool = False, grad: bool = False):
@@ -136,10 +137,10 @@ class Mapper:
                                     cfg.lambda_c, cfg.lambda_ssim) / len(views)
                 loss.backward()
                 stats.add(out.means2d.grad, out.visible, self.intr.width, self.intr.height)
-                total += float(loss)
+                total += float(loss.detach())
             reg = cfg.lambda_reg * iso_loss(self.gmap.params["log_scales"])
             reg.backward()
-            total += float(reg)
+            total += float(reg.detach())
             self.gmap.optimizer.step()
             self.result.losses.append({"keyframe": tag, "iter": it, "loss": total})
             recent.append(total)

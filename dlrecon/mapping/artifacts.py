@@ -1,0 +1,91 @@
+"""Writing the `map/` artifact folder (docs/ARTIFACTS.md) from a `MapResult`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from dlrecon.io.exr import write_exr  # noqa: E402
+from dlrecon.io.frames import FrameSet, frame_name  # noqa: E402
+
+from .keyframes import MapInputs  # noqa: E402
+from .mapper import MapResult, Mapper, label_colors  # noqa: E402
+
+PREVIEW_KEYFRAMES = 4
+
+
+def _png(path: Path, rgb: np.ndarray) -> None:
+    img = rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    cv2.imwrite(str(path), img)
+
+
+def _u8(x: np.ndarray) -> np.ndarray:
+    return (np.clip(x, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
+
+
+def _heat(p: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(cv2.applyColorMap(_u8(p), cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
+
+
+def render_working(mapper: Mapper, kf) -> dict[str, np.ndarray]:
+    """The final map at a keyframe, at the working resolution: colour, probability, labels."""
+    out = mapper.render(kf, intr=mapper.inputs.intrinsics, extras=True, labels=True)
+    return {"color": out.color.numpy(), "prob": out.extras[..., 0].numpy(), "label": out.label.numpy(),
+            "alpha": out.alpha.numpy()}
+
+
+def write_map_artifacts(out: Path, result: MapResult, inputs: MapInputs, frames: FrameSet,
+                        mapper: Mapper | None = None) -> dict:
+    """Write gaussians.npz, dynamic_objects.json, prob_post/, renders/, previews and loss curves; a summary."""
+    out = Path(out)
+    mapper = mapper or result.mapper
+    result.gmap.save(out / "gaussians.npz")
+    (out / "dynamic_objects.json").write_text(json.dumps([
+        {"id": r.id, "class": r.cls, "confirmed_keyframe": r.confirmed_keyframe, "confirmed_frame": r.confirmed_frame,
+         "gaussians_removed": r.gaussians_removed} for r in result.removals], indent=1))
+    (out / "prob_post").mkdir()
+    for f, post in result.prob_post.items():
+        write_exr(out / "prob_post" / frame_name(f, "exr"), {"P": post})
+        _png(out / "prob_post" / frame_name(f, "png"), _heat(post))
+    (out / "renders").mkdir()
+    kfs = inputs.keyframes
+    pick = set(np.linspace(0, len(kfs) - 1, min(PREVIEW_KEYFRAMES, len(kfs))).round().astype(int).tolist())
+    rows = []
+    with torch.no_grad():
+        for kf in kfs:
+            r = render_working(mapper, kf)
+            _png(out / "renders" / frame_name(kf.frame, "png"), _u8(r["color"]))
+            if kf.ordinal in pick:
+                rows.append(np.concatenate([frames.rgb(kf.frame), _u8(r["color"]), _heat(r["prob"]),
+                                            _heat(result.prob_post[kf.frame]), label_colors(r["label"])], axis=1))
+    if rows:
+        _png(out / "preview.png", np.concatenate(rows, axis=0))  # input | render | P^ | P_post | rendered labels
+    (out / "losses.json").write_text(json.dumps(result.losses))
+    (out / "object_probability.json").write_text(json.dumps(result.object_probs))
+    fig, ax = plt.subplots(figsize=(8, 3))
+    ax.plot([x["loss"] for x in result.losses], lw=0.8)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration (all windows, then the final pass)")
+    ax.set_ylabel("loss")
+    fig.tight_layout()
+    fig.savefig(out / "losses.png", dpi=80)
+    plt.close(fig)
+    spk = result.seconds_per_keyframe
+    return {
+        "gaussians": len(result.gmap),
+        "keyframes": len(kfs),
+        "dynamic_objects": [r.id for r in result.removals],
+        "gaussians_removed": int(sum(r.gaussians_removed for r in result.removals)),
+        "seconds_per_keyframe": round(float(np.mean(spk)) if spk else 0.0, 3),
+        "final_pass_s": round(result.final_seconds, 2),
+        "map_resolution": [inputs.map_intrinsics.width, inputs.map_intrinsics.height],
+        "model_mb": round((out / "gaussians.npz").stat().st_size / 2**20, 3),
+    }

@@ -1,0 +1,39 @@
+"""Stage `map`: the Gaussian map with per-Gaussian probability and label, object-level pruning and the
+feedback P_post (dlrecon/mapping)."""
+
+from __future__ import annotations
+
+import logging
+import os
+
+import torch
+
+from dlrecon.io.frames import FrameSet
+from dlrecon.mapping.artifacts import write_map_artifacts
+from dlrecon.mapping.keyframes import load_inputs
+from dlrecon.mapping.mapper import Mapper
+from dlrecon.progress import progress
+from pipelines.runner import Stage, StageContext
+
+log = logging.getLogger("dlrecon")
+
+
+def run(ctx: StageContext) -> dict:
+    cfg = ctx.config.map
+    torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
+    inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], cfg.resolution_scale,
+                         cfg.depth_source)
+    mi = inputs.map_intrinsics
+    log.info("map: %d keyframes at %dx%d (mapping resolution), depth from %s%s", len(inputs.keyframes), mi.width,
+             mi.height, inputs.depth_source, "" if inputs.metric else " (poses up to scale)")
+    result = Mapper(inputs, cfg).run(progress)
+    frames = FrameSet(ctx.inputs["ingest"])
+    summary = write_map_artifacts(ctx.out, result, inputs, frames)
+    summary["depth_source"] = inputs.depth_source
+    log.info("map: %d Gaussians, %d dynamic objects removed, %.2f s per keyframe", summary["gaussians"],
+             len(result.removals), summary["seconds_per_keyframe"])
+    return summary
+
+
+STAGE = Stage("map", inputs=("ingest", "precompute", "track"), sections=("map",), run=run,
+              summary="Gaussian map with probability and labels, dynamic objects pruned, P_post feedback maps")
