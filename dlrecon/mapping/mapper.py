@@ -7,8 +7,9 @@ Per keyframe k (poses stay as tracked):
 2. optimise k and its most covisible earlier keyframes with the DL-SLAM loss until the relative
    variance of the recent window losses drops below tau_var (or the iteration cap);
 3. feedback: P^_k rendered, P' = P^_k ** gamma, P_post = Bayes(P', P_k); visible Gaussians whose
-   centres are not occluded take p_i = P_post at their pixel; pixels of objects already in the
-   global dynamic set get P_post = 1 (the map removed them as dynamic, so it renders none there);
+   centres are not occluded and land on their own label take p_i = P_post at their pixel; in the
+   written P_post, pixels of objects already in the global dynamic set are 1 (the map removed them
+   as dynamic, so it renders nothing dynamic there);
 4. object level: p_o from recency weights; confirmed objects lose all their Gaussians and seed no more.
 """
 
@@ -162,8 +163,6 @@ class Mapper:
         else:
             out, p_map = None, torch.zeros_like(kf.prob)
         post = bayes_fuse(p_map, kf.prob)
-        if confirmed:
-            post = torch.where(torch.isin(kf.label, torch.tensor(confirmed)), torch.ones_like(post), post)
         if out is not None:
             self._update_gaussian_probs(kf, out, post)
         full_h, full_w = kf.prob_full.shape
@@ -174,7 +173,9 @@ class Mapper:
         return post_full
 
     def _update_gaussian_probs(self, kf: Keyframe, out, post: Tensor) -> None:
-        """p_i <- P_post at the pixel of each visible, unoccluded Gaussian centre."""
+        """p_i <- P_post at the pixel of each visible, unoccluded Gaussian centre whose pixel carries the
+        Gaussian's own label (a centre that lands on another object, e.g. behind a removed walker or
+        across a boundary, says nothing about its own object)."""
         h, w = post.shape
         means = self.gmap.params["means"].detach()
         w2c = torch.from_numpy(np.linalg.inv(kf.c2w)).float()
@@ -188,7 +189,7 @@ class Mapper:
         idx = torch.nonzero(ok).squeeze(1)
         uu, vv = u[idx], v[idx]
         surface = (out.depth / out.alpha.clamp(min=1e-6))[vv, uu]
-        front = z[idx] <= surface * OCCLUSION_SLACK
+        front = (z[idx] <= surface * OCCLUSION_SLACK) & (kf.label[vv, uu] == self.gmap.attrs["label"][idx].long())
         idx, uu, vv = idx[front], uu[front], vv[front]
         self.gmap.attrs["prob"][idx] = post[vv, uu].float()
 
