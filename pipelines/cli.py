@@ -50,6 +50,9 @@ def build_parser() -> Parser:
     _config_options(p)
     p.add_argument("--force", action="store_true", help="re-run every stage even if it is up to date")
     p.add_argument("--until", choices=[s.name for s in STAGES], help="stop after this stage")
+    p.add_argument("--feedback", type=int, default=0, metavar="N",
+                   help="after the chain, N times: re-run track on the map's P_post (track.use_feedback=true), "
+                        "then map and the stages after it")
     p.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels of the input (else the dataset's or a field-of-view guess)")
     p.add_argument("--long-side", type=int, help="working resolution: longest side in pixels (default 640)")
     p.add_argument("--stride", type=int, help="keep every n-th frame")
@@ -90,6 +93,10 @@ def cmd_process(args: argparse.Namespace) -> int:
         raise DlreconError(f"input not found: {args.input}")
     folder = RunFolder(args.output, STAGES)
     config = _prepare(folder, args, _ingest_overrides(args))  # validate before touching the disk
+    if args.feedback and not {"track", "map"} <= set(folder.by_name):
+        raise DlreconError("--feedback needs the track and map stages")
+    if args.feedback < 0:
+        raise DlreconError("--feedback expects a number of rounds >= 0")
     folder.create()
     with folder.lock():
         folder.set_source(args.input)
@@ -104,8 +111,25 @@ def cmd_process(args: argparse.Namespace) -> int:
                 folder.run_stage(stage, config)
             if stage.name == args.until:
                 break
+        if args.feedback:
+            _feedback_rounds(folder, config, args.feedback)
     log.info("run folder: %s", folder.path)
     return 0
+
+
+def _feedback_rounds(folder: RunFolder, config: Config, rounds: int) -> None:
+    """The loop closed across stages: track reads RUN/map/prob_post, map runs again on the new P_k.
+
+    Each round force-re-runs track (with track.use_feedback=true, saved into the run's config),
+    map, and every stage after map."""
+    names = [s.name for s in folder.stages]
+    apply_overrides(config, ["track.use_feedback=true"])
+    folder.save_config(config)
+    later = folder.stages[names.index("track"):]
+    for r in range(rounds):
+        log.info("feedback round %d of %d", r + 1, rounds)
+        for stage in later:
+            folder.run_stage(stage, config)
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -1,0 +1,175 @@
+"""Map stage maths against hand-computed values, and the map container's optimizer bookkeeping."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from dlrecon.geometry.camera import Intrinsics
+from dlrecon.gaussians.losses import iso_loss, mapping_loss, ssim_map
+from dlrecon.gaussians.model import GaussianMap
+from dlrecon.gaussians.projection import project_gaussians
+from dlrecon.mapping.keyframes import Keyframe, camera_for
+from dlrecon.mapping.seeding import seed_gaussians, seed_mask
+from dlrecon.probability.object_level import (DynamicObjectSet, bayes_fuse, object_probabilities, power_scale,
+                                              recency_weights)
+
+LRS = {"means": 0.01, "log_scales": 0.01, "quats": 0.01, "opacity_logits": 0.01, "colors": 0.01}
+
+
+def test_bayes_fusion_hand_values():
+    # P' = 0.8, P = 0.6: 0.48 / (0.48 + 0.2 * 0.4) = 0.857142...
+    assert bayes_fuse(np.float64(0.8), np.float64(0.6)) == pytest.approx(0.48 / 0.56)
+    assert float(bayes_fuse(torch.tensor(0.3), torch.tensor(0.5))) == pytest.approx(0.3, rel=1e-5)  # P = 0.5 is neutral
+    # 0/0 guarded: both 0 and 1 clamp to EPS / 1-EPS and give 0.5
+    assert float(bayes_fuse(np.float64(0.0), np.float64(1.0))) == pytest.approx(0.5)
+    assert np.isfinite(bayes_fuse(np.zeros(3), np.zeros(3))).all()
+
+
+def test_power_scaling_hand_values():
+    assert float(power_scale(torch.tensor(0.25), 0.5)) == pytest.approx(0.5)
+    assert power_scale(np.array([0.0, 0.04, 1.0, 1.3]), 0.5).tolist() == pytest.approx([0.0, 0.2, 1.0, 1.0])
+
+
+def test_recency_weights_and_object_probability():
+    created = torch.tensor([5, 3, 5, 0], dtype=torch.int32)
+    w = recency_weights(created, 5, 0.3)
+    assert w.tolist() == pytest.approx([1.0, math.exp(-0.6), 1.0, math.exp(-1.5)], rel=1e-6)
+    prob = torch.tensor([0.9, 0.1, 0.5, 0.2])
+    label = torch.tensor([7, 7, 0, 2], dtype=torch.int32)
+    p = object_probabilities(prob, label, created, 5, 0.3)
+    w1 = math.exp(-0.6)
+    assert set(p) == {7, 2}  # label 0 is no object
+    assert p[7] == pytest.approx((0.9 + w1 * 0.1) / (1 + w1))
+    assert p[2] == pytest.approx(0.2)
+
+
+def test_confirmation_needs_consecutive_keyframes():
+    s = DynamicObjectSet(tau_prune=0.8, confirm=3)
+    assert s.update(0, {4: 0.9, 5: 0.9}) == []
+    assert s.update(1, {4: 0.9, 5: 0.7}) == []  # 5's streak breaks
+    assert s.update(2, {4: 0.85, 5: 0.9}) == [4]
+    assert s.update(3, {4: 0.95, 5: 0.9}) == []  # 4 is confirmed once only
+    assert s.update(4, {5: 0.81}) == [5]
+    assert s.confirmed == {4: 2, 5: 4} and 4 in s and 6 not in s
+
+
+def _map_with_ids(n=12):
+    g = torch.Generator().manual_seed(0)
+    gmap = GaussianMap(LRS)
+    gmap.add(means=torch.randn(n, 3, generator=g), log_scales=torch.full((n, 3), -2.0),
+             quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), opacity_logits=torch.zeros(n),
+             colors=torch.rand(n, 3, generator=g), prob=torch.linspace(0, 1, n), label=torch.arange(n) % 3,
+             created_kf=torch.arange(n))  # created_kf doubles as a Gaussian's identity here
+    return gmap
+
+
+def _step(gmap):
+    """One Adam step whose gradient row i is a function of Gaussian i's identity only."""
+    ident = gmap.attrs["created_kf"].float()
+    gmap.optimizer.zero_grad()
+    loss = sum((p * (ident + 1).reshape(-1, *[1] * (p.dim() - 1))).sum() for p in gmap.params.values())
+    loss.backward()
+    gmap.optimizer.step()
+
+
+def _check_aligned(gmap):
+    ident = gmap.attrs["created_kf"].float()
+    for group in gmap.optimizer.param_groups:
+        p = group["params"][0]
+        assert p is gmap.params[group["name"]]
+        st = gmap.optimizer.state[p]
+        assert st["exp_avg"].shape == p.shape and st["exp_avg_sq"].shape == p.shape
+        for a in gmap.attrs.values():
+            assert a.shape[0] == p.shape[0]
+        rows = st["exp_avg"].reshape(p.shape[0], -1)
+        # after two steps with gradient (id+1): exp_avg = (1 - 0.9^2) (id + 1) for every original row
+        expected = (1 - 0.9**2) * (ident + 1)
+        orig = rows.abs().sum(1) > 0
+        torch.testing.assert_close(rows[orig], expected[orig, None].expand_as(rows[orig]))
+
+
+def test_optimizer_state_follows_gaussians():
+    gmap = _map_with_ids()
+    _step(gmap)
+    _step(gmap)
+    _check_aligned(gmap)
+    mean_before = {int(i): gmap.params["means"][r].detach().clone() for r, i in enumerate(gmap.attrs["created_kf"])}
+    assert gmap.remove(gmap.attrs["created_kf"] % 4 == 1) == 3
+    assert sorted(gmap.attrs["created_kf"].tolist()) == [0, 2, 3, 4, 6, 7, 8, 10, 11]
+    _check_aligned(gmap)
+    for r, i in enumerate(gmap.attrs["created_kf"].tolist()):
+        torch.testing.assert_close(gmap.params["means"][r].detach(), mean_before[i])
+    # clones inherit moments (still "their" Gaussian's rows)
+    assert gmap.clone(gmap.attrs["created_kf"] == 6) == 1
+    assert gmap.attrs["created_kf"].tolist().count(6) == 2
+    _check_aligned(gmap)
+    # split children start with zero moments; the parent is gone
+    n = len(gmap)
+    parent = gmap.params["log_scales"][gmap.attrs["created_kf"] == 3].detach().clone()
+    assert gmap.split(gmap.attrs["created_kf"] == 3, n=2) == 1
+    assert len(gmap) == n + 1 and 3 in gmap.attrs["created_kf"].tolist()
+    kids = torch.nonzero(gmap.attrs["created_kf"] == 3).squeeze(1)
+    st = gmap.optimizer.state[gmap.params["means"]]
+    assert torch.all(st["exp_avg"][kids] == 0)
+    assert torch.allclose(gmap.params["log_scales"][kids].detach(), (parent - math.log(1.6)).expand(2, 3))
+    _check_aligned(gmap)
+    _step(gmap)  # the optimizer still runs on the rebuilt tensors
+    assert len(gmap.arrays()["means"]) == len(gmap)
+
+
+def test_add_checks_shapes():
+    gmap = GaussianMap(LRS)
+    with pytest.raises(ValueError, match="colors"):
+        gmap.add(means=torch.zeros(2, 3), log_scales=torch.zeros(2, 3), quats=torch.zeros(2, 4),
+                 opacity_logits=torch.zeros(2), colors=torch.zeros(3, 3), prob=torch.zeros(2),
+                 label=torch.zeros(2), created_kf=torch.zeros(2))
+
+
+def test_ssim_matches_pytorch_msssim_inside():
+    from pytorch_msssim import ssim
+
+    g = torch.Generator().manual_seed(0)
+    a = torch.rand(40, 50, 3, generator=g)
+    b = (a + 0.1 * torch.randn(40, 50, 3, generator=g)).clamp(0, 1)
+    ours = ssim_map(a, b)[5:-5, 5:-5].mean()
+    ref = ssim(a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None], data_range=1.0)
+    assert float(ours) == pytest.approx(float(ref), abs=1e-5)
+    assert torch.allclose(ssim_map(a, a), torch.ones(40, 50), atol=1e-5)
+
+
+def test_loss_weighting_and_iso():
+    c = torch.zeros(4, 4, 3)
+    t = torch.full((4, 4, 3), 0.5)
+    depth, tdepth = torch.ones(4, 4), torch.full((4, 4), 3.0)
+    tdepth[0] = 0  # no measurement: no depth term
+    w = torch.ones(4, 4)
+    full = mapping_loss(c, depth, t, tdepth, w, 0.5, 0.0)
+    assert float(full) == pytest.approx(0.5 * 0.5 + 0.5 * 2.0 * 12 / 16)
+    w[:2] = 0  # (1 - P) = 0 on dynamic pixels removes them
+    assert float(mapping_loss(c, depth, t, tdepth, w, 0.5, 0.0)) == pytest.approx((0.25 * 8 + 1.0 * 8) / 16)
+    ls = torch.log(torch.tensor([[1.0, 2.0, 3.0], [2.0, 2.0, 2.0]]))
+    assert float(iso_loss(ls)) == pytest.approx((1 + 0 + 1) / 2)
+
+
+def test_seeds_project_back_to_their_pixels():
+    intr = Intrinsics(50.0, 52.0, 19.5, 14.5, 40, 30)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    c2w[:3, 3] = [0.3, -0.2, 1.0]
+    depth = torch.full((30, 40), 2.0)
+    depth[:, :5] = 0
+    label = torch.zeros(30, 40, dtype=torch.int64)
+    label[10:20, 10:20] = 4
+    kf = Keyframe(3, 9, c2w, torch.rand(30, 40, 3), depth, torch.full((30, 40), 0.25), label,
+                  np.zeros((30, 40), np.float32), np.zeros((30, 40), np.int64))
+    mask = seed_mask(kf, None, None, 2, 0.5, 0.9, {4})
+    assert not mask[:, :5].any() and not mask[10:20, 10:20].any() and mask.sum() > 100
+    new = seed_gaussians(kf, intr, mask, 2, 0.5)
+    proj = project_gaussians(new["means"], new["log_scales"], new["quats"], new["opacity_logits"], camera_for(c2w, intr))
+    v, u = torch.nonzero(mask, as_tuple=True)
+    torch.testing.assert_close(proj.means2d, torch.stack([u, v], 1).float() + 0.5, atol=1e-3, rtol=0)
+    torch.testing.assert_close(proj.depths, torch.full_like(proj.depths, 2.0))
+    assert torch.allclose(torch.exp(new["log_scales"]), torch.full_like(new["log_scales"], 2.0 * 2 / 51.0))
+    assert (new["created_kf"] == 3).all() and (new["prob"] == 0.25).all()
