@@ -1,0 +1,161 @@
+"""Benchmark of the map stage on generated scenes: the full method against the no-pruning ablation.
+
+    python tools/bench_map.py [--presets moved_box,walk] [--seed 5] [--frames 100] [--width 320 --height 240]
+                              [--stride 4] [--work /tmp/bench_map] [--set map.key=value ...]
+
+The track input is the ground truth (poses, depth, labels, and P_k = 0.95 on objects that moved since
+the previous keyframe, else 0.05: dlrecon/scenes/oracle.py), so the figures measure mapping alone.
+Per preset and variant it prints: clean-plate PSNR over all pixels and over the pixels that moving
+objects cover at any time of the sequence (in each keyframe view), the share of the map's Gaussians whose
+centres lie inside a moving object's volume at any time, model size, seconds per keyframe and per input frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dlrecon.config import Config, apply_overrides  # noqa: E402
+from dlrecon.io.frames import FrameSet  # noqa: E402
+from dlrecon.scenes import load_dynamic, points_inside_dynamic, write_scene  # noqa: E402
+from dlrecon.scenes.oracle import write_oracle_precompute, write_oracle_track  # noqa: E402
+from pipelines import ingest  # noqa: E402
+from pipelines import map as map_stage  # noqa: E402
+from pipelines.runner import RunFolder, Stage  # noqa: E402
+
+VARIANTS = {"full": [], "no-pruning": ["map.use_pruning=false"]}
+
+
+def _part_points(part: dict, n: int = 600) -> np.ndarray:
+    """Points on the surface of one part of a moving object (world, metres)."""
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(n, 3))
+    if part["shape"] == "ellipsoid":
+        q = d / np.linalg.norm(d, axis=1, keepdims=True)
+    else:  # box: push each direction onto the cube surface
+        q = d / np.abs(d).max(axis=1, keepdims=True)
+    T = np.asarray(part["T"], float)
+    return (q * np.asarray(part["size"], float)) @ T[:3, :3].T + T[:3, 3]
+
+
+def ever_covered(scene: Path, frames: FrameSet, view: int, step: int = 2) -> np.ndarray:
+    """[H, W] bool: pixels of keyframe `view` onto which a moving object's surface projects at any time
+    (no occlusion test: a conservative superset), dilated by one pixel."""
+    dyn = load_dynamic(scene)
+    pose = frames.ground_truth()[0][view]
+    w2c = np.linalg.inv(pose)
+    k = frames.intrinsics
+    mask = np.zeros((frames.height, frames.width), np.uint8)
+    for obj in dyn["objects"].values():
+        for rec in obj["frames"][::step]:
+            for part in rec["parts"]:
+                p = _part_points(part) @ w2c[:3, :3].T + w2c[:3, 3]
+                p = p[p[:, 2] > 0.05]
+                u = np.round(k.fx * p[:, 0] / p[:, 2] + k.cx).astype(int)
+                v = np.round(k.fy * p[:, 1] / p[:, 2] + k.cy).astype(int)
+                ok = (u >= 0) & (u < frames.width) & (v >= 0) & (v < frames.height)
+                mask[v[ok], u[ok]] = 1
+    mask = cv2.dilate(mask, np.ones((5, 5), np.uint8))  # surface samples are sparse at close range
+    return mask.astype(bool)
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    d = (a.astype(np.float64) - b.astype(np.float64)) / 255.0
+    if mask is not None:
+        d = d[mask]
+    return float(-10 * np.log10(max(np.mean(d**2), 1e-12))) if d.size else float("nan")
+
+
+def run_variant(scene: Path, work: Path, stride: int, overrides: list[str]) -> dict:
+    stages = [
+        ingest.STAGE,
+        Stage("precompute", ("ingest",), (), lambda ctx: write_oracle_precompute(ctx.inputs["ingest"], ctx.out)),
+        Stage("track", ("ingest",), (), lambda ctx: write_oracle_track(ctx.inputs["ingest"], ctx.source, ctx.out, stride)),
+        map_stage.STAGE,
+    ]
+    folder = RunFolder(work, stages)
+    folder.create()
+    folder.set_source(scene)
+    cfg = apply_overrides(Config(), overrides)
+    with folder.lock():
+        for stage in stages:
+            if stage.name == "map" or folder.state(stage.name, cfg).state != "done":
+                manifest = folder.run_stage(stage, cfg)
+    return manifest
+
+
+def evaluate(scene: Path, run: Path, manifest: dict, covered: dict[int, np.ndarray]) -> dict:
+    frames = FrameSet(run / "ingest")
+    all_p, mov_p = [], []
+    for f, mask in covered.items():
+        render = cv2.imread(str(run / "map" / "renders" / f"{f:06d}.png"))[:, :, ::-1]
+        clean = frames.clean(f)
+        all_p.append(psnr(render, clean))
+        if mask.any():
+            mov_p.append(psnr(render, clean, mask))
+    g = np.load(run / "map" / "gaussians.npz")
+    inside = points_inside_dynamic(g["means"], scene)
+    s = manifest["summary"]
+    return {
+        "psnr_clean": float(np.mean(all_p)),
+        "psnr_clean_moving": float(np.mean(mov_p)) if mov_p else float("nan"),
+        "inside_share": float(inside.mean()),
+        "gaussians": int(len(g["means"])),
+        "model_mb": (run / "map" / "gaussians.npz").stat().st_size / 2**20,
+        "s_per_keyframe": manifest["wall_time_s"] / s["keyframes"],
+        "ms_per_frame": 1000 * manifest["wall_time_s"] / frames.count,
+        "removed": s["dynamic_objects"],
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--presets", default="moved_box,walk")
+    ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--stride", type=int, default=4, help="keyframe every n-th frame")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/bench_map"))
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    args = ap.parse_args(argv)
+    rows = []
+    for preset in args.presets.split(","):
+        scene = args.work / f"{preset}_{args.width}x{args.height}_{args.frames}_s{args.seed}" / "scene"
+        if not scene.exists():
+            write_scene(scene, preset, args.width, args.height, args.frames, 15.0, args.seed, video=False)
+        covered = None
+        for name, extra in VARIANTS.items():
+            run = scene.parent / f"run_{name}"
+            t0 = time.perf_counter()
+            manifest = run_variant(scene, run, args.stride, extra + args.overrides)
+            if covered is None:
+                frames = FrameSet(run / "ingest")
+                kfs = np.load(run / "track" / "poses.npz")["keyframes"].tolist()
+                covered = {f: ever_covered(scene, frames, f) for f in kfs}
+            row = {"preset": preset, "variant": name, **evaluate(scene, run, manifest, covered)}
+            row["wall_s"] = time.perf_counter() - t0
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    print()
+    print(f"map stage, GT poses/depth/labels/P as track input, {args.width}x{args.height}, {args.frames} frames, "
+          f"keyframe every {args.stride}, seed {args.seed}")
+    print(f"{'preset':<10}{'variant':<12}{'PSNR clean':>11}{'PSNR moving':>12}{'inside %':>9}{'Gaussians':>10}"
+          f"{'MB':>7}{'s/kf':>7}{'ms/frame':>9}  removed")
+    for r in rows:
+        print(f"{r['preset']:<10}{r['variant']:<12}{r['psnr_clean']:>11.2f}{r['psnr_clean_moving']:>12.2f}"
+              f"{100 * r['inside_share']:>9.2f}{r['gaussians']:>10d}{r['model_mb']:>7.2f}{r['s_per_keyframe']:>7.2f}"
+              f"{r['ms_per_frame']:>9.0f}  {r['removed']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
