@@ -110,6 +110,13 @@ torch::Tensor to_tensor(const std::vector<T>& v, torch::ScalarType type) {
   return t;
 }
 
+// Below this power, o exp(power) < 1/255 for sure (margin 1e-3 >> rounding): skip the exp.
+// Pixels above it still take the exact alpha test, so decisions match the twin's.
+template <typename scalar_t>
+inline scalar_t power_floor(scalar_t o) {
+  return (scalar_t)(std::log(ALPHA_MIN / (double)o) - 1e-3);
+}
+
 // Pixel box of Gaussian g clipped to the tile at (px0, py0); false when they miss.
 inline bool clip(const Box& b, int px0, int py0, int width, int height, int& x0, int& x1, int& y0, int& y1) {
   x0 = std::max(b.x0, px0);
@@ -179,6 +186,7 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
         const scalar_t mx = means2d[2 * g], my = means2d[2 * g + 1];
         const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2], o = opac[g];
         const scalar_t* f = feat + (int64_t)g * k;
+        const scalar_t pmin = power_floor<scalar_t>(o);
         const int j = (int)(s - s0);
         bool any = false;
         for (int y = y0; y <= y1; ++y) {
@@ -189,7 +197,7 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
             if (done[p]) continue;
             const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
             const scalar_t power = scalar_t(-0.5) * (a * dx * dx + c * dy * dy) - b * dx * dy;
-            if (power > 0) continue;
+            if (power > 0 || power < pmin) continue;
             const scalar_t alpha = std::min(scalar_t(ALPHA_MAX), o * std::exp(power));
             if (alpha < scalar_t(ALPHA_MIN)) continue;
             const scalar_t test_T = T[p] * (scalar_t(1) - alpha);
@@ -199,7 +207,7 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
               continue;
             }
             const scalar_t w = alpha * T[p];
-            scalar_t* ap = acc.data() + p * k;
+            scalar_t* __restrict__ ap = acc.data() + p * k;
             for (int ch = 0; ch < k; ++ch) ap[ch] += w * f[ch];
             T[p] = test_T;
             last[p] = j;
@@ -208,7 +216,13 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
               topw[p] = w;
               top[p] = g;
             }
-            if (vote) votes[p].emplace_back(labels[g], w);
+            if (vote) {  // few distinct labels per pixel: a linear scan beats sorting
+              auto& v = votes[p];
+              const int64_t lab = labels[g];
+              auto it = std::find_if(v.begin(), v.end(), [lab](const auto& e) { return e.first == lab; });
+              if (it == v.end()) v.emplace_back(lab, w);
+              else it->second += w;
+            }
             any = true;
           }
         }
@@ -225,20 +239,13 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
           out_top[q] = top[p];
           if (vote) {
             // Label with the largest summed weight; ties go to the smaller label; 0 if none.
-            auto& v = votes[p];
-            std::sort(v.begin(), v.end(), [](const auto& l, const auto& r) { return l.first < r.first; });
             int64_t best = 0;
             scalar_t best_w = 0;
-            for (size_t i = 0; i < v.size();) {
-              scalar_t sum = 0;
-              size_t e = i;
-              for (; e < v.size() && v[e].first == v[i].first; ++e) sum += v[e].second;
-              if (sum > best_w) {
-                best_w = sum;
-                best = v[i].first;
+            for (const auto& e : votes[p])
+              if (e.second > best_w || (e.second == best_w && best_w > 0 && e.first < best)) {
+                best_w = e.second;
+                best = e.first;
               }
-              i = e;
-            }
             out_label[q] = best;
           }
         }
@@ -329,6 +336,7 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
         const scalar_t mx = means2d[2 * g], my = means2d[2 * g + 1];
         const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2], o = opac[g];
         const scalar_t* f = feat + (int64_t)g * k;
+        const scalar_t pmin = power_floor<scalar_t>(o);
         std::fill(gsum.begin(), gsum.end(), scalar_t(0));
         bool any = false;
         for (int y = y0; y <= y1; ++y) {
@@ -339,7 +347,7 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
             if (j > last[p]) continue;
             const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
             const scalar_t power = scalar_t(-0.5) * (a * dx * dx + c * dy * dy) - b * dx * dy;
-            if (power > 0) continue;
+            if (power > 0 || power < pmin) continue;
             const scalar_t G_ = std::exp(power);
             const scalar_t raw = o * G_;
             const scalar_t alpha = std::min(scalar_t(ALPHA_MAX), raw);
@@ -348,9 +356,9 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
             T[p] = T[p] / (scalar_t(1) - alpha);  // transmittance in front of g
             const scalar_t w = alpha * T[p];
             scalar_t dL_dalpha = 0;
-            scalar_t* accp = accum.data() + p * k;
-            scalar_t* lfp = last_f.data() + p * k;
-            const scalar_t* dlp = dL.data() + p * k;
+            scalar_t* __restrict__ accp = accum.data() + p * k;
+            scalar_t* __restrict__ lfp = last_f.data() + p * k;
+            const scalar_t* __restrict__ dlp = dL.data() + p * k;
             const scalar_t la = last_alpha[p];
             for (int ch = 0; ch < k; ++ch) {
               // accum: what the Gaussians behind g add, relative to T just behind g
@@ -451,6 +459,9 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &rasterize_forward, "Rasterize 2D Gaussians (forward)");
-  m.def("backward", &rasterize_backward, "Rasterize 2D Gaussians (backward)");
+  // The kernels touch no Python object: let other Python threads run meanwhile.
+  m.def("forward", &rasterize_forward, "Rasterize 2D Gaussians (forward)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("backward", &rasterize_backward, "Rasterize 2D Gaussians (backward)",
+        py::call_guard<py::gil_scoped_release>());
 }
