@@ -88,7 +88,7 @@ class MapConfig:
     min_iters: int = param(5, min=1)                   # per window, before the tau_var stop may fire
     max_iters: int = param(20, min=1)                  # per window: iteration cap
     var_history: int = param(5, min=2)                 # recent losses whose relative variance is tested against tau_var
-    final_iters: int = param(60, min=0)                # final pass over all keyframes (window_size random keyframes each)
+    final_iters: int = param(30, min=0)                # final pass over all keyframes (window_size random keyframes each)
     densify_every: int = param(10, min=1)              # iterations between densify/prune rounds
     densify_grad: float = param(0.0002, min=0.0)       # 3DGS screen-space gradient threshold
     min_opacity: float = param(0.005, min=0.0, max=1.0)
@@ -107,6 +107,7 @@ class RefineConfig:
     tau_match: float = param(0.8, min=0.0, max=1.0)    # tau_match: mask score for a candidate alias
     merge_keyframes: int = param(3, min=1)             # consecutive matches that merge two ids
     tau_grad: int = param(3, min=0, max=4)             # tau_grad: semantic gradient that triggers densification
+    iterations: int = param(20, min=0)                 # optimiser steps after the densification (not in the paper)
 
 
 @dataclass

@@ -14,6 +14,7 @@ from dlrecon.scenes import points_inside_dynamic, write_scene
 from dlrecon.scenes.oracle import write_oracle_precompute, write_oracle_track
 from pipelines import cli, ingest
 from pipelines import map as map_stage
+from pipelines import refine
 from pipelines.runner import RunFolder, Stage
 
 FEEDBACK_SEEN = []
@@ -108,6 +109,21 @@ def test_moved_box_is_removed_and_the_table_stays(moved_box_scene, tmp_path):
     assert post[lab == 5].mean() < 0.05  # the floor is static
     for name in ("preview.png", "losses.png", "losses.json", "object_probability.json"):
         assert (run / "map" / name).is_file(), name
+    # refine: on (labels stay those of the map or merges of them) and off (the map copied through)
+    stages = ORACLE_STAGES + [refine.STAGE]
+    folder = RunFolder(run, stages)
+    for enabled in (True, False):
+        cfg = apply_overrides(Config(), ["map.max_iters=4", "map.final_iters=10", "map.seed_stride=1",
+                                         "refine.iterations=3", f"refine.enabled={str(enabled).lower()}"])
+        with folder.lock():
+            summary = folder.run_stage(refine.STAGE, cfg)["summary"]
+        r = np.load(run / "refine" / "gaussians.npz")
+        merges = json.loads((run / "refine" / "merges.json").read_text())
+        assert summary["enabled"] is enabled and isinstance(merges, list)
+        assert set(np.unique(r["label"])) <= set(np.unique(g["label"]))
+        assert not np.isin(r["label"], [box, person]).any()
+        if not enabled:
+            assert merges == [] and all(np.array_equal(r[k], g[k]) for k in g.files)
 
 
 @pytest.mark.slow

@@ -8,6 +8,8 @@ the previous keyframe, else 0.05: dlrecon/scenes/oracle.py), so the figures meas
 Per preset and variant it prints: clean-plate PSNR over all pixels and over the pixels that moving
 objects cover at any time of the sequence (in each keyframe view), the share of the map's Gaussians whose
 centres lie inside a moving object's volume at any time, model size, seconds per keyframe and per input frame.
+"PSNR moving": pixels any moving object covers at any time (its surface projected into each keyframe view,
+no occlusion test); "PSNR now": pixels the moving objects cover in that very frame (ground-truth labels).
 """
 
 from __future__ import annotations
@@ -74,11 +76,12 @@ def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
     return float(-10 * np.log10(max(np.mean(d**2), 1e-12))) if d.size else float("nan")
 
 
-def run_variant(scene: Path, work: Path, stride: int, overrides: list[str]) -> dict:
+def run_variant(scene: Path, work: Path, stride: int, overrides: list[str], p_moving: float) -> dict:
     stages = [
         ingest.STAGE,
         Stage("precompute", ("ingest",), (), lambda ctx: write_oracle_precompute(ctx.inputs["ingest"], ctx.out)),
-        Stage("track", ("ingest",), (), lambda ctx: write_oracle_track(ctx.inputs["ingest"], ctx.source, ctx.out, stride)),
+        Stage("track", ("ingest",), (), lambda ctx: write_oracle_track(ctx.inputs["ingest"], ctx.source, ctx.out, stride,
+                                                                          p_moving=p_moving)),
         map_stage.STAGE,
     ]
     folder = RunFolder(work, stages)
@@ -94,19 +97,25 @@ def run_variant(scene: Path, work: Path, stride: int, overrides: list[str]) -> d
 
 def evaluate(scene: Path, run: Path, manifest: dict, covered: dict[int, np.ndarray]) -> dict:
     frames = FrameSet(run / "ingest")
-    all_p, mov_p = [], []
+    objects = frames.objects() or {}
+    movers = [int(k) for k, v in objects.items() if v.get("motion") in ("moving", "moved")]
+    all_p, mov_p, now_p = [], [], []
     for f, mask in covered.items():
         render = cv2.imread(str(run / "map" / "renders" / f"{f:06d}.png"))[:, :, ::-1]
         clean = frames.clean(f)
         all_p.append(psnr(render, clean))
         if mask.any():
             mov_p.append(psnr(render, clean, mask))
+        now = np.isin(frames.label(f), movers)
+        if now.any():
+            now_p.append(psnr(render, clean, now))
     g = np.load(run / "map" / "gaussians.npz")
     inside = points_inside_dynamic(g["means"], scene)
     s = manifest["summary"]
     return {
         "psnr_clean": float(np.mean(all_p)),
         "psnr_clean_moving": float(np.mean(mov_p)) if mov_p else float("nan"),
+        "psnr_clean_now": float(np.mean(now_p)) if now_p else float("nan"),
         "inside_share": float(inside.mean()),
         "gaussians": int(len(g["means"])),
         "model_mb": (run / "map" / "gaussians.npz").stat().st_size / 2**20,
@@ -124,6 +133,7 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--stride", type=int, default=4, help="keyframe every n-th frame")
+    ap.add_argument("--p-moving", type=float, default=0.95, help="oracle P_k on moving objects (a less sure tracker: lower)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_map"))
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args(argv)
@@ -134,9 +144,9 @@ def main(argv=None) -> int:
             write_scene(scene, preset, args.width, args.height, args.frames, 15.0, args.seed, video=False)
         covered = None
         for name, extra in VARIANTS.items():
-            run = scene.parent / f"run_{name}"
+            run = scene.parent / f"run_{name}_p{args.p_moving:g}"
             t0 = time.perf_counter()
-            manifest = run_variant(scene, run, args.stride, extra + args.overrides)
+            manifest = run_variant(scene, run, args.stride, extra + args.overrides, args.p_moving)
             if covered is None:
                 frames = FrameSet(run / "ingest")
                 kfs = np.load(run / "track" / "poses.npz")["keyframes"].tolist()
@@ -147,12 +157,12 @@ def main(argv=None) -> int:
             print(json.dumps(row), flush=True)
     print()
     print(f"map stage, GT poses/depth/labels/P as track input, {args.width}x{args.height}, {args.frames} frames, "
-          f"keyframe every {args.stride}, seed {args.seed}")
-    print(f"{'preset':<10}{'variant':<12}{'PSNR clean':>11}{'PSNR moving':>12}{'inside %':>9}{'Gaussians':>10}"
+          f"keyframe every {args.stride}, seed {args.seed}, oracle P on movers {args.p_moving:g}")
+    print(f"{'preset':<10}{'variant':<12}{'PSNR clean':>11}{'PSNR moving':>12}{'PSNR now':>9}{'inside %':>9}{'Gaussians':>10}"
           f"{'MB':>7}{'s/kf':>7}{'ms/frame':>9}  removed")
     for r in rows:
         print(f"{r['preset']:<10}{r['variant']:<12}{r['psnr_clean']:>11.2f}{r['psnr_clean_moving']:>12.2f}"
-              f"{100 * r['inside_share']:>9.2f}{r['gaussians']:>10d}{r['model_mb']:>7.2f}{r['s_per_keyframe']:>7.2f}"
+              f"{r['psnr_clean_now']:>9.2f}{100 * r['inside_share']:>9.2f}{r['gaussians']:>10d}{r['model_mb']:>7.2f}{r['s_per_keyframe']:>7.2f}"
               f"{r['ms_per_frame']:>9.0f}  {r['removed']}")
     return 0
 

@@ -1,0 +1,1 @@
+"""Instance segmentation plug-ins, appearance embeddings and temporal association of object ids."""

@@ -1,0 +1,48 @@
+"""Stage `refine`: semantic label refinement of the map (alias merges, densification of fragmented
+dynamic regions); `refine.enabled=false` copies the map through (the ablation)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+
+import numpy as np
+import torch
+
+from dlrecon.gaussians.model import ATTRS, PARAMS
+from dlrecon.mapping.keyframes import load_inputs
+from dlrecon.mapping.mapper import Mapper
+from dlrecon.semantics.refine import refine_map
+from pipelines.runner import Stage, StageContext
+
+log = logging.getLogger("dlrecon")
+
+
+def run(ctx: StageContext) -> dict:
+    cfg, mcfg = ctx.config.refine, ctx.config.map
+    map_dir = ctx.inputs["map"]
+    if not cfg.enabled:
+        shutil.copyfile(map_dir / "gaussians.npz", ctx.out / "gaussians.npz")
+        (ctx.out / "merges.json").write_text("[]")
+        log.info("refine: disabled, map copied through")
+        return {"enabled": False, "merges": 0}
+    torch.set_num_threads(mcfg.threads or os.cpu_count() or 1)
+    inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], mcfg.resolution_scale,
+                         mcfg.depth_source)
+    mapper = Mapper(inputs, mcfg)
+    data = np.load(map_dir / "gaussians.npz")
+    mapper.gmap.add(**{k: torch.from_numpy(np.asarray(data[k])) for k in list(PARAMS) + list(ATTRS)})
+    dynamic = {int(r["id"]) for r in json.loads((map_dir / "dynamic_objects.json").read_text())}
+    result = refine_map(mapper, dynamic, cfg.tau_match, cfg.merge_keyframes, cfg.tau_grad, cfg.iterations)
+    mapper.gmap.save(ctx.out / "gaussians.npz")
+    (ctx.out / "merges.json").write_text(json.dumps(result.merges, indent=1))
+    log.info("refine: %d label merges, %d Gaussians split in fragmented dynamic regions, %d iterations",
+             len(result.merges), result.densified, result.iterations)
+    return {"enabled": True, "merges": len(result.merges), "densified": result.densified,
+            "gaussians": len(mapper.gmap)}
+
+
+STAGE = Stage("refine", inputs=("ingest", "precompute", "track", "map"), sections=("map", "refine"), run=run,
+              summary="semantic label refinement: alias merges and densification of fragmented dynamic regions")
