@@ -84,6 +84,7 @@ class MapConfig:
     seed_alpha: float = param(0.5, min=0.0, max=1.0)   # seed where the map renders alpha below this ...
     seed_depth_ratio: float = param(0.9, min=0.0, max=1.0)  # ... or where the observed depth < ratio x rendered depth
     init_opacity: float = param(0.5, min=0.01, max=0.99)
+    reseed_after_removal: bool = True                  # after a pruning, earlier keyframes seed again where the map is empty
     window_size: int = param(3, min=1)                 # covisible keyframes optimised together
     min_iters: int = param(5, min=1)                   # per window, before the tau_var stop may fire
     max_iters: int = param(20, min=1)                  # per window: iteration cap

@@ -66,7 +66,7 @@ def moved_box_scene(tmp_path_factory):
 
 @pytest.mark.slow
 def test_static_scene_psnr(static_scene, tmp_path):
-    # measured 28.7 dB on seed 0 (29.2 with more iterations); pinned with margin
+    # measured 28.2 dB here (seed 1; 28.7 on seed 0, 29.2 there with more iterations); pinned with margin
     m = run_chain(static_scene, tmp_path / "run", ["map.resolution_scale=1.0", "map.seed_stride=1",
                                                    "map.max_iters=10", "map.final_iters=20"])
     frames = FrameSet(tmp_path / "run" / "ingest")

@@ -199,12 +199,18 @@ class Mapper:
         self.result.object_probs.append({"keyframe": kf.ordinal, "frame": kf.frame, "p": {str(o): round(p, 4) for o, p in p_o.items()}})
         if not self.cfg.use_pruning:
             return
-        for o in self.dynamic.update(kf.ordinal, p_o):
+        confirmed = self.dynamic.update(kf.ordinal, p_o)
+        for o in confirmed:
             removed = self.gmap.remove(self.gmap.attrs["label"] == o)
             cls = self.inputs.classes.get(o, "unknown")
             self.result.removals.append(Removal(o, cls, kf.ordinal, kf.frame, removed))
             log.info("map: object %d (%s) confirmed dynamic at keyframe %d (frame %d); %d Gaussians removed",
                      o, cls, kf.ordinal, kf.frame, removed)
+        if confirmed and self.cfg.reseed_after_removal:
+            # what the removed object hid from later views was not seeded then (the map rendered it
+            # opaque there): the keyframes so far seed again where the map is now empty
+            for earlier in self.inputs.keyframes[: kf.ordinal + 1]:
+                self.grow(earlier)
 
     # ----- the whole run
     def run(self, progress: Callable[[Iterable, int, str], Iterable] = lambda it, total, desc: it) -> MapResult:
