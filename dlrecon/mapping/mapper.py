@@ -16,7 +16,6 @@ Per keyframe k (poses stay as tracked):
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
