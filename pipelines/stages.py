@@ -1,11 +1,11 @@
-"""The chain of stages, in order. A stage appears here only once it exists."""
+"""The chain of stages, in order: ingest -> precompute -> track -> map -> refine -> export."""
 
 from __future__ import annotations
 
-from pipelines import export, ingest, precompute, track
+from pipelines import export, ingest, precompute, refine, track
+from pipelines import map as map_stage
 from pipelines.runner import Stage
 
-STAGES: list[Stage] = [ingest.STAGE, precompute.STAGE, track.STAGE]
-# export comes last and reads every earlier stage on the list; it joins once there is a map to export
-if "map" in {s.name for s in STAGES}:
-    STAGES.append(export.make_stage(s.name for s in STAGES))
+_CHAIN: list[Stage] = [ingest.STAGE, precompute.STAGE, track.STAGE, map_stage.STAGE, refine.STAGE]
+# export comes last and reads every stage before it
+STAGES: list[Stage] = _CHAIN + [export.make_stage(s.name for s in _CHAIN)]
