@@ -169,3 +169,42 @@ def test_auto_falls_back_to_twin_without_compiler(monkeypatch):
                         make_camera(torch.float32))
     assert any("falling back" in str(w.message) for w in caught)
     assert out.color.shape == (H, W, 3)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cpp_projection_matches_twin(dtype):
+    from dlrecon.gaussians.projection import project_gaussians
+    from dlrecon.gaussians.rasterize import _project_cpp
+
+    params, _ = random_scene(500, dtype, seed=5, extras=0)
+    means = params["means"].clone()
+    means[:20, 2] = -1.0  # behind the camera
+    means[20:40, 0] *= 4.0  # far off-screen: the Jacobian's clamp
+    g = torch.Generator().manual_seed(2)
+    angle = 0.2
+    viewmat = torch.eye(4, dtype=dtype)
+    viewmat[:3, :3] = torch.tensor([[math.cos(angle), 0, math.sin(angle)], [0, 1, 0],
+                                    [-math.sin(angle), 0, math.cos(angle)]], dtype=dtype)
+    viewmat[:3, 3] = torch.tensor([0.1, -0.05, 0.2], dtype=dtype)
+    weights = [torch.rand(s, generator=g, dtype=dtype) for s in [(500, 2), (500, 3), (500,), (500,)]]
+
+    def run(project):
+        inputs = [t.clone().requires_grad_(True) for t in
+                  (means, params["log_scales"], params["quats"], params["opacity_logits"], viewmat)]
+        cam = make_camera(dtype, viewmat=inputs[4])
+        proj = project(*inputs[:4], cam)
+        outs = [proj.means2d, proj.conics, proj.depths, proj.opacities]
+        sum(((o * w).sum() for o, w in zip(outs, weights))).backward()
+        return outs + [proj.radii], [t.grad for t in inputs]
+
+    outs_c, grads_c = run(_project_cpp)
+    outs_t, grads_t = run(project_gaussians)
+    tol = dict(rtol=2e-5, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-10, atol=1e-10)
+    for name, a, b in zip(["means2d", "conics", "depths", "opacities"], outs_c, outs_t):
+        torch.testing.assert_close(a, b, **tol, msg=name)
+    assert (outs_c[4] - outs_t[4]).abs().max() <= (1 if dtype == torch.float32 else 0), "radii"
+    assert (outs_c[4][:20] == 0).all() and (outs_c[3][:20] == 0).all()
+    gtol = dict(rtol=1e-4, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-9, atol=1e-10)
+    for name, a, b in zip(["means", "log_scales", "quats", "opacity_logits", "viewmat"], grads_c, grads_t):
+        scale = b.abs().max().clamp(min=1.0)
+        torch.testing.assert_close(a / scale, b / scale, **gtol, msg=name)

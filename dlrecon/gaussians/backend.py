@@ -1,4 +1,4 @@
-"""Builds, caches and loads the C++ rasterizer (`csrc/rasterize.cpp`).
+"""Builds, caches and loads the C++ projection and rasterizer (`csrc/*.cpp`).
 
 The extension is compiled once per source/flags/torch version with
 `torch.utils.cpp_extension.load` into a persistent cache (DLRECON_EXTENSIONS_DIR,
@@ -12,6 +12,7 @@ import hashlib
 import importlib.util
 import logging
 import os
+import platform
 import sys
 import warnings
 from pathlib import Path
@@ -21,10 +22,12 @@ import torch
 
 log = logging.getLogger(__name__)
 
-SOURCE = Path(__file__).parent / "csrc" / "rasterize.cpp"
-# -O3 with OpenMP; no -march=native (the cache may move to another CPU) and no
-# -ffast-math (it would break bit-level agreement with the twin's cut-offs).
-CFLAGS = ["-O3", "-fopenmp", "-std=c++17"]
+SOURCES = [Path(__file__).parent / "csrc" / name for name in ("rasterize.cpp", "projection.cpp")]
+# -O3 with OpenMP, tuned to this CPU (-march=native: AVX2/AVX-512 lanes for the row loops);
+# the CPU's feature flags are part of the cache key, so a cache moved to another CPU rebuilds.
+# -fno-trapping-math lets the vectoriser if-convert float compares (results are unchanged);
+# no -ffast-math: it would break bit-level agreement with the twin's cut-offs.
+CFLAGS = ["-O3", "-fopenmp", "-std=c++17", "-march=native", "-fno-trapping-math"]
 LDFLAGS = ["-fopenmp"]
 
 _module: ModuleType | None = None
@@ -36,9 +39,29 @@ def _cache_dir() -> Path:
     return Path(root)
 
 
+_ISA_PREFIXES = ("sse", "ssse", "avx", "fma", "f16c", "bmi", "popcnt", "amx")
+
+
+def _cpu_flags() -> bytes:
+    """The instruction-set flags of this CPU (from /proc/cpuinfo; the machine name elsewhere).
+
+    Only ISA flags count: kernels and hypervisors report other flags that may change."""
+    try:
+        with open("/proc/cpuinfo", "rb") as f:
+            for line in f:
+                if line.startswith(b"flags"):
+                    words = line.decode(errors="replace").split(":", 1)[-1].split()
+                    return " ".join(sorted(w for w in words if w.startswith(_ISA_PREFIXES))).encode()
+    except OSError:
+        pass
+    return (platform.machine() + platform.processor()).encode()
+
+
 def _name() -> str:
     h = hashlib.sha256()
-    h.update(SOURCE.read_bytes())
+    h.update(_cpu_flags())
+    for source in SOURCES:
+        h.update(source.read_bytes())
     h.update(" ".join(CFLAGS + LDFLAGS).encode())
     h.update(torch.__version__.encode())
     h.update(sys.version.encode())
@@ -72,9 +95,9 @@ def load_extension() -> ModuleType:
 
             _module = load(
                 name=name,
-                sources=[str(SOURCE)],
-                extra_cflags=CFLAGS,
-                extra_ldflags=LDFLAGS,
+                sources=[str(s) for s in SOURCES],
+                extra_cflags=list(CFLAGS),  # torch appends to the lists it gets
+                extra_ldflags=list(LDFLAGS),
                 build_directory=str(build_dir),
                 verbose=False,
             )

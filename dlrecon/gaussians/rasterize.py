@@ -1,9 +1,13 @@
 """Differentiable rasterization of 3D Gaussians: the public entry point.
 
-`rasterize` projects with `projection.project_gaussians` (torch, autograd) and blends
-the 2D Gaussians with one of three backends, chosen at call time:
-  "cpp"    the C++/OpenMP kernel (csrc/rasterize.cpp) with its hand-written backward,
-  "torch"  the PyTorch twin (reference.py), slow, the definition of the maths,
+`rasterize` projects the 3D Gaussians to screen-space 2D Gaussians (EWA) and blends
+them front to back, with one of three backends chosen at call time:
+  "cpp"    C++/OpenMP kernels with hand-written backwards: the projection (csrc/projection.cpp,
+           gradients for means, log-scales, quaternions, opacity logits and viewmat) and the
+           tile rasterizer (csrc/rasterize.cpp); one autograd node each, so `out.means2d`
+           is the projection's output and its .grad is dL/dmeans2d after backward,
+  "torch"  the PyTorch twins (projection.project_gaussians with autograd, reference.py),
+           slow, the definition of the maths,
   "gsplat" gsplat's CUDA rasterizer, for CUDA tensors when gsplat is installed,
   "auto"   gsplat for CUDA tensors when importable, else cpp, else torch (with one warning).
 
@@ -20,7 +24,7 @@ from torch import Tensor
 
 from . import backend as _backend
 from .camera import Camera
-from .projection import project_gaussians
+from .projection import Projected, project_gaussians
 from .reference import rasterize_2d_reference
 
 
@@ -38,6 +42,45 @@ class RasterOutput:
     means2d: Tensor  # [N, 2] screen-space means (pixels); .grad holds dL/dmeans2d after backward
     radii: Tensor  # [N] int64 3-sigma screen radius (pixels), 0 if behind the near plane
     visible: Tensor  # [N] bool, Gaussian contributed to at least one pixel
+
+
+class _ProjectCpp(torch.autograd.Function):
+    """C++ EWA projection (csrc/projection.cpp) and its hand-written backward, viewmat included."""
+
+    @staticmethod
+    def forward(ctx, means, log_scales, quats, opacity_logits, viewmat, intr):
+        ext = _backend.load_extension()
+        means2d, conics, depths, opacities, radii = ext.project_forward(
+            means, log_scales, quats, opacity_logits, viewmat, *intr, torch.get_num_threads()
+        )
+        ctx.save_for_backward(means, log_scales, quats, opacity_logits, viewmat)
+        ctx.intr = intr
+        ctx.mark_non_differentiable(radii)
+        return means2d, conics, depths, opacities, radii
+
+    @staticmethod
+    def backward(ctx, g_means2d, g_conics, g_depths, g_opacities, _):
+        saved = ctx.saved_tensors
+        n, like = saved[0].shape[0], saved[0]
+        grads = [
+            g.contiguous() if g is not None else like.new_zeros(shape)
+            for g, shape in ((g_means2d, (n, 2)), (g_conics, (n, 3)), (g_depths, (n,)), (g_opacities, (n,)))
+        ]
+        ext = _backend.load_extension()
+        g_means, g_log_scales, g_quats, g_logits, g_viewmat = ext.project_backward(
+            *saved, *ctx.intr, *grads, torch.get_num_threads()
+        )
+        return g_means, g_log_scales, g_quats, g_logits, g_viewmat, None
+
+
+def _project_cpp(means, log_scales, quats, opacity_logits, cam: Camera) -> Projected:
+    """`projection.project_gaussians` in C++: same outputs, same gradients."""
+    intr = (float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy), int(cam.width), int(cam.height), float(cam.near))
+    means2d, conics, depths, opacities, radii = _ProjectCpp.apply(
+        means.contiguous(), log_scales.to(means).contiguous(), quats.to(means).contiguous(),
+        opacity_logits.to(means).contiguous(), cam.viewmat.to(means).contiguous(), intr,
+    )
+    return Projected(means2d=means2d, conics=conics, depths=depths, opacities=opacities, radii=radii)
 
 
 class _RasterizeCpp(torch.autograd.Function):
@@ -125,7 +168,10 @@ def rasterize(
     if backend == "gsplat":
         return _rasterize_gsplat(means, log_scales, quats, opacity_logits, colors, cam, extras, labels, background)
 
-    proj = project_gaussians(means, log_scales, quats, opacity_logits, cam)
+    if backend == "cpp":
+        proj = _project_cpp(means, log_scales, quats, opacity_logits, cam)
+    else:
+        proj = project_gaussians(means, log_scales, quats, opacity_logits, cam)
     means2d = proj.means2d
     if means2d.requires_grad:
         means2d.retain_grad()

@@ -14,6 +14,8 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
+#include <memory>
 #include <utility>
 #include <vector>
 
@@ -110,7 +112,7 @@ torch::Tensor to_tensor(const std::vector<T>& v, torch::ScalarType type) {
   return t;
 }
 
-// Below this power, o exp(power) < 1/255 for sure (margin 1e-3 >> rounding): skip the exp.
+// Below this power, o exp(power) < 1/255 for sure (margin 1e-3 >> rounding): nothing to draw.
 // Pixels above it still take the exact alpha test, so decisions match the twin's.
 template <typename scalar_t>
 inline scalar_t power_floor(scalar_t o) {
@@ -124,6 +126,240 @@ inline bool clip(const Box& b, int px0, int py0, int width, int height, int& x0,
   y0 = std::max(b.y0, py0);
   y1 = std::min({b.y1, py0 + TILE - 1, height - 1});
   return x0 <= x1 && y0 <= y1;
+}
+
+// The columns [xa, xb] of row y (within [x0, x1]) where power >= pmin: the exact chord of the
+// ellipse a dx^2 + 2 b dx dy + c dy^2 <= -2 pmin, widened by 1e-3 px against rounding.
+// False when the row misses the ellipse.
+inline bool row_span(double mx, double dy, double a, double b, double det, double r, int x0, int x1, int& xa,
+                     int& xb) {
+  if (!(a > 0)) {  // not an ellipse (cannot happen for a positive definite conic): keep the whole row
+    xa = x0, xb = x1;
+    return true;
+  }
+  const double disc = r * a - det * dy * dy;
+  if (!(disc >= 0)) return false;
+  const double h = std::sqrt(disc) / a, m = -b * dy / a;  // dx in [m - h, m + h]
+  // dx = mx - (x + 0.5)  =>  x in [mx - 0.5 - (m + h), mx - 0.5 - (m - h)]
+  xa = std::max(x0, (int)std::ceil(mx - 0.5 - m - h - 1e-3));
+  xb = std::min(x1, (int)std::floor(mx - 0.5 - m + h + 1e-3));
+  return xa <= xb;
+}
+
+// exp(x) for x <= 0 without libm calls, so `omp simd` loops vectorise: Cody-Waite reduction
+// x = n ln2 + r, |r| <= ln2/2, then Taylor to degree 7 (float, truncation 5e-9 relative)
+// or 13 (double, 4e-18): within two ulps of std::exp. Inputs below -80 give exp(-80).
+template <typename T>
+inline T fast_exp(T x);
+
+// By-value min/max: std::min binds references, which makes `omp simd` loops spill and not vectorise.
+template <typename T>
+inline T vmin(T x, T y) {
+  return x < y ? x : y;
+}
+template <typename T>
+inline T vmax(T x, T y) {
+  return x > y ? x : y;
+}
+
+template <>
+inline float fast_exp<float>(float x) {
+  x = vmax(x, -80.0f);
+  const float t = x * 1.44269504088896341f;
+  const float n = (t + 12582912.0f) - 12582912.0f;  // round to nearest (1.5 * 2^23 trick)
+  const float r = (x - n * 0.693359375f) - n * -2.12194440e-4f;
+  float p = 1.0f / 5040.0f;
+  p = p * r + 1.0f / 720.0f;
+  p = p * r + 1.0f / 120.0f;
+  p = p * r + 1.0f / 24.0f;
+  p = p * r + 1.0f / 6.0f;
+  p = p * r + 0.5f;
+  p = p * r + 1.0f;
+  p = p * r + 1.0f;
+  const int32_t bits = ((int32_t)n + 127) << 23;
+  float s;
+  std::memcpy(&s, &bits, sizeof s);
+  return p * s;
+}
+
+template <>
+inline double fast_exp<double>(double x) {
+  x = vmax(x, -80.0);
+  const double t = x * 1.4426950408889634074;
+  const double n = (t + 6755399441055744.0) - 6755399441055744.0;  // 1.5 * 2^52
+  const double r = (x - n * 6.93147180369123816490e-01) - n * 1.90821492927058770002e-10;
+  double p = 1.0 / 6227020800.0;
+  p = p * r + 1.0 / 479001600.0;
+  p = p * r + 1.0 / 39916800.0;
+  p = p * r + 1.0 / 3628800.0;
+  p = p * r + 1.0 / 362880.0;
+  p = p * r + 1.0 / 40320.0;
+  p = p * r + 1.0 / 5040.0;
+  p = p * r + 1.0 / 720.0;
+  p = p * r + 1.0 / 120.0;
+  p = p * r + 1.0 / 24.0;
+  p = p * r + 1.0 / 6.0;
+  p = p * r + 0.5;
+  p = p * r + 1.0;
+  p = p * r + 1.0;
+  const int64_t bits = ((int64_t)n + 1023) << 52;
+  double s;
+  std::memcpy(&s, &bits, sizeof s);
+  return p * s;
+}
+
+constexpr int VOTE_SLOTS = 8;  // distinct labels per pixel kept inline; more spill to a vector
+
+// Per-thread tile state of the forward, structure of arrays [channel][pixel].
+template <typename scalar_t>
+struct FwdTile {
+  alignas(64) scalar_t T[TILE_PIX];
+  alignas(64) scalar_t topw[TILE_PIX];
+  alignas(64) int32_t last[TILE_PIX];
+  alignas(64) int32_t ncon[TILE_PIX];
+  alignas(64) int32_t top[TILE_PIX];
+  alignas(64) int32_t done[TILE_PIX];
+  alignas(64) scalar_t w[TILE];  // weights of the current row span
+  std::vector<scalar_t> acc;     // [k][TILE_PIX]
+  // label votes: (label, summed weight) pairs per pixel
+  std::vector<int64_t> vlab;    // [TILE_PIX][VOTE_SLOTS]
+  std::vector<scalar_t> vw;     // [TILE_PIX][VOTE_SLOTS]
+  std::vector<int32_t> vn;      // [TILE_PIX]
+  std::vector<std::vector<std::pair<int64_t, scalar_t>>> spill;  // [TILE_PIX], rarely used
+};
+
+template <typename scalar_t>
+inline void add_vote(FwdTile<scalar_t>& st, int p, int64_t lab, scalar_t w) {
+  int64_t* L = st.vlab.data() + p * VOTE_SLOTS;
+  scalar_t* V = st.vw.data() + p * VOTE_SLOTS;
+  const int nv = st.vn[p];
+  for (int i = 0; i < nv; ++i)
+    if (L[i] == lab) {
+      V[i] += w;
+      return;
+    }
+  if (nv < VOTE_SLOTS) {
+    L[nv] = lab;
+    V[nv] = w;
+    st.vn[p] = nv + 1;
+    return;
+  }
+  auto& v = st.spill[p];
+  for (auto& e : v)
+    if (e.first == lab) {
+      e.second += w;
+      return;
+    }
+  v.emplace_back(lab, w);
+}
+
+// Columns [ws, ws + L) of one tile row of one Gaussian, pixels outside [la, lb] masked (all
+// tile-local). Branch-free so that it vectorises; returns how many pixels stopped.
+template <typename scalar_t, int KT, int L>
+inline int forward_row(FwdTile<scalar_t>& st, int row, int ws, int la, int lb, int px0, scalar_t mx, scalar_t dy,
+                       scalar_t a, scalar_t b, scalar_t c, scalar_t o, const scalar_t* f, int k_rt, int32_t j,
+                       int32_t g, int& any) {
+  const int k = KT > 0 ? KT : k_rt;
+  scalar_t* __restrict__ T = st.T + row + ws;
+  scalar_t* __restrict__ topw = st.topw + row + ws;
+  int32_t* __restrict__ last = st.last + row + ws;
+  int32_t* __restrict__ ncon = st.ncon + row + ws;
+  int32_t* __restrict__ top = st.top + row + ws;
+  int32_t* __restrict__ done = st.done + row + ws;
+  scalar_t* __restrict__ wrow = st.w + ws;
+  int stops = 0, an = 0;
+#pragma omp simd reduction(+ : stops) reduction(| : an)
+  for (int i = 0; i < L; ++i) {
+    const int lx = ws + i;
+    const scalar_t dx = mx - (scalar_t(px0 + lx) + scalar_t(0.5));
+    const scalar_t power = scalar_t(-0.5) * (a * dx * dx + c * dy * dy) - b * dx * dy;
+    const scalar_t alpha = vmin(scalar_t(ALPHA_MAX), o * fast_exp(power));
+    const scalar_t Tp = T[i];
+    const scalar_t test_T = Tp * (scalar_t(1) - alpha);
+    const bool ok = (lx >= la) && (lx <= lb) && (power <= scalar_t(0)) && (alpha >= scalar_t(ALPHA_MIN)) && (done[i] == 0);
+    const bool stop = ok && (test_T < scalar_t(T_MIN));
+    const bool con = ok && !stop;
+    const scalar_t w = con ? alpha * Tp : scalar_t(0);
+    wrow[i] = w;
+    T[i] = con ? test_T : Tp;
+    done[i] |= stop;
+    last[i] = con ? j : last[i];
+    ncon[i] += con;
+    const bool better = w > topw[i];
+    topw[i] = better ? w : topw[i];
+    top[i] = better ? g : top[i];
+    stops += stop;
+    an |= con;
+  }
+  for (int ch = 0; ch < k; ++ch) {
+    scalar_t* __restrict__ ac = st.acc.data() + ch * TILE_PIX + row + ws;
+    const scalar_t fc = f[ch];
+#pragma omp simd
+    for (int i = 0; i < L; ++i) ac[i] += wrow[i] * fc;
+  }
+  any |= an;
+  return stops;
+}
+
+// One tile of the forward; KT > 0 fixes the channel count at compile time (KT == 0: runtime k).
+template <typename scalar_t, int KT, bool VOTE>
+void forward_tile(FwdTile<scalar_t>& st, const Bins& bins, int64_t tile, const scalar_t* means2d,
+                  const scalar_t* conics, const scalar_t* opac, const scalar_t* feat, const int64_t* labels, int k_rt,
+                  int width, int height, uint8_t* hit) {
+  const int k = KT > 0 ? KT : k_rt;
+  const int px0 = (int)(tile % bins.tiles_x) * TILE, py0 = (int)(tile / bins.tiles_x) * TILE;
+  const int tw = std::min(TILE, width - px0), th = std::min(TILE, height - py0);
+  scalar_t* __restrict__ T = st.T;
+  scalar_t* __restrict__ topw = st.topw;
+  int32_t* __restrict__ last = st.last;
+  int32_t* __restrict__ ncon = st.ncon;
+  int32_t* __restrict__ top = st.top;
+  int32_t* __restrict__ done = st.done;
+  scalar_t* __restrict__ wrow = st.w;
+  scalar_t* __restrict__ acc = st.acc.data();
+  for (int p = 0; p < TILE_PIX; ++p) {
+    T[p] = 1, topw[p] = 0, last[p] = -1, ncon[p] = 0, top[p] = -1;
+    // pixels outside the image count as done from the start
+    done[p] = ((p % TILE) < tw && (p / TILE) < th) ? 0 : 1;
+  }
+  std::fill(acc, acc + (size_t)k * TILE_PIX, scalar_t(0));
+  if (VOTE) {
+    std::fill(st.vn.begin(), st.vn.end(), 0);
+    for (auto& v : st.spill) v.clear();
+  }
+  int alive = tw * th;
+  const int64_t s0 = bins.tile_start[tile], s1 = bins.tile_start[tile + 1];
+  for (int64_t s = s0; s < s1 && alive > 0; ++s) {
+    const int32_t g = bins.tile_gauss[s];
+    int x0, x1, y0, y1;
+    if (!clip(bins.boxes[g], px0, py0, width, height, x0, x1, y0, y1)) continue;
+    const scalar_t mx = means2d[2 * g], my = means2d[2 * g + 1];
+    const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2], o = opac[g];
+    const scalar_t* f = feat + (int64_t)g * k;
+    const double r = -2.0 * (double)power_floor<scalar_t>(o), det = (double)a * c - (double)b * b;
+    const int32_t j = (int32_t)(s - s0);
+    int any = 0;
+    for (int y = y0; y <= y1; ++y) {
+      const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
+      int xa, xb;
+      if (!row_span(mx, dy, a, b, det, r, x0, x1, xa, xb)) continue;
+      // A fixed window of 8 (or all 16) tile columns holding [xa, xb]: fixed trip counts vectorise
+      // fully, lanes outside the span are masked.
+      const int la = xa - px0, lb = xb - px0, row = (y - py0) * TILE;
+      if (lb - la < 8) {
+        const int ws = std::min(la, TILE - 8);
+        alive -= forward_row<scalar_t, KT, 8>(st, row, ws, la, lb, px0, mx, dy, a, b, c, o, f, k, j, g, any);
+      } else {
+        alive -= forward_row<scalar_t, KT, TILE>(st, row, 0, la, lb, px0, mx, dy, a, b, c, o, f, k, j, g, any);
+      }
+      if (VOTE) {
+        const int64_t lab = labels[g];
+        for (int lx = la; lx <= lb; ++lx)
+          if (st.w[lx] > 0) add_vote(st, row + lx, lab, st.w[lx]);
+      }
+    }
+    if (any) hit[s] = 1;
+  }
 }
 
 template <typename scalar_t>
@@ -144,12 +380,12 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
   const int64_t pairs = bins.tile_start[ntiles];
 
   auto fopt = feat_t.options();
-  auto out_feat_t = torch::zeros({height, width, k}, fopt);
-  auto out_t_t = torch::ones({height, width}, fopt);
-  auto last_t = torch::full({height, width}, -1, torch::dtype(torch::kInt32));
-  auto ncon_t = torch::zeros({height, width}, torch::dtype(torch::kInt32));
-  auto top_t = torch::full({height, width}, -1, torch::dtype(torch::kInt64));
-  auto label_t = torch::zeros({vote ? height : 0, vote ? width : 0}, torch::dtype(torch::kInt64));
+  auto out_feat_t = torch::empty({height, width, k}, fopt);
+  auto out_t_t = torch::empty({height, width}, fopt);
+  auto last_t = torch::empty({height, width}, torch::dtype(torch::kInt32));
+  auto ncon_t = torch::empty({height, width}, torch::dtype(torch::kInt32));
+  auto top_t = torch::empty({height, width}, torch::dtype(torch::kInt64));
+  auto label_t = torch::empty({vote ? height : 0, vote ? width : 0}, torch::dtype(torch::kInt64));
   auto hit_t = torch::zeros({pairs}, torch::dtype(torch::kUInt8));
   scalar_t* out_feat = out_feat_t.data_ptr<scalar_t>();
   scalar_t* out_T = out_t_t.data_ptr<scalar_t>();
@@ -161,91 +397,51 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
 
 #pragma omp parallel num_threads(num_threads)
   {
-    std::vector<scalar_t> T(TILE_PIX), acc(TILE_PIX * k), topw(TILE_PIX);
-    std::vector<int32_t> last(TILE_PIX), ncon(TILE_PIX), top(TILE_PIX);
-    std::vector<uint8_t> done(TILE_PIX);
-    std::vector<std::vector<std::pair<int64_t, scalar_t>>> votes(vote ? TILE_PIX : 0);
-#pragma omp for schedule(dynamic, 1)
+    auto st = std::make_unique<FwdTile<scalar_t>>();
+    st->acc.resize((size_t)k * TILE_PIX);
+    if (vote) {
+      st->vlab.resize(TILE_PIX * VOTE_SLOTS);
+      st->vw.resize(TILE_PIX * VOTE_SLOTS);
+      st->vn.resize(TILE_PIX);
+      st->spill.resize(TILE_PIX);
+    }
+#pragma omp for schedule(dynamic, 2)
     for (int64_t tile = 0; tile < ntiles; ++tile) {
+#define DLRECON_FWD(KT)                                                                                         \
+  (vote ? forward_tile<scalar_t, KT, true>(*st, bins, tile, means2d, conics, opac, feat, labels, k, width, height, \
+                                           hit)                                                                \
+        : forward_tile<scalar_t, KT, false>(*st, bins, tile, means2d, conics, opac, feat, labels, k, width,      \
+                                            height, hit))
+      switch (k) {
+        case 5: DLRECON_FWD(5); break;
+        case 6: DLRECON_FWD(6); break;
+        case 7: DLRECON_FWD(7); break;
+        default: DLRECON_FWD(0);
+      }
+#undef DLRECON_FWD
       const int px0 = (int)(tile % bins.tiles_x) * TILE, py0 = (int)(tile / bins.tiles_x) * TILE;
       const int tw = std::min(TILE, width - px0), th = std::min(TILE, height - py0);
-      std::fill(T.begin(), T.end(), scalar_t(1));
-      std::fill(acc.begin(), acc.end(), scalar_t(0));
-      std::fill(topw.begin(), topw.end(), scalar_t(0));
-      std::fill(last.begin(), last.end(), -1);
-      std::fill(ncon.begin(), ncon.end(), 0);
-      std::fill(top.begin(), top.end(), -1);
-      std::fill(done.begin(), done.end(), 0);
-      for (auto& v : votes) v.clear();
-      int alive = tw * th;
-      const int64_t s0 = bins.tile_start[tile], s1 = bins.tile_start[tile + 1];
-      for (int64_t s = s0; s < s1 && alive > 0; ++s) {
-        const int32_t g = bins.tile_gauss[s];
-        int x0, x1, y0, y1;
-        if (!clip(bins.boxes[g], px0, py0, width, height, x0, x1, y0, y1)) continue;
-        const scalar_t mx = means2d[2 * g], my = means2d[2 * g + 1];
-        const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2], o = opac[g];
-        const scalar_t* f = feat + (int64_t)g * k;
-        const scalar_t pmin = power_floor<scalar_t>(o);
-        const int j = (int)(s - s0);
-        bool any = false;
-        for (int y = y0; y <= y1; ++y) {
-          const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
-          const int row = (y - py0) * TILE - px0;
-          for (int x = x0; x <= x1; ++x) {
-            const int p = row + x;
-            if (done[p]) continue;
-            const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
-            const scalar_t power = scalar_t(-0.5) * (a * dx * dx + c * dy * dy) - b * dx * dy;
-            if (power > 0 || power < pmin) continue;
-            const scalar_t alpha = std::min(scalar_t(ALPHA_MAX), o * std::exp(power));
-            if (alpha < scalar_t(ALPHA_MIN)) continue;
-            const scalar_t test_T = T[p] * (scalar_t(1) - alpha);
-            if (test_T < scalar_t(T_MIN)) {
-              done[p] = 1;
-              --alive;
-              continue;
-            }
-            const scalar_t w = alpha * T[p];
-            scalar_t* __restrict__ ap = acc.data() + p * k;
-            for (int ch = 0; ch < k; ++ch) ap[ch] += w * f[ch];
-            T[p] = test_T;
-            last[p] = j;
-            ncon[p]++;
-            if (w > topw[p]) {
-              topw[p] = w;
-              top[p] = g;
-            }
-            if (vote) {  // few distinct labels per pixel: a linear scan beats sorting
-              auto& v = votes[p];
-              const int64_t lab = labels[g];
-              auto it = std::find_if(v.begin(), v.end(), [lab](const auto& e) { return e.first == lab; });
-              if (it == v.end()) v.emplace_back(lab, w);
-              else it->second += w;
-            }
-            any = true;
-          }
-        }
-        if (any) hit[s] = 1;
-      }
       for (int ly = 0; ly < th; ++ly)
         for (int lx = 0; lx < tw; ++lx) {
           const int p = ly * TILE + lx;
           const int64_t q = (int64_t)(py0 + ly) * width + (px0 + lx);
-          for (int ch = 0; ch < k; ++ch) out_feat[q * k + ch] = acc[p * k + ch];
-          out_T[q] = T[p];
-          out_last[q] = last[p];
-          out_ncon[q] = ncon[p];
-          out_top[q] = top[p];
+          for (int ch = 0; ch < k; ++ch) out_feat[q * k + ch] = st->acc[ch * TILE_PIX + p];
+          out_T[q] = st->T[p];
+          out_last[q] = st->last[p];
+          out_ncon[q] = st->ncon[p];
+          out_top[q] = st->top[p];
           if (vote) {
             // Label with the largest summed weight; ties go to the smaller label; 0 if none.
             int64_t best = 0;
             scalar_t best_w = 0;
-            for (const auto& e : votes[p])
-              if (e.second > best_w || (e.second == best_w && best_w > 0 && e.first < best)) {
-                best_w = e.second;
-                best = e.first;
+            auto consider = [&](int64_t lab, scalar_t w) {
+              if (w > best_w || (w == best_w && best_w > 0 && lab < best)) {
+                best_w = w;
+                best = lab;
               }
+            };
+            for (int i = 0; i < st->vn[p]; ++i) consider(st->vlab[p * VOTE_SLOTS + i], st->vw[p * VOTE_SLOTS + i]);
+            for (const auto& e : st->spill[p]) consider(e.first, e.second);
             out_label[q] = best;
           }
         }
@@ -255,6 +451,7 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
   // visible[g]: some pair of g contributed to a pixel
   auto visible_t = torch::zeros({n}, torch::dtype(torch::kBool));
   bool* visible = visible_t.data_ptr<bool>();
+#pragma omp parallel for schedule(static) num_threads(num_threads)
   for (int64_t g = 0; g < n; ++g)
     for (int64_t i = bins.gauss_start[g]; i < bins.gauss_start[g + 1]; ++i)
       if (hit[bins.gauss_pair[i]]) {
@@ -275,6 +472,151 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
           to_tensor(boxes_flat, torch::kInt32), to_tensor(bins.tile_start, torch::kInt64),
           to_tensor(bins.tile_gauss, torch::kInt32), to_tensor(bins.gauss_start, torch::kInt64),
           to_tensor(bins.gauss_pair, torch::kInt64)};
+}
+
+// Per-thread tile state of the backward, [channel][pixel].
+template <typename scalar_t>
+struct BwdTile {
+  alignas(64) scalar_t T[TILE_PIX];
+  alignas(64) scalar_t last_alpha[TILE_PIX];
+  alignas(64) int32_t last[TILE_PIX];
+  std::vector<scalar_t> accum, last_f, dL;  // [k][TILE_PIX]
+};
+
+// The backward of forward_row: columns [ws, ws + L) of one tile row, walking Gaussians back to front.
+template <typename scalar_t, int KT, int L>
+inline void backward_row(BwdTile<scalar_t>& st, int row, int ws, int la, int lb, int px0, int32_t j, scalar_t mx,
+                         scalar_t dy, scalar_t a, scalar_t b, scalar_t c, scalar_t o, const scalar_t* f, int k_rt,
+                         scalar_t* gr, scalar_t* gfeat, int& any) {
+  const int k = KT > 0 ? KT : k_rt;
+  scalar_t* __restrict__ T = st.T + row + ws;
+  scalar_t* __restrict__ last_alpha = st.last_alpha + row + ws;
+  const int32_t* __restrict__ last = st.last + row + ws;
+  alignas(64) scalar_t okm[L], lam[L], wl[L], Tl[L], dlda[L], dx_[L], G_[L], raw_[L];
+  int an = 0;
+#pragma omp simd reduction(| : an)
+  for (int i = 0; i < L; ++i) {
+    const int lx = ws + i;
+    const scalar_t dx = mx - (scalar_t(px0 + lx) + scalar_t(0.5));
+    const scalar_t power = scalar_t(-0.5) * (a * dx * dx + c * dy * dy) - b * dx * dy;
+    const scalar_t G = fast_exp(power);
+    const scalar_t raw = o * G;
+    const scalar_t alpha = vmin(scalar_t(ALPHA_MAX), raw);
+    const bool ok = (lx >= la) && (lx <= lb) && (j <= last[i]) && (power <= scalar_t(0)) && (alpha >= scalar_t(ALPHA_MIN));
+    const scalar_t Tp = ok ? T[i] / (scalar_t(1) - alpha) : T[i];  // transmittance in front of g
+    T[i] = Tp;
+    okm[i] = ok ? scalar_t(1) : scalar_t(0);
+    lam[i] = last_alpha[i];
+    last_alpha[i] = ok ? alpha : last_alpha[i];
+    wl[i] = ok ? alpha * Tp : scalar_t(0);
+    Tl[i] = Tp;
+    dlda[i] = 0;
+    dx_[i] = dx;
+    G_[i] = G;
+    raw_[i] = raw;
+    an |= ok;
+  }
+  if (!an) return;
+  any = 1;
+  for (int ch = 0; ch < k; ++ch) {
+    // accum: what the Gaussians behind g add, relative to T just behind g
+    scalar_t* __restrict__ accum = st.accum.data() + ch * TILE_PIX + row + ws;
+    scalar_t* __restrict__ last_f = st.last_f.data() + ch * TILE_PIX + row + ws;
+    const scalar_t* __restrict__ dL = st.dL.data() + ch * TILE_PIX + row + ws;
+    const scalar_t fc = f[ch];
+    scalar_t gsum = 0;
+#pragma omp simd reduction(+ : gsum)
+    for (int i = 0; i < L; ++i) {
+      const bool ok = okm[i] != scalar_t(0);
+      const scalar_t acc = lam[i] * last_f[i] + (scalar_t(1) - lam[i]) * accum[i];
+      accum[i] = ok ? acc : accum[i];
+      last_f[i] = ok ? fc : last_f[i];
+      dlda[i] += ok ? (fc - acc) * dL[i] : scalar_t(0);
+      gsum += wl[i] * dL[i];
+    }
+    gfeat[ch] += gsum;
+  }
+  scalar_t g0 = 0, g1 = 0, g2 = 0, g3 = 0, g4 = 0, g5 = 0;
+#pragma omp simd reduction(+ : g0, g1, g2, g3, g4, g5)
+  for (int i = 0; i < L; ++i) {
+    // clamped alpha has no gradient
+    const bool free = (okm[i] != scalar_t(0)) && (raw_[i] <= scalar_t(ALPHA_MAX));
+    const scalar_t dL_dalpha = dlda[i] * Tl[i];
+    const scalar_t dL_dpower = free ? dL_dalpha * raw_[i] : scalar_t(0);
+    const scalar_t dx = dx_[i];
+    g0 += dL_dpower * (-a * dx - b * dy);
+    g1 += dL_dpower * (-c * dy - b * dx);
+    g2 += dL_dpower * scalar_t(-0.5) * dx * dx;
+    g3 += dL_dpower * (-dx * dy);
+    g4 += dL_dpower * scalar_t(-0.5) * dy * dy;
+    g5 += free ? dL_dalpha * G_[i] : scalar_t(0);
+  }
+  gr[0] += g0, gr[1] += g1, gr[2] += g2, gr[3] += g3, gr[4] += g4, gr[5] += g5;
+}
+
+template <typename scalar_t, int KT>
+void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scalar_t* means2d, const scalar_t* conics,
+                   const scalar_t* opac, const scalar_t* feat, const Box* boxes, const int64_t* tile_start,
+                   const int32_t* tile_gauss, const scalar_t* final_T, const int32_t* last_in,
+                   const scalar_t* grad_feat, int k_rt, int width, int height, scalar_t* slots) {
+  const int k = KT > 0 ? KT : k_rt;
+  const int G = 6 + k;
+  const int px0 = (int)(tile % tiles_x) * TILE, py0 = (int)(tile / tiles_x) * TILE;
+  const int tw = std::min(TILE, width - px0), th = std::min(TILE, height - py0);
+  scalar_t* __restrict__ T = st.T;
+  scalar_t* __restrict__ last_alpha = st.last_alpha;
+  int32_t* __restrict__ last = st.last;
+  scalar_t* __restrict__ accum = st.accum.data();
+  scalar_t* __restrict__ last_f = st.last_f.data();
+  scalar_t* __restrict__ dL = st.dL.data();
+  for (int p = 0; p < TILE_PIX; ++p) last[p] = -1, last_alpha[p] = 0, T[p] = 1;
+  std::fill(accum, accum + (size_t)k * TILE_PIX, scalar_t(0));
+  std::fill(last_f, last_f + (size_t)k * TILE_PIX, scalar_t(0));
+  std::fill(dL, dL + (size_t)k * TILE_PIX, scalar_t(0));
+  int max_last = -1;
+  for (int ly = 0; ly < th; ++ly)
+    for (int lx = 0; lx < tw; ++lx) {
+      const int p = ly * TILE + lx;
+      const int64_t q = (int64_t)(py0 + ly) * width + (px0 + lx);
+      T[p] = final_T[q];
+      last[p] = last_in[q];
+      max_last = std::max(max_last, last[p]);
+      for (int ch = 0; ch < k; ++ch) dL[ch * TILE_PIX + p] = grad_feat[q * k + ch];
+    }
+  const int64_t s0 = tile_start[tile];
+  scalar_t gf[KT > 0 ? KT : 64];
+  std::vector<scalar_t> gf_heap(KT > 0 || k <= 64 ? 0 : k);
+  scalar_t* gfeat = KT > 0 || k <= 64 ? gf : gf_heap.data();
+  for (int j = max_last; j >= 0; --j) {
+    const int64_t s = s0 + j;
+    const int32_t g = tile_gauss[s];
+    int x0, x1, y0, y1;
+    if (!clip(boxes[g], px0, py0, width, height, x0, x1, y0, y1)) continue;
+    const scalar_t mx = means2d[2 * g], my = means2d[2 * g + 1];
+    const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2], o = opac[g];
+    const scalar_t* f = feat + (int64_t)g * k;
+    const double r = -2.0 * (double)power_floor<scalar_t>(o), det = (double)a * c - (double)b * b;
+    scalar_t gr[6] = {0, 0, 0, 0, 0, 0};  // mean x, y, conic a, b, c, opacity
+    for (int ch = 0; ch < k; ++ch) gfeat[ch] = 0;
+    int any = 0;
+    for (int y = y0; y <= y1; ++y) {
+      const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
+      int xa, xb;
+      if (!row_span(mx, dy, a, b, det, r, x0, x1, xa, xb)) continue;
+      const int la = xa - px0, lb = xb - px0, row = (y - py0) * TILE;
+      if (lb - la < 8) {
+        const int ws = std::min(la, TILE - 8);
+        backward_row<scalar_t, KT, 8>(st, row, ws, la, lb, px0, j, mx, dy, a, b, c, o, f, k, gr, gfeat, any);
+      } else {
+        backward_row<scalar_t, KT, TILE>(st, row, 0, la, lb, px0, j, mx, dy, a, b, c, o, f, k, gr, gfeat, any);
+      }
+    }
+    if (any) {
+      scalar_t* sl = slots + (size_t)s * G;
+      for (int e = 0; e < 6; ++e) sl[e] = gr[e];
+      for (int ch = 0; ch < k; ++ch) sl[6 + ch] = gfeat[ch];
+    }
+  }
 }
 
 template <typename scalar_t>
@@ -301,111 +643,55 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
   const int tiles_x = (width + TILE - 1) / TILE, tiles_y = (height + TILE - 1) / TILE;
   const int64_t ntiles = (int64_t)tiles_x * tiles_y;
   const int64_t pairs = tile_start[ntiles];
+  // every slot a Gaussian sums is either written by its tile or left zero
   std::vector<scalar_t> slots((size_t)pairs * G, scalar_t(0));
 
 #pragma omp parallel num_threads(num_threads)
   {
-    std::vector<scalar_t> T(TILE_PIX), last_alpha(TILE_PIX), accum(TILE_PIX * k), last_f(TILE_PIX * k),
-        dL(TILE_PIX * k), gsum(G);
-    std::vector<int32_t> last(TILE_PIX);
-#pragma omp for schedule(dynamic, 1)
+    auto st = std::make_unique<BwdTile<scalar_t>>();
+    st->accum.resize((size_t)k * TILE_PIX);
+    st->last_f.resize((size_t)k * TILE_PIX);
+    st->dL.resize((size_t)k * TILE_PIX);
+#pragma omp for schedule(dynamic, 2)
     for (int64_t tile = 0; tile < ntiles; ++tile) {
-      const int px0 = (int)(tile % tiles_x) * TILE, py0 = (int)(tile / tiles_x) * TILE;
-      const int tw = std::min(TILE, width - px0), th = std::min(TILE, height - py0);
-      std::fill(last.begin(), last.end(), -1);
-      std::fill(last_alpha.begin(), last_alpha.end(), scalar_t(0));
-      std::fill(accum.begin(), accum.end(), scalar_t(0));
-      std::fill(last_f.begin(), last_f.end(), scalar_t(0));
-      std::fill(dL.begin(), dL.end(), scalar_t(0));
-      int max_last = -1;
-      for (int ly = 0; ly < th; ++ly)
-        for (int lx = 0; lx < tw; ++lx) {
-          const int p = ly * TILE + lx;
-          const int64_t q = (int64_t)(py0 + ly) * width + (px0 + lx);
-          T[p] = final_T[q];
-          last[p] = last_in[q];
-          max_last = std::max(max_last, last[p]);
-          for (int ch = 0; ch < k; ++ch) dL[p * k + ch] = grad_feat[q * k + ch];
-        }
-      const int64_t s0 = tile_start[tile];
-      for (int j = max_last; j >= 0; --j) {
-        const int64_t s = s0 + j;
-        const int32_t g = tile_gauss[s];
-        int x0, x1, y0, y1;
-        if (!clip(boxes[g], px0, py0, width, height, x0, x1, y0, y1)) continue;
-        const scalar_t mx = means2d[2 * g], my = means2d[2 * g + 1];
-        const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2], o = opac[g];
-        const scalar_t* f = feat + (int64_t)g * k;
-        const scalar_t pmin = power_floor<scalar_t>(o);
-        std::fill(gsum.begin(), gsum.end(), scalar_t(0));
-        bool any = false;
-        for (int y = y0; y <= y1; ++y) {
-          const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
-          const int row = (y - py0) * TILE - px0;
-          for (int x = x0; x <= x1; ++x) {
-            const int p = row + x;
-            if (j > last[p]) continue;
-            const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
-            const scalar_t power = scalar_t(-0.5) * (a * dx * dx + c * dy * dy) - b * dx * dy;
-            if (power > 0 || power < pmin) continue;
-            const scalar_t G_ = std::exp(power);
-            const scalar_t raw = o * G_;
-            const scalar_t alpha = std::min(scalar_t(ALPHA_MAX), raw);
-            if (alpha < scalar_t(ALPHA_MIN)) continue;
-            any = true;
-            T[p] = T[p] / (scalar_t(1) - alpha);  // transmittance in front of g
-            const scalar_t w = alpha * T[p];
-            scalar_t dL_dalpha = 0;
-            scalar_t* __restrict__ accp = accum.data() + p * k;
-            scalar_t* __restrict__ lfp = last_f.data() + p * k;
-            const scalar_t* __restrict__ dlp = dL.data() + p * k;
-            const scalar_t la = last_alpha[p];
-            for (int ch = 0; ch < k; ++ch) {
-              // accum: what the Gaussians behind g add, relative to T just behind g
-              accp[ch] = la * lfp[ch] + (scalar_t(1) - la) * accp[ch];
-              lfp[ch] = f[ch];
-              dL_dalpha += (f[ch] - accp[ch]) * dlp[ch];
-              gsum[6 + ch] += w * dlp[ch];
-            }
-            dL_dalpha *= T[p];
-            last_alpha[p] = alpha;
-            if (raw <= scalar_t(ALPHA_MAX)) {  // clamped alpha has no gradient
-              const scalar_t dL_dpower = dL_dalpha * raw;
-              gsum[0] += dL_dpower * (-a * dx - b * dy);
-              gsum[1] += dL_dpower * (-c * dy - b * dx);
-              gsum[2] += dL_dpower * scalar_t(-0.5) * dx * dx;
-              gsum[3] += dL_dpower * (-dx * dy);
-              gsum[4] += dL_dpower * scalar_t(-0.5) * dy * dy;
-              gsum[5] += dL_dalpha * G_;
-            }
-          }
-        }
-        if (any) std::copy(gsum.begin(), gsum.end(), slots.begin() + (size_t)s * G);
+#define DLRECON_BWD(KT)                                                                                          \
+  backward_tile<scalar_t, KT>(*st, tile, tiles_x, means2d, conics, opac, feat, boxes, tile_start, tile_gauss,  \
+                              final_T, last_in, grad_feat, k, width, height, slots.data())
+      switch (k) {
+        case 5: DLRECON_BWD(5); break;
+        case 6: DLRECON_BWD(6); break;
+        case 7: DLRECON_BWD(7); break;
+        default: DLRECON_BWD(0);
       }
+#undef DLRECON_BWD
     }
   }
 
   auto opt = means2d_t.options();
-  auto g_means = torch::zeros({n, 2}, opt), g_conics = torch::zeros({n, 3}, opt), g_opac = torch::zeros({n}, opt),
-       g_feat = torch::zeros({n, k}, opt);
+  auto g_means = torch::empty({n, 2}, opt), g_conics = torch::empty({n, 3}, opt), g_opac = torch::empty({n}, opt),
+       g_feat = torch::empty({n, k}, opt);
   scalar_t* gm = g_means.data_ptr<scalar_t>();
   scalar_t* gc = g_conics.data_ptr<scalar_t>();
   scalar_t* go = g_opac.data_ptr<scalar_t>();
   scalar_t* gf = g_feat.data_ptr<scalar_t>();
-#pragma omp parallel for schedule(static) num_threads(num_threads)
-  for (int64_t g = 0; g < n; ++g) {
-    std::vector<scalar_t> sum(G, scalar_t(0));
-    for (int64_t i = gauss_start[g]; i < gauss_start[g + 1]; ++i) {
-      const scalar_t* sl = slots.data() + (size_t)gauss_pair[i] * G;
-      for (int e = 0; e < G; ++e) sum[e] += sl[e];
+#pragma omp parallel num_threads(num_threads)
+  {
+    std::vector<scalar_t> sum(G);
+#pragma omp for schedule(static)
+    for (int64_t g = 0; g < n; ++g) {
+      std::fill(sum.begin(), sum.end(), scalar_t(0));
+      for (int64_t i = gauss_start[g]; i < gauss_start[g + 1]; ++i) {
+        const scalar_t* sl = slots.data() + (size_t)gauss_pair[i] * G;
+        for (int e = 0; e < G; ++e) sum[e] += sl[e];
+      }
+      gm[2 * g] = sum[0];
+      gm[2 * g + 1] = sum[1];
+      gc[3 * g] = sum[2];
+      gc[3 * g + 1] = sum[3];
+      gc[3 * g + 2] = sum[4];
+      go[g] = sum[5];
+      for (int ch = 0; ch < k; ++ch) gf[(int64_t)g * k + ch] = sum[6 + ch];
     }
-    gm[2 * g] = sum[0];
-    gm[2 * g + 1] = sum[1];
-    gc[3 * g] = sum[2];
-    gc[3 * g + 1] = sum[3];
-    gc[3 * g + 2] = sum[4];
-    go[g] = sum[5];
-    for (int ch = 0; ch < k; ++ch) gf[(int64_t)g * k + ch] = sum[6 + ch];
   }
   return {g_means, g_conics, g_opac, g_feat};
 }
@@ -458,10 +744,25 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   return out;
 }
 
+// projection.cpp
+std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor log_scales, torch::Tensor quats,
+                                           torch::Tensor logits, torch::Tensor viewmat, double fx, double fy,
+                                           double cx, double cy, int64_t width, int64_t height, double near,
+                                           int64_t num_threads);
+std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor log_scales, torch::Tensor quats,
+                                            torch::Tensor logits, torch::Tensor viewmat, double fx, double fy,
+                                            double cx, double cy, int64_t width, int64_t height, double near,
+                                            torch::Tensor g_means2d, torch::Tensor g_conics, torch::Tensor g_depths,
+                                            torch::Tensor g_opacities, int64_t num_threads);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   // The kernels touch no Python object: let other Python threads run meanwhile.
   m.def("forward", &rasterize_forward, "Rasterize 2D Gaussians (forward)",
         py::call_guard<py::gil_scoped_release>());
   m.def("backward", &rasterize_backward, "Rasterize 2D Gaussians (backward)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("project_forward", &project_forward, "EWA projection of 3D Gaussians (forward)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("project_backward", &project_backward, "EWA projection of 3D Gaussians (backward)",
         py::call_guard<py::gil_scoped_release>());
 }
