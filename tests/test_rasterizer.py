@@ -208,3 +208,18 @@ def test_cpp_projection_matches_twin(dtype):
     for name, a, b in zip(["means", "log_scales", "quats", "opacity_logits", "viewmat"], grads_c, grads_t):
         scale = b.abs().max().clamp(min=1.0)
         torch.testing.assert_close(a / scale, b / scale, **gtol, msg=name)
+
+
+@pytest.mark.parametrize("spread", [1, 1000])
+def test_label_vote_matches_twin_dense_and_sparse_labels(spread):
+    # spread 1: labels within a small range (dense per-pixel table); 1000: far apart labels, up to
+    # 30 distinct ones per pixel (inline pairs plus the spill list)
+    params, _ = random_scene(300, torch.float64, seed=7, extras=0)
+    labels = (torch.arange(300) % 30) * spread - 5
+    cam = make_camera(torch.float64)
+    args = [params[k] for k in ["means", "log_scales", "quats", "opacity_logits", "colors"]]
+    with torch.no_grad():
+        out_c = rasterize(*args, cam, labels=labels, backend="cpp")
+        out_t = rasterize(*args, cam, labels=labels, backend="torch")
+    assert out_t.contributors.max() > 8
+    assert torch.equal(out_c.label, out_t.label)

@@ -4,7 +4,10 @@ Scenes are sized so each pixel blends about 20 Gaussians (scales calibrated once
 the measured mean is printed). Times are medians in ms; memory is the peak rise of
 the process RSS (sampled from /proc/self/statm) during one call.
 
-    python tools/bench_render.py [--quick] [--threads N]
+    python tools/bench_render.py [--quick] [--threads N] [--phases]
+
+--phases prints the single-thread CPU time (time.thread_time, steadier than wall time on a
+shared machine; min of 9) of each C++ phase at 320x240 with 50k Gaussians instead.
 """
 
 from __future__ import annotations
@@ -130,11 +133,68 @@ def time_backend(params, extras, labels, cam, backend, repeats):
             (mem.peak - mem.base) / 2**20, statistics.median(tb))
 
 
+def phases() -> None:
+    """Single-thread CPU ms of each C++ phase (projection, blending, with/without labels)."""
+    from dlrecon.gaussians import backend
+    from dlrecon.gaussians.rasterize import _project_cpp
+
+    torch.set_num_threads(1)
+    ext = backend.load_extension()
+    params, extras, labels, cam, mean_c = calibrated_scene(50_000, 320, 240)
+
+    def cpu_ms(fn, reps=9):
+        best = float("inf")
+        for _ in range(reps):
+            t0 = time.thread_time()
+            fn()
+            best = min(best, time.thread_time() - t0)
+        return best * 1e3
+
+    leaves = [p.clone().requires_grad_(True) for p in params]
+    ex = extras.clone().requires_grad_(True)
+
+    def proj_fb():
+        pr = _project_cpp(*leaves[:4], cam)
+        (pr.means2d.sum() + pr.conics.sum() + pr.depths.sum() + pr.opacities.sum()).backward()
+
+    with torch.no_grad():
+        pr = _project_cpp(*params[:4], cam)
+    feats = torch.cat([params[4], pr.depths[:, None], torch.ones_like(pr.depths[:, None]), extras], 1).contiguous()
+    order = torch.argsort(pr.depths, stable=True)
+    args = (pr.means2d, pr.conics, pr.opacities, feats, order)
+    none = torch.empty(0, dtype=torch.int64)
+    out = ext.forward(*args, none, cam.width, cam.height, 1)
+    grad = torch.rand(cam.height, cam.width, feats.shape[1])
+
+    def full(lab):
+        out = rasterize(*leaves, cam, extras=ex, labels=lab, backend="cpp")
+        (out.color.sum() + out.depth.sum() + out.alpha.sum() + out.extras.sum()).backward()
+
+    print(f"single-thread CPU ms, 320x240, 50k Gaussians, {mean_c:.1f} per pixel, float32; loadavg "
+          + open("/proc/loadavg").read().split(" ", 3)[0])
+    rows = [
+        ("projection fwd", lambda: _project_cpp(*params[:4], cam)),
+        ("projection fwd+bwd", proj_fb),
+        ("depth argsort", lambda: torch.argsort(pr.depths, stable=True)),
+        ("raster fwd", lambda: ext.forward(*args, none, cam.width, cam.height, 1)),
+        ("raster fwd, labels", lambda: ext.forward(*args, labels, cam.width, cam.height, 1)),
+        ("raster bwd", lambda: ext.backward(*args[:4], *out[7:12], out[1], out[2], grad, cam.width, cam.height, 1)),
+        ("rasterize fwd+bwd", lambda: full(None)),
+        ("rasterize fwd+bwd, labels", lambda: full(labels)),
+    ]
+    for name, fn in rows:
+        print(f"  {name:<28} {cpu_ms(fn):7.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats; the twin only on the 320x240/50k row")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--phases", action="store_true", help="single-thread CPU time per C++ phase instead")
     args = ap.parse_args()
+    if args.phases:
+        phases()
+        return
     if args.threads:
         torch.set_num_threads(args.threads)
     reps_c, reps_t = (3, 1) if args.quick else (9, 3)

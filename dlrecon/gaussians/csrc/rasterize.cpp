@@ -208,7 +208,12 @@ inline double fast_exp<double>(double x) {
   return p * s;
 }
 
-constexpr int VOTE_SLOTS = 8;  // distinct labels per pixel kept inline; more spill to a vector
+// Label votes. Dense: labels spanning fewer than VOTE_DENSE values get one weight per value and
+// pixel (a branch-free add per contribution). Otherwise (label, weight) pairs per pixel:
+// VOTE_SLOTS inline, more spill to a vector.
+constexpr int VOTE_DENSE = 32;
+constexpr int VOTE_SLOTS = 8;
+enum Vote { VOTE_NONE = 0, VOTE_DENSE_MODE = 1, VOTE_PAIRS = 2 };
 
 // Per-thread tile state of the forward, structure of arrays [channel][pixel].
 template <typename scalar_t>
@@ -225,6 +230,7 @@ struct FwdTile {
   std::vector<int64_t> vlab;    // [TILE_PIX][VOTE_SLOTS]
   std::vector<scalar_t> vw;     // [TILE_PIX][VOTE_SLOTS]
   std::vector<int32_t> vn;      // [TILE_PIX]
+  std::vector<scalar_t> vdense;  // [TILE_PIX][span] weight per label value (dense mode)
   std::vector<std::vector<std::pair<int64_t, scalar_t>>> spill;  // [TILE_PIX], rarely used
 };
 
@@ -302,9 +308,9 @@ inline int forward_row(FwdTile<scalar_t>& st, int row, int ws, int la, int lb, i
 }
 
 // One tile of the forward; KT > 0 fixes the channel count at compile time (KT == 0: runtime k).
-template <typename scalar_t, int KT, bool VOTE>
+template <typename scalar_t, int KT, int VOTE>
 void forward_tile(FwdTile<scalar_t>& st, const Bins& bins, int64_t tile, const scalar_t* means2d,
-                  const scalar_t* conics, const scalar_t* opac, const scalar_t* feat, const int64_t* labels, int k_rt,
+                  const scalar_t* conics, const scalar_t* opac, const scalar_t* feat, const int64_t* labels, int64_t lmin, int lspan, int k_rt,
                   int width, int height, uint8_t* hit) {
   const int k = KT > 0 ? KT : k_rt;
   const int px0 = (int)(tile % bins.tiles_x) * TILE, py0 = (int)(tile / bins.tiles_x) * TILE;
@@ -323,7 +329,8 @@ void forward_tile(FwdTile<scalar_t>& st, const Bins& bins, int64_t tile, const s
     done[p] = ((p % TILE) < tw && (p / TILE) < th) ? 0 : 1;
   }
   std::fill(acc, acc + (size_t)k * TILE_PIX, scalar_t(0));
-  if (VOTE) {
+  if (VOTE == VOTE_DENSE_MODE) std::fill(st.vdense.begin(), st.vdense.end(), scalar_t(0));
+  if (VOTE == VOTE_PAIRS) {
     std::fill(st.vn.begin(), st.vn.end(), 0);
     for (auto& v : st.spill) v.clear();
   }
@@ -352,7 +359,14 @@ void forward_tile(FwdTile<scalar_t>& st, const Bins& bins, int64_t tile, const s
       } else {
         alive -= forward_row<scalar_t, KT, TILE>(st, row, 0, la, lb, px0, mx, dy, a, b, c, o, f, k, j, g, any);
       }
-      if (VOTE) {
+      if (VOTE == VOTE_DENSE_MODE) {  // lanes outside the span add zero
+        scalar_t* __restrict__ V = st.vdense.data() + (size_t)(row + (lb - la < 8 ? std::min(la, TILE - 8) : 0)) * lspan +
+                                   (labels[g] - lmin);
+        const scalar_t* __restrict__ w = st.w + (lb - la < 8 ? std::min(la, TILE - 8) : 0);
+        const int L = lb - la < 8 ? 8 : TILE;
+        for (int i = 0; i < L; ++i) V[(size_t)i * lspan] += w[i];
+      }
+      if (VOTE == VOTE_PAIRS) {
         const int64_t lab = labels[g];
         for (int lx = la; lx <= lb; ++lx)
           if (st.w[lx] > 0) add_vote(st, row + lx, lab, st.w[lx]);
@@ -374,6 +388,13 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
   const scalar_t* feat = feat_t.data_ptr<scalar_t>();
   const bool vote = labels_t.numel() > 0;
   const int64_t* labels = vote ? labels_t.data_ptr<int64_t>() : nullptr;
+  int64_t lmin = 0, lmax = 0;
+  if (vote) {
+    lmin = lmax = labels[0];
+    for (int64_t g = 1; g < n; ++g) lmin = std::min(lmin, labels[g]), lmax = std::max(lmax, labels[g]);
+  }
+  const int mode = !vote ? VOTE_NONE : (lmax - lmin < VOTE_DENSE ? VOTE_DENSE_MODE : VOTE_PAIRS);
+  const int lspan = mode == VOTE_DENSE_MODE ? (int)(lmax - lmin + 1) : 0;
 
   Bins bins = bin_gaussians<scalar_t>(means2d, conics, opac, order_t.data_ptr<int64_t>(), n, width, height);
   const int64_t ntiles = (int64_t)bins.tiles_x * bins.tiles_y;
@@ -399,7 +420,8 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
   {
     auto st = std::make_unique<FwdTile<scalar_t>>();
     st->acc.resize((size_t)k * TILE_PIX);
-    if (vote) {
+    if (mode == VOTE_DENSE_MODE) st->vdense.resize((size_t)TILE_PIX * lspan);
+    if (mode == VOTE_PAIRS) {
       st->vlab.resize(TILE_PIX * VOTE_SLOTS);
       st->vw.resize(TILE_PIX * VOTE_SLOTS);
       st->vn.resize(TILE_PIX);
@@ -407,11 +429,12 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
     }
 #pragma omp for schedule(dynamic, 2)
     for (int64_t tile = 0; tile < ntiles; ++tile) {
-#define DLRECON_FWD(KT)                                                                                         \
-  (vote ? forward_tile<scalar_t, KT, true>(*st, bins, tile, means2d, conics, opac, feat, labels, k, width, height, \
-                                           hit)                                                                \
-        : forward_tile<scalar_t, KT, false>(*st, bins, tile, means2d, conics, opac, feat, labels, k, width,      \
-                                            height, hit))
+#define DLRECON_FWD_V(KT, V)                                                                                \
+  forward_tile<scalar_t, KT, V>(*st, bins, tile, means2d, conics, opac, feat, labels, lmin, lspan, k, width, height, \
+                                hit)
+#define DLRECON_FWD(KT)                                                                               \
+  (mode == VOTE_NONE ? DLRECON_FWD_V(KT, VOTE_NONE)                                                   \
+                     : (mode == VOTE_DENSE_MODE ? DLRECON_FWD_V(KT, VOTE_DENSE_MODE) : DLRECON_FWD_V(KT, VOTE_PAIRS)))
       switch (k) {
         case 5: DLRECON_FWD(5); break;
         case 6: DLRECON_FWD(6); break;
@@ -419,6 +442,7 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
         default: DLRECON_FWD(0);
       }
 #undef DLRECON_FWD
+#undef DLRECON_FWD_V
       const int px0 = (int)(tile % bins.tiles_x) * TILE, py0 = (int)(tile / bins.tiles_x) * TILE;
       const int tw = std::min(TILE, width - px0), th = std::min(TILE, height - py0);
       for (int ly = 0; ly < th; ++ly)
@@ -440,8 +464,12 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
                 best = lab;
               }
             };
-            for (int i = 0; i < st->vn[p]; ++i) consider(st->vlab[p * VOTE_SLOTS + i], st->vw[p * VOTE_SLOTS + i]);
-            for (const auto& e : st->spill[p]) consider(e.first, e.second);
+            if (mode == VOTE_DENSE_MODE)  // ascending label values: a tie keeps the smaller one
+              for (int v = 0; v < lspan; ++v) consider(lmin + v, st->vdense[(size_t)p * lspan + v]);
+            if (mode == VOTE_PAIRS)
+              for (int i = 0; i < st->vn[p]; ++i) consider(st->vlab[p * VOTE_SLOTS + i], st->vw[p * VOTE_SLOTS + i]);
+            if (mode == VOTE_PAIRS)
+              for (const auto& e : st->spill[p]) consider(e.first, e.second);
             out_label[q] = best;
           }
         }
@@ -558,7 +586,8 @@ template <typename scalar_t, int KT>
 void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scalar_t* means2d, const scalar_t* conics,
                    const scalar_t* opac, const scalar_t* feat, const Box* boxes, const int64_t* tile_start,
                    const int32_t* tile_gauss, const scalar_t* final_T, const int32_t* last_in,
-                   const scalar_t* grad_feat, int k_rt, int width, int height, scalar_t* slots) {
+                   const scalar_t* grad_feat, int k_rt, int width, int height, const int64_t* rank,
+                   scalar_t* slots) {
   const int k = KT > 0 ? KT : k_rt;
   const int G = 6 + k;
   const int px0 = (int)(tile % tiles_x) * TILE, py0 = (int)(tile / tiles_x) * TILE;
@@ -612,7 +641,7 @@ void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scala
       }
     }
     if (any) {
-      scalar_t* sl = slots + (size_t)s * G;
+      scalar_t* sl = slots + (size_t)rank[s] * G;
       for (int e = 0; e < 6; ++e) sl[e] = gr[e];
       for (int ch = 0; ch < k; ++ch) sl[6 + ch] = gfeat[ch];
     }
@@ -643,7 +672,11 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
   const int tiles_x = (width + TILE - 1) / TILE, tiles_y = (height + TILE - 1) / TILE;
   const int64_t ntiles = (int64_t)tiles_x * tiles_y;
   const int64_t pairs = tile_start[ntiles];
-  // every slot a Gaussian sums is either written by its tile or left zero
+  // Slots in Gaussian-major order (rank of pair s = its position in gauss_pair), so the per-Gaussian
+  // sums below read memory in order; a slot no tile writes stays zero.
+  std::vector<int64_t> rank(pairs);
+#pragma omp parallel for schedule(static) num_threads(num_threads)
+  for (int64_t i = 0; i < pairs; ++i) rank[gauss_pair[i]] = i;
   std::vector<scalar_t> slots((size_t)pairs * G, scalar_t(0));
 
 #pragma omp parallel num_threads(num_threads)
@@ -656,7 +689,7 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
     for (int64_t tile = 0; tile < ntiles; ++tile) {
 #define DLRECON_BWD(KT)                                                                                          \
   backward_tile<scalar_t, KT>(*st, tile, tiles_x, means2d, conics, opac, feat, boxes, tile_start, tile_gauss,  \
-                              final_T, last_in, grad_feat, k, width, height, slots.data())
+                              final_T, last_in, grad_feat, k, width, height, rank.data(), slots.data())
       switch (k) {
         case 5: DLRECON_BWD(5); break;
         case 6: DLRECON_BWD(6); break;
@@ -681,7 +714,7 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
     for (int64_t g = 0; g < n; ++g) {
       std::fill(sum.begin(), sum.end(), scalar_t(0));
       for (int64_t i = gauss_start[g]; i < gauss_start[g + 1]; ++i) {
-        const scalar_t* sl = slots.data() + (size_t)gauss_pair[i] * G;
+        const scalar_t* sl = slots.data() + (size_t)i * G;
         for (int e = 0; e < G; ++e) sum[e] += sl[e];
       }
       gm[2 * g] = sum[0];
