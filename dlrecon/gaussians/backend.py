@@ -3,7 +3,8 @@
 The extension is compiled once per source/flags/torch version with
 `torch.utils.cpp_extension.load` into a persistent cache (DLRECON_EXTENSIONS_DIR,
 default ~/.cache/dlrecon/extensions); later processes import the cached library
-directly. Importing this module never compiles anything.
+directly: the cache key is a hash of the sources, flags, CPU ISA flags, torch and Python
+versions (a few kB read, no compiler, no ninja). Importing this module never compiles anything.
 """
 
 from __future__ import annotations

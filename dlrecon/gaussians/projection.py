@@ -1,7 +1,8 @@
 """EWA projection of 3D Gaussians to screen-space 2D Gaussians, in vectorised torch.
 
-Autograd differentiates it (also with respect to the camera's viewmat), so the
-fast rasterizers only need the gradients of the 2D quantities it returns.
+Autograd differentiates it (also with respect to the camera's viewmat). It is the
+readable twin of the C++ projection (csrc/projection.cpp, used by the "cpp" backend,
+with a hand-written backward); tests hold the two equal in float32 and float64.
 """
 
 from __future__ import annotations

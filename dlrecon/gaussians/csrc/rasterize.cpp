@@ -26,6 +26,7 @@ constexpr int TILE_PIX = TILE * TILE;
 constexpr double ALPHA_MIN = 1.0 / 255.0;
 constexpr double ALPHA_MAX = 0.99;
 constexpr double T_MIN = 1e-4;
+constexpr int PREFETCH = 8;  // tile-list entries fetched ahead
 
 struct Box {
   int32_t x0, x1, y0, y1;  // inclusive pixel index ranges; x0 > x1 when empty
@@ -262,7 +263,7 @@ inline void add_vote(FwdTile<scalar_t>& st, int p, int64_t lab, scalar_t w) {
 // Columns [ws, ws + L) of one tile row of one Gaussian, pixels outside [la, lb] masked (all
 // tile-local). Branch-free so that it vectorises; returns how many pixels stopped.
 template <typename scalar_t, int KT, int L>
-inline int forward_row(FwdTile<scalar_t>& st, int row, int ws, int la, int lb, int px0, scalar_t mx, scalar_t dy,
+__attribute__((always_inline)) inline int forward_row(FwdTile<scalar_t>& st, int row, int ws, int la, int lb, int px0, scalar_t mx, scalar_t dy,
                        scalar_t a, scalar_t b, scalar_t c, scalar_t o, const scalar_t* f, int k_rt, int32_t j,
                        int32_t g, int& any) {
   const int k = KT > 0 ? KT : k_rt;
@@ -337,6 +338,14 @@ void forward_tile(FwdTile<scalar_t>& st, const Bins& bins, int64_t tile, const s
   int alive = tw * th;
   const int64_t s0 = bins.tile_start[tile], s1 = bins.tile_start[tile + 1];
   for (int64_t s = s0; s < s1 && alive > 0; ++s) {
+    if (s + PREFETCH < s1) {  // the tile's Gaussians are scattered in memory: fetch ahead
+      const int32_t h = bins.tile_gauss[s + PREFETCH];
+      __builtin_prefetch(&bins.boxes[h]);
+      __builtin_prefetch(means2d + 2 * h);
+      __builtin_prefetch(conics + 3 * h);
+      __builtin_prefetch(opac + h);
+      __builtin_prefetch(feat + (int64_t)h * k);
+    }
     const int32_t g = bins.tile_gauss[s];
     int x0, x1, y0, y1;
     if (!clip(bins.boxes[g], px0, py0, width, height, x0, x1, y0, y1)) continue;
@@ -513,7 +522,7 @@ struct BwdTile {
 
 // The backward of forward_row: columns [ws, ws + L) of one tile row, walking Gaussians back to front.
 template <typename scalar_t, int KT, int L>
-inline void backward_row(BwdTile<scalar_t>& st, int row, int ws, int la, int lb, int px0, int32_t j, scalar_t mx,
+__attribute__((always_inline)) inline void backward_row(BwdTile<scalar_t>& st, int row, int ws, int la, int lb, int px0, int32_t j, scalar_t mx,
                          scalar_t dy, scalar_t a, scalar_t b, scalar_t c, scalar_t o, const scalar_t* f, int k_rt,
                          scalar_t* gr, scalar_t* gfeat, int& any) {
   const int k = KT > 0 ? KT : k_rt;
@@ -618,6 +627,14 @@ void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scala
   scalar_t* gfeat = KT > 0 || k <= 64 ? gf : gf_heap.data();
   for (int j = max_last; j >= 0; --j) {
     const int64_t s = s0 + j;
+    if (j >= PREFETCH) {
+      const int32_t h = tile_gauss[s - PREFETCH];
+      __builtin_prefetch(&boxes[h]);
+      __builtin_prefetch(means2d + 2 * h);
+      __builtin_prefetch(conics + 3 * h);
+      __builtin_prefetch(opac + h);
+      __builtin_prefetch(feat + (int64_t)h * k);
+    }
     const int32_t g = tile_gauss[s];
     int x0, x1, y0, y1;
     if (!clip(boxes[g], px0, py0, width, height, x0, x1, y0, y1)) continue;
