@@ -147,6 +147,9 @@ def test_process_feedback_reruns_track_on_p_post(static_scene, tmp_path, monkeyp
     assert [s.state for s in folder.states(folder.load_config())] == ["done"] * 4
 
 
-def test_feedback_needs_track(static_scene, tmp_path, capsys):
+def test_feedback_needs_track(static_scene, tmp_path, capsys, monkeypatch):
+    from pipelines import ingest
+
+    monkeypatch.setattr(cli, "STAGES", [ingest.STAGE])  # a chain without track and map
     rc = cli.main(["process", str(static_scene), "-o", str(tmp_path / "run"), "--feedback", "1"])
     assert rc == 2 and "--feedback needs the track and map stages" in capsys.readouterr().err

@@ -101,7 +101,8 @@ def test_metric_run_with_depth_prior_and_feedback(tmp_path, scene):
         (run / "map" / "prob_post").mkdir(parents=True)
         for f in (0, 5, 10):
             write_exr(run / "map" / "prob_post" / frame_name(f, "exr"), {"P": np.zeros((120, 160), np.float32)})
-    run, manifest = _run(tmp_path, scene, True, "track.keyframe_max_gap=5", feedback=plant_feedback)
+    run, manifest = _run(tmp_path, scene, True, "track.keyframe_max_gap=5", "track.use_feedback=true",
+                         feedback=plant_feedback)
     frames, poses, kfs = _check_artifacts(run)
     assert bool(np.load(run / "track" / "poses.npz")["metric"]) and manifest["summary"]["depth_prior"]
     gt, _ = frames.ground_truth()

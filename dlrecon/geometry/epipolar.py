@@ -48,7 +48,10 @@ def fundamental_from_flow(flow: np.ndarray, weight: Optional[np.ndarray] = None,
         idx = rng.choice(idx, samples, replace=False)
     x1 = np.stack([xs.ravel()[idx], ys.ravel()[idx]], 1).astype(np.float64)
     x2 = x1 + flow.reshape(-1, 2)[idx]
-    F, _ = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, threshold, 0.999, 2000)
+    try:
+        F, _ = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, threshold, 0.999, 2000)
+    except cv2.error:  # USAC asserts instead of returning nothing on degenerate input (no motion, a plane)
+        return None
     if F is None or F.shape != (3, 3) or not np.isfinite(F).all():
         return None
     return F
@@ -79,7 +82,10 @@ def relative_pose_from_flow(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, weigh
     if len(x1) < 16:
         return None
     cv2.setRNGSeed(seed)
-    E, mask = cv2.findEssentialMat(x1, x2, K, cv2.RANSAC, 0.999, threshold)
+    try:
+        E, mask = cv2.findEssentialMat(x1, x2, K, cv2.RANSAC, 0.999, threshold)
+    except cv2.error:  # degenerate input
+        return None
     if E is None or E.shape != (3, 3):
         return None
     inliers, R, t, _mask, _pts = cv2.recoverPose(E, x1, x2, K, distanceThresh=1e6, mask=mask.copy())

@@ -21,7 +21,7 @@ T0 = 1.0  # first timestamp, seconds
 
 # 16-bit maps are smooth: zlib's "filtered" strategy makes them ~2.4x smaller than the default
 _PNG16 = [cv2.IMWRITE_PNG_COMPRESSION, 9, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_FILTERED]
-_WORK: dict = {}  # the scene and options, shared with forked worker processes
+_WORK: dict = {}  # the scene and options of this process (set in each worker by _init_work)
 
 
 def timestamps(frames: int, fps: float) -> np.ndarray:
@@ -51,6 +51,13 @@ def _render_and_write(i: int) -> np.ndarray:
     return rgb
 
 
+def _init_work(preset, width, height, frames, fps, seed, out, rgb_ext, clean_ext, jpeg_quality) -> None:
+    """Worker set-up: the same scene the parent built, from the same arguments."""
+    cv2.setNumThreads(1)
+    _WORK.update(scene=build_scene(preset, width, height, frames, fps, seed), out=out, rgb_ext=rgb_ext,
+                 clean_ext=clean_ext, jpeg_quality=jpeg_quality)
+
+
 def write_scene(out: Path, preset: str, width: int = 320, height: int = 240, frames: int = 100, fps: float = 15.0,
                 seed: int = 0, rgb_format: str = "png", clean_format: str = "png", jpeg_quality: int = 92,
                 video: bool = True, workers: int | None = None) -> Scene:
@@ -76,8 +83,12 @@ def write_scene(out: Path, preset: str, width: int = 320, height: int = 240, fra
     if video:
         writer = cv2.VideoWriter(str(out / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
     try:
-        if workers > 1 and "fork" in mp.get_all_start_methods():
-            with mp.get_context("fork").Pool(workers) as pool:
+        if workers > 1:
+            # never fork: a fork taken while OpenCV's or OpenMP's thread pools are alive deadlocks the child;
+            # each worker rebuilds the (deterministic) scene instead of inheriting it
+            method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+            init = (preset, width, height, frames, fps, seed, out, rgb_format, clean_format, jpeg_quality)
+            with mp.get_context(method).Pool(workers, initializer=_init_work, initargs=init) as pool:
                 frames_iter = pool.imap(_render_and_write, range(frames), chunksize=2)
                 for rgb in frames_iter:
                     if writer is not None:

@@ -140,7 +140,8 @@ def segment_frames(ingest: Path, cfg: PrecomputeConfig, depth_kind: str, depth_d
         for i in progress(indices, frames.count, "precompute"):
             yield check(_run_one(i))
         return
-    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
+    # never fork: a fork taken while OpenCV's or OpenMP's thread pools are alive deadlocks the child
+    ctx = mp.get_context("forkserver") if "forkserver" in mp.get_all_start_methods() else mp.get_context("spawn")
     with ctx.Pool(workers, initializer=_init_worker, initargs=args) as pool:
         for r in progress(pool.imap(_run_one, indices, chunksize=1), frames.count, "precompute"):
             yield check(r)
