@@ -200,7 +200,7 @@ def test_eval_command_reports_evos_ate(tmp_path, cli):
 
 def test_eval_command_errors(tmp_path, cli, video):
     run = tmp_path / "run"
-    cli("process", video, "-o", run, check=0)
+    cli("process", video, "-o", run, "--until", "ingest", check=0)
     out = cli("eval", run)
     assert out.returncode == 2 and "nothing to evaluate" in out.stderr and "Traceback" not in out.stderr
     out = cli("eval", run, "--gt", tmp_path / "nowhere")

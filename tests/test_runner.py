@@ -32,14 +32,19 @@ def test_process_writes_a_complete_manifest_and_resumes(tmp_path, video, cli):
     assert "up to date, skipped" in again.stderr
     assert json.loads((run / "ingest" / "manifest.json").read_text())["id"] == m["id"]
 
-    changed = cli("process", video, "-o", run, "--set", "ingest.long_side=160", check=0)
+    status = cli("status", run, check=0).stdout  # the whole chain ran on the clip
+    for stage in ("ingest", "precompute", "track", "map", "refine", "export"):
+        assert any(line.split()[:2] == [stage, "done"] for line in status.splitlines()), status
+    assert (run / "report.html").is_file()
+
+    changed = cli("process", video, "-o", run, "--set", "ingest.long_side=160", "--until", "ingest", check=0)
     assert "stale (config changed)" in changed.stderr
     m2 = json.loads((run / "ingest" / "manifest.json").read_text())
     assert m2["id"] != m["id"] and m2["summary"]["width"] == 160
     assert yaml_value(run, "ingest", "long_side") == 160  # the run folder remembers the config
 
-    status = cli("status", run, check=0).stdout
-    assert "ingest" in status and "done" in status
+    status = cli("status", run, check=0).stdout  # a changed ingest makes every later stage stale
+    assert [line.split()[1] for line in status.splitlines()[2:8]] == ["done"] + ["stale"] * 5, status
 
     rerun = cli("run", "ingest", run, check=0)
     assert json.loads((run / "ingest" / "manifest.json").read_text())["id"] != m2["id"]
@@ -53,10 +58,10 @@ def yaml_value(run, section, key):
 
 def test_deleted_artifact_file_makes_the_stage_stale(tmp_path, video, cli):
     run = tmp_path / "run"
-    cli("process", video, "-o", run, check=0)
+    cli("process", video, "-o", run, "--until", "ingest", check=0)
     (run / "ingest" / "frames" / "000003.png").unlink()
     assert "stale" in cli("status", run, check=0).stdout
-    out = cli("process", video, "-o", run, check=0)
+    out = cli("process", video, "-o", run, "--until", "ingest", check=0)
     assert "re-running" in out.stderr and (run / "ingest" / "frames" / "000003.png").exists()
 
 
@@ -145,7 +150,7 @@ def test_killed_stage_leaves_no_trusted_artifact_and_rerun_matches(tmp_path, cli
 
 def test_a_second_writer_is_refused(tmp_path, video, cli):
     run = tmp_path / "run"
-    cli("process", video, "-o", run, check=0)
+    cli("process", video, "-o", run, "--until", "ingest", check=0)
     holder = subprocess.Popen([sys.executable, "-c", (
         "import sys, time; sys.path.insert(0, sys.argv[1]);"
         "from pipelines.runner import RunFolder; from pipelines.stages import STAGES;"
@@ -160,7 +165,7 @@ def test_a_second_writer_is_refused(tmp_path, video, cli):
     finally:
         holder.kill()
         holder.wait()
-    cli("process", video, "-o", run, check=0)
+    cli("process", video, "-o", run, "--until", "ingest", check=0)
 
 
 def _one_line_error(proc, fragment):
