@@ -161,7 +161,7 @@ def rasterize(
     if backend not in ("auto", "cpp", "torch", "gsplat"):
         raise ValueError(f"backend must be auto, cpp, torch or gsplat, got {backend!r}")
     if backend == "auto":
-        if means.is_cuda and _backend.gsplat_available():
+        if means.is_cuda and labels is None and _backend.gsplat_available():  # gsplat has no label vote
             backend = "gsplat"
         else:
             backend = "cpp" if (means.device.type == "cpu" and _backend.cpp_available()) else "torch"
@@ -207,7 +207,7 @@ def _rasterize_gsplat(means, log_scales, quats, opacity_logits, colors, cam, ext
     from gsplat import rasterization
 
     if labels is not None:
-        raise NotImplementedError("label voting is not available on the gsplat backend")
+        raise ValueError("label voting needs backend 'cpp' or 'torch': gsplat has no label vote")
     feats = colors if extras is None else torch.cat([colors, extras.to(colors)], dim=1)
     d = feats.shape[1]
     K = torch.tensor([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]], device=means.device)
