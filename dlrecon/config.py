@@ -90,6 +90,9 @@ class TrackConfig:
     depth_weight: float = param(10.0, min=0.0)   # lambda_D: weight of the inverse-depth prior (px^2 per (1/m)^2)
     fundamental_samples: int = param(8000, min=16)  # flow correspondences sampled for the robust F
     fundamental_threshold: float = param(1.0, min=1e-3)  # MAGSAC inlier distance in pixels (tracking resolution)
+    reprojection_cue: bool = True                # after each window BA, P_k also from the flow's residual against the rigid prediction (BA depth + poses); false: the paper's Sampson-only P_k
+    reprojection_sigma: float = param(1.0, min=1e-6)  # scale (ingest pixels) of that residual in the chi-square CDF
+    vote_confidence: float = param(0.5, min=0.0, max=1.0)  # flow confidence a pixel needs to vote for its object's p_o (0: all vote, as in the paper)
 
 
 @dataclass

@@ -140,3 +140,49 @@ def test_failed_cholesky_is_reported_and_an_unconstrained_pose_raises_damping_no
                         gauge=ScaleGauge(1, float(poses[1, :3, 3].norm())))
     assert torch.isfinite(res.poses).all() and torch.isfinite(res.disps).all()
     assert res.log[0]["accepted"]
+
+
+def test_rigid_residual_sees_motion_along_the_epipolar_line():
+    import numpy as np
+    from dlrecon.geometry.epipolar import sampson_error
+    from dlrecon.tracking.ba import rigid_residual
+    rays, poses, disps, ii, jj, _ = _scene(K=3)
+    P = rays.shape[0]
+    mover = torch.zeros(P, dtype=torch.bool)
+    mover[100:160] = True
+    # keyframe 2's mover pixels land where points at other depths on their rays would: on the epipolar
+    # lines of both edges, but a different depth for each edge
+    src = torch.tensor([2, 2])
+    dst = torch.tensor([1, 0])
+    exact = reproject(poses, disps, rays, src, dst, CAM, False).uv
+    d_to_1 = disps.clone()
+    d_to_1[2, mover] *= 1.6
+    d_to_0 = disps.clone()
+    d_to_0[2, mover] *= 0.6
+    targets = exact.clone()
+    targets[0, mover] = reproject(poses, d_to_1, rays, src[:1], dst[:1], CAM, False).uv[0, mover]
+    targets[1, mover] = reproject(poses, d_to_0, rays, src[1:], dst[1:], CAM, False).uv[0, mover]
+    # the Sampson error of edge 2 -> 1 under the true fundamental matrix stays ~0 on the mover
+    T = (poses[1] @ se3.inverse(poses[2])).numpy()
+    K = np.array([[CAM.fx, 0, CAM.cx], [0, CAM.fy, CAM.cy], [0, 0, 1.0]])
+    t = T[:3, 3]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = np.linalg.inv(K).T @ tx @ T[:3, :3] @ np.linalg.inv(K)
+    uv = (rays[:, :2] * torch.tensor([CAM.fx, CAM.fy]) + torch.tensor([CAM.cx, CAM.cy])).numpy()
+    samp = sampson_error(F, uv, targets[0].numpy())
+    assert samp[mover.numpy()].max() < 1e-6
+    # the BA would give the mover one depth (here the one that explains edge 2 -> 1 exactly): edge 2 -> 0 disagrees
+    conf = torch.ones(2, P, dtype=torch.float64)
+    err, use = rigid_residual(poses, d_to_1, rays, CAM, 2, [1, 0], targets, conf)
+    assert err.shape == (2, P) and bool(use.all())
+    res = err.amax(0)
+    assert float(res[~mover].max()) < 1e-9
+    assert float(res[mover].min()) > 1.0
+    # the depth was re-fitted to both edges: neither explains the mover exactly any more
+    assert float(err[0, mover].min()) > 0.1 and float(err[1, mover].min()) > 0.1
+    # an edge below the confidence threshold does not count (and does not pull the depth)
+    conf[1, mover] = 0.1
+    err, use = rigid_residual(poses, d_to_1, rays, CAM, 2, [1, 0], targets, conf)
+    assert not bool(use[1, mover].any()) and float(err[:, mover].max()) < 1e-6
+    err, use = rigid_residual(poses, disps, rays, CAM, 2, [], targets, conf)
+    assert err.shape == (0, P)

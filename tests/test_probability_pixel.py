@@ -90,3 +90,21 @@ def test_flow_confidences_are_high_where_flow_is_consistent():
     assert conf[:, -2:].max() == 0.0  # these pixels leave image 2
     assert np.median(photometric_confidence(img1, img2, f, 12.0)[inner]) > 0.8
     np.testing.assert_allclose(forward_backward_confidence(f, -f * 0 - 10, 1.0)[inner].max(), 0.0, atol=1e-6)
+
+
+def test_only_confident_pixels_vote_for_an_object():
+    # a static floor: 60% well-matched pixels (P~ ~ 0), 40% occlusion garbage (P~ = 1, confidence 0)
+    prob = np.zeros((10, 10), np.float32)
+    conf = np.ones((10, 10), np.float32)
+    prob[:4], conf[:4] = 1.0, 0.0
+    labels = np.ones((10, 10), np.uint16)
+    labels[9, 9] = 2                        # a one-pixel object whose pixel is not confident
+    conf[9, 9] = 0.0
+    prob[9, 9] = 0.7
+    every, per_all = aggregate_objects(prob, labels)
+    voted, per_conf = aggregate_objects(prob, labels, conf, 0.5)
+    assert per_all[1] == pytest.approx(0.5)  # a quarter down: 1, median: 0 -> the whole floor at 0.5
+    assert per_conf[1] == pytest.approx(0.0)
+    assert per_conf[2] == pytest.approx(0.7)  # too few confident pixels: all of them vote
+    assert np.allclose(voted[labels == 1], 0.0) and not np.allclose(every[labels == 1], 0.0)
+

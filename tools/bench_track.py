@@ -1,8 +1,10 @@
-"""Benchmark the track stage: ATE and time per frame of (a) dlrecon with the (1 - P) weighting, (b) the same
-without it (track.use_probability=false) and (c) pycolmap's incremental SfM on the same frames and intrinsics.
+"""Benchmark the track stage: ATE and time per frame of (a) dlrecon with the (1 - P) weighting, (a0) the same
+with the paper's P alone (Sampson error only, every pixel voting for its object: track.reprojection_cue=false,
+track.vote_confidence=0, the stage before issue 6's follow-up), (b) without the weighting
+(track.use_probability=false) and (c) pycolmap's incremental SfM on the same frames and intrinsics.
 
-    python tools/bench_track.py [--presets moved_box,crowd] [--sample] [--frames 100] [--seed 11]
-        [--cache DIR] [--colmap-frames 50] [--colmap-seconds 300] [--depth]
+    python tools/bench_track.py [--presets moved_box,crowd] [--sample] [--frames 100] [--seeds 11,12]
+        [--cache DIR] [--colmap-frames 50] [--colmap-seconds 300] [--depth] [--no-colmap] [--no-paper]
 
 Scenes come from the generator (rendered into --cache once) and the bundled sample. Labels are the
 dataset's (what precompute's `dataset` segmenter passes on), so P_k is aggregated per true object.
@@ -44,9 +46,11 @@ def ingest(scene: Path, out: Path) -> FrameSet:
     return FrameSet(out)
 
 
-def run_dlrecon(fs: FrameSet, use_probability: bool, depth: bool) -> dict:
+def run_dlrecon(fs: FrameSet, use_probability: bool, depth: bool, paper: bool = False) -> dict:
     cfg = Config().track
     cfg.use_probability = use_probability
+    if paper:
+        cfg.reprojection_cue, cfg.vote_confidence = False, 0.0
     imgs = [fs.rgb(i) for i in range(fs.count)]
     labels = [fs.label(i) for i in range(fs.count)]
     depths = [fs.depth(i) for i in range(fs.count)] if depth else None
@@ -69,7 +73,8 @@ def run_dlrecon(fs: FrameSet, use_probability: bool, depth: bool) -> dict:
         if m.any():
             p_mov.append(float(P[m].mean()))
         p_sta.append(float(P[~m & (lab > 0)].mean()))
-    return {"ate": err["rmse"], "posed": fs.count, "frames": fs.count, "ms_cpu": 1000 * cpu / fs.count,
+    posed = int(np.isfinite(res.cam_to_world).all((1, 2)).sum())
+    return {"ate": err["rmse"], "posed": posed, "frames": fs.count, "ms_cpu": 1000 * cpu / fs.count,
             "ms_wall": 1000 * wall / fs.count, "keyframes": len(res.keyframes),
             "p_moving": float(np.mean(p_mov)) if p_mov else float("nan"), "p_static": float(np.mean(p_sta))}
 
@@ -128,21 +133,23 @@ def main(argv=None) -> int:
     ap.add_argument("--presets", default="moved_box,crowd")
     ap.add_argument("--sample", action="store_true", help="also the bundled sample_data/room_moved_box")
     ap.add_argument("--frames", type=int, default=100)
-    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--seeds", default="11", help="comma-separated generator seeds (tune on others)")
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "dlrecon_bench_track")
     ap.add_argument("--colmap-frames", type=int, default=50)
     ap.add_argument("--colmap-seconds", type=float, default=300)
     ap.add_argument("--no-colmap", action="store_true")
+    ap.add_argument("--no-paper", action="store_true", help="skip (a0), the paper's P alone")
     ap.add_argument("--depth", action="store_true", help="also (a) and (b) with the dataset depth as metric prior")
     args = ap.parse_args(argv)
 
     scenes = []
-    for preset in [p for p in args.presets.split(",") if p]:
-        folder = args.cache / f"{preset}_s{args.seed}_{args.frames}"
-        if not (folder / "rgb.txt").exists():
-            shutil.rmtree(folder, ignore_errors=True)
-            write_scene(folder, preset, 320, 240, args.frames, 15.0, args.seed)
-        scenes.append((f"{preset} s{args.seed}", folder))
+    for seed in [int(x) for x in args.seeds.split(",") if x]:
+        for preset in [p for p in args.presets.split(",") if p]:
+            folder = args.cache / f"{preset}_s{seed}_{args.frames}"
+            if not (folder / "rgb.txt").exists():
+                shutil.rmtree(folder, ignore_errors=True)
+                write_scene(folder, preset, 320, 240, args.frames, 15.0, seed)
+            scenes.append((f"{preset} s{seed}", folder))
     if args.sample:
         scenes.append(("sample", REPO / "sample_data" / "room_moved_box"))
 
@@ -151,8 +158,10 @@ def main(argv=None) -> int:
         fs = ingest(folder, args.cache / "ingest" / name.replace(" ", "_"))
         gt = fs.ground_truth()[0]
         path = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
-        methods = [("(a) dlrecon (1-P)", lambda: run_dlrecon(fs, True, False)),
-                   ("(b) dlrecon no P", lambda: run_dlrecon(fs, False, False))]
+        methods = [("(a) dlrecon (1-P)", lambda: run_dlrecon(fs, True, False))]
+        if not args.no_paper:
+            methods.append(("(a0) paper P only", lambda: run_dlrecon(fs, True, False, paper=True)))
+        methods.append(("(b) dlrecon no P", lambda: run_dlrecon(fs, False, False)))
         if args.depth:
             methods += [("(a) + depth prior", lambda: run_dlrecon(fs, True, True)),
                         ("(b) + depth prior", lambda: run_dlrecon(fs, False, True))]

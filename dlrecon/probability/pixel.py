@@ -3,6 +3,11 @@
 P~(u) = CDF_chi2(e(u)^2 / sigma^2; 2) = 1 - exp(-e(u)^2 / (2 sigma^2)) (the 2-d.o.f. CDF in closed form);
 per object o of the label map: p_o = (first-quartile value + median) / 2 of its pixels' values sorted in
 descending order, written over its whole mask -> P_k. Unlabelled pixels (label 0) keep P~.
+
+Optionally only pixels whose flow is confident vote for p_o: a static object next to a walker loses and
+gains pixels at the walker's occlusion boundary, where the flow (and so the Sampson error) is garbage;
+with enough of them (a floor crossed by three walkers) the first quartile, then the median, become
+occluded pixels and the whole object is called dynamic. The forward-backward check flags exactly those.
 """
 
 from __future__ import annotations
@@ -35,10 +40,13 @@ def object_probability(values: np.ndarray) -> float:
     return 0.5 * (at(0.25) + at(0.5))
 
 
-def aggregate_objects(prob: np.ndarray, labels: np.ndarray | None) -> tuple[np.ndarray, dict[int, float]]:
+def aggregate_objects(prob: np.ndarray, labels: np.ndarray | None, confidence: np.ndarray | None = None,
+                      min_confidence: float = 0.5, min_share: float = 0.1) -> tuple[np.ndarray, dict[int, float]]:
     """P_k [H, W] from P~ [H, W] and instance labels [H, W] (0 = none): each object's mask gets its p_o.
 
-    Returns (P_k float32, {object id: p_o}). Without labels, P_k = P~.
+    With `confidence` [H, W] (flow confidence in [0, 1]), p_o is read from the object's pixels whose
+    confidence exceeds `min_confidence`, unless fewer than `min_share` of its pixels qualify (then from
+    all of them). Returns (P_k float32, {object id: p_o}). Without labels, P_k = P~.
     """
     out = np.asarray(prob, np.float32).copy()
     if labels is None:
@@ -46,6 +54,10 @@ def aggregate_objects(prob: np.ndarray, labels: np.ndarray | None) -> tuple[np.n
     assert labels.shape == prob.shape, f"labels: expected {prob.shape}, got {labels.shape}"
     flat_l = labels.ravel()
     flat_p = out.ravel()
+    voter = None
+    if confidence is not None:
+        assert confidence.shape == prob.shape, f"confidence: expected {prob.shape}, got {confidence.shape}"
+        voter = np.asarray(confidence).ravel() > min_confidence
     order = np.argsort(flat_l, kind="stable")
     ids, starts = np.unique(flat_l[order], return_index=True)
     ends = np.append(starts[1:], len(order))
@@ -54,7 +66,12 @@ def aggregate_objects(prob: np.ndarray, labels: np.ndarray | None) -> tuple[np.n
         if oid == 0:
             continue
         members = order[s:e]
-        p_o = object_probability(flat_p[members])
+        votes = members
+        if voter is not None:
+            confident = members[voter[members]]
+            if len(confident) >= max(1, min_share * len(members)):
+                votes = confident
+        p_o = object_probability(flat_p[votes])
         per_object[int(oid)] = p_o
         flat_p[members] = p_o
     return flat_p.reshape(prob.shape), per_object

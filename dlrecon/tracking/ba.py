@@ -82,6 +82,41 @@ def reproject(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, ii: 
     return out
 
 
+def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, cam: Camera, source: int,
+                   others: list[int], targets: torch.Tensor, confidence: torch.Tensor,
+                   min_confidence: float = 0.5, depth_iters: int = 3,
+                   min_disp: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """How far the flow of keyframe `source`'s grid pixels strays from the best rigid-motion prediction.
+
+    poses [K, 4, 4] (world-to-camera), disps [K, P]; for each keyframe j in `others`, targets[n] [P, 2] is
+    where the flow puts source's pixels in j and confidence[n] [P] its confidence. The prediction is
+    pi(T_j T_source^-1 [r, d]) with the poses held and each pixel's inverse depth d first re-fitted to its
+    confident edges (`depth_iters` Gauss-Newton steps from disps[source]; least squares, no (1 - P)
+    weight: a pixel the BA has given up on still gets the depth that explains its flow best).
+    Returns (err [E, P] = |flow target - prediction| in pixels, use [E, P] bool: valid and confidence above
+    `min_confidence`; err is 0 where not use). With one edge the error is about the distance to the
+    epipolar line; with several, one depth has to explain them all, so motion along the lines shows too.
+    """
+    P = disps.shape[1]
+    if not others:
+        return torch.zeros(0, P, dtype=disps.dtype), torch.zeros(0, P, dtype=torch.bool)
+    ii = torch.full((len(others),), source, dtype=torch.long)
+    jj = torch.tensor(others, dtype=torch.long)
+    d = disps.clone()
+    for _ in range(depth_iters):
+        rep = reproject(poses, d, rays, ii, jj, cam)
+        use = (rep.valid & (confidence > min_confidence)).to(d.dtype)              # [E, P]
+        r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
+        h = (use * (rep.Jd * rep.Jd).sum(-1)).sum(0)                                # [P]
+        g = (use * (rep.Jd * r).sum(-1)).sum(0)
+        step = torch.where(h > 1e-12, g / h.clamp(min=1e-12), torch.zeros_like(g))
+        d[source] = (d[source] + step).clamp(min=min_disp)
+    rep = reproject(poses, d, rays, ii, jj, cam, jacobians=False)
+    err = (targets - rep.uv).norm(dim=-1)                                       # [E, P]
+    use = rep.valid & (confidence > min_confidence) & torch.isfinite(err)
+    return torch.where(use, err, torch.zeros_like(err)), use
+
+
 def cauchy_cost(r: torch.Tensor, w: torch.Tensor, width: float) -> torch.Tensor:
     """sum w c^2 / 2 log(1 + |r|^2 / c^2) over residuals r [..., 2] (pixels) with weights w [...]."""
     s2 = (r * r).sum(-1)

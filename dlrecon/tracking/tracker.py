@@ -3,9 +3,11 @@
 Frames arrive in order. Each is matched by DIS flow against the last keyframe; a frame whose median
 flow exceeds the threshold (or that comes `keyframe_max_gap` frames later) becomes a keyframe, linked
 to its previous `graph_previous` keyframes. A new keyframe gets P_k from its flow to the previous
-keyframe (fundamental matrix, Sampson error, chi-square, object aggregation), an initial pose (motion-only
-BA against the previous keyframe) and initial inverse depths (triangulation, or the metric depth prior),
-then a local window BA runs. At the end: proximity edges between close keyframes, a global BA, and
+keyframe (fundamental matrix, Sampson error, chi-square, object aggregation over confidently matched
+pixels), an initial pose (motion-only BA against the previous keyframe) and initial inverse depths
+(triangulation, or the metric depth prior), then a local window BA runs; with `reprojection_cue`, every
+window member's P_k is then refreshed from the larger of its Sampson error and its flow's residual against
+the rigid prediction of the BA depths and poses (which sees motion along the epipolar lines). At the end: proximity edges between close keyframes, a global BA, and
 motion-only BA for every non-keyframe.
 
 Poses inside are world-to-camera (the BA's convention); the result is camera-to-world, world = the
@@ -29,7 +31,7 @@ from dlrecon.geometry.epipolar import (dense_sampson, fundamental_from_flow, rel
                                        triangulate_inverse_depth)
 from dlrecon.io.frames import working_size
 from dlrecon.probability.pixel import aggregate_objects, chi2_probability
-from dlrecon.tracking.ba import Camera, DepthPrior, ScaleGauge, bundle_adjust, motion_only
+from dlrecon.tracking.ba import Camera, DepthPrior, ScaleGauge, bundle_adjust, motion_only, rigid_residual
 from dlrecon.tracking.filler import interpolated_world_to_cam
 from dlrecon.tracking.graph import Edge, KeyframeGraph, proximity_pairs
 from dlrecon.tracking.grid import Grid
@@ -91,6 +93,7 @@ class Tracker:
         self.prob_grid: dict[int, np.ndarray] = {}  # keyframe ordinal -> BA probability on the grid [P]
         self.priors: list[Optional[tuple[np.ndarray, np.ndarray]]] = []  # (1/D~ [P], mask [P]) per keyframe
         self.links: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}  # frame -> (keyframe, targets, conf)
+        self.sampson: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # keyframe ordinal -> (Sampson error, confidence) [th, tw]
         self.result_prob: dict[int, np.ndarray] = {}
         self.result_objects: dict[int, dict[int, float]] = {}
         self.feedback_used: list[int] = []
@@ -159,12 +162,21 @@ class Tracker:
         """P_k of keyframe k from its flow [h, w, 2] to the previous keyframe; the BA weight map on the grid."""
         frame = self.kf_frames[k]
         F = fundamental_from_flow(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, seed=frame)
-        if F is None:
-            p_tilde = np.zeros(flow.shape[:2], np.float32)
-        else:  # Sampson error in ingest pixels, where sigma is defined
-            p_tilde = chi2_probability(dense_sampson(F, flow) * (self.W / self.tw), self.cfg.sigma)
+        # Sampson error in ingest pixels, where sigma is defined
+        err = np.zeros(flow.shape[:2]) if F is None else dense_sampson(F, flow) * (self.W / self.tw)
+        self.sampson[k] = (err, conf)
+        self._set_probability(k, err, conf)
+
+    def _set_probability(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
+        """P_k from a per-pixel error [th, tw] (ingest pixels) and the flow confidence [th, tw]."""
+        frame = self.kf_frames[k]
+        p_tilde = chi2_probability(err, self.cfg.sigma)
         p_full = cv2.resize(p_tilde, (self.W, self.H), interpolation=cv2.INTER_LINEAR)
-        p_k, per_object = aggregate_objects(np.clip(p_full, 0.0, 1.0), self.inputs.labels(frame))
+        labels = self.inputs.labels(frame)
+        conf_full = None
+        if labels is not None and self.cfg.vote_confidence > 0:
+            conf_full = cv2.resize(conf.astype(np.float32), (self.W, self.H), interpolation=cv2.INTER_LINEAR)
+        p_k, per_object = aggregate_objects(np.clip(p_full, 0.0, 1.0), labels, conf_full, self.cfg.vote_confidence)
         self.result_prob[frame] = p_k
         self.result_objects[frame] = per_object
         used = p_k
@@ -172,8 +184,31 @@ class Tracker:
             post = self.inputs.feedback(frame)
             if post is not None:
                 used = np.clip(post.astype(np.float32), 0.0, 1.0)
-                self.feedback_used.append(frame)
+                if frame not in self.feedback_used:
+                    self.feedback_used.append(frame)
         self.prob_grid[k] = self._pool_full(used)
+
+    def _reprojection_probability(self, k: int, members: list[int]) -> None:
+        """Refresh P_k once a window BA has given keyframe k depths and poses: the error per pixel is the
+        larger of its Sampson error and its rigid-reprojection residual over k's edges into the window
+        (each over its own sigma), so a walker moving along the epipolar lines is caught too. The grid
+        residual is spread over its factor x factor cell; P_k is then aggregated per object as before."""
+        others = [j for j in members if j != k and (k, j) in self.graph.edges]
+        if not others or k not in self.sampson:
+            return
+        edges = [self.graph.edges[(k, j)] for j in others]
+        err_e, _use = rigid_residual(torch.stack(self.poses), torch.stack(self.disps), self.rays, self.camera, k, others,
+                                    torch.from_numpy(np.stack([e.target for e in edges])),
+                                    torch.from_numpy(np.stack([e.confidence for e in edges])))
+        scale = self.W / self.tw   # tracking -> ingest pixels, where the sigmas are defined
+        sig = err_e.numpy().max(0) * scale / self.cfg.reprojection_sigma      # [P] in units of its own sigma
+        f = self.grid.factor
+        cells = sig.reshape(self.grid.gh, self.grid.gw).astype(np.float32)
+        dense = np.repeat(np.repeat(cells, f, 0), f, 1)
+        dense = np.pad(dense, ((0, self.th - dense.shape[0]), (0, self.tw - dense.shape[1])), mode="edge")
+        err, conf = self.sampson[k]
+        # the larger of the two errors, each over its own scale, back in units of sigma for the chi-square CDF
+        self._set_probability(k, np.maximum(err, dense * self.cfg.sigma), conf)
 
     def _pool_full(self, field_full: np.ndarray) -> np.ndarray:
         """An ingest-resolution map [H, W] pooled onto the BA grid [P]."""
@@ -206,7 +241,10 @@ class Tracker:
         if k == 1:
             self._probability(0, f, conf)
         self._initialise(k, prior)
-        self._window_ba(k)
+        members = self._window_ba(k)
+        if self.cfg.reprojection_cue:  # every window member has new depths, poses and (for k - 1) a new edge
+            for m in members:
+                self._reprojection_probability(m, members)
 
     def _initialise(self, k: int, prior) -> None:
         """Initial pose and inverse depths of new keyframe k."""
@@ -274,9 +312,10 @@ class Tracker:
         for entry in res.log:
             self.log.append({"ba": label, "keyframe": keyframe, "keyframes": n, "edges": len(ii), **entry})
 
-    def _window_ba(self, k: int) -> None:
+    def _window_ba(self, k: int) -> list[int]:
         members = list(range(max(0, k - self.cfg.window + 1), k + 1))
         self._solve(members, self.cfg.window_iters, "window", self.kf_frames[k])
+        return members
 
     def _global_ba(self) -> None:
         K = len(self.kf_frames)
