@@ -117,3 +117,27 @@ def test_ablation_switch_runs_without_probability(tmp_path, scene):
     run, manifest = _run(tmp_path, scene, False, "track.use_probability=false", "track.global_iters=2")
     assert not manifest["summary"]["use_probability"]
     _check_artifacts(run)
+
+
+def _mean_walker_probability(run):
+    frames = FrameSet(run / "ingest")
+    moving = [int(k) for k, v in frames.objects().items() if v["motion"] == "moving"]
+    mov, sta = [], []
+    for f in np.load(run / "track" / "poses.npz")["keyframes"]:
+        P = read_exr_channel(run / "track" / "prob" / frame_name(f, "exr"), "P")
+        lab = frames.label(int(f))
+        m = np.isin(lab, moving)
+        if m.any():
+            mov.append(P[m].mean())
+        sta.append(P[~m & (lab > 0)].mean())
+    return float(np.mean(mov)), float(np.mean(sta))
+
+
+def test_reprojection_cue_raises_the_walkers_probability(tmp_path, scene):
+    run_a, _ = _run(tmp_path / "cue", scene, False, "track.global_iters=2")
+    run_b, _ = _run(tmp_path / "paper", scene, False, "track.global_iters=2", "track.reprojection_cue=false")
+    (mov_a, sta_a), (mov_b, sta_b) = _mean_walker_probability(run_a), _mean_walker_probability(run_b)
+    # measured: walker 0.41 with the cue, 0.13 without; static 0.21 and 0.01 (at 160x120 the 8-pixel BA cells
+    # are coarse: the cue lifts static objects too, a known weakness)
+    assert mov_a > mov_b + 0.2, (mov_a, mov_b)
+    assert mov_a > 1.5 * sta_a, (mov_a, sta_a)

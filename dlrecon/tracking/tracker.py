@@ -191,17 +191,22 @@ class Tracker:
     def _reprojection_probability(self, k: int, members: list[int]) -> None:
         """Refresh P_k once a window BA has given keyframe k depths and poses: the error per pixel is the
         larger of its Sampson error and its rigid-reprojection residual over k's edges into the window
-        (each over its own sigma), so a walker moving along the epipolar lines is caught too. The grid
+        (the second largest over the edges; each error over its own sigma), so a walker moving along the epipolar lines is caught too. The grid
         residual is spread over its factor x factor cell; P_k is then aggregated per object as before."""
         others = [j for j in members if j != k and (k, j) in self.graph.edges]
         if not others or k not in self.sampson:
             return
         edges = [self.graph.edges[(k, j)] for j in others]
-        err_e, _use = rigid_residual(torch.stack(self.poses), torch.stack(self.disps), self.rays, self.camera, k, others,
+        err_e, use = rigid_residual(torch.stack(self.poses), torch.stack(self.disps), self.rays, self.camera, k, others,
                                     torch.from_numpy(np.stack([e.target for e in edges])),
                                     torch.from_numpy(np.stack([e.confidence for e in edges])))
         scale = self.W / self.tw   # tracking -> ingest pixels, where the sigmas are defined
-        sig = err_e.numpy().max(0) * scale / self.cfg.reprojection_sigma      # [P] in units of its own sigma
+        # a pixel is rigidly inconsistent when at least two of its edges say so (the second-largest residual;
+        # the largest where only one edge is usable): one occluded or long-baseline edge with bad flow alone
+        # called static floors dynamic, and with (1 - P) that fed back into scale drift
+        srt = np.sort(err_e.numpy(), 0)
+        worst = np.where(use.numpy().sum(0) >= 2, srt[-2], srt[-1]) if len(srt) >= 2 else srt[-1]
+        sig = worst * scale / self.cfg.reprojection_sigma      # [P] in units of its own sigma
         f = self.grid.factor
         cells = sig.reshape(self.grid.gh, self.grid.gw).astype(np.float32)
         dense = np.repeat(np.repeat(cells, f, 0), f, 1)
