@@ -126,7 +126,10 @@ class MapConfig:
     lr_quats: float = param(0.001, min=0.0)
     lr_opacity: float = param(0.05, min=0.0)
     lr_colors: float = param(0.01, min=0.0)
-    threads: int = param(1, min=0)                     # torch + OpenMP threads; 0 = all cores (1 was ~10x faster on a busy 2-core machine)
+    # torch + OpenMP threads; 0 = all cores. The old ~10x loss of 2 threads was OpenMP spin-waiting, gone with
+    # OMP_WAIT_POLICY=PASSIVE (dlrecon/__init__.py); with it, at load average 5.5-6 on 2 cores, 1 thread: 43 s
+    # for the sample's 25 keyframes, 2 threads: 48 s
+    threads: int = param(1, min=0)
 
 
 @dataclass
