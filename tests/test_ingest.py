@@ -9,7 +9,8 @@ from conftest import textured_frame, write_tum_folder, write_video
 from dlrecon.config import Config, apply_overrides
 from dlrecon.errors import DlreconError
 from dlrecon.io.frames import FrameSet, working_size, write_frameset
-from dlrecon.io.sources import associate, open_source
+from dlrecon.io.sources import open_source
+from dlrecon.io.tum import associate
 
 
 def ingest(src, out, *overrides):
@@ -72,7 +73,7 @@ def test_tum_published_intrinsics_by_sequence_name(tmp_path):
 def test_associate_is_one_to_one_closest_first():
     a = np.array([1.0, 1.1, 1.2])
     b = np.array([1.101, 1.105, 1.5, 0.99])
-    assert associate(a, b, 0.02) == {1: 0, 0: 3}
+    assert dict(zip(*associate(a, b, 0.02))) == {1: 0, 0: 3}
 
 
 def test_working_size_never_upscales():

@@ -8,33 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from dlrecon.errors import DlreconError
-
-
-def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
-    """TUM's rule: all pairs closer than max_diff seconds, taken greedily by smallest difference,
-    each stamp used at most once. Returns index arrays (ia, ib), sorted by ia."""
-    a = np.asarray(stamps_a, float)
-    b = np.asarray(stamps_b, float)
-    order_b = np.argsort(b)
-    bs = b[order_b]
-    cand = []
-    for i, t in enumerate(a):  # only neighbours inside the window can match
-        lo, hi = np.searchsorted(bs, [t - max_diff, t + max_diff], side="left")
-        for k in range(max(lo - 1, 0), min(hi + 1, len(bs))):
-            d = abs(bs[k] - t)
-            if d < max_diff:
-                cand.append((d, i, int(order_b[k])))
-    cand.sort()
-    used_a, used_b, pairs = set(), set(), []
-    for _, i, j in cand:
-        if i not in used_a and j not in used_b:
-            used_a.add(i)
-            used_b.add(j)
-            pairs.append((i, j))
-    pairs.sort()
-    ia = np.array([p[0] for p in pairs], int)
-    ib = np.array([p[1] for p in pairs], int)
-    return ia, ib
+from dlrecon.io.tum import associate  # noqa: F401  (TUM's rule; part of this module's API)
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:

@@ -17,7 +17,8 @@ import numpy as np
 from dlrecon.config import IngestConfig
 from dlrecon.errors import DlreconError
 from dlrecon.geometry.camera import Intrinsics
-from dlrecon.io.sources import Source, associate, select_indices
+from dlrecon.io.sources import Source, select_indices
+from dlrecon.io.tum import associate
 
 
 def frame_name(index: int, ext: str) -> str:
@@ -110,11 +111,10 @@ def write_frameset(out: Path, source: Source, cfg: IngestConfig,
     has_gt = False
     if gt is not None:
         gt_stamps, gt_poses = gt
-        pairs = associate(np.array(stamps), gt_stamps, cfg.max_time_diff)
+        ia, ib = associate(np.array(stamps), gt_stamps, cfg.max_time_diff)
         poses = np.tile(np.eye(4), (len(stamps), 1, 1))
         valid = np.zeros(len(stamps), bool)
-        for i, j in pairs.items():
-            poses[i], valid[i] = gt_poses[j], True
+        poses[ia], valid[ia] = gt_poses[ib], True
         np.savez(out / "gt_poses.npz", poses=poses, valid=valid, timestamps=np.array(stamps))
         has_gt = bool(valid.any())
     objects = source.objects()

@@ -7,10 +7,10 @@ Every source yields `SourceFrame`s at its own resolution; ingest resizes them.
 
 from __future__ import annotations
 
+import abc
 import json
 import os
 import re
-import abc
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Optional
@@ -20,7 +20,7 @@ import numpy as np
 
 from dlrecon.errors import DlreconError
 from dlrecon.geometry.camera import Intrinsics
-from dlrecon.io.tum import read_trajectory
+from dlrecon.io.tum import associate, read_file_list, read_trajectory
 
 # FFmpeg's own log lines ("moov atom not found") would break our one-line errors; a user may still turn them on.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
@@ -188,51 +188,16 @@ def _read_list(folder: Path, name: str) -> list[tuple[float, Path]]:
     """A TUM list file (`timestamp path` lines); paths must stay inside the folder and exist."""
     entries = []
     root = folder.resolve()
-    for n, line in enumerate((folder / name).read_text().splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
-        if len(parts) != 2:
-            raise DlreconError(f"{folder / name} line {n}: expected 'timestamp path', got '{line}'")
-        try:
-            stamp = float(parts[0])
-        except ValueError:
-            raise DlreconError(f"{folder / name} line {n}: timestamp '{parts[0]}' is not a number") from None
-        target = (folder / parts[1]).resolve()
-        if Path(parts[1]).is_absolute() or not target.is_relative_to(root):
-            raise DlreconError(f"{folder / name} line {n}: path '{parts[1]}' points outside the dataset folder")
+    for stamp, rel in read_file_list(folder / name):
+        target = (folder / rel).resolve()
+        if Path(rel).is_absolute() or not target.is_relative_to(root):
+            raise DlreconError(f"{folder / name}: path '{rel}' points outside the dataset folder")
         if not target.is_file():
-            raise DlreconError(f"{folder / name} line {n}: file '{parts[1]}' does not exist")
+            raise DlreconError(f"{folder / name}: file '{rel}' does not exist")
         entries.append((stamp, target))
     if not entries:
         raise DlreconError(f"{folder / name} lists no files")
     return entries
-
-
-def associate(a: np.ndarray, b: np.ndarray, max_diff: float) -> dict[int, int]:
-    """One-to-one association of two timestamp lists, closest pairs first (the TUM tools' rule).
-
-    Returns {index in a: index in b} for pairs closer than max_diff seconds.
-    """
-    if len(a) == 0 or len(b) == 0:
-        return {}
-    order_b = np.argsort(b)
-    sorted_b = b[order_b]
-    candidates = []
-    for i, t in enumerate(a):  # only nearby b can pair with t: check the two neighbours in sorted order
-        k = np.searchsorted(sorted_b, t)
-        for j in (k - 1, k, k + 1):
-            if 0 <= j < len(sorted_b) and abs(sorted_b[j] - t) < max_diff:
-                candidates.append((abs(sorted_b[j] - t), i, int(order_b[j])))
-    candidates.sort()
-    used_a, used_b, pairs = set(), set(), {}
-    for _, i, j in candidates:
-        if i not in used_a and j not in used_b:
-            used_a.add(i)
-            used_b.add(j)
-            pairs[i] = j
-    return pairs
 
 
 class TumSource(Source):
@@ -255,8 +220,8 @@ class TumSource(Source):
         self.depth_of: dict[int, Path] = {}
         if (path / "depth.txt").exists():
             depth = _read_list(path, "depth.txt")
-            pairs = associate(np.array([t for t, _ in self.rgb]), np.array([t for t, _ in depth]), max_time_diff)
-            self.depth_of = {i: depth[j][1] for i, j in pairs.items()}
+            ia, ib = associate(np.array([t for t, _ in self.rgb]), np.array([t for t, _ in depth]), max_time_diff)
+            self.depth_of = {int(i): depth[j][1] for i, j in zip(ia, ib)}
             if not self.depth_of:
                 raise DlreconError(f"{path}: no depth image lies within {max_time_diff} s of an rgb image")
         self._gt = None

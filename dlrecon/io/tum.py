@@ -71,13 +71,44 @@ def write_trajectory(path: Path, timestamps: np.ndarray, poses: np.ndarray, head
     Path(path).write_text("\n".join(lines) + "\n")
 
 
+def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """TUM's rule: all pairs closer than max_diff seconds, taken greedily by smallest difference,
+    each stamp used at most once. Returns index arrays (ia, ib), sorted by ia."""
+    a = np.asarray(stamps_a, float)
+    b = np.asarray(stamps_b, float)
+    order_b = np.argsort(b)
+    bs = b[order_b]
+    cand = []
+    for i, t in enumerate(a):  # only neighbours inside the window can match
+        lo, hi = np.searchsorted(bs, [t - max_diff, t + max_diff], side="left")
+        for k in range(max(lo - 1, 0), min(hi + 1, len(bs))):
+            d = abs(bs[k] - t)
+            if d < max_diff:
+                cand.append((d, i, int(order_b[k])))
+    cand.sort()
+    used_a, used_b, pairs = set(), set(), []
+    for _, i, j in cand:
+        if i not in used_a and j not in used_b:
+            used_a.add(i)
+            used_b.add(j)
+            pairs.append((i, j))
+    pairs.sort()
+    ia = np.array([p[0] for p in pairs], int)
+    ib = np.array([p[1] for p in pairs], int)
+    return ia, ib
+
+
 def read_file_list(path: Path) -> list[tuple[float, str]]:
     """Read a TUM file list (rgb.txt, depth.txt) -> [(timestamp seconds, relative path)]."""
     out = []
     for lineno, parts in _data_lines(path):
         if len(parts) < 2:
             raise DlreconError(f"{path}:{lineno}: expected 'timestamp path'")
-        out.append((float(parts[0]), parts[1]))
+        try:
+            stamp = float(parts[0])
+        except ValueError:
+            raise DlreconError(f"{path}:{lineno}: timestamp '{parts[0]}' is not a number") from None
+        out.append((stamp, parts[1]))
     return out
 
 
