@@ -230,10 +230,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     import json
 
-    import numpy as np
-
-    from dlrecon.eval.report import evaluate_run, load_ground_truth, plot_trajectory
-    from dlrecon.eval.trajectory import align, associate
+    from dlrecon.eval.report import aligned_trajectory, evaluate_run, load_ground_truth, plot_trajectory
 
     folder = RunFolder(args.run_dir, STAGES)
     folder.require()
@@ -262,11 +259,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             print(f"{label:<30}{v:>10.4f} {unit}" if isinstance(v, float) else f"{label:<30}{v:>10} {unit}")
     poses = folder.path / "track" / "poses.npz"
     if "ate_rmse_m" in result and poses.is_file():
-        gt_stamps, gt_poses = load_ground_truth(folder.path, args.gt)
-        est = np.load(poses)
-        ig, ie = associate(gt_stamps, np.asarray(est["timestamps"], float) + offset)
-        aligned, _ = align(np.asarray(est["poses"], float)[ie], gt_poses[ig], result["alignment"])
-        png = plot_trajectory(aligned, gt_poses[ig], folder.path / "eval_trajectory.png",
+        aligned, gt_poses = aligned_trajectory(folder.path, result["alignment"], args.gt, offset)
+        png = plot_trajectory(aligned, gt_poses, folder.path / "eval_trajectory.png",
                               title=f"ATE {result['ate_rmse_m'] * 100:.2f} cm ({result['alignment']})")
         print(f"trajectory plot: {png}")
     print(f"metrics: {folder.path / 'eval.json'}")

@@ -94,7 +94,8 @@ def _ground_truth_section(rep: HtmlReport, run_dir: Path) -> bool:
     if not (gt_file.is_file() and est_file.is_file()):
         return False
     try:
-        from dlrecon.eval import align, associate, evaluate_run, plot_trajectory
+        from dlrecon.eval import evaluate_run, plot_trajectory
+        from dlrecon.eval.report import aligned_trajectory
     except ImportError:
         return False
     try:
@@ -105,11 +106,7 @@ def _ground_truth_section(rep: HtmlReport, run_dir: Path) -> bool:
     if "ate_rmse_m" not in metrics:
         return False
     rep.table(["metric", "value"], [[k, v if isinstance(v, (int, str)) else float(v)] for k, v in metrics.items()])
-    gt, est = np.load(gt_file), np.load(est_file)
-    valid = gt["valid"].astype(bool)
-    ig, ie = associate(np.asarray(gt["timestamps"], float)[valid], np.asarray(est["timestamps"], float))
-    gt_poses = np.asarray(gt["poses"], float)[valid][ig]
-    aligned, _ = align(np.asarray(est["poses"], float)[ie], gt_poses, metrics.get("alignment", "se3"))
+    aligned, gt_poses = aligned_trajectory(run_dir, metrics.get("alignment", "se3"))
     with tempfile.TemporaryDirectory() as tmp:
         png = plot_trajectory(aligned, gt_poses, Path(tmp) / "trajectory.png",
                               title=f"ATE {metrics['ate_rmse_m'] * 100:.2f} cm ({metrics['alignment']})")

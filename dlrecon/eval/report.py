@@ -19,7 +19,7 @@ import numpy as np
 
 from dlrecon.errors import DlreconError
 from dlrecon.eval.image import difference_mask, moving_mask, psnr, psnr_from_mse, ssim
-from dlrecon.eval.trajectory import associate, ate
+from dlrecon.eval.trajectory import align, associate, ate
 from dlrecon.io.tum import read_trajectory
 
 MAX_DIFF_S = 0.02  # association window, seconds (TUM's default)
@@ -136,6 +136,19 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
     if moving_n:
         out["clean_psnr_moving_db"] = psnr_from_mse(moving_sq / moving_n)
     return out
+
+
+def aligned_trajectory(run_dir: Path, mode: str, gt_dir: Path | None = None,
+                       time_offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The run's poses associated with the ground truth and aligned to it ("se3" or "sim3"), as evaluate_run
+    pairs them: (aligned estimate [M, 4, 4], ground truth [M, 4, 4])."""
+    gt = load_ground_truth(Path(run_dir), gt_dir)
+    if gt is None:
+        raise DlreconError(f"{run_dir} has no ground truth")
+    est = np.load(Path(run_dir) / "track" / "poses.npz")
+    ig, ie = associate(gt[0], np.asarray(est["timestamps"], float) + time_offset, MAX_DIFF_S)
+    aligned, _ = align(np.asarray(est["poses"], float)[ie], gt[1][ig], mode)
+    return aligned, gt[1][ig]
 
 
 def plot_trajectory(est: np.ndarray, gt: np.ndarray, path_png: Path, title: str = "trajectory") -> Path:
