@@ -90,7 +90,7 @@ def test_a_failing_frame_is_reported_with_its_index(tmp_path, video):
 def walk_scene(tmp_path_factory):
     from dlrecon.scenes import write_scene
     root = tmp_path_factory.mktemp("walk") / "scene"
-    write_scene(root, "walk", 320, 240, 10, 15.0, 7, workers=2)
+    write_scene(root, "walk", 320, 240, 30, 15.0, 7, workers=2)
     return root
 
 
@@ -103,15 +103,16 @@ def test_walking_person_keeps_its_ids_with_the_default_segmenter(tmp_path, walk_
     assert person
     for pid in person:
         dominant = []
-        for i in range(10):
+        for i in range(30):
             gt = cv2.imread(str(sorted((run / "ingest" / "labels").iterdir())[i]), cv2.IMREAD_UNCHANGED) == pid
             if gt.sum() < 200:
                 continue
             pred = cv2.imread(str(run / "precompute" / "labels" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
             ids, counts = np.unique(pred[gt], return_counts=True)
             dominant.append(int(ids[counts.argmax()]))
-        # the default segmenter cuts a person into parts (head, torso, legs) whose sizes change as the legs
-        # swing: each part keeps its id, so only a few ids ever dominate, and the top one recurs
+        # the default segmenter cuts a person into parts (head, torso, legs) that split and re-join; the merge
+        # rule and the grouping of parts keep the person's main id in most frames. The goal is one id in every
+        # frame; on this scene the association before those rules kept its main id in 11 of 30 frames (4 ids).
         main = max(set(dominant), key=dominant.count)
-        assert len(dominant) >= 5 and len(set(dominant)) <= 3 and dominant.count(main) >= 0.4 * len(dominant), \
+        assert len(dominant) >= 20 and len(set(dominant)) <= 3 and dominant.count(main) >= 0.6 * len(dominant), \
             str(dominant)

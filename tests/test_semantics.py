@@ -86,6 +86,54 @@ def test_a_moving_object_keeps_its_id_and_gets_it_back_after_leaving_view():
     assert assoc.next_id == 3
 
 
+def _two_part(i, merged, h=120, w=160):
+    """A textured background and a two-colour figure (red top, green bottom) moving 3 px per frame; labels
+    1 = background and either 2 = top, 3 = bottom (split) or 2 = the whole figure (merged), as an
+    over-segmenting segmenter would show it from frame to frame."""
+    rgb = textured_background(h, w).copy()
+    x0 = 20 + 3 * i
+    rgb[20:60, x0:x0 + 30] = (220, 30, 30)
+    rgb[60:100, x0:x0 + 30] = (30, 200, 30)
+    labels = np.ones((h, w), np.uint16)
+    labels[20:60, x0:x0 + 30] = 2
+    labels[60:100, x0:x0 + 30] = 2 if merged else 3
+    return rgb, labels
+
+
+def _run(assoc, plan):
+    emb = HistogramEmbedder()
+    out = []
+    for i, merged in enumerate(plan):
+        rgb, labels = _two_part(i, merged)
+        n = int(labels.max())
+        out.append(assoc.step(i, rgb, labels, ["unknown"] * n, emb(rgb, labels, n))[1:].tolist())
+    return out
+
+
+def test_a_region_that_covers_the_parts_of_the_last_frame_keeps_an_old_id():
+    # split, then merged: the merged mask's IoU with either part is ~0.5, but it covers both, so it takes the
+    # id of the part it covers most (the parts are equal: the first in order) instead of a new one
+    seen = _run(Associator(AssociationParams(group_after=100)), [False, True])
+    assert seen[0] == [1, 2, 3]
+    assert seen[1][0] == 1 and seen[1][1] in (2, 3)
+    # the same without the merge rule (cover above 1): a new id
+    seen = _run(Associator(AssociationParams(group_after=100, cover=1.01)), [False, True])
+    assert seen[1][1] == 4
+
+
+def test_parts_shown_together_in_enough_frames_become_one_object():
+    plan = [False, True, False, True, False, False]   # the two parts are shown as one region twice
+    assoc = Associator(AssociationParams(group_after=2))
+    seen = _run(assoc, plan)
+    assert seen[0] == [1, 2, 3] and seen[2] == [1, 2, 3]       # before: each part keeps its own id
+    assert assoc.aliases() == {3: 2}
+    assert seen[4] == [1, 2, 2] and seen[5] == [1, 2, 2]       # after: both parts carry the older id
+    # one merge is not enough with group_after=2
+    assoc = Associator(AssociationParams(group_after=2))
+    _run(assoc, plan[:3] + [False] * 3)
+    assert assoc.aliases() == {}
+
+
 def test_objects_of_other_classes_or_looks_get_new_ids():
     assoc = Associator(AssociationParams())
     emb = HistogramEmbedder()

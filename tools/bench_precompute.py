@@ -5,7 +5,9 @@ recommended), and against generator ground truth the mean IoU of matched objects
 
 SCENE is a folder written by tools/make_scene.py. Matching: for each ground-truth object in each frame (at least
 0.1 % of the image), the predicted id with the largest IoU; "mean IoU" averages those. An id switch is a change of
-an object's matched id (IoU >= 0.3) between consecutive frames where it is matched.
+an object's matched id (IoU >= 0.3) between consecutive frames where it is matched. "person main id": for each
+person, the share of its frames whose most common predicted id (over the person's pixels) is the person's most
+common one overall (1.0 = one id through the sequence), averaged over persons.
 """
 
 from __future__ import annotations
@@ -38,10 +40,14 @@ def load(root: Path, n: int):
                cv2.imread(str(l), cv2.IMREAD_UNCHANGED))
 
 
-def evaluate(preds: list[np.ndarray], gts: list[np.ndarray], moving: set[int]) -> dict:
-    ious, ious_mov, switches, last = [], [], 0, {}
+def evaluate(preds: list[np.ndarray], gts: list[np.ndarray], moving: set[int], persons: set[int] = frozenset()) -> dict:
+    ious, ious_mov, switches, last, dominant = [], [], 0, {}, {}
     for pred, gt in zip(preds, gts):
         p = pred.astype(np.int64); g = gt.astype(np.int64)
+        for o in persons:
+            inside = p[g == o]
+            if inside.size >= 200:
+                dominant.setdefault(o, []).append(int(np.bincount(inside).argmax()))
         n, m = int(p.max()) + 1, int(g.max()) + 1
         joint = np.bincount(g.ravel() * n + p.ravel(), minlength=n * m).reshape(m, n)
         ga, pa = joint.sum(1), joint.sum(0)
@@ -58,8 +64,9 @@ def evaluate(preds: list[np.ndarray], gts: list[np.ndarray], moving: set[int]) -
                 if o in last and last[o] != j:
                     switches += 1
                 last[o] = j
+    main = [max(d.count(v) for v in set(d)) / len(d) for d in dominant.values()]
     return {"miou": float(np.mean(ious)), "miou_moving": float(np.mean(ious_mov)) if ious_mov else float("nan"),
-            "switches_per_100": 100.0 * switches / len(preds)}
+            "switches_per_100": 100.0 * switches / len(preds), "person_main": float(np.mean(main)) if main else float("nan")}
 
 
 def main() -> int:
@@ -76,6 +83,7 @@ def main() -> int:
         frames = list(load(root, args.frames))
         objects = json.loads((root / "objects.json").read_text())
         moving = {int(k) for k, v in objects.items() if v.get("motion") != "static"}
+        persons = {int(k) for k, v in objects.items() if v.get("class") == "person"}
         h, w = frames[0][0].shape[:2]
         print(f"\n{root.name}: {len(frames)} frames {w}x{h}")
         # the dataset reader: ids as given (the reference the others are scored against)
@@ -96,10 +104,15 @@ def main() -> int:
                 lut = assoc.step(i, rgb, p.labels, p.classes, e)
                 t_assoc.append(time.perf_counter() - t)
                 preds.append(lut[p.labels])
-            r = evaluate(preds, [f[2] for f in frames], moving)
+            aliases = assoc.aliases()  # parts grouped later: renamed in every frame, as the stage does
+            if aliases:
+                rename = np.arange(assoc.next_id)
+                rename[list(aliases)] = list(aliases.values())
+                preds = [rename[p] for p in preds]
+            r = evaluate(preds, [f[2] for f in frames], moving, persons)
             print(f"  {name:24s} segment {1000 * np.median(t_seg):6.1f} ms/frame  associate {1000 * np.median(t_assoc):5.1f} "
                   f"ms/frame  miou {r['miou']:.3f}  moving {r['miou_moving']:.3f}  id switches/100 frames "
-                  f"{r['switches_per_100']:.1f}  objects {assoc.next_id - 1}")
+                  f"{r['switches_per_100']:.1f}  person main id {r['person_main']:.2f}  objects {assoc.next_id - 1}")
     return 0
 
 

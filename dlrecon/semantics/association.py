@@ -6,11 +6,19 @@ the same class in view:
 
     score = iou_weight * IoU(mask, warped object) + (1 - iou_weight) * appearance similarity
 
-and the best pairs above tau_sim (one-to-one, best first) keep their id. A leftover mask that lies mostly
-inside an object already matched (a fragment of it, as an over-segmenting default segmenter produces) joins
-it when the same score, with containment instead of IoU, passes tau_sim. Any other leftover is compared by
-appearance with the gallery of objects out of view; above tau_reid it gets that id back (re-entry), else a
-new id.
+and the best pairs above tau_sim (one-to-one, best first) keep their id. An over-segmenting default segmenter
+cuts objects into parts that split and re-join from frame to frame (a walker's legs and torso), so two more
+rules follow, with geometry weighing more than appearance (`part_iou_weight`), since a part's colours differ
+from its whole's:
+- merge: a leftover mask that covers most of an in-view object left unmatched (the parts of the previous
+  frame grew together) takes the id of the one it covers most;
+- fragment: a leftover mask that lies mostly inside one in-view object (a part that split off) joins it.
+Any other leftover is compared by appearance with the gallery of objects out of view; above tau_reid it gets
+that id back (re-entry), else a new id.
+
+Parts that the segmenter shows as one region in `group_after` frames (one mask covering most of each) are one
+object from then on: their ids are grouped under the oldest one (`root`), an object's appearance is the best
+match over its parts', and `aliases()` gives the renaming for the frames labelled before the grouping.
 """
 
 from __future__ import annotations
@@ -39,7 +47,13 @@ class AssociationParams:
     tau_sim: float = 0.7       # tau_sim: fused score to inherit an id
     iou_weight: float = 0.5    # share of IoU in the fused score
     tau_reid: float = 0.9      # appearance similarity for an object out of view to get its id back
-    contain: float = 0.8       # share of a fragment inside a matched object for it to join (with the score test)
+    contain: float = 0.8       # share of a part inside an object for it to join (fragment rule)
+    cover: float = 0.8         # share of an object inside a mask for the mask to take its id (merge rule)
+    part_iou_weight: float = 0.8  # share of the containment in the fused score of the merge rule
+    fragment_iou_weight: float = 0.5  # ... and of the fragment rule (appearance counts more: see above)
+    group_after: int = 3       # frames in which one mask covers two objects before they are grouped as one
+    group_cover: float = 0.8   # share of each object that mask must cover
+    group_max_area: float = 0.1  # only objects smaller than this share of the image are grouped (parts, not walls)
     embedding_momentum: float = 0.7  # an object's embedding keeps this share of its past on each update
     long_side: int = 160       # working size of flow and overlaps, pixels
 
@@ -53,7 +67,40 @@ class Associator:
         self.next_id = 1
         self._prev_gray: Optional[np.ndarray] = None
         self._prev_ids: Optional[np.ndarray] = None
+        self._parent: dict[int, int] = {}            # part id -> the id it was grouped under
+        self._members: dict[int, list[int]] = {}     # root id -> its part ids (itself first)
+        self._comerged: dict[tuple[int, int], int] = {}
         self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+
+    def root(self, tid: int) -> int:
+        """The object id that part `tid` belongs to (itself unless grouped)."""
+        while tid in self._parent:
+            tid = self._parent[tid]
+        return tid
+
+    def aliases(self) -> dict[int, int]:
+        """{part id: object id} for every id grouped under another one."""
+        return {t: self.root(t) for t in self._parent}
+
+    def _group(self, a: int, b: int) -> None:
+        ra, rb = self.root(a), self.root(b)
+        if ra == rb:
+            return
+        keep, gone = min(ra, rb), max(ra, rb)  # the older id stays
+        self._parent[gone] = keep
+        self._members.setdefault(keep, [keep]).extend(self._members.pop(gone, [gone]))
+
+    def _note_merges(self, covered: np.ndarray, same: np.ndarray, in_view: list[int], small: np.ndarray) -> None:
+        """Count the frames in which one mask covers two small objects (small: bool [M]); group them after
+        `group_after`."""
+        for k in range(covered.shape[0]):
+            js = np.nonzero(same[k] & small & (covered[k] >= self.p.group_cover))[0]
+            for x in range(len(js)):
+                for y in range(x + 1, len(js)):
+                    pair = (min(in_view[js[x]], in_view[js[y]]), max(in_view[js[x]], in_view[js[y]]))
+                    self._comerged[pair] = c = self._comerged.get(pair, 0) + 1
+                    if c >= self.p.group_after:
+                        self._group(*pair)
 
     def _small(self, shape: tuple[int, int]) -> tuple[int, int]:
         H, W = shape
@@ -105,8 +152,16 @@ class Associator:
             area_old = joint[:, 1:].sum(0, keepdims=True).astype(np.float64)
             iou = inter / np.maximum(area_new + area_old - inter, 1)
             contain = inter / np.maximum(area_new, 1)
-            track_emb = np.stack([self.tracks[t].embedding for t in in_view])
-            sim = similarity(embeddings, track_emb)
+            parts = [self._members.get(t, [t]) for t in in_view]
+            owner = np.repeat(np.arange(len(in_view)), [len(m) for m in parts])
+            part_sim = similarity(embeddings, np.stack([self.tracks[q].embedding for m in parts for q in m]))
+            sim = np.zeros((n, len(in_view)), part_sim.dtype)
+            best_part = np.tile(np.asarray(in_view, np.int64), (n, 1))
+            flat_parts = np.asarray([q for m in parts for q in m], np.int64)
+            for c in range(part_sim.shape[1]):                      # an object looks like its best-matching part
+                better = part_sim[:, c] > sim[:, owner[c]]
+                sim[better, owner[c]] = part_sim[better, c]
+                best_part[better, owner[c]] = flat_parts[c]
             same = np.array([[c == self.tracks[t].cls for t in in_view] for c in classes], bool)
             w = self.p.iou_weight
             score = np.where(same, w * iou + (1 - w) * sim, -1.0)
@@ -117,18 +172,34 @@ class Associator:
                     break
                 if matched_new[k + 1] or j in used:
                     continue
-                lut[k + 1] = in_view[j]
+                lut[k + 1] = best_part[k, j]
                 matched_new[k + 1] = True
                 used.add(j)
-            frag = np.where(same & (contain >= self.p.contain), w * contain + (1 - w) * sim, -1.0)
+            wp = self.p.part_iou_weight
+            covered = inter / np.maximum(area_old, 1)                 # share of each object inside each mask
+            merge = np.where(same & (covered >= self.p.cover), wp * covered + (1 - wp) * sim, -1.0)
+            merge[:, sorted(used)] = -1.0
+            for k in np.argsort(-area_new[:, 0]):                   # largest masks first
+                if matched_new[k + 1]:
+                    continue
+                cand = np.nonzero(merge[k] >= self.p.tau_sim)[0]
+                if len(cand):
+                    j = int(cand[np.argmax(inter[k, cand])])
+                    lut[k + 1] = best_part[k, j]
+                    matched_new[k + 1] = True
+                    used.add(j)
+                    merge[:, j] = -1.0
+            self._note_merges(covered, same, in_view, area_old[0] < self.p.group_max_area * local.size)
+            wf = self.p.fragment_iou_weight
+            frag = np.where(same & (contain >= self.p.contain), wf * contain + (1 - wf) * sim, -1.0)
             for k in range(n):
                 if not matched_new[k + 1]:
                     j = int(frag[k].argmax())
                     if frag[k, j] >= self.p.tau_sim:
-                        lut[k + 1] = in_view[j]
+                        lut[k + 1] = best_part[k, j]
                         matched_new[k + 1] = True
 
-        gallery = [t for t in self.tracks if t not in set(in_view)]
+        gallery = [t for t in self.tracks if self.root(t) not in set(in_view)]
         taken = set(int(v) for v in lut[1:] if v)
         if gallery and not matched_new[1:].all():
             g_emb = np.stack([self.tracks[t].embedding for t in gallery])
@@ -145,12 +216,14 @@ class Associator:
         for k in range(n):
             if not matched_new[k + 1]:
                 lut[k + 1] = self._new_track(index, classes[k], embeddings[k])
+        part_of = lut.copy()                                        # the part each mask updates
+        lut[1:] = [self.root(int(t)) for t in lut[1:]]
 
-        # update the objects seen: embedding from their largest piece
+        # update the parts seen: embedding from their largest piece
         areas = np.bincount(local.ravel(), minlength=n + 1)
         best_piece: dict[int, int] = {}
         for k in range(n):
-            tid = int(lut[k + 1])
+            tid = int(part_of[k + 1])
             if tid not in best_piece or areas[k + 1] > areas[best_piece[tid] + 1]:
                 best_piece[tid] = k
         mom = self.p.embedding_momentum

@@ -152,6 +152,20 @@ def _write_label(path: Path, ids: np.ndarray) -> None:
         raise DlreconError(f"cannot write {path}")
 
 
+def _count(table: dict[int, dict], i: int, ids: np.ndarray, cls_of: Callable[[int], str]) -> None:
+    """Add frame i's id map to the per-object table of objects.json (first/last frame, frames seen, pixels)."""
+    uniq, counts = np.unique(ids, return_counts=True)
+    for oid, c in zip(uniq.tolist(), counts.tolist()):
+        if oid == 0:
+            continue
+        entry = table.get(oid)
+        if entry is None:
+            entry = table[oid] = {"class": cls_of(oid), "first_frame": i, "last_frame": i, "frames": 0, "pixels": 0}
+        entry["last_frame"] = i
+        entry["frames"] += 1
+        entry["pixels"] += c
+
+
 def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
                    progress: Progress = lambda it, total, desc: it) -> dict:
     """Write labels/, objects.json, depth/ (when a provider ran) and preview.png into `out`; return a summary."""
@@ -185,23 +199,24 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
                 raise DlreconError("precompute: more than 65535 objects; raise precompute.graph_merge")
             ids = lut.astype(np.uint16)[res.packed.labels]
         _write_label(out / "labels" / frame_name(i, "png"), ids)
-        uniq, counts = np.unique(ids, return_counts=True)
-        for oid, c in zip(uniq.tolist(), counts.tolist()):
-            if oid == 0:
-                continue
-            entry = table.get(oid)
-            if entry is None:
-                cls = classes_of.get(oid, "unknown") if dataset_ids else assoc.tracks[oid].cls
-                entry = table[oid] = {"class": cls, "first_frame": i, "last_frame": i, "frames": 0, "pixels": 0}
-            entry["last_frame"] = i
-            entry["frames"] += 1
-            entry["pixels"] += c
+        _count(table, i, ids, lambda oid: classes_of.get(oid, "unknown") if dataset_ids else assoc.tracks[oid].cls)
         assoc_s.append(time.perf_counter() - t)
         seg_s.append(res.seconds)
+    aliases = {} if dataset_ids else assoc.aliases()
+    if aliases:  # parts grouped into one object after some frames were written: rename them there too
+        lut = np.arange(assoc.next_id, dtype=np.uint16)
+        for part, obj in aliases.items():
+            lut[part] = obj
+        table = {}
+        for i in range(frames.count):
+            path = out / "labels" / frame_name(i, "png")
+            ids = lut[cv2.imread(str(path), cv2.IMREAD_UNCHANGED)]
+            _write_label(path, ids)
+            _count(table, i, ids, lambda oid: assoc.tracks[oid].cls)
     objects = {str(k): table[k] for k in sorted(table)}
     (out / "objects.json").write_text(json.dumps(objects, indent=1))
     preview_strip(frames, out / "labels", out / "preview.png")
     return {"frames": frames.count, "objects": len(objects), "segmenter": cfg.segmenter, "embedder": cfg.embedder,
-            "depth": depth_kind, "workers": workers,
+            "depth": depth_kind, "workers": workers, "grouped_parts": len(aliases),
             "segment_ms_per_frame": round(1000 * float(np.mean(seg_s)), 1) if seg_s else 0.0,
             "associate_ms_per_frame": round(1000 * float(np.mean(assoc_s)), 1) if assoc_s else 0.0}
