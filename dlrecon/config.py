@@ -56,10 +56,11 @@ class PrecomputeConfig:
     tau_sim: float = param(0.7, min=0.0, max=1.0)  # tau_sim: fused IoU/appearance score to inherit an id
     iou_weight: float = param(0.5, min=0.0, max=1.0)  # share of IoU in the fused score (rest: appearance)
     tau_reid: float = param(0.9, min=0.0, max=1.0)  # appearance similarity that gives an object out of view its id back
+    group_after: int = param(2, min=1)           # frames in which the segmenter shows two parts as one region before they are one object
     graph_k: float = param(400.0, min=1.0)       # graph segmenter: scale of the initial regions (larger: bigger)
     graph_merge: float = param(20.0, min=0.0)    # graph segmenter: boundary cost under which neighbours merge
     graph_min_area: float = param(0.002, min=0.0, max=1.0)  # graph segmenter: smallest region, share of the image
-    motion: bool = False                         # graph segmenter: split regions that move against the camera (flow to t+2)
+    motion: str = param("auto", choices=("auto", "rigid", "homography", "off"))  # graph segmenter's motion cue (flow to the next frame): rigid needs depth; auto = rigid with depth, else off
     depth: str = param("auto", choices=("auto", "dataset", "onnx", "none"))
     depth_model: Optional[str] = None            # model file for depth=onnx (RGB [1,3,H,W] in [0,1] -> metres)
     workers: int = param(0, min=0)               # worker processes; 0 = by cores and memory

@@ -76,6 +76,9 @@ def test_model_errors_name_the_option_on_the_command_line(tmp_path, video):
     assert "Traceback" not in proc.stderr
     proc = run_cli("run", "precompute", run, "--set", "precompute.segmenter=dataset")
     assert proc.returncode != 0 and "no labels/ folder" in proc.stderr
+    proc = run_cli("run", "precompute", run, "--set", "precompute.segmenter=graph", "--set", "precompute.motion=rigid")  # no depth
+    assert proc.returncode != 0 and "precompute.motion=rigid needs depth" in proc.stderr
+    assert "Traceback" not in proc.stderr
 
 
 def test_a_failing_frame_is_reported_with_its_index(tmp_path, video):

@@ -10,7 +10,7 @@ from dlrecon.depth.providers import OnnxDepth
 from dlrecon.errors import DlreconError
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.embedding import HistogramEmbedder, OnnxEmbedder, similarity
-from dlrecon.semantics.graph import GraphSegmenter
+from dlrecon.semantics.graph import GraphSegmenter, merge_moving, rigid_motion_residual
 from dlrecon.semantics.instances import Instance, pack, unpack
 from dlrecon.semantics.yolo import YoloSegmenter, letterbox, names_from_metadata, nms
 
@@ -56,6 +56,43 @@ def test_graph_segmenter_finds_flat_regions_and_uses_depth_edges():
     with_depth = GraphSegmenter().label_map(flat, depth)
     assert max(iou(with_depth == k, square) for k in range(with_depth.max() + 1)) > 0.85
     assert GraphSegmenter().label_map(flat).max() == 0
+
+
+def test_rigid_motion_residual_flags_a_mover_and_not_parallax():
+    # a camera moving 4 cm sideways (x) in front of a wall at 2 m and a still box at 1 m (parallax: the box
+    # shifts twice as far as the wall), plus a mover at 1 m that keeps its place in the image (it walks with
+    # the camera): only the mover departs from the rigid prediction, by the 4 px it lacks
+    h, w, f = 120, 160, 100.0
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    wall = textured_background(h, w + 40, seed=1)
+    box = textured_background(h, w + 40, seed=2)
+    mover = textured_background(h, w + 40, seed=3)
+
+    def frame(shift_wall, shift_box, shift_mover):
+        img = wall[:, 20 + shift_wall:20 + shift_wall + w].copy()
+        img[70:110, 30 - shift_box:70 - shift_box] = box[70:110, 30:70]
+        img[30:70, 100 - shift_mover:130 - shift_mover] = mover[30:70, 100:130]
+        return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+    depth = np.full((h, w), 2.0, np.float32)
+    depth[70:110, 30:70] = 1.0
+    depth[30:70, 100:130] = 1.0
+    res = rigid_motion_residual(frame(0, 0, 0), frame(2, 4, 0), depth, K)   # wall 2 px, box 4 px, mover 0 px
+    assert res is not None
+    assert np.median(res[35:65, 105:125]) > 3.0                 # the mover: about 4 px off
+    assert np.median(res[75:105, 35:65]) < 0.5                  # the near still box: parallax, not motion
+    assert np.median(res[5:25, 5:155]) < 0.5
+    assert rigid_motion_residual(frame(0, 0, 0), frame(2, 4, 0), np.zeros((h, w), np.float32), K) is None
+
+
+def test_adjacent_moving_regions_merge_only_at_a_continuous_depth():
+    # four vertical bands: 0 still, 1 and 2 moving at 2 m (torso and legs), 3 moving at 4 m (another walker)
+    labels = np.repeat(np.arange(4), 10)[None].repeat(20, 0)
+    depth = np.where(labels == 3, 4.0, 2.0)
+    geo = (np.log(depth) * 120.0)[..., None].astype(np.float32)
+    out = merge_moving(labels, np.array([False, True, True, True]), geo, 12.0)
+    assert out[0, 0] != out[0, 10] and out[0, 10] == out[0, 20] and out[0, 20] != out[0, 30]
+    assert len(np.unique(out)) == 3
 
 
 def _scene(i, h=120, w=160, visible=True, x=None):

@@ -1,7 +1,7 @@
 """Precompute benchmark: ms/frame of each segmenter and of association at the scene's resolution (640x480
 recommended), and against generator ground truth the mean IoU of matched objects and id switches per 100 frames.
 
-    python tools/bench_precompute.py SCENE [SCENE ...] [--frames 40] [--motion]
+    python tools/bench_precompute.py SCENE [SCENE ...] [--frames 40] [--homography]
 
 SCENE is a folder written by tools/make_scene.py. Matching: for each ground-truth object in each frame (at least
 0.1 % of the image), the predicted id with the largest IoU; "mean IoU" averages those. An id switch is a change of
@@ -73,25 +73,29 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scenes", nargs="+", type=Path)
     ap.add_argument("--frames", type=int, default=40)
-    ap.add_argument("--motion", action="store_true", help="also run the graph segmenter with the motion cue")
+    ap.add_argument("--homography", action="store_true", help="also run the colour-only path with the homography motion cue")
     args = ap.parse_args()
     cv2.setNumThreads(1)
-    variants = {"graph rgb+depth": (True, False), "graph rgb": (False, False)}
-    if args.motion:
-        variants["graph rgb+depth+motion"] = (True, True)
+    # (depth, motion cue): the stage's default with depth is the rigid cue; without depth, no cue
+    variants = {"graph rgb+depth (default)": (True, "rigid"), "graph rgb+depth, no motion": (True, None),
+                "graph rgb (default)": (False, None)}
+    if args.homography:
+        variants["graph rgb+homography"] = (False, "homography")
     for root in args.scenes:
         frames = list(load(root, args.frames))
         objects = json.loads((root / "objects.json").read_text())
         moving = {int(k) for k, v in objects.items() if v.get("motion") != "static"}
         persons = {int(k) for k, v in objects.items() if v.get("class") == "person"}
         h, w = frames[0][0].shape[:2]
+        cal = json.loads((root / "calibration.json").read_text())
+        K = np.array([[cal["fx"], 0, cal["cx"]], [0, cal["fy"], cal["cy"]], [0, 0, 1.0]])
         print(f"\n{root.name}: {len(frames)} frames {w}x{h}")
         # the dataset reader: ids as given (the reference the others are scored against)
         ref = evaluate([f[2] for f in frames], [f[2] for f in frames], moving)
         print(f"  {'dataset labels':24s} miou {ref['miou']:.3f}  (reference)")
         for name, (use_depth, motion) in variants.items():
-            nxt = (lambda i: frames[min(i + 2, len(frames) - 1)][0] if i + 2 < len(frames) else None) if motion else None
-            seg = GraphSegmenter(GraphParams(), nxt)
+            nxt = (lambda i: frames[i + 1 if i + 1 < len(frames) else i - 1][0]) if motion else None
+            seg = GraphSegmenter(GraphParams(), nxt, K if motion == "rigid" else None)
             emb = HistogramEmbedder()
             assoc = Associator(AssociationParams())
             preds, t_seg, t_assoc = [], [], []
@@ -110,7 +114,7 @@ def main() -> int:
                 rename[list(aliases)] = list(aliases.values())
                 preds = [rename[p] for p in preds]
             r = evaluate(preds, [f[2] for f in frames], moving, persons)
-            print(f"  {name:24s} segment {1000 * np.median(t_seg):6.1f} ms/frame  associate {1000 * np.median(t_assoc):5.1f} "
+            print(f"  {name:28s} segment {1000 * np.median(t_seg):6.1f} ms/frame  associate {1000 * np.median(t_assoc):5.1f} "
                   f"ms/frame  miou {r['miou']:.3f}  moving {r['miou_moving']:.3f}  id switches/100 frames "
                   f"{r['switches_per_100']:.1f}  person main id {r['person_main']:.2f}  objects {assoc.next_id - 1}")
     return 0

@@ -51,7 +51,7 @@ class AssociationParams:
     cover: float = 0.8         # share of an object inside a mask for the mask to take its id (merge rule)
     part_iou_weight: float = 0.8  # share of the containment in the fused score of the merge rule
     fragment_iou_weight: float = 0.5  # ... and of the fragment rule (appearance counts more: see above)
-    group_after: int = 3       # frames in which one mask covers two objects before they are grouped as one
+    group_after: int = 2       # frames in which one mask covers two objects before they are grouped as one
     group_cover: float = 0.8   # share of each object that mask must cover
     group_max_area: float = 0.1  # only objects smaller than this share of the image are grouped (parts, not walls)
     embedding_momentum: float = 0.7  # an object's embedding keeps this share of its past on each update

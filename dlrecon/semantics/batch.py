@@ -34,7 +34,7 @@ log = logging.getLogger("dlrecon")
 Progress = Callable[[Iterable, int, str], Iterable]
 
 
-def make_segmenter(cfg: PrecomputeConfig, frames: FrameSet, threads: int = 1):
+def make_segmenter(cfg: PrecomputeConfig, frames: FrameSet, threads: int = 1, depth_kind: str = "none"):
     """The configured segmenter: a callable (rgb, depth, index) -> list[Instance]."""
     if cfg.segmenter == "dataset":
         return DatasetSegmenter(frames)
@@ -42,12 +42,17 @@ def make_segmenter(cfg: PrecomputeConfig, frames: FrameSet, threads: int = 1):
         from dlrecon.semantics.yolo import YoloSegmenter
         return YoloSegmenter(cfg.segmenter_model, cfg.class_names, cfg.score_threshold, cfg.nms_iou, threads=threads)
     params = GraphParams(k=cfg.graph_k, merge_threshold=cfg.graph_merge, min_area=cfg.graph_min_area)
+    motion = cfg.motion
+    if motion == "auto":  # the homography cue reads parallax as motion: used only when asked for
+        motion = "rigid" if depth_kind != "none" else "off"
+    if motion == "rigid" and depth_kind == "none":
+        raise DlreconError("precompute.motion=rigid needs depth: set precompute.depth (or precompute.motion=homography)")
     next_frame = None
-    if cfg.motion:
+    if motion != "off" and frames.count > 1:
         def next_frame(index: int) -> Optional[np.ndarray]:
-            j = index + 2 if index + 2 < frames.count else index - 2  # the motion cue's later (or earlier) frame
-            return frames.rgb(j) if 0 <= j < frames.count and j != index else None
-    graph = GraphSegmenter(params, next_frame)
+            j = index + 1 if index + 1 < frames.count else index - 1  # the last frame looks back
+            return frames.rgb(j)
+    graph = GraphSegmenter(params, next_frame, frames.intrinsics.K if motion == "rigid" else None)
     if cfg.segmenter == "person":
         from dlrecon.semantics.person import PersonSegmenter
         return PersonSegmenter(graph)
@@ -74,7 +79,7 @@ class FrameWorker:
     def __init__(self, ingest: Path, cfg: PrecomputeConfig, depth_kind: str, depth_dir: Optional[Path]):
         cv2.setNumThreads(1)
         self.frames = FrameSet(ingest)
-        self.segment = make_segmenter(cfg, self.frames)
+        self.segment = make_segmenter(cfg, self.frames, depth_kind=depth_kind)
         self.embed = make_embedder(cfg)
         self.depth = make_depth(depth_kind, self.frames, cfg.depth_model)
         self.depth_dir = depth_dir
@@ -172,7 +177,7 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
     frames = FrameSet(ingest)
     depth_kind = resolve_depth_kind(cfg.depth, frames)
     # build once here: a bad model path or broken file fails at once, before any worker starts
-    make_segmenter(cfg, frames)
+    make_segmenter(cfg, frames, depth_kind=depth_kind)
     make_embedder(cfg)
     make_depth(depth_kind, frames, cfg.depth_model)
     uses_model = "onnx" in (cfg.segmenter, cfg.embedder, depth_kind)
@@ -184,7 +189,8 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
         depth_dir = out / "depth"
         depth_dir.mkdir()
     dataset_ids = cfg.segmenter == "dataset"
-    assoc = Associator(AssociationParams(tau_sim=cfg.tau_sim, iou_weight=cfg.iou_weight, tau_reid=cfg.tau_reid))
+    assoc = Associator(AssociationParams(tau_sim=cfg.tau_sim, iou_weight=cfg.iou_weight, tau_reid=cfg.tau_reid,
+                                         group_after=cfg.group_after))
     classes_of = class_table(frames) if dataset_ids else {}
     table: dict[int, dict] = {}
     seg_s, assoc_s = [], []

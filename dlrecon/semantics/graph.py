@@ -6,9 +6,13 @@
 2. A region adjacency graph merges neighbours whose shared boundary is weak (small colour and depth jumps across
    it, and similar region means), so the result is a handful of object-sized regions, not superpixel confetti.
 3. Regions under `min_area` of the image join the neighbour they share the weakest boundary with.
-4. Optionally (`motion`), a region whose pixels move against the camera's motion (DIS flow to a later frame minus
-   the homography that fits the camera's motion) is split from the regions around it, which keeps a walker from
-   being merged into the floor.
+4. With a motion cue, a region whose pixels move against the camera's motion is kept apart from the still
+   regions around it (a walker is not merged into the floor), and adjacent moving regions at a continuous depth
+   are merged (a walker's head, torso and legs become one object). Two cues:
+   - `rigid` (needs depth and intrinsics): the camera's motion to the next frame from DIS flow and the depth by
+     robust PnP; a pixel moves when its flow departs from the rigid prediction of its 3D point. Parallax is
+     part of the prediction, so near still objects do not look like movers;
+   - `homography` (colour only): the flow minus the homography that best fits it (parallax reads as motion).
 
 Every pixel belongs to exactly one region; all regions have class "unknown".
 """
@@ -37,6 +41,8 @@ class GraphParams:
     merge_threshold: float = 20.0  # boundary cost under which two neighbours merge (Lab units)
     min_area: float = 0.002       # regions smaller than this share of the image join a neighbour
     motion_threshold: float = 3.0  # px at the working size: flow residual that marks a pixel as moving
+    motion_share: float = 0.5     # share of moving pixels that makes a region moving
+    motion_depth_jump: float = 12.0  # adjacent moving regions merge under this mean boundary log-depth jump (colour units)
 
 
 def _lab(rgb: np.ndarray) -> np.ndarray:
@@ -176,16 +182,73 @@ def motion_mask(gray: np.ndarray, gray_next: np.ndarray, threshold: float) -> np
     return residual > threshold
 
 
+def rigid_motion_residual(gray: np.ndarray, gray_next: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                          step: int = 6, threshold: float = 1.5) -> Optional[np.ndarray]:
+    """float32 [h, w]: how far each pixel's DIS flow to the next frame departs from where the camera's motion
+    takes its 3D point (pixels); None when the motion cannot be found (too few points with depth or inliers).
+
+    gray, gray_next uint8 [h, w]; depth float32 [h, w] metres of `gray` (0 = none); K 3x3 at this size. The
+    camera's motion is robust PnP (RANSAC, `threshold` px) on a grid of every `step`-th pixel, refined on its
+    inliers: moving pixels are the outliers of one rigid motion."""
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    flow = dis.calc(gray, gray_next, None)
+    h, w = gray.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    ys, xs = np.mgrid[0:h:step, 0:w:step]
+    ys, xs = ys.ravel(), xs.ravel()
+    z = depth[ys, xs]
+    ok = z > 0
+    if ok.sum() < 12:
+        return None
+    pts = np.stack([(xs - cx) / fx * z, (ys - cy) / fy * z, z], 1)[ok].astype(np.float64)
+    uv = (np.stack([xs, ys], 1)[ok] + flow[ys[ok], xs[ok]]).astype(np.float64)
+    found, rvec, tvec, inl = cv2.solvePnPRansac(pts, uv, K, None, reprojectionError=threshold, iterationsCount=300,
+                                                confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+    if not found or inl is None or len(inl) < max(12, 0.2 * len(pts)):
+        return None
+    _, rvec, tvec = cv2.solvePnP(pts[inl[:, 0]], uv[inl[:, 0]], K, None, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE)
+    R = cv2.Rodrigues(rvec)[0].astype(np.float32)
+    t = tvec.ravel().astype(np.float32)
+    gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
+    valid = depth > 0
+    z = np.where(valid, depth, 1.0).astype(np.float32)
+    x, y = (gx - cx) / fx * z, (gy - cy) / fy * z
+    cam = [R[r, 0] * x + R[r, 1] * y + R[r, 2] * z + t[r] for r in range(3)]
+    zc = np.maximum(cam[2], 1e-6)
+    du = gx + flow[..., 0] - (fx * cam[0] / zc + cx)
+    dv = gy + flow[..., 1] - (fy * cam[1] / zc + cy)
+    return np.where(valid & (cam[2] > 1e-6), np.sqrt(du * du + dv * dv), 0.0).astype(np.float32)
+
+
+def merge_moving(labels: np.ndarray, moving: np.ndarray, geo: np.ndarray, max_jump: float) -> np.ndarray:
+    """Merge adjacent moving regions (moving: bool [n] per label of `labels` int [h, w], labels 0..n-1) whose
+    boundary has a mean jump of `geo` [h, w, 1] (log-depth in colour units) under `max_jump`."""
+    n = int(labels.max()) + 1
+    if moving.sum() < 2:
+        return labels
+    a, b, _, jump = _boundaries(labels, geo, n)
+    parent = np.arange(n)
+    for i in np.nonzero(moving[a] & moving[b] & (jump < max_jump))[0]:
+        ra, rb = _find(parent, a[i]), _find(parent, b[i])
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    roots = np.array([_find(parent, i) for i in range(n)])
+    return _relabel(roots[labels])[0]
+
+
 class GraphSegmenter:
     """Weights-free instance segmentation of any frame (see the module docstring).
 
-    `next_frame(index)` (optional) returns the RGB frame used for the motion cue, or None.
+    `next_frame(index)` (optional) returns the RGB frame used for the motion cue, or None; with `K` (3x3, pixels
+    of the input frames) and depth, the cue is `rigid`, else `homography`.
     """
 
     def __init__(self, params: GraphParams = GraphParams(),
-                 next_frame: Optional[Callable[[int], Optional[np.ndarray]]] = None):
+                 next_frame: Optional[Callable[[int], Optional[np.ndarray]]] = None,
+                 K: Optional[np.ndarray] = None):
         self.p = params
         self.next_frame = next_frame
+        self.K = None if K is None else np.asarray(K, np.float64)
         self._gs = cv2.ximgproc.segmentation.createGraphSegmentation(params.sigma, params.k, params.min_size)
 
     def label_map(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0) -> np.ndarray:
@@ -206,15 +269,24 @@ class GraphSegmenter:
         feat = lab if geo is None else np.dstack([lab, geo])
         labels = self._gs.processImage(feat)
         moving = None
+        mv = None
         if self.next_frame is not None:
             nxt = self.next_frame(index)
             if nxt is not None:
                 g0 = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
                 g1 = cv2.cvtColor(cv2.resize(nxt, (w, h), interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY)
-                mv = motion_mask(g0, g1, self.p.motion_threshold)
+                if self.K is not None and dsmall is not None:
+                    Ks = self.K.copy()
+                    Ks[0] *= w / W
+                    Ks[1] *= h / H
+                    res = rigid_motion_residual(g0, g1, dsmall, Ks)
+                    mv = None if res is None else res > self.p.motion_threshold
+                else:
+                    mv = motion_mask(g0, g1, self.p.motion_threshold)
+            if mv is not None:
                 labels, n = _relabel(labels)
                 frac = np.bincount(labels.ravel(), mv.ravel(), n) / np.maximum(np.bincount(labels.ravel(), minlength=n), 1)
-                moving = frac > 0.5
+                moving = frac > self.p.motion_share
         lab_s = cv2.GaussianBlur(lab, (0, 0), 1.0)
         if geo is None:
             region_feat = edge_feat = lab_s * self.p.colour_weight
@@ -225,6 +297,11 @@ class GraphSegmenter:
             edge_feat = np.dstack([cv2.GaussianBlur(geo, (0, 0), 1.0)[..., None], colour])
         merged = merge_regions(labels, region_feat, edge_feat, self.p.merge_threshold,
                                int(self.p.min_area * w * h), moving)
+        if mv is not None and geo is not None:
+            n = int(merged.max()) + 1
+            frac = np.bincount(merged.ravel(), mv.ravel(), n) / np.maximum(np.bincount(merged.ravel(), minlength=n), 1)
+            merged = merge_moving(merged, frac > self.p.motion_share, cv2.GaussianBlur(geo, (0, 0), 1.0)[..., None],
+                                  self.p.motion_depth_jump)
         if s < 1:
             merged = cv2.resize(merged.astype(np.uint16), (W, H), interpolation=cv2.INTER_NEAREST).astype(np.int32)
         return merged
