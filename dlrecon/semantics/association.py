@@ -47,8 +47,8 @@ class AssociationParams:
     tau_sim: float = 0.7       # tau_sim: fused score to inherit an id
     iou_weight: float = 0.5    # share of IoU in the fused score
     tau_reid: float = 0.9      # appearance similarity for an object out of view to get its id back
-    contain: float = 0.8       # share of a part inside an object for it to join (fragment rule)
-    cover: float = 0.8         # share of an object inside a mask for the mask to take its id (merge rule)
+    contain: float = 0.65       # share of a part inside an object for it to join (fragment rule)
+    cover: float = 0.7         # share of an object inside a mask for the mask to take its id (merge rule)
     part_iou_weight: float = 0.8  # share of the containment in the fused score of the merge rule
     fragment_iou_weight: float = 0.5  # ... and of the fragment rule (appearance counts more: see above)
     group_after: int = 2       # frames in which one mask covers two objects before they are grouped as one
@@ -56,6 +56,7 @@ class AssociationParams:
     group_max_area: float = 0.1  # only objects smaller than this share of the image are grouped (parts, not walls)
     embedding_momentum: float = 0.7  # an object's embedding keeps this share of its past on each update
     long_side: int = 160       # working size of flow and overlaps, pixels
+    flow_preset: str = "medium"  # OpenCV DIS preset of the warp (ultrafast, fast, medium)
 
 
 class Associator:
@@ -70,7 +71,7 @@ class Associator:
         self._parent: dict[int, int] = {}            # part id -> the id it was grouped under
         self._members: dict[int, list[int]] = {}     # root id -> its part ids (itself first)
         self._comerged: dict[tuple[int, int], int] = {}
-        self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+        self._dis = cv2.DISOpticalFlow_create(getattr(cv2, "DISOPTICAL_FLOW_PRESET_" + self.p.flow_preset.upper()))
 
     def root(self, tid: int) -> int:
         """The object id that part `tid` belongs to (itself unless grouped)."""
