@@ -39,6 +39,7 @@ log = logging.getLogger("dlrecon")
 
 COVIS_POINTS = 300  # depth samples per keyframe for the covisibility test
 OCCLUSION_SLACK = 1.1  # a Gaussian centre within 10% of the rendered surface depth counts as seen
+REMOVED_GROW_PX = 1  # mapping pixels around a removed object that the loss ignores too
 
 
 @dataclass
@@ -112,7 +113,23 @@ class Mapper:
         return [kfs[k]] + [kfs[j] for _, j in scores[: self.cfg.window_size - 1]]
 
     def _weight(self, kf: Keyframe) -> Tensor:
-        return (1.0 - kf.prob) if self.cfg.use_pixel_probability else torch.ones_like(kf.prob)
+        """[h, w] loss weight 1 - P of a keyframe; 0 on the pixels of objects in the global dynamic set, in
+        every keyframe (the map removed them: P = 1 there, as in the written P_post). Otherwise an earlier
+        view that saw the object standing still (P low) would paint it back onto the Gaussians behind it."""
+        w = (1.0 - kf.prob) if self.cfg.use_pixel_probability else torch.ones_like(kf.prob)
+        if self.cfg.use_pruning and self.dynamic.confirmed:
+            w = w.masked_fill(self.removed_mask(kf), 0.0)
+        return w
+
+    def removed_mask(self, kf: Keyframe) -> Tensor:
+        """[h, w] bool: pixels of kf labelled with an object of the global dynamic set, grown by
+        REMOVED_GROW_PX (the boundary pixels mix the object's colour in)."""
+        m = torch.isin(kf.label, self._confirmed_ids()).float()[None, None]
+        k = 2 * REMOVED_GROW_PX + 1
+        return torch.nn.functional.max_pool2d(m, k, 1, REMOVED_GROW_PX)[0, 0] > 0
+
+    def _confirmed_ids(self) -> Tensor:
+        return torch.tensor(sorted(self.dynamic.confirmed), dtype=torch.int64)
 
     def optimise(self, window: list[Keyframe], max_iters: int, min_iters: int, tag, densify_until: int | None = None,
                  resample: bool = False) -> int:
