@@ -6,11 +6,13 @@ import numpy as np
 import pytest
 import torch
 
+from dlrecon.config import Config, apply_overrides
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.gaussians.losses import iso_loss, mapping_loss, ssim_map
 from dlrecon.gaussians.model import GaussianMap
 from dlrecon.gaussians.projection import project_gaussians
-from dlrecon.mapping.keyframes import Keyframe, camera_for
+from dlrecon.mapping.keyframes import Keyframe, MapInputs, camera_for
+from dlrecon.mapping.mapper import Mapper
 from dlrecon.mapping.seeding import seed_gaussians, seed_mask
 from dlrecon.probability.object_level import (DynamicObjectSet, bayes_fuse, object_probabilities, power_scale,
                                               recency_weights)
@@ -173,3 +175,47 @@ def test_seeds_project_back_to_their_pixels():
     torch.testing.assert_close(proj.depths, torch.full_like(proj.depths, 2.0))
     assert torch.allclose(torch.exp(new["log_scales"]), torch.full_like(new["log_scales"], 2.0 * 2 / 51.0))
     assert (new["created_kf"] == 3).all() and (new["prob"] == 0.25).all()
+
+
+def _wall_keyframes(intr, red_label: int = 7):
+    """Two views of a flat grey wall at 2 m; in the first, object `red_label` stands still in front of a
+    patch of it (red pixels, P low as for a standing object), in the second it is gone."""
+    c2w = np.eye(4)
+    depth = torch.full((30, 40), 2.0)
+    grey = torch.full((30, 40, 3), 0.5)
+    red, label = grey.clone(), torch.zeros(30, 40, dtype=torch.int64)
+    red[10:20, 15:25] = torch.tensor([1.0, 0.0, 0.0])
+    label[10:20, 15:25] = red_label
+    prob = torch.full((30, 40), 0.05)
+    blank = (np.zeros((30, 40), np.float32), np.zeros((30, 40), np.int64))
+    return [Keyframe(0, 0, c2w, red, depth, prob, label, *blank),
+            Keyframe(1, 4, c2w.copy(), grey, depth.clone(), prob.clone(), torch.zeros_like(label), *blank)]
+
+
+def test_removed_objects_weigh_nothing_in_every_keyframe():
+    intr = Intrinsics(50.0, 50.0, 19.5, 14.5, 40, 30)
+    kfs = _wall_keyframes(intr)
+    inputs = MapInputs(kfs, intr, intr, "ingest", True)
+
+    def mapper(pruning: bool, confirmed: bool) -> Mapper:
+        cfg = apply_overrides(Config(), [f"map.use_pruning={str(pruning).lower()}", "map.densify_every=1000"]).map
+        m = Mapper(inputs, cfg)
+        if confirmed:
+            m.dynamic.confirmed[7] = 0
+        m.gmap.add(**seed_gaussians(kfs[1], intr, seed_mask(kfs[1], None, None, 1, 0.5, 0.9, set()), 1, 0.5))
+        return m
+
+    w = mapper(True, True)._weight(kfs[0])
+    assert (w[9:21, 14:26] == 0).all()  # the object and one pixel around it
+    assert torch.allclose(w[:9], torch.full_like(w[:9], 0.95)) and torch.allclose(w[:, :14], torch.full_like(w[:, :14], 0.95))
+    assert torch.allclose(mapper(False, True)._weight(kfs[0]), torch.full((30, 40), 0.95))  # ablation: no dynamic set
+    # the wall behind the removed object keeps its grey; before the object is confirmed, view 0 paints it red
+    patch = kfs[0].label.reshape(-1)[torch.nonzero(seed_mask(kfs[1], None, None, 1, 0.5, 0.9, set()).reshape(-1)).squeeze(1)] == 7
+    reds = {}
+    for confirmed in (True, False):
+        m = mapper(True, confirmed)
+        m.optimise(kfs, 15, 15, 0)
+        c = m.gmap.params["colors"].detach()
+        assert len(c) == len(patch)  # no densification: row i is still the Gaussian of pixel i
+        reds[confirmed] = float(c[patch, 0].mean() - c[patch, 1].mean())
+    assert abs(reds[True]) < 0.01 and reds[False] > 0.03  # measured 0.003 and 0.040
