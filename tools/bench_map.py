@@ -9,7 +9,9 @@ Per preset and variant it prints: clean-plate PSNR over all pixels and over the 
 objects cover at any time of the sequence (in each keyframe view), the share of the map's Gaussians whose
 centres lie inside a moving object's volume at any time, model size, seconds per keyframe and per input frame.
 "PSNR moving": pixels any moving object covers at any time (its surface projected into each keyframe view,
-no occlusion test); "PSNR now": pixels the moving objects cover in that very frame (ground-truth labels).
+no occlusion test); "PSNR now": pixels the moving objects cover in that very frame (ground-truth labels);
+"PSNR rest": the pixels no moving object ever covers (the map's quality where pruning cannot matter);
+"cov %": the share of the image that "PSNR moving" is taken over (a walker crossing the room covers half of it).
 """
 
 from __future__ import annotations
@@ -99,13 +101,16 @@ def evaluate(scene: Path, run: Path, manifest: dict, covered: dict[int, np.ndarr
     frames = FrameSet(run / "ingest")
     objects = frames.objects() or {}
     movers = [int(k) for k, v in objects.items() if v.get("motion") in ("moving", "moved")]
-    all_p, mov_p, now_p = [], [], []
+    all_p, mov_p, now_p, rest_p, share = [], [], [], [], []
     for f, mask in covered.items():
         render = cv2.imread(str(run / "map" / "renders" / f"{f:06d}.png"))[:, :, ::-1]
         clean = frames.clean(f)
         all_p.append(psnr(render, clean))
+        share.append(mask.mean())
         if mask.any():
             mov_p.append(psnr(render, clean, mask))
+        if not mask.all():
+            rest_p.append(psnr(render, clean, ~mask))
         now = np.isin(frames.label(f), movers)
         if now.any():
             now_p.append(psnr(render, clean, now))
@@ -116,6 +121,8 @@ def evaluate(scene: Path, run: Path, manifest: dict, covered: dict[int, np.ndarr
         "psnr_clean": float(np.mean(all_p)),
         "psnr_clean_moving": float(np.mean(mov_p)) if mov_p else float("nan"),
         "psnr_clean_now": float(np.mean(now_p)) if now_p else float("nan"),
+        "psnr_clean_rest": float(np.mean(rest_p)) if rest_p else float("nan"),
+        "covered_share": float(np.mean(share)),
         "inside_share": float(inside.mean()),
         "gaussians": int(len(g["means"])),
         "model_mb": (run / "map" / "gaussians.npz").stat().st_size / 2**20,
@@ -158,11 +165,12 @@ def main(argv=None) -> int:
     print()
     print(f"map stage, GT poses/depth/labels/P as track input, {args.width}x{args.height}, {args.frames} frames, "
           f"keyframe every {args.stride}, seed {args.seed}, oracle P on movers {args.p_moving:g}")
-    print(f"{'preset':<10}{'variant':<12}{'PSNR clean':>11}{'PSNR moving':>12}{'PSNR now':>9}{'inside %':>9}{'Gaussians':>10}"
-          f"{'MB':>7}{'s/kf':>7}{'ms/frame':>9}  removed")
+    print(f"{'preset':<10}{'variant':<12}{'PSNR clean':>11}{'PSNR moving':>12}{'PSNR now':>9}{'PSNR rest':>10}{'cov %':>6}"
+          f"{'inside %':>9}{'Gaussians':>10}{'MB':>7}{'s/kf':>7}{'ms/frame':>9}  removed")
     for r in rows:
         print(f"{r['preset']:<10}{r['variant']:<12}{r['psnr_clean']:>11.2f}{r['psnr_clean_moving']:>12.2f}"
-              f"{r['psnr_clean_now']:>9.2f}{100 * r['inside_share']:>9.2f}{r['gaussians']:>10d}{r['model_mb']:>7.2f}{r['s_per_keyframe']:>7.2f}"
+              f"{r['psnr_clean_now']:>9.2f}{r['psnr_clean_rest']:>10.2f}{100 * r['covered_share']:>6.0f}"
+              f"{100 * r['inside_share']:>9.2f}{r['gaussians']:>10d}{r['model_mb']:>7.2f}{r['s_per_keyframe']:>7.2f}"
               f"{r['ms_per_frame']:>9.0f}  {r['removed']}")
     return 0
 
