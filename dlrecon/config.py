@@ -119,7 +119,7 @@ class MapConfig:
     min_iters: int = param(5, min=1)                   # per window, before the tau_var stop may fire
     max_iters: int = param(20, min=1)                  # per window: iteration cap
     var_history: int = param(5, min=2)                 # recent losses whose relative variance is tested against tau_var
-    # final pass over all keyframes (window_size random keyframes each); 30 -> 60 on seeds 0-2 of bench_map: +0.8 dB
+    # final pass over all keyframes (window_size random keyframes each); 30 -> 60 on seed 0 of bench_map: +0.8 dB
     # clean-plate PSNR for both variants at ~+20% map time (the window stops rarely run past min_iters)
     final_iters: int = param(60, min=0)
     densify_every: int = param(10, min=1)              # iterations between densify/prune rounds
