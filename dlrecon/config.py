@@ -72,7 +72,8 @@ class TrackConfig:
     use_feedback: bool = False                   # BA weight from RUN/map/prob_post (the map's P_post) where present (dlrecon process --feedback)
     use_depth: bool = True                       # use precompute's metric depth D~ as a prior when present
     long_side: int = param(320, min=32)          # tracking resolution: longest side in pixels (flow, BA grid)
-    flow_preset: str = param("medium", choices=("ultrafast", "fast", "medium"))  # OpenCV DIS preset
+    flow_preset: str = param("medium", choices=("ultrafast", "fast", "medium", "fine"))  # DIS preset of every frame's flow to the last keyframe
+    edge_flow_preset: str = param("fine", choices=("ultrafast", "fast", "medium", "fine"))  # DIS preset of the BA's keyframe-to-keyframe flows
     fb_tau: float = param(1.0, min=1e-3)         # forward-backward error scale (pixels) of the flow confidence
     photo_tau: float = param(12.0, min=1e-3)     # grey-level error scale of the one-way confidence of non-keyframes
     keyframe_flow: float = param(8.0, min=0.0)   # median flow (pixels at tracking resolution) that makes a keyframe
@@ -87,11 +88,13 @@ class TrackConfig:
     window_iters: int = param(4, min=1)          # LM iterations per local window BA
     global_iters: int = param(10, min=0)         # LM iterations of the final global BA
     cauchy_width: float = param(0.5, min=1e-3)   # Cauchy robust loss width c in pixels (tracking resolution)
+    init_width: float = param(4.0, min=1e-3)     # a new keyframe's pose is first fitted under this wider Cauchy width (pixels)
     depth_weight: float = param(10.0, min=0.0)   # lambda_D: weight of the inverse-depth prior (px^2 per (1/m)^2)
     fundamental_samples: int = param(8000, min=16)  # flow correspondences sampled for the robust F
     fundamental_threshold: float = param(1.0, min=1e-3)  # MAGSAC inlier distance in pixels (tracking resolution)
     reprojection_cue: bool = True                # after each window BA, P_k also from the flow's residual against the rigid prediction (BA depth + poses); false: the paper's Sampson-only P_k
     reprojection_sigma: float = param(1.0, min=1e-6)  # scale (ingest pixels) of that residual in the chi-square CDF
+    prob_dilation: float = param(8.0, min=0.0)   # the BA weight's P is grown (max filter) by this radius in tracking pixels: flow smears a mover's motion onto its surroundings
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # flow confidence a pixel needs to vote for its object's p_o (0: all vote, as in the paper)
 
 

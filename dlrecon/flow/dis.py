@@ -8,7 +8,11 @@ import numpy as np
 from dlrecon.errors import DlreconError
 
 PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-           "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+           "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, "fine": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+# "fine": MEDIUM carried down to the full resolution (MEDIUM stops at half), with a sparser patch grid and
+# fewer descent steps to pay for it. On generated 320x240 rooms its 8x8-cell mean flow was 0.29 px from the
+# true static flow against MEDIUM's 0.43, at about 2.5x MEDIUM's time
+FINE = {"finest_scale": 0, "patch_stride": 4, "descent_iterations": 12}
 
 
 def to_gray(rgb: np.ndarray) -> np.ndarray:
@@ -57,6 +61,10 @@ class DisFlow:
         if preset not in PRESETS:
             raise DlreconError(f"track.flow_preset: unknown DIS preset '{preset}' (one of {', '.join(PRESETS)})")
         self.dis = cv2.DISOpticalFlow.create(PRESETS[preset])
+        if preset == "fine":
+            self.dis.setFinestScale(FINE["finest_scale"])
+            self.dis.setPatchStride(FINE["patch_stride"])
+            self.dis.setGradientDescentIterations(FINE["descent_iterations"])
 
     def __call__(self, gray1: np.ndarray, gray2: np.ndarray) -> np.ndarray:
         return self.dis.calc(gray1, gray2, None)

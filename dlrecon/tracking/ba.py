@@ -347,3 +347,14 @@ def motion_only(src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Te
         if not accepted or gain <= rel_tol * max(cost, 1e-300):
             break
     return poses[M], rmse
+
+
+def motion_cost(src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Tensor, cam: Camera,
+                targets: torch.Tensor, weights: torch.Tensor, pose: torch.Tensor, width: float) -> float:
+    """The robust (Cauchy, width c pixels) cost of M source keyframes' grid points (poses [M, 4, 4], inverse
+    depths [M, P]) landing at targets [M, P, 2] with weights [M, P] in a frame of world-to-camera pose [4, 4]."""
+    M, P = src_disps.shape
+    poses = torch.cat([src_poses, pose[None]], 0)
+    disps = torch.cat([src_disps, torch.ones(1, P, dtype=src_disps.dtype)], 0)
+    ii, jj = torch.arange(M), torch.full((M,), M)
+    return _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, None, None)[0]

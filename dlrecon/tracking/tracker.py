@@ -31,7 +31,8 @@ from dlrecon.geometry.epipolar import (dense_sampson, fundamental_from_flow, rel
                                        triangulate_inverse_depth)
 from dlrecon.io.frames import working_size
 from dlrecon.probability.pixel import aggregate_objects, chi2_probability
-from dlrecon.tracking.ba import Camera, DepthPrior, ScaleGauge, bundle_adjust, motion_only, rigid_residual
+from dlrecon.tracking.ba import (Camera, DepthPrior, ScaleGauge, bundle_adjust, motion_cost, motion_only,
+                                 rigid_residual)
 from dlrecon.tracking.filler import interpolated_world_to_cam
 from dlrecon.tracking.graph import Edge, KeyframeGraph, proximity_pairs
 from dlrecon.tracking.grid import Grid
@@ -84,6 +85,7 @@ class Tracker:
         self.grid = Grid(self.tw, self.th, cfg.grid_factor)
         self.rays = self.camera.rays(torch.from_numpy(self.grid.coords))
         self.flow = DisFlow(cfg.flow_preset)
+        self.edge_flow = self.flow if cfg.edge_flow_preset == cfg.flow_preset else DisFlow(cfg.edge_flow_preset)
         self.selector = KeyframeSelector(cfg.keyframe_flow, cfg.keyframe_max_gap, cfg.keyframe_min_confident)
         self.graph = KeyframeGraph()
         self.kf_frames: list[int] = []
@@ -139,8 +141,11 @@ class Tracker:
             f = self.flow(self.kf_gray[last], gray)
             conf = photometric_confidence(self.kf_gray[last], gray, f, self.cfg.photo_tau)
             self.links[t] = (last, self.grid.targets(f), self.grid.pool(conf))
-            if self.selector.is_keyframe(t, self.kf_frames[last], flow_magnitude(f, conf), confident_fraction(conf)):
-                b = self.flow(gray, self.kf_gray[last])  # keyframe edges get the forward-backward confidence
+            if self.selector.is_keyframe(t, self.kf_frames[last], flow_magnitude(f, conf * self._static_share(last)),
+                                         confident_fraction(conf)):
+                if self.edge_flow is not self.flow:
+                    f = self.edge_flow(self.kf_gray[last], gray)
+                b = self.edge_flow(gray, self.kf_gray[last])  # keyframe edges get the forward-backward confidence
                 self._add_keyframe(t, gray, (f, forward_backward_confidence(f, b, tau), b,
                                              forward_backward_confidence(b, f, tau)))
         if len(self.kf_frames) == 1:  # a single keyframe: nothing to adjust, every frame at the origin
@@ -149,9 +154,19 @@ class Tracker:
         poses, fallbacks = self._fill()
         return self._result(poses, fallbacks)
 
+    def _static_share(self, k: int) -> np.ndarray | float:
+        """1 - P_k of keyframe k at the tracking resolution [th, tw] (1 before k has a P_k, or without the
+        probability): flow on pixels that P_k calls dynamic does not make keyframes, so a walker close to
+        the camera does not crowd the graph with short, translation-blind baselines."""
+        frame = self.kf_frames[k]
+        if not self.cfg.use_probability or frame not in self.result_prob:
+            return 1.0
+        p = cv2.resize(self.result_prob[frame], (self.tw, self.th), interpolation=cv2.INTER_AREA)
+        return 1.0 - p
+
     def _link(self, a: int, b: int, kind: str) -> float:
         """Flow both ways between keyframes a and b -> edges (a, b) and (b, a); returns the mean confidence."""
-        f, back, conf = self.flow.pair(self.kf_gray[a], self.kf_gray[b], self.cfg.fb_tau)
+        f, back, conf = self.edge_flow.pair(self.kf_gray[a], self.kf_gray[b], self.cfg.fb_tau)
         conf_b = forward_backward_confidence(back, f, self.cfg.fb_tau)
         ca, cb = self.grid.pool(conf), self.grid.pool(conf_b)
         self.graph.add(Edge(a, b, self.grid.targets(f), ca, kind))
@@ -186,7 +201,7 @@ class Tracker:
                 used = np.clip(post.astype(np.float32), 0.0, 1.0)
                 if frame not in self.feedback_used:
                     self.feedback_used.append(frame)
-        self.prob_grid[k] = self._pool_full(used)
+        self.prob_grid[k] = self._pool_full(self._dilated(used))
 
     def _reprojection_probability(self, k: int, members: list[int]) -> None:
         """Refresh P_k once a window BA has given keyframe k depths and poses: the error per pixel is the
@@ -214,6 +229,15 @@ class Tracker:
         err, conf = self.sampson[k]
         # the larger of the two errors, each over its own scale, back in units of sigma for the chi-square CDF
         self._set_probability(k, np.maximum(err, dense * self.cfg.sigma), conf)
+
+    def _dilated(self, prob: np.ndarray) -> np.ndarray:
+        """P [H, W] grown by `prob_dilation` tracking pixels (a max filter) for the BA weight: flow is smooth
+        across a moving object's outline, so the still pixels next to a walker carry part of its motion."""
+        r = int(round(self.cfg.prob_dilation * self.W / self.tw))
+        if r <= 0:
+            return prob
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        return cv2.dilate(prob.astype(np.float32), kernel)
 
     def _pool_full(self, field_full: np.ndarray) -> np.ndarray:
         """An ingest-resolution map [H, W] pooled onto the BA grid [P]."""
@@ -273,10 +297,7 @@ class Tracker:
             self.poses.append(torch.from_numpy(T1))
             self.disps.append(torch.from_numpy(self._median_fill(d1, ok1, float(self.disps[0].median()))))
             return
-        w = torch.from_numpy(fwd.confidence * weight_of[k - 1])
-        T, _ = motion_only(self.poses[k - 1][None], self.disps[k - 1][None], self.rays, self.camera,
-                           torch.from_numpy(fwd.target)[None], w[None], self.poses[k - 1], iters=10,
-                           width=self.cfg.cauchy_width)
+        T = self._track_pose(k, weight_of)
         self.poses.append(T)
         if prior is not None:
             self.disps.append(torch.from_numpy(self._median_fill(prior[0], prior[1] > 0, float(self.disps[k - 1].median()))))
@@ -285,6 +306,40 @@ class Tracker:
         d, ok = triangulate_inverse_depth(self.rays.numpy(), bwd.target, self.K, rel[:3, :3], rel[:3, 3])
         ok &= bwd.confidence > 0.5
         self.disps.append(torch.from_numpy(self._median_fill(d, ok, float(self.disps[k - 1].median()))))
+
+    def _pose_starts(self, k: int) -> list[torch.Tensor]:
+        """Starting poses (world-to-camera) for new keyframe k: where k - 1 is (no motion), and the motion
+        from k - 2 to k - 1 continued over k's frame gap (constant velocity)."""
+        starts = [self.poses[k - 1]]
+        if k >= 2:
+            f0, f1, f2 = self.kf_frames[k - 2], self.kf_frames[k - 1], self.kf_frames[k]
+            step = se3.log(self.poses[k - 1] @ se3.inverse(self.poses[k - 2]))   # camera k-2 -> k-1, per gap
+            starts.append(se3.exp(step * ((f2 - f1) / max(f1 - f0, 1))) @ self.poses[k - 1])
+        return starts
+
+    def _track_pose(self, k: int, weight_of: dict[int, np.ndarray]) -> torch.Tensor:
+        """New keyframe k's pose from the grid points of every earlier keyframe linked to it (depths held).
+
+        Several sources, not only k - 1: between close keyframes a sideways translation and a rotation
+        move distant points alike, and a fit against k - 1 alone could settle on rotation only
+        (translation near zero: then the depths, then the scale, collapse); the longer baselines to
+        k - 2, k - 3 tell the two apart. The Cauchy loss is narrow and the flow large, so each start of
+        `_pose_starts` is fitted with a wide loss first, then the working one; the lowest cost wins.
+        """
+        src = [j for j in range(k) if (j, k) in self.graph.edges]
+        edges = [self.graph.edges[(j, k)] for j in src]
+        poses, disps = torch.stack([self.poses[j] for j in src]), torch.stack([self.disps[j] for j in src])
+        targets = torch.from_numpy(np.stack([e.target for e in edges]))
+        weights = torch.from_numpy(np.stack([e.confidence * weight_of[j] for j, e in zip(src, edges)]))
+        best, best_cost = None, float("inf")
+        for start in self._pose_starts(k):
+            T = start
+            for width in (self.cfg.init_width, self.cfg.cauchy_width):
+                T, _ = motion_only(poses, disps, self.rays, self.camera, targets, weights, T, iters=10, width=width)
+            cost = motion_cost(poses, disps, self.rays, self.camera, targets, weights, T, self.cfg.cauchy_width)
+            if cost < best_cost:
+                best, best_cost = T, cost
+        return best
 
     # ----- bundle adjustment
     def _solve(self, members: list[int], iters: int, label: str, keyframe: int) -> None:
