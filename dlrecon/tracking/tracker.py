@@ -94,7 +94,8 @@ class Tracker:
         self.disps: list[torch.Tensor] = []        # inverse depth [P] per keyframe
         self.prob_grid: dict[int, np.ndarray] = {}  # keyframe ordinal -> BA probability on the grid [P]
         self.priors: list[Optional[tuple[np.ndarray, np.ndarray]]] = []  # (1/D~ [P], mask [P]) per keyframe
-        self.links: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}  # frame -> (keyframe, targets, conf)
+        self.links: dict[int, list[tuple[int, np.ndarray, np.ndarray]]] = {}  # frame -> [(keyframe, targets, conf)]
+        self.pending: list[tuple[int, np.ndarray]] = []  # (frame, grey image) since the last keyframe
         self.sampson: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # keyframe ordinal -> (Sampson error, confidence) [th, tw]
         self.result_prob: dict[int, np.ndarray] = {}
         self.result_objects: dict[int, dict[int, float]] = {}
@@ -127,7 +128,8 @@ class Tracker:
         ones = np.ones(self.grid.size)
         if not self.cfg.use_probability:
             return {k: ones for k in range(len(self.kf_frames))}
-        return {k: 1.0 - self.prob_grid.get(k, np.zeros(self.grid.size)) for k in range(len(self.kf_frames))}
+        return {k: (1.0 - self.prob_grid.get(k, np.zeros(self.grid.size))) ** self.cfg.weight_power
+                for k in range(len(self.kf_frames))}
 
     # ----- the sequential pass
     def run(self) -> TrackResult:
@@ -140,19 +142,32 @@ class Tracker:
             last = len(self.kf_frames) - 1
             f = self.flow(self.kf_gray[last], gray)
             conf = photometric_confidence(self.kf_gray[last], gray, f, self.cfg.photo_tau)
-            self.links[t] = (last, self.grid.targets(f), self.grid.pool(conf))
+            self.links[t] = [(last, self.grid.targets(f), self.grid.pool(conf))]
             if self.selector.is_keyframe(t, self.kf_frames[last], flow_magnitude(f, conf * self._static_share(last)),
                                          confident_fraction(conf)):
+                self._link_pending(gray)
                 if self.edge_flow is not self.flow:
                     f = self.edge_flow(self.kf_gray[last], gray)
                 b = self.edge_flow(gray, self.kf_gray[last])  # keyframe edges get the forward-backward confidence
                 self._add_keyframe(t, gray, (f, forward_backward_confidence(f, b, tau), b,
                                              forward_backward_confidence(b, f, tau)))
+            else:
+                self.pending.append((t, gray))
         if len(self.kf_frames) == 1:  # a single keyframe: nothing to adjust, every frame at the origin
             return self._result(np.tile(np.eye(4), (self.inputs.count, 1, 1)), 0)
         self._global_ba()
         poses, fallbacks = self._fill()
         return self._result(poses, fallbacks)
+
+    def _link_pending(self, gray: np.ndarray) -> None:
+        """The frames since the last keyframe also get flow from the keyframe about to be made (the next
+        keyframe ordinal), so each is filled in from both keyframes around it, not only the one behind."""
+        nxt = len(self.kf_frames)
+        for t, g in self.pending:
+            f = self.flow(gray, g)
+            conf = photometric_confidence(gray, g, f, self.cfg.photo_tau)
+            self.links[t].append((nxt, self.grid.targets(f), self.grid.pool(conf)))
+        self.pending = []
 
     def _static_share(self, k: int) -> np.ndarray | float:
         """1 - P_k of keyframe k at the tracking resolution [th, tw] (1 before k has a P_k, or without the
@@ -402,12 +417,14 @@ class Tracker:
                 out[t] = se3.inverse(self.poses[kf_index[t]]).numpy()
                 continue
             init = interpolated_world_to_cam(stamps, self.kf_frames, kf_poses, t)
-            a, target, conf = self.links[t]
-            w = torch.from_numpy(conf * weight_of[a])
+            links = self.links[t]   # the keyframe before t and, unless t is past the last one, the one after
+            src = [a for a, _, _ in links]
+            w = torch.from_numpy(np.stack([conf * weight_of[a] for a, _, conf in links]))
             T = init
             if float(w.sum()) >= MIN_FILL_WEIGHT:
-                T, rmse = motion_only(self.poses[a][None], self.disps[a][None], self.rays, self.camera,
-                                      torch.from_numpy(target)[None], w[None], init, iters=8, width=self.cfg.cauchy_width)
+                T, rmse = motion_only(kf_poses[src], torch.stack([self.disps[a] for a in src]), self.rays, self.camera,
+                                      torch.from_numpy(np.stack([tg for _, tg, _ in links])), w, init, iters=8,
+                                      width=self.cfg.cauchy_width)
                 # LM only accepts steps that lower the robust cost, so the fit is never worse than its
                 # interpolated start; only a non-finite result falls back
                 if not (np.isfinite(rmse) and torch.isfinite(T).all()):
