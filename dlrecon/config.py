@@ -85,14 +85,15 @@ class TrackConfig:
     proximity_radius: float = param(2.0, min=0.0)  # "close": centre distance in median keyframe steps
     proximity_angle: float = param(30.0, min=0.0, max=180.0)  # "close": viewing directions within degrees
     window: int = param(8, min=2)                # keyframes in the sliding local BA window
-    window_iters: int = param(4, min=1)          # LM iterations per local window BA
-    global_iters: int = param(10, min=0)         # LM iterations of the final global BA
+    window_iters: int = param(3, min=1)          # LM iterations per local window BA
+    global_iters: int = param(6, min=0)         # LM iterations of the final global BA
     cauchy_width: float = param(0.5, min=1e-3)   # Cauchy robust loss width c in pixels (tracking resolution)
     init_width: float = param(4.0, min=1e-3)     # a new keyframe's pose is first fitted under this wider Cauchy width (pixels)
     depth_weight: float = param(10.0, min=0.0)   # lambda_D: weight of the inverse-depth prior (px^2 per (1/m)^2)
     fundamental_samples: int = param(8000, min=16)  # flow correspondences sampled for the robust F
     fundamental_threshold: float = param(1.0, min=1e-3)  # MAGSAC inlier distance in pixels (tracking resolution)
     reprojection_cue: bool = True                # after each window BA, P_k also from the flow's residual against the rigid prediction (BA depth + poses); false: the paper's Sampson-only P_k
+    refresh_members: int = param(4, min=1)       # after a window BA, P_k is refreshed for this many newest window members
     reprojection_sigma: float = param(1.0, min=1e-6)  # scale (ingest pixels) of that residual in the chi-square CDF
     weight_power: float = param(4.0, min=0.0)    # BA weight (1 - P)^power (1: the paper's 1 - P); higher silences half-trusted movers (p_o 0.8 keeps 0.2 of its weight at 1, 0.002 at 4)
     prob_dilation: float = param(8.0, min=0.0)   # the BA weight's P is grown (max filter) by this radius in tracking pixels: flow smears a mover's motion onto its surroundings

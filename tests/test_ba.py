@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from dlrecon.geometry import se3
-from dlrecon.tracking.ba import (Camera, DepthPrior, ScaleGauge, Schur, _solve_spd, bundle_adjust, motion_only,
-                                 reproject)
+from dlrecon.tracking.ba import (Camera, DepthPrior, ScaleGauge, Schur, _solve_spd, bundle_adjust, motion_cost,
+                                 motion_only, reproject)
 
 CAM = Camera(200.0, 200.0, 79.5, 59.5)
 
@@ -186,3 +186,21 @@ def test_rigid_residual_sees_motion_along_the_epipolar_line():
     assert not bool(use[1, mover].any()) and float(err[:, mover].max()) < 1e-6
     err, use = rigid_residual(poses, disps, rays, CAM, 2, [], targets, conf)
     assert err.shape == (0, P)
+
+
+def test_motion_cost_is_zero_at_the_true_pose_and_sums_its_sources():
+    rays, poses, disps, _, _, _ = _scene(K=4)
+    src = torch.tensor([0, 1, 2])
+    targets = reproject(poses, disps, rays, src, torch.full((3,), 3), CAM, False).uv
+    w = torch.ones(3, rays.shape[0], dtype=torch.float64)
+    assert motion_cost(poses[src], disps[src], rays, CAM, targets, w, poses[3], 0.5) < 1e-12
+    off = se3.exp(torch.tensor([0.01, 0, 0, 0, 0, 0], dtype=torch.float64)) @ poses[3]
+    each = [motion_cost(poses[s:s + 1], disps[s:s + 1], rays, CAM, targets[n:n + 1], w[n:n + 1], off, 0.5)
+            for n, s in enumerate(src.tolist())]
+    total = motion_cost(poses[src], disps[src], rays, CAM, targets, w, off, 0.5)
+    assert min(each) > 0 and total == pytest.approx(sum(each), rel=1e-9)
+    # the cost is the Cauchy cost of the residuals: one source, hand-computed
+    r = targets[0] - reproject(torch.stack([poses[0], off]), torch.stack([disps[0], disps[0]]), rays,
+                               torch.tensor([0]), torch.tensor([1]), CAM, False).uv[0]
+    hand = (0.5 * 0.25 * torch.log1p((r * r).sum(-1) / 0.25)).sum()
+    assert each[0] == pytest.approx(float(hand), rel=1e-9)

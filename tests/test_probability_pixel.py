@@ -108,3 +108,15 @@ def test_only_confident_pixels_vote_for_an_object():
     assert per_conf[2] == pytest.approx(0.7)  # too few confident pixels: all of them vote
     assert np.allclose(voted[labels == 1], 0.0) and not np.allclose(every[labels == 1], 0.0)
 
+
+
+def test_fine_flow_is_closer_to_a_known_subpixel_shift_than_medium():
+    img1 = _textured(3)
+    M = np.float32([[1, 0, 2.35], [0, 1, -1.6]])   # image 2 = image 1 moved by (2.35, -1.6) px
+    img2 = cv2.warpAffine(img1, M, (img1.shape[1], img1.shape[0]), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    inner = (slice(16, -16), slice(16, -16))
+    err = {}
+    for preset in ("medium", "fine"):
+        f = DisFlow(preset)(img1, img2)
+        err[preset] = float(np.mean(np.linalg.norm(f[inner] - [2.35, -1.6], axis=-1)))
+    assert err["fine"] < 0.1 and err["fine"] < err["medium"], err

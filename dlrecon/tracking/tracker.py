@@ -286,8 +286,8 @@ class Tracker:
             self._probability(0, f, conf)
         self._initialise(k, prior)
         members = self._window_ba(k)
-        if self.cfg.reprojection_cue:  # every window member has new depths, poses and (for k - 1) a new edge
-            for m in members:
+        if self.cfg.reprojection_cue:  # the newest members have new edges and the most changed depths and poses
+            for m in members[-self.cfg.refresh_members:]:
                 self._reprojection_probability(m, members)
 
     def _initialise(self, k: int, prior) -> None:
@@ -349,8 +349,8 @@ class Tracker:
         best, best_cost = None, float("inf")
         for start in self._pose_starts(k):
             T = start
-            for width in (self.cfg.init_width, self.cfg.cauchy_width):
-                T, _ = motion_only(poses, disps, self.rays, self.camera, targets, weights, T, iters=10, width=width)
+            for width, iters in ((self.cfg.init_width, 5), (self.cfg.cauchy_width, 10)):
+                T, _ = motion_only(poses, disps, self.rays, self.camera, targets, weights, T, iters=iters, width=width)
             cost = motion_cost(poses, disps, self.rays, self.camera, targets, weights, T, self.cfg.cauchy_width)
             if cost < best_cost:
                 best, best_cost = T, cost

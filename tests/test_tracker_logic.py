@@ -1,0 +1,79 @@
+"""Tracker pieces added for issue 6's accuracy work: the dilated BA probability, keyframes that ignore flow on
+dynamic pixels, constant-velocity pose starts, and non-keyframes linked to the keyframes on both sides."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from dlrecon.config import TrackConfig
+from dlrecon.geometry import se3
+from dlrecon.geometry.camera import Intrinsics
+from dlrecon.tracking.keyframes import flow_magnitude
+from dlrecon.tracking.tracker import Tracker, TrackInputs
+
+W, H = 160, 120
+
+
+def _texture(shape=(H + 40, W + 200), seed=0):
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.integers(0, 255, shape).astype(np.uint8), (0, 0), 2.0)
+    return cv2.cvtColor(cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX), cv2.COLOR_GRAY2RGB)
+
+
+def _inputs(count, shift_per_frame=3):
+    tex = _texture()
+    frames = [np.ascontiguousarray(tex[20:20 + H, 10 + shift_per_frame * i:10 + shift_per_frame * i + W]) for i in range(count)]
+    return TrackInputs(count, np.arange(count) / 15.0, Intrinsics(150.0, 150.0, 79.5, 59.5, W, H), lambda i: frames[i])
+
+
+def _tracker(**overrides):
+    cfg = TrackConfig(long_side=W, **overrides)
+    return Tracker(cfg, _inputs(2))
+
+
+def test_dilated_probability_grows_a_mover_by_the_radius():
+    tr = _tracker(prob_dilation=5.0)
+    P = np.zeros((H, W), np.float32)
+    P[60, 80] = 0.9
+    grown = tr._dilated(P)
+    ys, xs = np.nonzero(grown > 0)
+    assert grown.max() == pytest.approx(0.9)
+    assert np.hypot(ys - 60, xs - 80).max() == pytest.approx(5.0, abs=0.5)
+    np.testing.assert_array_equal(_tracker(prob_dilation=0.0)._dilated(P), P)
+
+
+def test_flow_on_dynamic_pixels_does_not_make_a_keyframe():
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[..., 0] = 2.0
+    flow[:, : int(0.6 * W), 0] = 20.0    # a walker close to the camera covers 60% of the image
+    conf = np.ones((H, W), np.float32)
+    static = np.ones((H, W), np.float32)
+    static[:, : int(0.6 * W)] = 0.05      # 1 - P_k of the last keyframe: the walker is dynamic
+    assert flow_magnitude(flow, conf) == pytest.approx(20.0)
+    assert flow_magnitude(flow, conf * static) == pytest.approx(2.0)
+
+
+def test_constant_velocity_start_continues_the_last_motion_over_the_frame_gap():
+    tr = _tracker()
+    step = se3.exp(torch.tensor([0.1, 0.0, 0.02, 0.0, 0.01, 0.0], dtype=torch.float64))
+    tr.poses = [torch.eye(4, dtype=torch.float64), step]
+    tr.kf_frames = [0, 2, 6]                          # k = 2 comes twice the gap after k = 1
+    static, velocity = tr._pose_starts(2)
+    torch.testing.assert_close(static, step)
+    torch.testing.assert_close(velocity, step @ step @ step)
+
+
+def test_non_keyframes_are_linked_to_the_keyframes_before_and_after_them():
+    inputs = _inputs(24)
+    tr = Tracker(TrackConfig(long_side=W, keyframe_max_gap=5, global_iters=0), inputs)
+    res = tr.run()
+    assert np.isfinite(res.cam_to_world).all() and len(res.keyframes) >= 3
+    kf = res.keyframes
+    for t in range(inputs.count):
+        if t in kf:
+            continue
+        links = [a for a, _, _ in tr.links[t]]
+        before = max(k for k, f in enumerate(kf) if f < t)
+        after = [k for k, f in enumerate(kf) if f > t]
+        assert links == [before] + after[:1], (t, links)
