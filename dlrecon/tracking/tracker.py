@@ -1,14 +1,18 @@
 """Tracking a frame sequence: keyframes, pixel-level probability, sliding-window and global dense BA, filling.
 
-Frames arrive in order. Each is matched by DIS flow against the last keyframe; a frame whose median
-flow exceeds the threshold (or that comes `keyframe_max_gap` frames later) becomes a keyframe, linked
-to its previous `graph_previous` keyframes. A new keyframe gets P_k from its flow to the previous
-keyframe (fundamental matrix, Sampson error, chi-square, object aggregation over confidently matched
-pixels), an initial pose (motion-only BA against the previous keyframe) and initial inverse depths
-(triangulation, or the metric depth prior), then a local window BA runs; with `reprojection_cue`, every
-window member's P_k is then refreshed from the larger of its Sampson error and its flow's residual against
-the rigid prediction of the BA depths and poses (which sees motion along the epipolar lines). At the end: proximity edges between close keyframes, a global BA, and
-motion-only BA for every non-keyframe.
+Frames arrive in order. Each is matched by DIS flow (`flow_preset`) against the last keyframe; a frame whose
+median flow over the pixels the last keyframe's P_k calls static exceeds the threshold (or that comes
+`keyframe_max_gap` frames later) becomes a keyframe, linked to its previous `graph_previous` keyframes by
+flow at `edge_flow_preset` (full-resolution DIS: the BA's accuracy follows the flow's). A new keyframe gets
+P_k from its flow to the previous keyframe (fundamental matrix, Sampson error, chi-square, object
+aggregation over confidently matched pixels), an initial pose (motion-only BA against every keyframe it is
+linked to, from a no-motion and a constant-velocity start, wide Cauchy loss first) and initial inverse depths
+(triangulation, or the metric depth prior), then a local window BA runs; with `reprojection_cue`, the newest
+window members' P_k are then refreshed from the larger of their Sampson error and their flow's residual
+against the rigid prediction of the BA depths and poses (which sees motion along the epipolar lines). The
+BA weight of a pixel is flow confidence x (1 - P)^`weight_power`, with P grown by `prob_dilation` pixels
+(flow smears a mover's motion onto its surroundings). At the end: proximity edges between close keyframes,
+a global BA, and motion-only BA for every non-keyframe against the keyframes before and after it.
 
 Poses inside are world-to-camera (the BA's convention); the result is camera-to-world, world = the
 first keyframe's camera, in metres when the depth prior was used, else with |t| of the second keyframe = 1.
