@@ -352,13 +352,16 @@ class Tracker:
         weights = torch.from_numpy(np.stack([e.confidence * weight_of[j] for j, e in zip(src, edges)]))
         best, best_cost = None, float("inf")
         for start in self._pose_starts(k):
-            T = start
-            for width, iters in ((self.cfg.init_width, 5), (self.cfg.cauchy_width, 10)):
-                T, _ = motion_only(poses, disps, self.rays, self.camera, targets, weights, T, iters=iters, width=width)
-            cost = motion_cost(poses, disps, self.rays, self.camera, targets, weights, T, self.cfg.cauchy_width)
+            T, _ = motion_only(poses, disps, self.rays, self.camera, targets, weights, start, iters=5,
+                               width=self.cfg.init_width)
+            # compared under the wide loss: under the narrow one every pixel off by a step's parallax counts
+            # about the same, so the longer baselines could not outvote a collapsed translation
+            cost = motion_cost(poses, disps, self.rays, self.camera, targets, weights, T, self.cfg.init_width)
             if cost < best_cost:
                 best, best_cost = T, cost
-        return best
+        T, _ = motion_only(poses, disps, self.rays, self.camera, targets, weights, best, iters=10,
+                           width=self.cfg.cauchy_width)
+        return T
 
     # ----- bundle adjustment
     def _solve(self, members: list[int], iters: int, label: str, keyframe: int) -> None:
