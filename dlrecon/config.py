@@ -97,6 +97,7 @@ class TrackConfig:
     refresh_members: int = param(4, min=1)       # after a window BA, P_k is refreshed for this many newest window members
     reprojection_sigma: float = param(1.0, min=1e-6)  # scale (ingest pixels) of that residual in the chi-square CDF
     weight_power: float = param(4.0, min=0.0)    # BA weight (1 - P)^power (1: the paper's 1 - P); higher silences half-trusted movers (p_o 0.8 keeps 0.2 of its weight at 1, 0.002 at 4)
+    min_weight_share: float = param(0.1, min=0.0, max=1.0)  # a keyframe whose (1 - P)^power weight sums under this share of its cells keeps its lowest-P cells of that share at full weight
     prob_dilation: float = param(8.0, min=0.0)   # the BA weight's P is grown (max filter) by this radius in tracking pixels: flow smears a mover's motion onto its surroundings
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # flow confidence a pixel needs to vote for its object's p_o (0: all vote, as in the paper)
 

@@ -77,3 +77,15 @@ def test_non_keyframes_are_linked_to_the_keyframes_before_and_after_them():
         before = max(k for k, f in enumerate(kf) if f < t)
         after = [k for k, f in enumerate(kf) if f > t]
         assert links == [before] + after[:1], (t, links)
+
+
+def test_guarded_weight_keeps_the_stillest_cells_when_p_calls_everything_dynamic():
+    from dlrecon.tracking.tracker import guarded_weight
+    prob = np.linspace(0.0, 0.5, 11)                           # a trusted P: weights as (1 - P)^2
+    np.testing.assert_allclose(guarded_weight(prob, 2.0, 0.1), (1 - prob) ** 2)
+    prob = np.array([0.99, 0.95, 0.97, 0.9, 0.99, 0.98, 0.96, 0.99, 0.97, 0.92])
+    w = guarded_weight(prob, 4.0, 0.2)                         # (1 - P)^4 sums to ~0: the 2 stillest cells count
+    assert w[3] == 1.0 and w[9] == 1.0
+    others = np.delete(np.arange(10), [3, 9])
+    np.testing.assert_allclose(w[others], (1 - prob[others]) ** 4)
+    np.testing.assert_allclose(guarded_weight(prob, 4.0, 0.0), (1 - prob) ** 4)   # 0: no guard

@@ -76,6 +76,18 @@ def _identity(it: Iterable, total: int, desc: str) -> Iterable:
     return it
 
 
+def guarded_weight(prob: np.ndarray, power: float, min_share: float) -> np.ndarray:
+    """BA weight (1 - P)^power of a keyframe's grid cells, prob [G] in [0, 1]. When that leaves less than
+    `min_share` of the cells' total weight (P calls nearly all of the view dynamic: a bad start or a crowd
+    filling the view), the `min_share` of cells with the lowest P keep full weight: the still part of the
+    world is never assumed to be smaller than that, and a keyframe with no weight lets the scale collapse."""
+    w = (1.0 - prob) ** power
+    if min_share <= 0 or w.mean() >= min_share:
+        return w
+    keep = prob <= np.quantile(prob, min_share)
+    return np.where(keep, 1.0, w)
+
+
 class Tracker:
     def __init__(self, cfg: TrackConfig, inputs: TrackInputs,
                  progress: Callable[[Iterable, int, str], Iterable] = _identity):
@@ -132,7 +144,8 @@ class Tracker:
         ones = np.ones(self.grid.size)
         if not self.cfg.use_probability:
             return {k: ones for k in range(len(self.kf_frames))}
-        return {k: (1.0 - self.prob_grid.get(k, np.zeros(self.grid.size))) ** self.cfg.weight_power
+        return {k: guarded_weight(self.prob_grid.get(k, np.zeros(self.grid.size)), self.cfg.weight_power,
+                                  self.cfg.min_weight_share)
                 for k in range(len(self.kf_frames))}
 
     # ----- the sequential pass
