@@ -8,11 +8,13 @@ the same class in view:
 
 and the best pairs above tau_sim (one-to-one, best first) keep their id. An over-segmenting default segmenter
 cuts objects into parts that split and re-join from frame to frame (a walker's legs and torso), so two more
-rules follow, with geometry weighing more than appearance (`part_iou_weight`), since a part's colours differ
-from its whole's:
+rules follow, with the same score test but a share of containment in place of IoU:
 - merge: a leftover mask that covers most of an in-view object left unmatched (the parts of the previous
-  frame grew together) takes the id of the one it covers most;
-- fragment: a leftover mask that lies mostly inside one in-view object (a part that split off) joins it.
+  frame grew together) takes the id of the one it covers most; geometry weighs more (`part_iou_weight`),
+  since the grown mask's colours differ from any one part's;
+- fragment: a leftover mask that lies mostly inside one in-view object (a part that split off) joins it;
+  appearance weighs as in the first test (`fragment_iou_weight`), or a box merged into its shelf for one
+  frame would stay the shelf's for good.
 Any other leftover is compared by appearance with the gallery of objects out of view; above tau_reid it gets
 that id back (re-entry), else a new id.
 
@@ -47,7 +49,7 @@ class AssociationParams:
     tau_sim: float = 0.7       # tau_sim: fused score to inherit an id
     iou_weight: float = 0.5    # share of IoU in the fused score
     tau_reid: float = 0.9      # appearance similarity for an object out of view to get its id back
-    contain: float = 0.65       # share of a part inside an object for it to join (fragment rule)
+    contain: float = 0.65      # share of a part inside an object for it to join (fragment rule)
     cover: float = 0.7         # share of an object inside a mask for the mask to take its id (merge rule)
     part_iou_weight: float = 0.8  # share of the containment in the fused score of the merge rule
     fragment_iou_weight: float = 0.5  # ... and of the fragment rule (appearance counts more: see above)
@@ -155,10 +157,10 @@ class Associator:
             contain = inter / np.maximum(area_new, 1)
             parts = [self._members.get(t, [t]) for t in in_view]
             owner = np.repeat(np.arange(len(in_view)), [len(m) for m in parts])
-            part_sim = similarity(embeddings, np.stack([self.tracks[q].embedding for m in parts for q in m]))
+            flat_parts = np.asarray([q for m in parts for q in m], np.int64)
+            part_sim = similarity(embeddings, np.stack([self.tracks[q].embedding for q in flat_parts]))
             sim = np.zeros((n, len(in_view)), part_sim.dtype)
             best_part = np.tile(np.asarray(in_view, np.int64), (n, 1))
-            flat_parts = np.asarray([q for m in parts for q in m], np.int64)
             for c in range(part_sim.shape[1]):                      # an object looks like its best-matching part
                 better = part_sim[:, c] > sim[:, owner[c]]
                 sim[better, owner[c]] = part_sim[better, c]

@@ -11,7 +11,8 @@ linked to, from a no-motion and a constant-velocity start, wide Cauchy loss firs
 window members' P_k are then refreshed from the larger of their Sampson error and their flow's residual
 against the rigid prediction of the BA depths and poses (which sees motion along the epipolar lines). The
 BA weight of a pixel is flow confidence x (1 - P)^`weight_power`, with P grown by `prob_dilation` pixels
-(flow smears a mover's motion onto its surroundings). At the end: proximity edges between close keyframes,
+(flow smears a mover's motion onto its surroundings); a keyframe that P leaves almost without weight keeps
+its stillest `min_weight_share` of cells (`guarded_weight`). At the end: proximity edges between close keyframes,
 a global BA, and motion-only BA for every non-keyframe against the keyframes before and after it.
 
 Poses inside are world-to-camera (the BA's convention); the result is camera-to-world, world = the
