@@ -69,7 +69,7 @@ class PrecomputeConfig:
 @dataclass
 class TrackConfig:
     use_probability: bool = True                 # ablation switch: weight BA residuals by (1 - P)
-    sigma: float = param(1.0, min=1e-6)          # sigma: Sampson error scale in pixels for the chi-square CDF
+    sigma: float = param(1.5, min=1e-6)          # sigma: Sampson error scale in pixels for the chi-square CDF (1.5: tuned on crowd seeds 1-6, 1.0 let still pixels reach P 0.9 and the scale collapse on seed 6)
     use_feedback: bool = False                   # BA weight from RUN/map/prob_post (the map's P_post) where present (dlrecon process --feedback)
     use_depth: bool = True                       # use precompute's metric depth D~ as a prior when present
     long_side: int = param(320, min=32)          # tracking resolution: longest side in pixels (flow, BA grid)
