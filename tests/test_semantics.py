@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from dlrecon.depth.providers import OnnxDepth
+from dlrecon.flow.dis import DisFlow
 from dlrecon.errors import DlreconError
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.embedding import HistogramEmbedder, OnnxEmbedder, similarity
@@ -77,12 +78,13 @@ def test_rigid_motion_residual_flags_a_mover_and_not_parallax():
     depth = np.full((h, w), 2.0, np.float32)
     depth[70:110, 30:70] = 1.0
     depth[30:70, 100:130] = 1.0
-    res = rigid_motion_residual(frame(0, 0, 0), frame(2, 4, 0), depth, K)   # wall 2 px, box 4 px, mover 0 px
+    flow = DisFlow("medium")(frame(0, 0, 0), frame(2, 4, 0))   # wall 2 px, box 4 px, mover 0 px
+    res = rigid_motion_residual(flow, depth, K)
     assert res is not None
     assert np.median(res[35:65, 105:125]) > 3.0                 # the mover: about 4 px off
     assert np.median(res[75:105, 35:65]) < 0.5                  # the near still box: parallax, not motion
     assert np.median(res[5:25, 5:155]) < 0.5
-    assert rigid_motion_residual(frame(0, 0, 0), frame(2, 4, 0), np.zeros((h, w), np.float32), K) is None
+    assert rigid_motion_residual(flow, np.zeros((h, w), np.float32), K) is None
 
 
 def test_adjacent_moving_regions_merge_only_at_a_continuous_depth():

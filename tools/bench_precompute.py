@@ -108,11 +108,8 @@ def main() -> int:
                 lut = assoc.step(i, rgb, p.labels, p.classes, e)
                 t_assoc.append(time.perf_counter() - t)
                 preds.append(lut[p.labels])
-            aliases = assoc.aliases()  # parts grouped later: renamed in every frame, as the stage does
-            if aliases:
-                rename = np.arange(assoc.next_id)
-                rename[list(aliases)] = list(aliases.values())
-                preds = [rename[p] for p in preds]
+            rename = assoc.renaming()  # parts grouped later: renamed in every frame, as the stage does
+            preds = [rename[p] for p in preds]
             r = evaluate(preds, [f[2] for f in frames], moving, persons)
             print(f"  {name:28s} segment {1000 * np.median(t_seg):6.1f} ms/frame  associate {1000 * np.median(t_assoc):5.1f} "
                   f"ms/frame  miou {r['miou']:.3f}  moving {r['miou_moving']:.3f}  id switches/100 frames "

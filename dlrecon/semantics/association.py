@@ -31,6 +31,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from dlrecon.flow.dis import DisFlow
 from dlrecon.semantics.embedding import similarity
 
 
@@ -58,7 +59,7 @@ class AssociationParams:
     group_max_area: float = 0.1  # only objects smaller than this share of the image are grouped (parts, not walls)
     embedding_momentum: float = 0.7  # an object's embedding keeps this share of its past on each update
     long_side: int = 160       # working size of flow and overlaps, pixels
-    flow_preset: str = "medium"  # OpenCV DIS preset of the warp (ultrafast, fast, medium)
+    flow_preset: str = "medium"  # DIS preset of the warp (dlrecon.flow.dis)
 
 
 class Associator:
@@ -73,7 +74,7 @@ class Associator:
         self._parent: dict[int, int] = {}            # part id -> the id it was grouped under
         self._members: dict[int, list[int]] = {}     # root id -> its part ids (itself first)
         self._comerged: dict[tuple[int, int], int] = {}
-        self._dis = cv2.DISOpticalFlow_create(getattr(cv2, "DISOPTICAL_FLOW_PRESET_" + self.p.flow_preset.upper()))
+        self._flow = DisFlow(self.p.flow_preset)
 
     def root(self, tid: int) -> int:
         """The object id that part `tid` belongs to (itself unless grouped)."""
@@ -84,6 +85,13 @@ class Associator:
     def aliases(self) -> dict[int, int]:
         """{part id: object id} for every id grouped under another one."""
         return {t: self.root(t) for t in self._parent}
+
+    def renaming(self) -> np.ndarray:
+        """int64 [next_id]: the object id of every id handed out so far (0 -> 0), to rename earlier frames."""
+        lut = np.arange(self.next_id, dtype=np.int64)
+        for part, obj in self.aliases().items():
+            lut[part] = obj
+        return lut
 
     def _group(self, a: int, b: int) -> None:
         ra, rb = self.root(a), self.root(b)
@@ -114,7 +122,7 @@ class Associator:
         """The previous id map warped into the current frame, int64 [h, w] at the working size, or None."""
         if self._prev_ids is None:
             return None
-        flow = self._dis.calc(gray, self._prev_gray, None)  # current -> previous
+        flow = self._flow(gray, self._prev_gray)  # current -> previous
         h, w = gray.shape
         gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         warped = cv2.remap(self._prev_ids.astype(np.float32), gx + flow[..., 0], gy + flow[..., 1],

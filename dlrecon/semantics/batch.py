@@ -210,9 +210,7 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
         seg_s.append(res.seconds)
     aliases = {} if dataset_ids else assoc.aliases()
     if aliases:  # parts grouped into one object after some frames were written: rename them there too
-        lut = np.arange(assoc.next_id, dtype=np.uint16)
-        for part, obj in aliases.items():
-            lut[part] = obj
+        lut = assoc.renaming().astype(np.uint16)
         table = {}
         for i in range(frames.count):
             path = out / "labels" / frame_name(i, "png")

@@ -25,6 +25,7 @@ from typing import Callable, Optional
 import cv2
 import numpy as np
 
+from dlrecon.flow.dis import DisFlow
 from dlrecon.semantics.instances import Instance
 
 
@@ -164,11 +165,9 @@ def merge_regions(labels: np.ndarray, region_feat: np.ndarray, edge_feat: np.nda
     return labels
 
 
-def motion_mask(gray: np.ndarray, gray_next: np.ndarray, threshold: float) -> np.ndarray:
-    """bool [h, w]: pixels whose DIS flow to a later frame departs from the camera's homography by > threshold px."""
-    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
-    flow = dis.calc(gray, gray_next, None)
-    h, w = gray.shape
+def motion_mask(flow: np.ndarray, threshold: float) -> np.ndarray:
+    """bool [h, w]: pixels whose flow [h, w, 2] to a later frame departs from the camera's homography by > threshold px."""
+    h, w = flow.shape[:2]
     ys, xs = np.mgrid[0:h:8, 0:w:8]
     src = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float32)
     dst = src + flow[ys.ravel(), xs.ravel()]
@@ -182,17 +181,15 @@ def motion_mask(gray: np.ndarray, gray_next: np.ndarray, threshold: float) -> np
     return residual > threshold
 
 
-def rigid_motion_residual(gray: np.ndarray, gray_next: np.ndarray, depth: np.ndarray, K: np.ndarray,
+def rigid_motion_residual(flow: np.ndarray, depth: np.ndarray, K: np.ndarray,
                           step: int = 6, threshold: float = 1.5) -> Optional[np.ndarray]:
-    """float32 [h, w]: how far each pixel's DIS flow to the next frame departs from where the camera's motion
+    """float32 [h, w]: how far each pixel's flow to the next frame departs from where the camera's motion
     takes its 3D point (pixels); None when the motion cannot be found (too few points with depth or inliers).
 
-    gray, gray_next uint8 [h, w]; depth float32 [h, w] metres of `gray` (0 = none); K 3x3 at this size. The
-    camera's motion is robust PnP (RANSAC, `threshold` px) on a grid of every `step`-th pixel, refined on its
-    inliers: moving pixels are the outliers of one rigid motion."""
-    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    flow = dis.calc(gray, gray_next, None)
-    h, w = gray.shape
+    flow float32 [h, w, 2] pixels to the next frame; depth float32 [h, w] metres (0 = none); K 3x3 at this
+    size. The camera's motion is robust PnP (RANSAC, `threshold` px) on a grid of every `step`-th pixel,
+    refined on its inliers: moving pixels are the outliers of one rigid motion."""
+    h, w = flow.shape[:2]
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     ys, xs = np.mgrid[0:h:step, 0:w:step]
     ys, xs = ys.ravel(), xs.ravel()
@@ -218,6 +215,13 @@ def rigid_motion_residual(gray: np.ndarray, gray_next: np.ndarray, depth: np.nda
     du = gx + flow[..., 0] - (fx * cam[0] / zc + cx)
     dv = gy + flow[..., 1] - (fy * cam[1] / zc + cy)
     return np.where(valid & (cam[2] > 1e-6), np.sqrt(du * du + dv * dv), 0.0).astype(np.float32)
+
+
+def moving_regions(labels: np.ndarray, moving_px: np.ndarray, share: float) -> np.ndarray:
+    """bool [n]: regions of `labels` int [h, w] (0..n-1) more than `share` of whose pixels are in moving_px."""
+    n = int(labels.max()) + 1
+    frac = np.bincount(labels.ravel(), moving_px.ravel(), n) / np.maximum(np.bincount(labels.ravel(), minlength=n), 1)
+    return frac > share
 
 
 def merge_moving(labels: np.ndarray, moving: np.ndarray, geo: np.ndarray, max_jump: float) -> np.ndarray:
@@ -249,6 +253,9 @@ class GraphSegmenter:
         self.p = params
         self.next_frame = next_frame
         self.K = None if K is None else np.asarray(K, np.float64)
+        # built once per segmenter (a worker process), not per frame: the rigid cue wants the finer flow
+        self._rigid_flow = DisFlow("medium")
+        self._homography_flow = DisFlow("fast")
         self._gs = cv2.ximgproc.segmentation.createGraphSegmentation(params.sigma, params.k, params.min_size)
 
     def label_map(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0) -> np.ndarray:
@@ -279,14 +286,13 @@ class GraphSegmenter:
                     Ks = self.K.copy()
                     Ks[0] *= w / W
                     Ks[1] *= h / H
-                    res = rigid_motion_residual(g0, g1, dsmall, Ks)
+                    res = rigid_motion_residual(self._rigid_flow(g0, g1), dsmall, Ks)
                     mv = None if res is None else res > self.p.motion_threshold
                 else:
-                    mv = motion_mask(g0, g1, self.p.motion_threshold)
+                    mv = motion_mask(self._homography_flow(g0, g1), self.p.motion_threshold)
             if mv is not None:
-                labels, n = _relabel(labels)
-                frac = np.bincount(labels.ravel(), mv.ravel(), n) / np.maximum(np.bincount(labels.ravel(), minlength=n), 1)
-                moving = frac > self.p.motion_share
+                labels = _relabel(labels)[0]
+                moving = moving_regions(labels, mv, self.p.motion_share)
         lab_s = cv2.GaussianBlur(lab, (0, 0), 1.0)
         if geo is None:
             region_feat = edge_feat = lab_s * self.p.colour_weight
@@ -298,10 +304,8 @@ class GraphSegmenter:
         merged = merge_regions(labels, region_feat, edge_feat, self.p.merge_threshold,
                                int(self.p.min_area * w * h), moving)
         if mv is not None and geo is not None:
-            n = int(merged.max()) + 1
-            frac = np.bincount(merged.ravel(), mv.ravel(), n) / np.maximum(np.bincount(merged.ravel(), minlength=n), 1)
-            merged = merge_moving(merged, frac > self.p.motion_share, cv2.GaussianBlur(geo, (0, 0), 1.0)[..., None],
-                                  self.p.motion_depth_jump)
+            merged = merge_moving(merged, moving_regions(merged, mv, self.p.motion_share),
+                                  cv2.GaussianBlur(geo, (0, 0), 1.0)[..., None], self.p.motion_depth_jump)
         if s < 1:
             merged = cv2.resize(merged.astype(np.uint16), (W, H), interpolation=cv2.INTER_NEAREST).astype(np.int32)
         return merged
