@@ -139,19 +139,20 @@ class Mapper:
         stats = GradientStats(len(self.gmap))
         recent: list[float] = []
         densify_until = max_iters if densify_until is None else densify_until
+        weights = [self._weight(kf) for kf in window]  # the dynamic set does not change within a window
         it = 0
         for it in range(1, max_iters + 1):
             if not len(self.gmap):
                 break
-            views = window
+            views = range(len(window))
             if resample:  # final pass: a random batch of all keyframes
-                pick = self.rng.choice(len(window), min(cfg.window_size, len(window)), replace=False)
-                views = [window[i] for i in pick]
+                views = self.rng.choice(len(window), min(cfg.window_size, len(window)), replace=False)
             self.gmap.optimizer.zero_grad(set_to_none=True)
             total = 0.0
-            for kf in views:
+            for v in views:
+                kf = window[v]
                 out = self.render(kf, grad=True)
-                loss = mapping_loss(out.color, out.depth, kf.rgb, kf.depth, self._weight(kf),
+                loss = mapping_loss(out.color, out.depth, kf.rgb, kf.depth, weights[v],
                                     cfg.lambda_c, cfg.lambda_ssim) / len(views)
                 loss.backward()
                 stats.add(out.means2d.grad, out.visible, self.intr.width, self.intr.height)
