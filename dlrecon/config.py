@@ -86,8 +86,11 @@ class TrackConfig:
     proximity_radius: float = param(2.0, min=0.0)  # "close": centre distance in median keyframe steps
     proximity_angle: float = param(30.0, min=0.0, max=180.0)  # "close": viewing directions within degrees
     window: int = param(8, min=2)                # keyframes in the sliding local BA window
-    window_iters: int = param(3, min=1)          # LM iterations per local window BA
-    global_iters: int = param(6, min=0)         # LM iterations of the final global BA
+    # LM iterations (each stops early once the cost falls by < 1e-6 relative): 3 / 6 left crowd seed 6 at
+    # 2.7 cm and held-out seed 11 at 9.2 cm (a scale drift the BA had not finished undoing); 6 / 20: 0.73 and
+    # 1.8 cm, the other tuning seeds within 0.03 cm (most windows stop before their third iteration)
+    window_iters: int = param(6, min=1)          # LM iterations per local window BA
+    global_iters: int = param(20, min=0)         # LM iterations of the final global BA
     cauchy_width: float = param(0.5, min=1e-3)   # Cauchy robust loss width c in pixels (tracking resolution)
     init_width: float = param(4.0, min=1e-3)     # a new keyframe's pose is first fitted under this wider Cauchy width (pixels)
     depth_weight: float = param(10.0, min=0.0)   # lambda_D: weight of the inverse-depth prior (px^2 per (1/m)^2)

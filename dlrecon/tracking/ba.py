@@ -76,7 +76,7 @@ def reproject(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, ii: 
     Jv = torch.stack([zero, fy * d * iz, -fy * d * iz * Y, -fy * (1 + Y * Y), fy * X * Y, fy * X], -1)
     out.Jj = torch.stack([Ju, Jv], -2)                                                  # [E, P, 2, 6]
     # p = T_ji exp(-xi_i) [r; d] = exp(-Ad(T_ji) xi_i) p  ->  J_i = -J_j Ad(T_ji)
-    out.Ji = -(out.Jj.reshape(len(ii), -1, 6) @ se3.adjoint(T_ji)).reshape(out.Jj.shape)
+    out.Ji = (out.Jj.reshape(len(ii), -1, 6) @ -se3.adjoint(T_ji)).reshape(out.Jj.shape)
     # d p / d d = t_ji
     out.Jd = torch.stack([fx * iz * (t[:, None, 0] - X * t[:, None, 2]), fy * iz * (t[:, None, 1] - Y * t[:, None, 2])], -1)
     return out
@@ -174,6 +174,16 @@ class BAResult:
     log: list = field(default_factory=list)   # per-iteration {"iter", "cost", "rmse", "lambda", "accepted"}
 
 
+def _dot2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """sum over a last axis of length 2: [..., 2] x [..., 2] -> [...] (two products, no reduction kernel)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
+def _rows_dot(J: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """J^T r per pixel: [E, P, 2, 6] and [E, P, 2] -> [E, P, 6]."""
+    return J[..., 0, :] * r[..., 0, None] + J[..., 1, :] * r[..., 1, None]
+
+
 def flat(J: torch.Tensor) -> torch.Tensor:
     """[E, P, 2, 6] -> [E, 2P, 6]: the two coordinates of every pixel as rows of one edge's Jacobian."""
     return J.reshape(J.shape[0], -1, 6)
@@ -230,9 +240,11 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
         rep = reproject(poses, disps, rays, ii, jj, cam)
         r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))   # [E, P, 2]
         w = weights * rep.valid * cauchy_weights(r, width)                                    # [E, P]
-        Ji = torch.where(rep.valid[..., None, None], rep.Ji, 0)
-        Jj = torch.where(rep.valid[..., None, None], rep.Jj, 0)
-        Jd = torch.where(rep.valid[..., None], rep.Jd, 0)
+        Ji, Jj, Jd = rep.Ji, rep.Jj, rep.Jd
+        if not bool(rep.valid.all()):  # behind-camera pixels weigh 0 already; zero their Jacobians too
+            Ji = torch.where(rep.valid[..., None, None], Ji, 0)
+            Jj = torch.where(rep.valid[..., None, None], Jj, 0)
+            Jd = torch.where(rep.valid[..., None], Jd, 0)
         wJi, wJj, wJd = Ji * w[..., None, None], Jj * w[..., None, None], Jd * w[..., None]
 
         # ---- normal equations: pose block B [K, K, 6, 6], gradient v [K, 6]
@@ -245,11 +257,12 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
         v.index_add_(0, ii, (flat(wJi).transpose(1, 2) @ r.reshape(E, P * 2, 1))[..., 0])
         v.index_add_(0, jj, (flat(wJj).transpose(1, 2) @ r.reshape(E, P * 2, 1))[..., 0])
         # depth block C [K, P] (diagonal), its gradient g [K, P], coupling E in slots Y [K, S, P, 6]
-        C = torch.zeros(K, P, dtype=poses.dtype).index_add_(0, ii, (wJd * Jd).sum(-1))
-        g = torch.zeros(K, P, dtype=poses.dtype).index_add_(0, ii, (wJd * r).sum(-1))
+        C = torch.zeros(K, P, dtype=poses.dtype).index_add_(0, ii, _dot2(wJd, Jd))
+        g = torch.zeros(K, P, dtype=poses.dtype).index_add_(0, ii, _dot2(wJd, r))
         Y = torch.zeros(K, S, P, 6, dtype=poses.dtype)
-        Y[:, 0].index_add_(0, ii, (wJi * Jd[..., None]).sum(-2))
-        Y[ii, layout.edge_slot] = (wJj * Jd[..., None]).sum(-2)
+        Y[:, 0].index_add_(0, ii, _rows_dot(wJi, Jd))
+        Y[ii, layout.edge_slot] = _rows_dot(wJj, Jd)
+        Yp = Y.permute(0, 2, 1, 3).reshape(K, P, S * 6)                           # [K, P, 6S]
         if prior is not None:
             C = C + prior.weight * prior.mask
             g = g + prior.weight * prior.mask * (prior.inv_depth - disps)
@@ -268,7 +281,6 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
             diag += lam * diag + 1e-9
             Cd = C * (1 + lam) + 1e-9
             Cinv = 1.0 / Cd
-            Yp = Y.permute(0, 2, 1, 3).reshape(K, P, S * 6)
             M = (Yp * Cinv[..., None]).transpose(1, 2) @ Yp                       # [K, 6S, 6S]  E C^-1 E^T
             M = M.view(K, S, 6, S, 6).permute(0, 1, 3, 2, 4)                       # [K, S, S, 6, 6]
             pair = layout.slot_pose[:, :, None] * (K + 1) + layout.slot_pose[:, None, :]
@@ -276,7 +288,7 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
             reduced.index_add_(0, pair.reshape(-1), M.reshape(-1, 6, 6))
             reduced = reduced.view(K + 1, K + 1, 6, 6)[:K, :K]
             rhs_c = torch.zeros(K + 1, 6, dtype=poses.dtype)
-            rhs_c.index_add_(0, layout.slot_pose.reshape(-1), (Y * (Cinv * g)[:, None, :, None]).sum(2).reshape(-1, 6))
+            rhs_c.index_add_(0, layout.slot_pose.reshape(-1), ((Cinv * g)[:, None, :] @ Yp).reshape(-1, 6))
             Sm = (Bd - reduced)[free][:, free].permute(0, 2, 1, 3).reshape(nfree * 6, nfree * 6)
             rhs = (v - rhs_c[:K])[free].reshape(-1)
             xi = torch.zeros(K + 1, 6, dtype=poses.dtype)
@@ -286,7 +298,7 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
                     lam *= 10
                     continue
                 xi[free] = sol.view(nfree, 6)
-            delta = Cinv * (g - (Y * xi[layout.slot_pose][:, :, None, :]).sum((1, 3)))   # [K, P]
+            delta = Cinv * (g - (Yp @ xi[layout.slot_pose].reshape(K, S * 6, 1))[..., 0])   # [K, P]
 
             new_poses = poses.clone()
             new_poses[free] = se3.exp(xi[free]) @ poses[free]
