@@ -58,6 +58,16 @@ def test_jacobians_match_finite_differences():
     torch.testing.assert_close(num, rep.Jd[0], atol=1e-4, rtol=1e-5)
 
 
+def test_partial_jacobians_equal_the_full_ones():
+    rays, poses, disps, ii, jj, _ = _scene(K=3)
+    full = reproject(poses, disps, rays, ii, jj, CAM)
+    target = reproject(poses, disps, rays, ii, jj, CAM, jacobians="target")
+    depth = reproject(poses, disps, rays, ii, jj, CAM, jacobians="depth")
+    assert torch.equal(target.Jj, full.Jj) and target.Ji is None and target.Jd is None
+    assert torch.equal(depth.Jd, full.Jd) and depth.Ji is None and depth.Jj is None
+    assert torch.equal(target.uv, full.uv) and torch.equal(depth.valid, full.valid)
+
+
 def test_schur_layout_gives_every_edge_its_own_slot():
     ii = torch.tensor([0, 0, 1, 2, 2, 2])
     jj = torch.tensor([1, 2, 0, 0, 1, 3])

@@ -52,11 +52,18 @@ class Reprojection:
     Jd: Optional[torch.Tensor] = None  # [E, P, 2]    d uv / d d_i
 
 
+def _depth_jacobian(cam: Camera, iz: torch.Tensor, X: torch.Tensor, Y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """d uv / d d [E, P, 2] from d p / d d = t_ji (inverse depths iz, normalised coordinates X, Y [E, P])."""
+    return torch.stack([cam.fx * iz * (t[:, None, 0] - X * t[:, None, 2]),
+                        cam.fy * iz * (t[:, None, 1] - Y * t[:, None, 2])], -1)
+
+
 def reproject(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor,
-              cam: Camera, jacobians: bool = True) -> Reprojection:
+              cam: Camera, jacobians: bool | str = True) -> Reprojection:
     """Project keyframe ii's grid pixels (rays [P, 3], inverse depths disps[ii] [E, P]) into keyframes jj.
 
-    poses: [K, 4, 4] world-to-camera. Jacobians are for left updates exp(xi) T and d + delta.
+    poses: [K, 4, 4] world-to-camera. Jacobians are for left updates exp(xi) T and d + delta: all three
+    with True, none with False, only Jj with "target" (motion-only fits), only Jd with "depth".
     """
     T_ji = poses[jj] @ se3.inverse(poses[ii])                       # [E, 4, 4]
     R, t = T_ji[:, :3, :3], T_ji[:, :3, 3]                           # [E, 3, 3], [E, 3]
@@ -71,14 +78,18 @@ def reproject(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, ii: 
     if not jacobians:
         return out
     fx, fy, zero = cam.fx, cam.fy, torch.zeros_like(X)
+    if jacobians == "depth":
+        out.Jd = _depth_jacobian(cam, iz, X, Y, t)
+        return out
     # J_j = d pi / d p . [d I, -[p]x]   (exp(xi_j) p = p + d rho + phi x p), written out
     Ju = torch.stack([fx * d * iz, zero, -fx * d * iz * X, -fx * X * Y, fx * (1 + X * X), -fx * Y], -1)
     Jv = torch.stack([zero, fy * d * iz, -fy * d * iz * Y, -fy * (1 + Y * Y), fy * X * Y, fy * X], -1)
     out.Jj = torch.stack([Ju, Jv], -2)                                                  # [E, P, 2, 6]
+    if jacobians == "target":
+        return out
     # p = T_ji exp(-xi_i) [r; d] = exp(-Ad(T_ji) xi_i) p  ->  J_i = -J_j Ad(T_ji)
     out.Ji = (out.Jj.reshape(len(ii), -1, 6) @ -se3.adjoint(T_ji)).reshape(out.Jj.shape)
-    # d p / d d = t_ji
-    out.Jd = torch.stack([fx * iz * (t[:, None, 0] - X * t[:, None, 2]), fy * iz * (t[:, None, 1] - Y * t[:, None, 2])], -1)
+    out.Jd = _depth_jacobian(cam, iz, X, Y, t)
     return out
 
 
@@ -104,7 +115,7 @@ def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor,
     jj = torch.tensor(others, dtype=torch.long)
     d = disps.clone()
     for _ in range(depth_iters):
-        rep = reproject(poses, d, rays, ii, jj, cam)
+        rep = reproject(poses, d, rays, ii, jj, cam, jacobians="depth")
         use = (rep.valid & (confidence > min_confidence)).to(d.dtype)              # [E, P]
         r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
         h = (use * (rep.Jd * rep.Jd).sum(-1)).sum(0)                                # [P]
@@ -333,7 +344,7 @@ def motion_only(src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Te
     jj = torch.full((M,), M)
     cost, rmse = _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, None, None)
     for _ in range(iters):
-        rep = reproject(poses, disps, rays, ii, jj, cam)
+        rep = reproject(poses, disps, rays, ii, jj, cam, jacobians="target")
         r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
         w = weights * rep.valid * cauchy_weights(r, width)
         J = torch.where(rep.valid[..., None, None], rep.Jj, 0).reshape(-1, 6)
