@@ -89,3 +89,16 @@ def test_guarded_weight_keeps_the_stillest_cells_when_p_calls_everything_dynamic
     others = np.delete(np.arange(10), [3, 9])
     np.testing.assert_allclose(w[others], (1 - prob[others]) ** 4)
     np.testing.assert_allclose(guarded_weight(prob, 4.0, 0.0), (1 - prob) ** 4)   # 0: no guard
+
+
+def test_grid_pool_is_the_block_mean_for_any_channel_count():
+    from dlrecon.tracking.grid import Grid
+
+    g = Grid(20, 13, 4)   # a ragged border: 5 x 3 cells, the last row and column of pixels dropped
+    rng = np.random.default_rng(0)
+    for shape in [(13, 20), (13, 20, 2), (13, 20, 6)]:
+        field = rng.random(shape).astype(np.float32)
+        crop = field[:12, :20].astype(np.float64)
+        want = crop.reshape(3, 4, 5, 4, *shape[2:]).mean((1, 3)).reshape(15, *shape[2:])
+        assert np.allclose(g.pool(field), want, atol=1e-12)
+    assert g.pool(np.arange(13 * 20, dtype=float).reshape(13, 20))[0] == np.mean([0, 1, 2, 3, 20, 21, 22, 23, 40, 41, 42, 43, 60, 61, 62, 63])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 
@@ -28,7 +29,11 @@ class Grid:
         """Mean of each cell of field [H, W] or [H, W, C] -> [P] or [P, C]."""
         f = self.factor
         crop = np.asarray(field, np.float64)[: self.gh * f, : self.gw * f]
-        cells = crop.reshape(self.gh, f, self.gw, f, *crop.shape[2:]).mean((1, 3))
+        if crop.ndim == 2 or (crop.ndim == 3 and crop.shape[2] <= 4):
+            # an integer-factor INTER_AREA resize is the exact block mean, ~15x faster than reshape + mean
+            cells = cv2.resize(np.ascontiguousarray(crop), (self.gw, self.gh), interpolation=cv2.INTER_AREA)
+        else:
+            cells = crop.reshape(self.gh, f, self.gw, f, *crop.shape[2:]).mean((1, 3))
         return cells.reshape(self.size, *crop.shape[2:])
 
     def pool_valid(self, field: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
