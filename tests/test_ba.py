@@ -97,6 +97,27 @@ def test_converges_to_ground_truth_from_perturbed_start(with_prior):
     assert all(e["cost"] <= prev["cost"] for prev, e in zip(res.log, res.log[1:]))
 
 
+def test_a_short_first_baseline_is_undone_when_the_longest_baseline_holds_the_scale():
+    from dlrecon.eval.trajectory import ate
+    from dlrecon.tracking.tracker import longest_baseline_gauge
+
+    rays, poses, disps, ii, jj, targets = _scene(K=8)
+    c2w = se3.inverse(poses)
+    c2w[1, :3, 3] *= 0.3            # keyframe 1 at 0.3 of its distance from keyframe 0: a start in a crowd
+    init = se3.inverse(c2w)
+    fixed = torch.zeros(len(poses), dtype=torch.bool)
+    fixed[0] = True
+    weights = torch.ones(targets.shape[:2], dtype=torch.float64)
+    gauge = longest_baseline_gauge(init)
+    assert gauge.index == 7
+    errors = {}
+    for name, g in [("longest", gauge), ("first", ScaleGauge(1, float(init[1, :3, 3].norm())))]:
+        res = bundle_adjust(init, disps.clone(), rays, CAM, ii, jj, targets, weights, fixed, iters=6, width=0.5, gauge=g)
+        errors[name] = ate(se3.inverse(poses).numpy(), se3.inverse(res.poses).numpy(), "sim3")["rmse"]
+    assert errors["longest"] < 1e-6
+    assert errors["first"] > 1e-3   # holding the wrong first baseline, the rest has to be rescaled around it
+
+
 def _planted(P_region: float):
     """Keyframe 0..K: a block of pixels of every keyframe moves with its own rigid motion between views."""
     rays, poses, disps, ii, jj, targets = _scene(K=4, seed=2)
