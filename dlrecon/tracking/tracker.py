@@ -135,7 +135,10 @@ class Tracker:
         rgb = self.inputs.rgb(frame)
         if (rgb.shape[1], rgb.shape[0]) != (self.tw, self.th):
             rgb = cv2.resize(rgb, (self.tw, self.th), interpolation=cv2.INTER_AREA)
-        return to_gray(rgb)
+        gray = to_gray(rgb)
+        if self.cfg.flow_blur > 0:
+            gray = cv2.GaussianBlur(gray, (0, 0), self.cfg.flow_blur)
+        return gray
 
     def _prior(self, frame: int) -> Optional[tuple[np.ndarray, np.ndarray]]:
         if not self.cfg.use_depth:
