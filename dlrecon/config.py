@@ -94,7 +94,7 @@ class TrackConfig:
     global_iters: int = param(20, min=0)         # LM iterations of the final global BA
     cauchy_width: float = param(0.5, min=1e-3)   # Cauchy robust loss width c in pixels (tracking resolution)
     init_width: float = param(4.0, min=1e-3)     # a new keyframe's pose is first fitted under this wider Cauchy width (pixels)
-    depth_weight: float = param(10.0, min=0.0)   # lambda_D: weight of the inverse-depth prior (px^2 per (1/m)^2)
+    depth_weight: float = param(1.0, min=0.0)    # lambda_D: weight of the inverse-depth prior (px^2 per (1/m)^2); 10 -> 1 on moved_box 1-3 / crowd 1-2 with depth: SE(3) ATE 0.08-0.16 cm lower on each
     fundamental_samples: int = param(8000, min=16)  # flow correspondences sampled for the robust F
     fundamental_threshold: float = param(1.0, min=1e-3)  # MAGSAC inlier distance in pixels (tracking resolution)
     reprojection_cue: bool = True                # after each window BA, P_k also from the flow's residual against the rigid prediction (BA depth + poses); false: the paper's Sampson-only P_k
