@@ -77,10 +77,10 @@ def reproject(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, ii: 
     out = Reprojection(uv, valid & torch.isfinite(uv).all(-1))
     if not jacobians:
         return out
-    fx, fy, zero = cam.fx, cam.fy, torch.zeros_like(X)
     if jacobians == "depth":
         out.Jd = _depth_jacobian(cam, iz, X, Y, t)
         return out
+    fx, fy, zero = cam.fx, cam.fy, torch.zeros_like(X)
     # J_j = d pi / d p . [d I, -[p]x]   (exp(xi_j) p = p + d rho + phi x p), written out
     Ju = torch.stack([fx * d * iz, zero, -fx * d * iz * X, -fx * X * Y, fx * (1 + X * X), -fx * Y], -1)
     Jv = torch.stack([zero, fy * d * iz, -fy * d * iz * Y, -fy * (1 + Y * Y), fy * X * Y, fy * X], -1)
