@@ -76,6 +76,7 @@ class TrackConfig:
     flow_preset: str = param("medium", choices=("ultrafast", "fast", "medium", "fine"))  # DIS preset of every frame's flow to the last keyframe
     flow_blur: float = param(1.0, min=0.0)       # Gaussian blur (sigma, tracking pixels) of the grey images before flow (0: none); 1.0 tuned on crowd 1-6 / moved_box 1-3: ATE 0.36-0.71 cm from 0.47-1.11 (noise in the gradients shortens and scatters DIS flow)
     edge_flow_preset: str = param("fine", choices=("ultrafast", "fast", "medium", "fine"))  # DIS preset of the BA's keyframe-to-keyframe flows
+    flow_threads: int = param(0, min=0)          # DIS flows on this many worker threads, beside the BA (0: one per core, at most 4)
     fb_tau: float = param(1.0, min=1e-3)         # forward-backward error scale (pixels) of the flow confidence
     photo_tau: float = param(12.0, min=1e-3)     # grey-level error scale of the one-way confidence of non-keyframes
     keyframe_flow: float = param(8.0, min=0.0)   # median flow (pixels at tracking resolution) that makes a keyframe

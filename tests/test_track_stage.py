@@ -142,3 +142,25 @@ def test_reprojection_cue_raises_the_walkers_probability(tmp_path, scene):
     # are coarse: the cue lifts static objects too, a known weakness)
     assert mov_a > mov_b + 0.2, (mov_a, mov_b)
     assert mov_a > 1.5 * sta_a, (mov_a, sta_a)
+
+
+def test_flow_workers_change_nothing_but_the_time(tmp_path, scene):
+    """The DIS flows run on worker threads (read ahead of the main loop, a keyframe's flows together):
+    poses and P_k equal those of the single-threaded run bit for bit."""
+    from dlrecon.tracking.tracker import Tracker, TrackInputs
+    stages = [ingest.STAGE]
+    folder = RunFolder(tmp_path / "run", stages)
+    folder.create()
+    folder.set_source(scene)
+    folder.run_stage(stages[0], Config())
+    fs = FrameSet(folder.path / "ingest")
+    inputs = TrackInputs(fs.count, fs.timestamps, fs.intrinsics, fs.rgb, fs.label)
+    results = []
+    for threads in (1, 3):
+        cfg = apply_overrides(Config(), ["track.keyframe_flow=4", f"track.flow_threads={threads}"]).track
+        results.append(Tracker(cfg, inputs).run())
+    one, three = results
+    assert one.keyframes == three.keyframes and len(one.keyframes) >= 4
+    np.testing.assert_array_equal(one.cam_to_world, three.cam_to_world)
+    for f in one.keyframes:
+        np.testing.assert_array_equal(one.prob[f], three.prob[f])

@@ -102,3 +102,21 @@ def test_grid_pool_is_the_block_mean_for_any_channel_count():
         want = crop.reshape(3, 4, 5, 4, *shape[2:]).mean((1, 3)).reshape(15, *shape[2:])
         assert np.allclose(g.pool(field), want, atol=1e-12)
     assert g.pool(np.arange(13 * 20, dtype=float).reshape(13, 20))[0] == np.mean([0, 1, 2, 3, 20, 21, 22, 23, 40, 41, 42, 43, 60, 61, 62, 63])
+
+
+def test_flow_pool_gives_the_flows_of_one_dis_and_passes_errors_on():
+    from dlrecon.flow.dis import DisFlow, FlowPool
+    rng = np.random.default_rng(0)
+    a = cv2.GaussianBlur(rng.integers(0, 255, (60, 80), dtype=np.uint8), (0, 0), 2.0)
+    b = np.roll(a, 2, axis=1)
+    ref = DisFlow("medium")(a, b)
+    assert abs(float(np.median(ref[10:-10, 10:-10, 0])) - 2.0) < 0.3   # the shift the images have
+    for workers in (1, 2):
+        pool = FlowPool(workers)
+        futs = [pool.submit_flow("medium", a, b) for _ in range(4)]
+        for fut in futs:
+            np.testing.assert_array_equal(fut.result(), ref)
+        bad = pool.submit_flow("medium", a, b[:30])   # images of different sizes: OpenCV raises
+        with pytest.raises(cv2.error):
+            bad.result()
+        pool.close()

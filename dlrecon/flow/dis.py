@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Callable
+
 import cv2
 import numpy as np
 
@@ -74,3 +78,41 @@ class DisFlow:
         f = self(gray1, gray2)
         b = self(gray2, gray1)
         return f, b, forward_backward_confidence(f, b, tau)
+
+
+class FlowPool:
+    """DIS flows computed on worker threads (OpenCV releases the GIL while it computes, so on two cores
+    two flows, or a flow and the BA's torch work, run at once). Each thread keeps its own DisFlow per
+    preset (one DIS object must not run two flows at a time). With `workers` <= 1 every task runs at
+    once in the calling thread; either way the flows are the same."""
+
+    def __init__(self, workers: int):
+        self.local = threading.local()
+        self.executor = ThreadPoolExecutor(workers, thread_name_prefix="dis") if workers > 1 else None
+
+    def flow(self, preset: str, gray1: np.ndarray, gray2: np.ndarray) -> np.ndarray:
+        """Flow 1 -> 2 [H, W, 2] in the calling thread, with that thread's DIS object for `preset`."""
+        cache = self.local.__dict__
+        if preset not in cache:
+            cache[preset] = DisFlow(preset)
+        return cache[preset](gray1, gray2)
+
+    def submit(self, fn: Callable, *args) -> Future:
+        """fn(*args) on a worker (inside it, `flow` uses the worker's own DIS objects); a finished future
+        without workers. An exception is raised by the future's `result()`."""
+        if self.executor is None:
+            fut: Future = Future()
+            try:
+                fut.set_result(fn(*args))
+            except Exception as exc:  # noqa: BLE001 - handed to the caller through result()
+                fut.set_exception(exc)
+            return fut
+        return self.executor.submit(fn, *args)
+
+    def submit_flow(self, preset: str, gray1: np.ndarray, gray2: np.ndarray) -> Future:
+        return self.submit(self.flow, preset, gray1, gray2)
+
+    def close(self) -> None:
+        if self.executor is not None:
+            self.executor.shutdown(wait=True, cancel_futures=True)
+            self.executor = None

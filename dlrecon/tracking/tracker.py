@@ -21,6 +21,8 @@ first keyframe's camera, in metres when the depth prior was used, else with |t| 
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
 
@@ -29,7 +31,7 @@ import numpy as np
 import torch
 
 from dlrecon.config import TrackConfig
-from dlrecon.flow.dis import DisFlow, forward_backward_confidence, photometric_confidence, to_gray
+from dlrecon.flow.dis import FlowPool, forward_backward_confidence, photometric_confidence, to_gray
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.geometry.epipolar import (dense_sampson, fundamental_from_flow, relative_pose_from_flow,
@@ -43,6 +45,7 @@ from dlrecon.tracking.graph import Edge, KeyframeGraph, proximity_pairs
 from dlrecon.tracking.grid import Grid
 from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flow_magnitude
 
+FLOW_AHEAD = 4           # frames whose flow to a new keyframe is started while its BA runs
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
 
 
@@ -112,8 +115,10 @@ class Tracker:
         self.camera = Camera(ti.fx, ti.fy, ti.cx, ti.cy)
         self.grid = Grid(self.tw, self.th, cfg.grid_factor)
         self.rays = self.camera.rays(torch.from_numpy(self.grid.coords))
-        self.flow = DisFlow(cfg.flow_preset)
-        self.edge_flow = self.flow if cfg.edge_flow_preset == cfg.flow_preset else DisFlow(cfg.edge_flow_preset)
+        self.pool = FlowPool(1)
+        self._grays: dict[int, np.ndarray] = {}      # grey images of the frames the flow workers read ahead
+        self._ahead: dict[int, Future] = {}           # frame -> (flow, confidence) from the last keyframe, started early
+        self._older: list[tuple[int, Future, Future]] = []   # a new keyframe's flows to and from older keyframes
         self.selector = KeyframeSelector(cfg.keyframe_flow, cfg.keyframe_max_gap, cfg.keyframe_min_confident)
         self.graph = KeyframeGraph()
         self.kf_frames: list[int] = []
@@ -165,24 +170,30 @@ class Tracker:
 
     # ----- the sequential pass
     def run(self) -> TrackResult:
-        tau = self.cfg.fb_tau
+        self.pool = FlowPool(self.cfg.flow_threads or min(4, os.cpu_count() or 1))
+        try:
+            return self._run()
+        finally:
+            self.pool.close()
+
+    def _run(self) -> TrackResult:
         for t in self.progress(range(self.inputs.count), self.inputs.count, "track"):
-            gray = self._gray(t)
+            gray = self._gray_cached(t)
+            for old in [f for f in self._grays if f <= t]:
+                del self._grays[old]
             if t == 0:
+                self._prefetch(t, gray)
                 self._add_keyframe(t, gray, None)
                 continue
             last = len(self.kf_frames) - 1
-            f = self.flow(self.kf_gray[last], gray)
-            conf = photometric_confidence(self.kf_gray[last], gray, f, self.cfg.photo_tau)
+            ahead = self._ahead.pop(t, None)
+            f, conf = ahead.result() if ahead is not None else self._frame_flow(self.kf_gray[last], t)
             self.links[t] = [(last, self.grid.targets(f), self.grid.pool(conf))]
             if self.selector.is_keyframe(t, self.kf_frames[last], flow_magnitude(f, conf * self._static_share(last)),
                                          confident_fraction(conf)):
-                self._link_pending(gray)
-                if self.edge_flow is not self.flow:
-                    f = self.edge_flow(self.kf_gray[last], gray)
-                b = self.edge_flow(gray, self.kf_gray[last])  # keyframe edges get the forward-backward confidence
-                self._add_keyframe(t, gray, (f, forward_backward_confidence(f, b, tau), b,
-                                             forward_backward_confidence(b, f, tau)))
+                pair = self._keyframe_flows(last, gray, f)
+                self._prefetch(t, gray)   # the next frames' flows to this keyframe run during its BA
+                self._add_keyframe(t, gray, pair)
             else:
                 self.pending.append((t, gray))
         if len(self.kf_frames) == 1:  # a single keyframe: nothing to adjust, every frame at the origin
@@ -191,15 +202,47 @@ class Tracker:
         poses, fallbacks = self._fill()
         return self._result(poses, fallbacks)
 
-    def _link_pending(self, gray: np.ndarray) -> None:
-        """The frames since the last keyframe also get flow from the keyframe about to be made (the next
-        keyframe ordinal), so each is filled in from both keyframes around it, not only the one behind."""
+    def _gray_cached(self, frame: int) -> np.ndarray:
+        """`_gray(frame)`, kept until the main loop has passed the frame (the flow workers read ahead)."""
+        gray = self._grays.get(frame)
+        if gray is None:
+            gray = self._grays[frame] = self._gray(frame)
+        return gray
+
+    def _frame_flow(self, ref: np.ndarray, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """Flow (`flow_preset`) from a keyframe's grey image to `frame` and its one-way confidence."""
+        gray = self._gray_cached(frame)
+        f = self.pool.flow(self.cfg.flow_preset, ref, gray)
+        return f, photometric_confidence(ref, gray, f, self.cfg.photo_tau)
+
+    def _prefetch(self, frame: int, gray: np.ndarray) -> None:
+        """Once `frame` is a keyframe, the flows from it to the next `FLOW_AHEAD` frames start on the
+        workers; a flow whose frame later finds a newer keyframe before it is dropped."""
+        for fut in self._ahead.values():
+            fut.cancel()
+        last = min(self.inputs.count, frame + 1 + min(FLOW_AHEAD, self.cfg.keyframe_max_gap))
+        self._ahead = {t: self.pool.submit(self._frame_flow, gray, t) for t in range(frame + 1, last)}
+
+    def _keyframe_flows(self, last: int, gray: np.ndarray, f: np.ndarray):
+        """Every flow a new keyframe needs, computed together on the workers: to and from the last keyframe
+        at `edge_flow_preset` (with forward-backward confidences), both ways to the `graph_previous` - 1
+        keyframes before that, and from the new keyframe to each frame since the last one (`_link_pending`)."""
+        edge, tau = self.cfg.edge_flow_preset, self.cfg.fb_tau
+        fwd = self.pool.submit_flow(edge, self.kf_gray[last], gray) if edge != self.cfg.flow_preset else None
+        bwd = self.pool.submit_flow(edge, gray, self.kf_gray[last])
+        older = [m for m in range(last - 1, last - self.cfg.graph_previous, -1) if m >= 0]
+        self._older = [(m, self.pool.submit_flow(edge, self.kf_gray[m], gray), self.pool.submit_flow(edge, gray, self.kf_gray[m]))
+                       for m in older]
+        pending = [(t, self.pool.submit_flow(self.cfg.flow_preset, gray, g), g) for t, g in self.pending]
         nxt = len(self.kf_frames)
-        for t, g in self.pending:
-            f = self.flow(gray, g)
-            conf = photometric_confidence(gray, g, f, self.cfg.photo_tau)
-            self.links[t].append((nxt, self.grid.targets(f), self.grid.pool(conf)))
+        for t, fut, g in pending:  # the frames since the last keyframe are filled in from both keyframes around them
+            fp = fut.result()
+            conf = photometric_confidence(gray, g, fp, self.cfg.photo_tau)
+            self.links[t].append((nxt, self.grid.targets(fp), self.grid.pool(conf)))
         self.pending = []
+        f = fwd.result() if fwd is not None else f
+        b = bwd.result()
+        return f, forward_backward_confidence(f, b, tau), b, forward_backward_confidence(b, f, tau)
 
     def _static_share(self, k: int) -> np.ndarray | float:
         """1 - P_k of keyframe k at the tracking resolution [th, tw] (1 before k has a P_k, or without the
@@ -211,11 +254,11 @@ class Tracker:
         p = cv2.resize(self.result_prob[frame], (self.tw, self.th), interpolation=cv2.INTER_AREA)
         return 1.0 - p
 
-    def _link(self, a: int, b: int, kind: str) -> float:
-        """Flow both ways between keyframes a and b -> edges (a, b) and (b, a); returns the mean confidence."""
-        f, back, conf = self.edge_flow.pair(self.kf_gray[a], self.kf_gray[b], self.cfg.fb_tau)
-        conf_b = forward_backward_confidence(back, f, self.cfg.fb_tau)
-        ca, cb = self.grid.pool(conf), self.grid.pool(conf_b)
+    def _add_link(self, a: int, b: int, f: np.ndarray, back: np.ndarray, kind: str) -> float:
+        """Edges (a, b) and (b, a) from the flows a -> b and b -> a; returns the mean confidence."""
+        tau = self.cfg.fb_tau
+        ca = self.grid.pool(forward_backward_confidence(f, back, tau))
+        cb = self.grid.pool(forward_backward_confidence(back, f, tau))
         self.graph.add(Edge(a, b, self.grid.targets(f), ca, kind))
         self.graph.add(Edge(b, a, self.grid.targets(back), cb, kind))
         return float(0.5 * (ca.mean() + cb.mean()))
@@ -310,9 +353,9 @@ class Tracker:
         f, conf, back, conf_b = pair
         self.graph.add(Edge(k - 1, k, self.grid.targets(f), self.grid.pool(conf)))
         self.graph.add(Edge(k, k - 1, self.grid.targets(back), self.grid.pool(conf_b)))
-        for m in range(2, self.cfg.graph_previous + 1):
-            if k - m >= 0:
-                self._link(k - m, k, "sequential")
+        for m, fut_f, fut_b in self._older:   # flows started by `_keyframe_flows`
+            self._add_link(m, k, fut_f.result(), fut_b.result(), "sequential")
+        self._older = []
         self._probability(k, back, conf_b)
         if k == 1:
             self._probability(0, f, conf)
@@ -435,8 +478,11 @@ class Tracker:
             c2w = se3.inverse(torch.stack(self.poses)).numpy()
             pairs = proximity_pairs(c2w, set(self.graph.edges), self.cfg.graph_previous, self.cfg.proximity_radius,
                                     self.cfg.proximity_angle, self.cfg.proximity_edges)
-            for a, b in pairs:
-                if self._link(b, a, "proximity") < 0.3:  # the views barely overlap: drop the pair again
+            edge = self.cfg.edge_flow_preset
+            flows = [(a, b, self.pool.submit_flow(edge, self.kf_gray[b], self.kf_gray[a]),
+                      self.pool.submit_flow(edge, self.kf_gray[a], self.kf_gray[b])) for a, b in pairs]
+            for a, b, fut_f, fut_b in flows:
+                if self._add_link(b, a, fut_f.result(), fut_b.result(), "proximity") < 0.3:  # the views barely overlap
                     del self.graph.edges[(a, b)], self.graph.edges[(b, a)]
         if self.cfg.global_iters > 0:
             self._solve(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
