@@ -265,10 +265,15 @@ class Tracker:
 
     def _probability(self, k: int, flow: np.ndarray, conf: np.ndarray) -> None:
         """P_k of keyframe k from its flow [h, w, 2] to the previous keyframe; the BA weight map on the grid."""
-        frame = self.kf_frames[k]
+        self._set_sampson(k, self._sampson_error(self.kf_frames[k], flow, conf), conf)
+
+    def _sampson_error(self, frame: int, flow: np.ndarray, conf: np.ndarray) -> np.ndarray:
+        """Per-pixel Sampson error [th, tw] (ingest pixels) of a flow under its robust fundamental matrix."""
         F = fundamental_from_flow(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, seed=frame)
         # Sampson error in ingest pixels, where sigma is defined
-        err = np.zeros(flow.shape[:2]) if F is None else dense_sampson(F, flow) * (self.W / self.tw)
+        return np.zeros(flow.shape[:2]) if F is None else dense_sampson(F, flow) * (self.W / self.tw)
+
+    def _set_sampson(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
         self.sampson[k] = (err, conf)
         self._set_probability(k, err, conf)
 
@@ -356,10 +361,12 @@ class Tracker:
         for m, fut_f, fut_b in self._older:   # flows started by `_keyframe_flows`
             self._add_link(m, k, fut_f.result(), fut_b.result(), "sequential")
         self._older = []
-        self._probability(k, back, conf_b)
+        # k's fundamental matrix runs on a worker while k's pose is fitted (which reads only older keyframes' P)
+        sampson = self.pool.submit(self._sampson_error, frame, back, conf_b)
         if k == 1:
             self._probability(0, f, conf)
         self._initialise(k, prior)
+        self._set_sampson(k, sampson.result(), conf_b)
         members = self._window_ba(k)
         if self.cfg.reprojection_cue:  # the newest members have new edges and the most changed depths and poses
             for m in members[-self.cfg.refresh_members:]:
