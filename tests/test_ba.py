@@ -235,3 +235,26 @@ def test_motion_cost_is_zero_at_the_true_pose_and_sums_its_sources():
                                torch.tensor([0]), torch.tensor([1]), CAM, False).uv[0]
     hand = (0.5 * 0.25 * torch.log1p((r * r).sum(-1) / 0.25)).sum()
     assert each[0] == pytest.approx(float(hand), rel=1e-9)
+
+
+def test_motion_problem_normal_equations_match_the_dense_ba_jacobians():
+    """The motion-only fit works on world points: its H and b equal those built from `reproject`'s
+    target Jacobians (the BA's own, checked against finite differences above), Cauchy weights included."""
+    from dlrecon.tracking.ba import MotionProblem, cauchy_weights
+    rays, poses, disps, _, _, _ = _scene(K=4)
+    src = torch.tensor([0, 1, 2])
+    targets = reproject(poses, disps, rays, src, torch.full((3,), 3), CAM, False).uv
+    g = torch.Generator().manual_seed(3)
+    targets = targets + 0.7 * torch.randn(targets.shape, generator=g, dtype=torch.float64)
+    w = torch.rand(3, rays.shape[0], generator=g, dtype=torch.float64)
+    w[0, :50] = 0.0   # dropped points change nothing
+    off = se3.exp(torch.tensor([0.02, -0.01, 0.01, 0.005, 0.0, -0.01], dtype=torch.float64)) @ poses[3]
+    H, b = MotionProblem(poses[src], disps[src], rays, CAM, targets, w).normal_equations(off, 0.5)
+    both = torch.cat([poses[src], off[None]])
+    rep = reproject(both, disps[src], rays, torch.arange(3), torch.full((3,), 3), CAM, jacobians="target")
+    r = targets - rep.uv
+    wc = w * cauchy_weights(r, 0.5)
+    J = rep.Jj.reshape(-1, 6)
+    wr = wc.reshape(-1).repeat_interleave(2)
+    torch.testing.assert_close(H, (J * wr[:, None]).T @ J, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(b, (J * wr[:, None]).T @ r.reshape(-1), rtol=1e-9, atol=1e-9)

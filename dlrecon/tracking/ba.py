@@ -328,56 +328,97 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
     return BAResult(poses, disps, log)
 
 
+class MotionProblem:
+    """Fitting one pose (world-to-camera [4, 4]) to M source keyframes' grid points seen in it.
+
+    src_poses [M, 4, 4], src_disps [M, P], targets [M, P, 2] (where each source pixel lands in the frame),
+    weights [M, P]. The source points are moved to world coordinates once, homogeneous (X, d) =
+    T_src^-1 [r, d]; each evaluation then only transforms them by the pose. Points of weight 0 are dropped.
+    """
+
+    def __init__(self, src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Tensor, cam: Camera,
+                 targets: torch.Tensor, weights: torch.Tensor):
+        inv = se3.inverse(src_poses)                                                     # camera-to-world
+        X = rays[None] @ inv[:, :3, :3].transpose(1, 2) + inv[:, None, :3, 3] * src_disps[..., None]   # [M, P, 3]
+        keep = ((weights > 0) & (src_disps > 0)).reshape(-1)
+        self.X, self.d = X.reshape(-1, 3)[keep], src_disps.reshape(-1)[keep]
+        self.target, self.w = targets.reshape(-1, 2)[keep], weights.reshape(-1)[keep]
+        self.cam = cam
+
+    def _project(self, T: torch.Tensor):
+        cam = self.cam
+        p = self.X @ T[:3, :3].T + T[:3, 3] * self.d[:, None]
+        z = p[:, 2]
+        valid = (z > 1e-6 * self.d) & (z > 0)
+        iz = 1.0 / torch.where(valid, z, torch.ones_like(z))
+        X, Y = p[:, 0] * iz, p[:, 1] * iz
+        r = torch.stack([self.target[:, 0] - (cam.fx * X + cam.cx), self.target[:, 1] - (cam.fy * Y + cam.cy)], -1)
+        valid = valid & torch.isfinite(r).all(-1)
+        r = torch.where(valid[:, None], r, torch.zeros_like(r))
+        return r, valid, X, Y, iz
+
+    def cost(self, T: torch.Tensor, width: float) -> tuple[float, float]:
+        """(robust Cauchy cost, weighted RMS residual in pixels) of pose T."""
+        r, valid, _, _, _ = self._project(T)
+        w = self.w * valid
+        s2 = (r * r).sum(-1)
+        cost = (0.5 * width * width) * (w * torch.log1p(s2 / (width * width))).sum()
+        rmse = torch.sqrt((w * s2).sum() / w.sum().clamp(min=1e-12))
+        return float(cost), float(rmse)
+
+    def normal_equations(self, T: torch.Tensor, width: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gauss-Newton H [6, 6] and b [6] for a left update exp(xi) T, with IRLS (Cauchy) weights."""
+        cam = self.cam
+        r, valid, X, Y, iz = self._project(T)
+        w = self.w * valid / (1.0 + (r * r).sum(-1) / (width * width))
+        diz, zero = self.d * iz, torch.zeros_like(X)
+        Ju = torch.stack([cam.fx * diz, zero, -cam.fx * diz * X, -cam.fx * X * Y, cam.fx * (1 + X * X), -cam.fx * Y], -1)
+        Jv = torch.stack([zero, cam.fy * diz, -cam.fy * diz * Y, -cam.fy * (1 + Y * Y), cam.fy * X * Y, cam.fy * X], -1)
+        wJu, wJv = Ju * w[:, None], Jv * w[:, None]
+        return wJu.T @ Ju + wJv.T @ Jv, wJu.T @ r[:, 0] + wJv.T @ r[:, 1]
+
+    def fit(self, init: torch.Tensor, iters: int = 10, width: float = 0.5, lam: float = 1e-4,
+            rel_tol: float = 1e-6, max_attempts: int = 6) -> tuple[torch.Tensor, float]:
+        """Levenberg-Marquardt from `init`; returns (pose, weighted RMS residual in pixels). Only steps that
+        lower the robust cost are taken, so the result is never worse than the start."""
+        T = init
+        cost, rmse = self.cost(T, width)
+        for _ in range(iters):
+            H, b = self.normal_equations(T, width)
+            accepted, gain = False, 0.0
+            for _attempt in range(max_attempts):
+                sol = _solve_spd(H + torch.diag(lam * torch.diagonal(H) + 1e-9), b)
+                if sol is None or not torch.isfinite(sol).all():
+                    lam *= 10
+                    continue
+                cand = se3.exp(sol) @ T
+                new_cost, new_rmse = self.cost(cand, width)
+                if new_cost <= cost:
+                    gain = cost - new_cost
+                    T, cost, rmse, accepted = cand, new_cost, new_rmse, True
+                    lam = max(lam / 3, 1e-7)
+                    break
+                lam *= 4
+            if not accepted or gain <= rel_tol * max(cost, 1e-300):
+                break
+        return T, rmse
+
+
 def motion_only(src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Tensor, cam: Camera,
                 targets: torch.Tensor, weights: torch.Tensor, init: torch.Tensor, iters: int = 10,
                 width: float = 0.5, lam: float = 1e-4, rel_tol: float = 1e-6,
                 max_attempts: int = 6) -> tuple[torch.Tensor, float]:
-    """One pose (world-to-camera [4, 4]) from M source keyframes' grid points seen in it.
+    """One pose (world-to-camera [4, 4]) from M source keyframes' grid points seen in it (`MotionProblem`).
 
     src_poses [M, 4, 4], src_disps [M, P], targets [M, P, 2] (where each source pixel lands in the
     frame), weights [M, P]. Returns (pose, weighted RMS residual in pixels).
     """
-    M, P = src_disps.shape
-    poses = torch.cat([src_poses, init[None]], 0)
-    disps = torch.cat([src_disps, torch.ones(1, P, dtype=src_disps.dtype)], 0)
-    ii = torch.arange(M)
-    jj = torch.full((M,), M)
-    cost, rmse = _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, None, None)
-    for _ in range(iters):
-        rep = reproject(poses, disps, rays, ii, jj, cam, jacobians="target")
-        r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
-        w = weights * rep.valid * cauchy_weights(r, width)
-        J = torch.where(rep.valid[..., None, None], rep.Jj, 0).reshape(-1, 6)
-        wJ = J * w.reshape(-1).repeat_interleave(2)[:, None]
-        H = wJ.T @ J
-        b = wJ.T @ r.reshape(-1)
-        accepted, gain = False, 0.0
-        for _attempt in range(max_attempts):
-            Hd = H + torch.diag(lam * torch.diagonal(H) + 1e-9)
-            sol = _solve_spd(Hd, b)
-            if sol is None or not torch.isfinite(sol).all():
-                lam *= 10
-                continue
-            cand = poses.clone()
-            cand[M] = se3.exp(sol) @ poses[M]
-            new_cost, new_rmse = _total_cost(cand, disps, rays, ii, jj, cam, targets, weights, width, None, None)
-            if new_cost <= cost:
-                gain = cost - new_cost
-                poses, cost, rmse, accepted = cand, new_cost, new_rmse, True
-                lam = max(lam / 3, 1e-7)
-                break
-            lam *= 4
-        if not accepted or gain <= rel_tol * max(cost, 1e-300):
-            break
-    return poses[M], rmse
+    problem = MotionProblem(src_poses, src_disps, rays, cam, targets, weights)
+    return problem.fit(init, iters, width, lam, rel_tol, max_attempts)
 
 
 def motion_cost(src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Tensor, cam: Camera,
                 targets: torch.Tensor, weights: torch.Tensor, pose: torch.Tensor, width: float) -> float:
     """The robust (Cauchy, width c pixels) cost of M source keyframes' grid points (poses [M, 4, 4], inverse
     depths [M, P]) landing at targets [M, P, 2] with weights [M, P] in a frame of world-to-camera pose [4, 4]."""
-    M, P = src_disps.shape
-    poses = torch.cat([src_poses, pose[None]], 0)
-    disps = torch.cat([src_disps, torch.ones(1, P, dtype=src_disps.dtype)], 0)
-    ii, jj = torch.arange(M), torch.full((M,), M)
-    return _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, None, None)[0]
+    return MotionProblem(src_poses, src_disps, rays, cam, targets, weights).cost(pose, width)[0]

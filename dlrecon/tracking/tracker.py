@@ -38,7 +38,7 @@ from dlrecon.geometry.epipolar import (dense_sampson, fundamental_from_flow, rel
                                        triangulate_inverse_depth)
 from dlrecon.io.frames import working_size
 from dlrecon.probability.pixel import aggregate_objects, chi2_probability
-from dlrecon.tracking.ba import (Camera, DepthPrior, ScaleGauge, bundle_adjust, motion_cost, motion_only,
+from dlrecon.tracking.ba import (Camera, DepthPrior, MotionProblem, ScaleGauge, bundle_adjust, motion_only,
                                  rigid_residual)
 from dlrecon.tracking.filler import interpolated_world_to_cam
 from dlrecon.tracking.graph import Edge, KeyframeGraph, proximity_pairs
@@ -428,17 +428,16 @@ class Tracker:
         poses, disps = torch.stack([self.poses[j] for j in src]), torch.stack([self.disps[j] for j in src])
         targets = torch.from_numpy(np.stack([e.target for e in edges]))
         weights = torch.from_numpy(np.stack([e.confidence * weight_of[j] for j, e in zip(src, edges)]))
+        problem = MotionProblem(poses, disps, self.rays, self.camera, targets, weights)
         best, best_cost = None, float("inf")
         for start in self._pose_starts(k):
-            T, _ = motion_only(poses, disps, self.rays, self.camera, targets, weights, start, iters=5,
-                               width=self.cfg.init_width)
+            T, _ = problem.fit(start, iters=5, width=self.cfg.init_width)
             # compared under the wide loss: under the narrow one every pixel off by a step's parallax counts
             # about the same, so the longer baselines could not outvote a collapsed translation
-            cost = motion_cost(poses, disps, self.rays, self.camera, targets, weights, T, self.cfg.init_width)
+            cost = problem.cost(T, self.cfg.init_width)[0]
             if cost < best_cost:
                 best, best_cost = T, cost
-        T, _ = motion_only(poses, disps, self.rays, self.camera, targets, weights, best, iters=10,
-                           width=self.cfg.cauchy_width)
+        T, _ = problem.fit(best, iters=10, width=self.cfg.cauchy_width)
         return T
 
     # ----- bundle adjustment
