@@ -95,6 +95,15 @@ def test_converges_to_ground_truth_from_perturbed_start(with_prior):
     assert (res.poses - poses).abs().max() < 1e-4
     assert (res.disps - disps).abs().max() < 1e-4
     assert all(e["cost"] <= prev["cost"] for prev, e in zip(res.log, res.log[1:]))
+    assert res.poses.dtype == res.disps.dtype == torch.float64
+    # the float32 per-pixel work against its float64 twin: the same steps to within float32 rounding
+    twin = bundle_adjust(init_p, init_d, rays, CAM, ii, jj, targets, weights, fixed, iters=3, width=0.5,
+                         prior=prior, gauge=gauge, work_dtype=torch.float64)
+    low = bundle_adjust(init_p, init_d, rays, CAM, ii, jj, targets, weights, fixed, iters=3, width=0.5,
+                        prior=prior, gauge=gauge)
+    assert (twin.poses - init_p).abs().max() > 1e-3          # three steps move the poses ...
+    assert (low.poses - twin.poses).abs().max() < 1e-5       # ... and the two precisions agree on them
+    assert [e["cost"] for e in low.log] == pytest.approx([e["cost"] for e in twin.log], rel=1e-2, abs=1e-5)
 
 
 def test_a_short_first_baseline_is_undone_when_the_longest_baseline_holds_the_scale():

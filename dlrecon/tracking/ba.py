@@ -65,9 +65,9 @@ def reproject(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, ii: 
     poses: [K, 4, 4] world-to-camera. Jacobians are for left updates exp(xi) T and d + delta: all three
     with True, none with False, only Jj with "target" (motion-only fits), only Jd with "depth".
     """
-    T_ji = poses[jj] @ se3.inverse(poses[ii])                       # [E, 4, 4]
-    R, t = T_ji[:, :3, :3], T_ji[:, :3, 3]                           # [E, 3, 3], [E, 3]
+    T_ji = poses[jj] @ se3.inverse(poses[ii])                       # [E, 4, 4] (in the poses' dtype)
     d = disps[ii]                                                    # [E, P]
+    R, t = T_ji[:, :3, :3].to(d.dtype), T_ji[:, :3, 3].to(d.dtype)   # [E, 3, 3], [E, 3] in the depths' dtype
     p = rays[None] @ R.transpose(1, 2) + t[:, None] * d[..., None]   # [E, P, 3] homogeneous point in j
     x, y, z = p.unbind(-1)
     valid = (z > 1e-6 * d.abs().clamp(min=1e-9)) & (z > 0) & (d > 0)
@@ -88,7 +88,7 @@ def reproject(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, ii: 
     if jacobians == "target":
         return out
     # p = T_ji exp(-xi_i) [r; d] = exp(-Ad(T_ji) xi_i) p  ->  J_i = -J_j Ad(T_ji)
-    out.Ji = (out.Jj.reshape(len(ii), -1, 6) @ -se3.adjoint(T_ji)).reshape(out.Jj.shape)
+    out.Ji = (out.Jj.reshape(len(ii), -1, 6) @ -se3.adjoint(T_ji).to(d.dtype)).reshape(out.Jj.shape)
     out.Jd = _depth_jacobian(cam, iz, X, Y, t)
     return out
 
@@ -131,7 +131,7 @@ def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor,
 def cauchy_cost(r: torch.Tensor, w: torch.Tensor, width: float) -> torch.Tensor:
     """sum w c^2 / 2 log(1 + |r|^2 / c^2) over residuals r [..., 2] (pixels) with weights w [...]."""
     s2 = (r * r).sum(-1)
-    return (w * (0.5 * width * width) * torch.log1p(s2 / (width * width))).sum()
+    return (w * (0.5 * width * width) * torch.log1p(s2 / (width * width))).sum(dtype=torch.float64)
 
 
 def cauchy_weights(r: torch.Tensor, width: float) -> torch.Tensor:
@@ -215,10 +215,10 @@ def _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior,
     w = weights * rep.valid
     cost = cauchy_cost(r, w, width)
     if prior is not None:
-        cost = cost + prior.weight * (prior.mask * (disps - prior.inv_depth) ** 2).sum()
+        cost = cost + prior.weight * (prior.mask * (disps - prior.inv_depth) ** 2).sum(dtype=torch.float64)
     if gauge is not None:
         cost = cost + gauge.weight * (poses[gauge.index, :3, 3].norm() - gauge.norm) ** 2
-    rmse = torch.sqrt((w * (r * r).sum(-1)).sum() / w.sum().clamp(min=1e-12))
+    rmse = torch.sqrt((w * (r * r).sum(-1)).sum(dtype=torch.float64) / w.sum(dtype=torch.float64).clamp(min=1e-12))
     return float(cost), float(rmse)
 
 
@@ -226,20 +226,27 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
                   ii: torch.Tensor, jj: torch.Tensor, targets: torch.Tensor, weights: torch.Tensor,
                   fixed: torch.Tensor, iters: int = 8, width: float = 0.5, prior: Optional[DepthPrior] = None,
                   gauge: Optional[ScaleGauge] = None, lam: float = 1e-4, min_disp: float = 1e-6,
-                  rel_tol: float = 1e-6, max_attempts: int = 6) -> BAResult:
+                  rel_tol: float = 1e-6, max_attempts: int = 6, work_dtype: torch.dtype = torch.float32) -> BAResult:
     """Levenberg-Marquardt on poses [K, 4, 4] (world-to-camera) and inverse depths disps [K, P].
 
     Edges ii, jj [E] (long), flow targets [E, P, 2] (pixels) for ii's grid pixels (rays [P, 3]) in jj,
     weights [E, P] >= 0; fixed [K] bool marks poses held constant (their depths still move).
     A failed Cholesky or a step that raises the cost raises the damping and tries again (up to
     `max_attempts` times); iterations stop early when the cost falls by less than `rel_tol` (relative).
+    Poses, the pose system and its solve, and every cost stay in the poses' dtype (float64); the per-pixel
+    work (projections, Jacobians, the depth block, the Schur products) runs in `work_dtype`: float32 halves
+    its memory traffic, float64 gives the full-precision twin (the tests compare the two).
     """
     K, P = disps.shape
     E = len(ii)
     assert poses.shape == (K, 4, 4), f"poses: expected [{K}, 4, 4], got {tuple(poses.shape)}"
     assert rays.shape == (P, 3), f"rays: expected [{P}, 3], got {tuple(rays.shape)}"
     assert targets.shape == (E, P, 2) and weights.shape == (E, P), "targets [E, P, 2] and weights [E, P]"
-    poses, disps = poses.clone(), disps.clone()
+    f64 = poses.dtype
+    poses, disps = poses.clone(), disps.to(work_dtype, copy=True)
+    rays, targets, weights = rays.to(work_dtype), targets.to(work_dtype), weights.to(work_dtype)
+    if prior is not None:
+        prior = DepthPrior(prior.inv_depth.to(work_dtype), prior.mask.to(work_dtype), prior.weight)
     free = torch.nonzero(~fixed)[:, 0]
     nfree = len(free)
     layout = Schur.layout(ii, jj, K)
@@ -259,18 +266,18 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
         wJi, wJj, wJd = Ji * w[..., None, None], Jj * w[..., None, None], Jd * w[..., None]
 
         # ---- normal equations: pose block B [K, K, 6, 6], gradient v [K, 6]
-        B = torch.zeros(K * K, 6, 6, dtype=poses.dtype)
-        B.index_add_(0, ii * K + ii, flat(wJi).transpose(1, 2) @ flat(Ji))
-        B.index_add_(0, ii * K + jj, flat(wJi).transpose(1, 2) @ flat(Jj))
-        B.index_add_(0, jj * K + ii, flat(wJj).transpose(1, 2) @ flat(Ji))
-        B.index_add_(0, jj * K + jj, flat(wJj).transpose(1, 2) @ flat(Jj))
-        v = torch.zeros(K, 6, dtype=poses.dtype)
-        v.index_add_(0, ii, (flat(wJi).transpose(1, 2) @ r.reshape(E, P * 2, 1))[..., 0])
-        v.index_add_(0, jj, (flat(wJj).transpose(1, 2) @ r.reshape(E, P * 2, 1))[..., 0])
+        B = torch.zeros(K * K, 6, 6, dtype=f64)
+        B.index_add_(0, ii * K + ii, (flat(wJi).transpose(1, 2) @ flat(Ji)).to(f64))
+        B.index_add_(0, ii * K + jj, (flat(wJi).transpose(1, 2) @ flat(Jj)).to(f64))
+        B.index_add_(0, jj * K + ii, (flat(wJj).transpose(1, 2) @ flat(Ji)).to(f64))
+        B.index_add_(0, jj * K + jj, (flat(wJj).transpose(1, 2) @ flat(Jj)).to(f64))
+        v = torch.zeros(K, 6, dtype=f64)
+        v.index_add_(0, ii, (flat(wJi).transpose(1, 2) @ r.reshape(E, P * 2, 1))[..., 0].to(f64))
+        v.index_add_(0, jj, (flat(wJj).transpose(1, 2) @ r.reshape(E, P * 2, 1))[..., 0].to(f64))
         # depth block C [K, P] (diagonal), its gradient g [K, P], coupling E in slots Y [K, S, P, 6]
-        C = torch.zeros(K, P, dtype=poses.dtype).index_add_(0, ii, _dot2(wJd, Jd))
-        g = torch.zeros(K, P, dtype=poses.dtype).index_add_(0, ii, _dot2(wJd, r))
-        Y = torch.zeros(K, S, P, 6, dtype=poses.dtype)
+        C = torch.zeros(K, P, dtype=work_dtype).index_add_(0, ii, _dot2(wJd, Jd))
+        g = torch.zeros(K, P, dtype=work_dtype).index_add_(0, ii, _dot2(wJd, r))
+        Y = torch.zeros(K, S, P, 6, dtype=work_dtype)
         Y[:, 0].index_add_(0, ii, _rows_dot(wJi, Jd))
         Y[ii, layout.edge_slot] = _rows_dot(wJj, Jd)
         Yp = Y.permute(0, 2, 1, 3).reshape(K, P, S * 6)                           # [K, P, 6S]
@@ -295,21 +302,21 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
             M = (Yp * Cinv[..., None]).transpose(1, 2) @ Yp                       # [K, 6S, 6S]  E C^-1 E^T
             M = M.view(K, S, 6, S, 6).permute(0, 1, 3, 2, 4)                       # [K, S, S, 6, 6]
             pair = layout.slot_pose[:, :, None] * (K + 1) + layout.slot_pose[:, None, :]
-            reduced = torch.zeros((K + 1) * (K + 1), 6, 6, dtype=poses.dtype)
-            reduced.index_add_(0, pair.reshape(-1), M.reshape(-1, 6, 6))
+            reduced = torch.zeros((K + 1) * (K + 1), 6, 6, dtype=f64)
+            reduced.index_add_(0, pair.reshape(-1), M.reshape(-1, 6, 6).to(f64))
             reduced = reduced.view(K + 1, K + 1, 6, 6)[:K, :K]
-            rhs_c = torch.zeros(K + 1, 6, dtype=poses.dtype)
-            rhs_c.index_add_(0, layout.slot_pose.reshape(-1), ((Cinv * g)[:, None, :] @ Yp).reshape(-1, 6))
+            rhs_c = torch.zeros(K + 1, 6, dtype=f64)
+            rhs_c.index_add_(0, layout.slot_pose.reshape(-1), ((Cinv * g)[:, None, :] @ Yp).reshape(-1, 6).to(f64))
             Sm = (Bd - reduced)[free][:, free].permute(0, 2, 1, 3).reshape(nfree * 6, nfree * 6)
             rhs = (v - rhs_c[:K])[free].reshape(-1)
-            xi = torch.zeros(K + 1, 6, dtype=poses.dtype)
+            xi = torch.zeros(K + 1, 6, dtype=f64)
             if nfree:
                 sol = _solve_spd(Sm, rhs)
                 if sol is None or not torch.isfinite(sol).all():
                     lam *= 10
                     continue
                 xi[free] = sol.view(nfree, 6)
-            delta = Cinv * (g - (Yp @ xi[layout.slot_pose].reshape(K, S * 6, 1))[..., 0])   # [K, P]
+            delta = Cinv * (g - (Yp @ xi[layout.slot_pose].reshape(K, S * 6, 1).to(work_dtype))[..., 0])   # [K, P]
 
             new_poses = poses.clone()
             new_poses[free] = se3.exp(xi[free]) @ poses[free]
@@ -325,7 +332,7 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
         log.append({"iter": it, "cost": cost, "rmse": rmse, "lambda": lam, "accepted": accepted})
         if not accepted or gain <= rel_tol * max(cost, 1e-300):
             break
-    return BAResult(poses, disps, log)
+    return BAResult(poses, disps.to(f64), log)
 
 
 class MotionProblem:
