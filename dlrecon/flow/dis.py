@@ -24,12 +24,26 @@ def to_gray(rgb: np.ndarray) -> np.ndarray:
     return rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
 
+_GRIDS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _pixel_grid(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    """(xs, ys) float32 [H, W] pixel coordinates, made once per image size (read-only)."""
+    grid = _GRIDS.get((H, W))
+    if grid is None:
+        ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+        xs.flags.writeable = ys.flags.writeable = False
+        grid = _GRIDS[(H, W)] = (xs, ys)
+    return grid
+
+
 def warp(field: np.ndarray, flow: np.ndarray) -> np.ndarray:
     """Sample `field` [H, W, C] at x + flow(x) (bilinear; outside the image -> NaN)."""
     H, W = flow.shape[:2]
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    xs, ys = _pixel_grid(H, W)
     mx, my = xs + flow[..., 0], ys + flow[..., 1]
-    out = cv2.remap(field.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    out = cv2.remap(field.astype(np.float32, copy=False), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=np.nan)
     inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
     out = out.reshape(H, W, -1)
     out[~inside] = np.nan
@@ -42,9 +56,11 @@ def forward_backward_confidence(forward: np.ndarray, backward: np.ndarray, tau: 
     forward, backward: [H, W, 2] pixels (image 1 -> 2 and 2 -> 1); tau in pixels.
     """
     back = warp(backward, forward)
-    err2 = np.sum((forward + back) ** 2, -1)
-    conf = np.exp(-err2 / (2 * tau * tau))
-    return np.where(np.isfinite(conf), conf, 0.0).astype(np.float32)
+    d = forward + back
+    err2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
+    conf = np.exp(err2 * np.float32(-0.5 / (tau * tau)))
+    conf[~np.isfinite(conf)] = 0.0
+    return conf.astype(np.float32, copy=False)
 
 
 def photometric_confidence(gray1: np.ndarray, gray2: np.ndarray, flow: np.ndarray, tau: float) -> np.ndarray:

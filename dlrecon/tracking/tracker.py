@@ -22,6 +22,7 @@ first keyframe's camera, in metres when the depth prior was used, else with |t| 
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
@@ -119,6 +120,10 @@ class Tracker:
         self._grays: dict[int, np.ndarray] = {}      # grey images of the frames the flow workers read ahead
         self._ahead: dict[int, Future] = {}           # frame -> (flow, confidence) from the last keyframe, started early
         self._older: list[tuple[int, Future, Future]] = []   # a new keyframe's flows to and from older keyframes
+        self._lock = threading.Lock()                 # guards the read-ahead's guesses below
+        self._generation = 0                          # bumped by each new keyframe: older read-ahead guesses are void
+        self._decided: dict[int, bool] = {}           # frame -> the read-ahead's guess "keyframe"
+        self._guessed: dict[int, dict] = {}           # frame -> the keyframe flows started for it on that guess
         self.selector = KeyframeSelector(cfg.keyframe_flow, cfg.keyframe_max_gap, cfg.keyframe_min_confident)
         self.graph = KeyframeGraph()
         self.kf_frames: list[int] = []
@@ -179,8 +184,8 @@ class Tracker:
     def _run(self) -> TrackResult:
         for t in self.progress(range(self.inputs.count), self.inputs.count, "track"):
             gray = self._gray_cached(t)
-            for old in [f for f in self._grays if f <= t]:
-                del self._grays[old]
+            for old in [f for f in list(self._grays) if f <= t]:   # workers may add frames meanwhile
+                self._grays.pop(old, None)
             if t == 0:
                 self._prefetch(t, gray)
                 self._add_keyframe(t, gray, None)
@@ -191,7 +196,7 @@ class Tracker:
             self.links[t] = [(last, self.grid.targets(f), self.grid.pool(conf))]
             if self.selector.is_keyframe(t, self.kf_frames[last], flow_magnitude(f, conf * self._static_share(last)),
                                          confident_fraction(conf)):
-                pair = self._keyframe_flows(last, gray, f)
+                pair = self._keyframe_flows(last, t, gray, f)
                 self._prefetch(t, gray)   # the next frames' flows to this keyframe run during its BA
                 self._add_keyframe(t, gray, pair)
             else:
@@ -216,24 +221,76 @@ class Tracker:
         return f, photometric_confidence(ref, gray, f, self.cfg.photo_tau)
 
     def _prefetch(self, frame: int, gray: np.ndarray) -> None:
-        """Once `frame` is a keyframe, the flows from it to the next `FLOW_AHEAD` frames start on the
-        workers; a flow whose frame later finds a newer keyframe before it is dropped."""
-        for fut in self._ahead.values():
-            fut.cancel()
-        last = min(self.inputs.count, frame + 1 + min(FLOW_AHEAD, self.cfg.keyframe_max_gap))
-        self._ahead = {t: self.pool.submit(self._frame_flow, gray, t) for t in range(frame + 1, last)}
+        """Once `frame` is a keyframe (ordinal len(kf_frames), not yet appended), the flows from it to the
+        next `FLOW_AHEAD` frames start on the workers, and so do, once those flows say which frame will
+        likely be the next keyframe, that frame's keyframe flows (`_guess_next`). Whatever the main loop
+        does not use is dropped: the flows are the same either way, only their timing changes."""
+        with self._lock:
+            self._generation += 1
+            for fut in self._ahead.values():
+                fut.cancel()
+            for job in self._guessed.values():
+                for fut in job["futures"]:
+                    fut.cancel()
+            self._guessed, self._decided, self._ahead = {}, {}, {}
+            if self.pool.executor is None:   # no workers: nothing would run ahead, every flow is made when needed
+                return
+            last = min(self.inputs.count, frame + 1 + min(FLOW_AHEAD, self.cfg.keyframe_max_gap))
+            k = len(self.kf_frames)
+            self._ahead = {t: self.pool.submit(self._ahead_task, self._generation, k, frame, gray, t)
+                           for t in range(frame + 1, last)}
 
-    def _keyframe_flows(self, last: int, gray: np.ndarray, f: np.ndarray):
-        """Every flow a new keyframe needs, computed together on the workers: to and from the last keyframe
-        at `edge_flow_preset` (with forward-backward confidences), both ways to the `graph_previous` - 1
-        keyframes before that, and from the new keyframe to each frame since the last one (`_link_pending`)."""
-        edge, tau = self.cfg.edge_flow_preset, self.cfg.fb_tau
-        fwd = self.pool.submit_flow(edge, self.kf_gray[last], gray) if edge != self.cfg.flow_preset else None
-        bwd = self.pool.submit_flow(edge, gray, self.kf_gray[last])
+    def _ahead_task(self, generation: int, k: int, frame: int, gray: np.ndarray, t: int):
+        """A read-ahead flow from keyframe k (at `frame`) to frame t, then the guess whether t comes next."""
+        f, conf = self._frame_flow(gray, t)
+        prob = self.result_prob.get(frame) if self.cfg.use_probability else None   # P_k may not be there yet
+        share = 1.0 if prob is None else 1.0 - cv2.resize(prob, (self.tw, self.th), interpolation=cv2.INTER_AREA)
+        is_kf = self.selector.is_keyframe(t, frame, flow_magnitude(f, conf * share), confident_fraction(conf))
+        with self._lock:
+            if generation == self._generation:
+                self._decided[t] = is_kf
+                self._guess_next(k, frame, gray)
+        return f, conf
+
+    def _guess_next(self, k: int, frame: int, gray: np.ndarray) -> None:
+        """(under the lock) The first read-ahead frame whose guess says keyframe, after frames that all
+        said no, gets its keyframe flows started (those `_keyframe_flows` would start)."""
+        for t in range(frame + 1, frame + 1 + FLOW_AHEAD):
+            if t not in self._decided:
+                return
+            if self._decided[t]:
+                if t not in self._guessed:
+                    self._guessed[t] = self._start_keyframe_flows(k, gray, self._gray_cached(t),
+                                                                  [(u, self._gray_cached(u)) for u in range(frame + 1, t)])
+                return
+
+    def _start_keyframe_flows(self, last: int, ref: np.ndarray, gray: np.ndarray, pending: list) -> dict:
+        """Submit the flows a new keyframe (grey image `gray`) needs when keyframe `last` (grey `ref`) was
+        the last one and `pending` [(frame, grey)] came between."""
+        edge = self.cfg.edge_flow_preset
+        job = {"fwd": self.pool.submit_flow(edge, ref, gray) if edge != self.cfg.flow_preset else None,
+               "bwd": self.pool.submit_flow(edge, gray, ref)}
         older = [m for m in range(last - 1, last - self.cfg.graph_previous, -1) if m >= 0]
-        self._older = [(m, self.pool.submit_flow(edge, self.kf_gray[m], gray), self.pool.submit_flow(edge, gray, self.kf_gray[m]))
-                       for m in older]
-        pending = [(t, self.pool.submit_flow(self.cfg.flow_preset, gray, g), g) for t, g in self.pending]
+        job["older"] = [(m, self.pool.submit_flow(edge, self.kf_gray[m], gray), self.pool.submit_flow(edge, gray, self.kf_gray[m]))
+                        for m in older]
+        job["pending"] = [(t, self.pool.submit_flow(self.cfg.flow_preset, gray, g), g) for t, g in pending]
+        job["futures"] = [f for f in (job["fwd"], job["bwd"]) if f is not None] + \
+            [f for _, a, b in job["older"] for f in (a, b)] + [f for _, f, _ in job["pending"]]
+        return job
+
+    def _keyframe_flows(self, last: int, frame: int, gray: np.ndarray, f: np.ndarray):
+        """Every flow a new keyframe needs, computed together on the workers (or already started by the
+        read-ahead's guess): to and from the last keyframe at `edge_flow_preset` (with forward-backward
+        confidences), both ways to the `graph_previous` - 1 keyframes before that, and from the new keyframe
+        to each frame since the last one (those frames are filled in from both keyframes around them)."""
+        tau = self.cfg.fb_tau
+        with self._lock:
+            job = self._guessed.pop(frame, None)
+            if job is not None and [t for t, _, _ in job["pending"]] != [t for t, _ in self.pending]:
+                job = None
+        if job is None:
+            job = self._start_keyframe_flows(last, self.kf_gray[last], gray, self.pending)
+        fwd, bwd, self._older, pending = job["fwd"], job["bwd"], job["older"], job["pending"]
         nxt = len(self.kf_frames)
         for t, fut, g in pending:  # the frames since the last keyframe are filled in from both keyframes around them
             fp = fut.result()
