@@ -265,5 +265,10 @@ def test_motion_problem_normal_equations_match_the_dense_ba_jacobians():
     wc = w * cauchy_weights(r, 0.5)
     J = rep.Jj.reshape(-1, 6)
     wr = wc.reshape(-1).repeat_interleave(2)
-    torch.testing.assert_close(H, (J * wr[:, None]).T @ J, rtol=1e-9, atol=1e-9)
-    torch.testing.assert_close(b, (J * wr[:, None]).T @ r.reshape(-1), rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(torch.from_numpy(H), (J * wr[:, None]).T @ J, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(torch.from_numpy(b), (J * wr[:, None]).T @ r.reshape(-1), rtol=1e-9, atol=1e-9)
+    # and its one-twist exp is the torch module's
+    from dlrecon.tracking.ba import _exp_single
+    for xi in ([0.1, -0.2, 0.3, 0.4, -0.5, 0.6], [0.1, 0.0, 0.0, 1e-5, 0.0, -2e-5]):
+        xi = torch.tensor(xi, dtype=torch.float64)
+        torch.testing.assert_close(torch.from_numpy(_exp_single(xi.numpy())), se3.exp(xi), rtol=0, atol=1e-14)

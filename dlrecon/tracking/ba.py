@@ -20,8 +20,10 @@ so memory grows with edges x pixels, never keyframes^2 x pixels.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import math
 from typing import Optional
 
+import numpy as np
 import torch
 
 from dlrecon.geometry import se3
@@ -335,12 +337,32 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
     return BAResult(poses, disps.to(f64), log)
 
 
+def _exp_single(xi: np.ndarray) -> np.ndarray:
+    """se3.exp for one tangent vector [6] in numpy (the same formulas and series; a motion-only fit takes
+    one per LM attempt, where torch's per-call overhead would cost more than the arithmetic)."""
+    rho, phi = xi[:3], xi[3:]
+    t = math.sqrt(float(phi @ phi))
+    if t < se3._SMALL:
+        t2 = t * t
+        a, b, c = 1 - t2 / 6, 0.5 - t2 / 24, 1 / 6 - t2 / 120
+    else:
+        a, b, c = math.sin(t) / t, (1 - math.cos(t)) / (t * t), (t - math.sin(t)) / (t * t * t)
+    W = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    W2 = W @ W
+    T = np.eye(4)
+    T[:3, :3] += a * W + b * W2
+    T[:3, 3] = (np.eye(3) + b * W + c * W2) @ rho
+    return T
+
+
 class MotionProblem:
     """Fitting one pose (world-to-camera [4, 4]) to M source keyframes' grid points seen in it.
 
     src_poses [M, 4, 4], src_disps [M, P], targets [M, P, 2] (where each source pixel lands in the frame),
-    weights [M, P]. The source points are moved to world coordinates once, homogeneous (X, d) =
-    T_src^-1 [r, d]; each evaluation then only transforms them by the pose. Points of weight 0 are dropped.
+    weights [M, P] (torch, float64). The source points are moved to world coordinates once, homogeneous
+    (X, d) = T_src^-1 [r, d]; each evaluation then only transforms them by the pose. Points of weight 0
+    are dropped. The arithmetic is numpy float64: a few thousand points, where torch's per-call overhead
+    outweighed the work (the same equations as the dense BA's target Jacobians; tested against them).
     """
 
     def __init__(self, src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Tensor, cam: Camera,
@@ -348,57 +370,70 @@ class MotionProblem:
         inv = se3.inverse(src_poses)                                                     # camera-to-world
         X = rays[None] @ inv[:, :3, :3].transpose(1, 2) + inv[:, None, :3, 3] * src_disps[..., None]   # [M, P, 3]
         keep = ((weights > 0) & (src_disps > 0)).reshape(-1)
-        self.X, self.d = X.reshape(-1, 3)[keep], src_disps.reshape(-1)[keep]
-        self.target, self.w = targets.reshape(-1, 2)[keep], weights.reshape(-1)[keep]
+        self.X = np.ascontiguousarray(X.reshape(-1, 3)[keep].numpy(), np.float64)
+        self.d = src_disps.reshape(-1)[keep].numpy().astype(np.float64)
+        target = targets.reshape(-1, 2)[keep].numpy()
+        self.tu, self.tv = target[:, 0].astype(np.float64), target[:, 1].astype(np.float64)
+        self.w = weights.reshape(-1)[keep].numpy().astype(np.float64)
         self.cam = cam
 
-    def _project(self, T: torch.Tensor):
+    def _project(self, T: np.ndarray):
         cam = self.cam
-        p = self.X @ T[:3, :3].T + T[:3, 3] * self.d[:, None]
+        p = self.X @ T[:3, :3].T + np.outer(self.d, T[:3, 3])
         z = p[:, 2]
         valid = (z > 1e-6 * self.d) & (z > 0)
-        iz = 1.0 / torch.where(valid, z, torch.ones_like(z))
+        iz = 1.0 / np.where(valid, z, 1.0)
         X, Y = p[:, 0] * iz, p[:, 1] * iz
-        r = torch.stack([self.target[:, 0] - (cam.fx * X + cam.cx), self.target[:, 1] - (cam.fy * Y + cam.cy)], -1)
-        valid = valid & torch.isfinite(r).all(-1)
-        r = torch.where(valid[:, None], r, torch.zeros_like(r))
-        return r, valid, X, Y, iz
+        ru, rv = self.tu - (cam.fx * X + cam.cx), self.tv - (cam.fy * Y + cam.cy)
+        valid &= np.isfinite(ru) & np.isfinite(rv)
+        if not valid.all():
+            ru, rv = np.where(valid, ru, 0.0), np.where(valid, rv, 0.0)
+        return ru, rv, valid, X, Y, iz
 
-    def cost(self, T: torch.Tensor, width: float) -> tuple[float, float]:
+    def cost(self, T: torch.Tensor | np.ndarray, width: float) -> tuple[float, float]:
         """(robust Cauchy cost, weighted RMS residual in pixels) of pose T."""
-        r, valid, _, _, _ = self._project(T)
+        ru, rv, valid, _, _, _ = self._project(np.asarray(T, np.float64))
         w = self.w * valid
-        s2 = (r * r).sum(-1)
-        cost = (0.5 * width * width) * (w * torch.log1p(s2 / (width * width))).sum()
-        rmse = torch.sqrt((w * s2).sum() / w.sum().clamp(min=1e-12))
-        return float(cost), float(rmse)
+        s2 = ru * ru + rv * rv
+        cost = (0.5 * width * width) * float(w @ np.log1p(s2 / (width * width)))
+        rmse = math.sqrt(float(w @ s2) / max(float(w.sum()), 1e-12))
+        return cost, rmse
 
-    def normal_equations(self, T: torch.Tensor, width: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def normal_equations(self, T: torch.Tensor | np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
         """Gauss-Newton H [6, 6] and b [6] for a left update exp(xi) T, with IRLS (Cauchy) weights."""
-        cam = self.cam
-        r, valid, X, Y, iz = self._project(T)
-        w = self.w * valid / (1.0 + (r * r).sum(-1) / (width * width))
-        diz, zero = self.d * iz, torch.zeros_like(X)
-        Ju = torch.stack([cam.fx * diz, zero, -cam.fx * diz * X, -cam.fx * X * Y, cam.fx * (1 + X * X), -cam.fx * Y], -1)
-        Jv = torch.stack([zero, cam.fy * diz, -cam.fy * diz * Y, -cam.fy * (1 + Y * Y), cam.fy * X * Y, cam.fy * X], -1)
+        fx, fy = self.cam.fx, self.cam.fy
+        ru, rv, valid, X, Y, iz = self._project(np.asarray(T, np.float64))
+        w = self.w * valid / (1.0 + (ru * ru + rv * rv) / (width * width))
+        diz, XY = self.d * iz, X * Y
+        N = len(w)
+        Ju, Jv = np.empty((N, 6)), np.empty((N, 6))
+        Ju[:, 0], Ju[:, 1], Ju[:, 2] = fx * diz, 0.0, -fx * diz * X
+        Ju[:, 3], Ju[:, 4], Ju[:, 5] = -fx * XY, fx * (1 + X * X), -fx * Y
+        Jv[:, 0], Jv[:, 1], Jv[:, 2] = 0.0, fy * diz, -fy * diz * Y
+        Jv[:, 3], Jv[:, 4], Jv[:, 5] = -fy * (1 + Y * Y), fy * XY, fy * X
         wJu, wJv = Ju * w[:, None], Jv * w[:, None]
-        return wJu.T @ Ju + wJv.T @ Jv, wJu.T @ r[:, 0] + wJv.T @ r[:, 1]
+        return wJu.T @ Ju + wJv.T @ Jv, wJu.T @ ru + wJv.T @ rv
 
     def fit(self, init: torch.Tensor, iters: int = 10, width: float = 0.5, lam: float = 1e-4,
             rel_tol: float = 1e-6, max_attempts: int = 6) -> tuple[torch.Tensor, float]:
         """Levenberg-Marquardt from `init`; returns (pose, weighted RMS residual in pixels). Only steps that
         lower the robust cost are taken, so the result is never worse than the start."""
-        T = init
+        T = init.numpy().astype(np.float64)
         cost, rmse = self.cost(T, width)
         for _ in range(iters):
             H, b = self.normal_equations(T, width)
             accepted, gain = False, 0.0
             for _attempt in range(max_attempts):
-                sol = _solve_spd(H + torch.diag(lam * torch.diagonal(H) + 1e-9), b)
-                if sol is None or not torch.isfinite(sol).all():
+                A = H + np.diag(lam * np.diagonal(H) + 1e-9)
+                try:
+                    L = np.linalg.cholesky(A)
+                    sol = np.linalg.solve(L.T, np.linalg.solve(L, b))
+                except np.linalg.LinAlgError:
+                    sol = None
+                if sol is None or not np.isfinite(sol).all():
                     lam *= 10
                     continue
-                cand = se3.exp(sol) @ T
+                cand = _exp_single(sol) @ T
                 new_cost, new_rmse = self.cost(cand, width)
                 if new_cost <= cost:
                     gain = cost - new_cost
@@ -408,7 +443,7 @@ class MotionProblem:
                 lam *= 4
             if not accepted or gain <= rel_tol * max(cost, 1e-300):
                 break
-        return T, rmse
+        return torch.from_numpy(T).to(init.dtype), rmse
 
 
 def motion_only(src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Tensor, cam: Camera,
