@@ -90,9 +90,10 @@ class TrackConfig:
     window: int = param(8, min=2)                # keyframes in the sliding local BA window
     # LM iterations (each stops early once the cost falls by < 1e-6 relative): 3 / 6 left crowd seed 6 at
     # 2.7 cm and held-out seed 11 at 9.2 cm (a scale drift the BA had not finished undoing); 6 / 20: 0.73 and
-    # 1.8 cm, the other tuning seeds within 0.03 cm (most windows stop before their third iteration)
+    # 1.8 cm, the other tuning seeds within 0.03 cm (on crowd s11 every window used all 6: the cost still fell 0.1-3% per step)
     window_iters: int = param(6, min=1)          # LM iterations per local window BA
     global_iters: int = param(20, min=0)         # LM iterations of the final global BA
+    global_threads: int = param(0, min=0)        # torch threads of the final global BA (0: one per core; the window BAs run on one, beside the flow workers)
     cauchy_width: float = param(0.5, min=1e-3)   # Cauchy robust loss width c in pixels (tracking resolution)
     init_width: float = param(4.0, min=1e-3)     # a new keyframe's pose is first fitted under this wider Cauchy width (pixels)
     depth_weight: float = param(1.0, min=0.0)    # lambda_D: weight of the inverse-depth prior (px^2 per (1/m)^2); 10 -> 1 on moved_box 1-3 / crowd 1-2 with depth: SE(3) ATE 0.08-0.16 cm lower on each

@@ -84,9 +84,9 @@ def reproject(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, ii: 
         return out
     fx, fy, zero = cam.fx, cam.fy, torch.zeros_like(X)
     # J_j = d pi / d p . [d I, -[p]x]   (exp(xi_j) p = p + d rho + phi x p), written out
-    Ju = torch.stack([fx * d * iz, zero, -fx * d * iz * X, -fx * X * Y, fx * (1 + X * X), -fx * Y], -1)
-    Jv = torch.stack([zero, fy * d * iz, -fy * d * iz * Y, -fy * (1 + Y * Y), fy * X * Y, fy * X], -1)
-    out.Jj = torch.stack([Ju, Jv], -2)                                                  # [E, P, 2, 6]
+    diz, XY = d * iz, X * Y
+    out.Jj = torch.stack([fx * diz, zero, -fx * diz * X, -fx * XY, fx * (1 + X * X), -fx * Y,
+                          zero, fy * diz, -fy * diz * Y, -fy * (1 + Y * Y), fy * XY, fy * X], -1).view(*d.shape, 2, 6)
     if jacobians == "target":
         return out
     # p = T_ji exp(-xi_i) [r; d] = exp(-Ad(T_ji) xi_i) p  ->  J_i = -J_j Ad(T_ji)

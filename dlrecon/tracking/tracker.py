@@ -548,7 +548,13 @@ class Tracker:
                 if self._add_link(b, a, fut_f.result(), fut_b.result(), "proximity") < 0.3:  # the views barely overlap
                     del self.graph.edges[(a, b)], self.graph.edges[(b, a)]
         if self.cfg.global_iters > 0:
-            self._solve(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
+            # nothing else runs now: the global BA's large kernels may take every core
+            threads = torch.get_num_threads()
+            torch.set_num_threads(max(threads, self.cfg.global_threads or os.cpu_count() or 1))
+            try:
+                self._solve(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
+            finally:
+                torch.set_num_threads(threads)
 
     # ----- non-keyframes
     def _fill(self) -> tuple[np.ndarray, int]:
