@@ -52,6 +52,7 @@ class Reprojection:
     Ji: Optional[torch.Tensor] = None  # [E, P, 2, 6] d uv / d xi_i
     Jj: Optional[torch.Tensor] = None  # [E, P, 2, 6] d uv / d xi_j
     Jd: Optional[torch.Tensor] = None  # [E, P, 2]    d uv / d d_i
+    parts: tuple = ()                  # (T_ji, t, d, X, Y, iz): what the Jacobians are built from (`add_jacobians`)
 
 
 def _depth_jacobian(cam: Camera, iz: torch.Tensor, X: torch.Tensor, Y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -76,9 +77,15 @@ def reproject(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, ii: 
     iz = 1.0 / torch.where(valid, z, torch.ones_like(z))
     X, Y = x * iz, y * iz                                            # normalised image coordinates
     uv = torch.stack([cam.fx * X + cam.cx, cam.fy * Y + cam.cy], -1)
-    out = Reprojection(uv, valid & torch.isfinite(uv).all(-1))
+    out = Reprojection(uv, valid & torch.isfinite(uv).all(-1), parts=(T_ji, t, d, X, Y, iz))
+    return add_jacobians(out, cam, jacobians)
+
+
+def add_jacobians(out: Reprojection, cam: Camera, jacobians: bool | str = True) -> Reprojection:
+    """The Jacobians `reproject` names by `jacobians`, added to a projection it made (in place)."""
     if not jacobians:
         return out
+    T_ji, t, d, X, Y, iz = out.parts
     if jacobians == "depth":
         out.Jd = _depth_jacobian(cam, iz, X, Y, t)
         return out
@@ -90,7 +97,7 @@ def reproject(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, ii: 
     if jacobians == "target":
         return out
     # p = T_ji exp(-xi_i) [r; d] = exp(-Ad(T_ji) xi_i) p  ->  J_i = -J_j Ad(T_ji)
-    out.Ji = (out.Jj.reshape(len(ii), -1, 6) @ -se3.adjoint(T_ji).to(d.dtype)).reshape(out.Jj.shape)
+    out.Ji = (out.Jj.reshape(len(T_ji), -1, 6) @ -se3.adjoint(T_ji).to(d.dtype)).reshape(out.Jj.shape)
     out.Jd = _depth_jacobian(cam, iz, X, Y, t)
     return out
 
@@ -210,8 +217,9 @@ def _solve_spd(A: torch.Tensor, b: torch.Tensor) -> Optional[torch.Tensor]:
     return torch.cholesky_solve(b[:, None], L)[:, 0]
 
 
-def _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior, gauge) -> tuple[float, float]:
-    """(robust cost, weighted RMS residual in pixels) of a state."""
+def _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior, gauge, keep: bool = False):
+    """(robust cost, weighted RMS residual in pixels) of a state; with `keep` also its projection and
+    residuals (rep, r [E, P, 2]), from which the next iteration's Jacobians are built."""
     rep = reproject(poses, disps, rays, ii, jj, cam, jacobians=False)
     r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
     w = weights * rep.valid
@@ -221,6 +229,8 @@ def _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior,
     if gauge is not None:
         cost = cost + gauge.weight * (poses[gauge.index, :3, 3].norm() - gauge.norm) ** 2
     rmse = torch.sqrt((w * (r * r).sum(-1)).sum(dtype=torch.float64) / w.sum(dtype=torch.float64).clamp(min=1e-12))
+    if keep:
+        return float(cost), float(rmse), (rep, r)
     return float(cost), float(rmse)
 
 
@@ -254,11 +264,10 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
     layout = Schur.layout(ii, jj, K)
     S = layout.slot_pose.shape[1]
     log = []
-    cost, rmse = _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior, gauge)
+    cost, rmse, (rep, r) = _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior, gauge, keep=True)
     for it in range(iters):
-        # ---- residuals, Jacobians, IRLS weights
-        rep = reproject(poses, disps, rays, ii, jj, cam)
-        r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))   # [E, P, 2]
+        # ---- residuals [E, P, 2] (kept from the cost of the accepted state), Jacobians, IRLS weights
+        rep = add_jacobians(rep, cam)
         w = weights * rep.valid * cauchy_weights(r, width)                                    # [E, P]
         Ji, Jj, Jd = rep.Ji, rep.Jj, rep.Jd
         if not bool(rep.valid.all()):  # behind-camera pixels weigh 0 already; zero their Jacobians too
@@ -323,10 +332,11 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
             new_poses = poses.clone()
             new_poses[free] = se3.exp(xi[free]) @ poses[free]
             new_disps = (disps + delta).clamp(min=min_disp)
-            new_cost, new_rmse = _total_cost(new_poses, new_disps, rays, ii, jj, cam, targets, weights, width, prior, gauge)
+            new_cost, new_rmse, new_rep = _total_cost(new_poses, new_disps, rays, ii, jj, cam, targets, weights, width,
+                                                      prior, gauge, keep=True)
             if new_cost <= cost and torch.isfinite(torch.tensor(new_cost)):
                 gain = cost - new_cost
-                poses, disps, cost, rmse = new_poses, new_disps, new_cost, new_rmse
+                poses, disps, cost, rmse, (rep, r) = new_poses, new_disps, new_cost, new_rmse, new_rep
                 lam = max(lam / 3, 1e-7)
                 accepted = True
                 break
