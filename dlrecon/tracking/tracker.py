@@ -15,6 +15,12 @@ BA weight of a pixel is flow confidence x (1 - P)^`weight_power`, with P grown b
 its stillest `min_weight_share` of cells (`guarded_weight`). At the end: proximity edges between close keyframes,
 a global BA, and motion-only BA for every non-keyframe against the keyframes before and after it.
 
+Threads: DIS flows run on `flow_threads` workers (OpenCV releases the GIL). Once a frame is a keyframe,
+the flows from it to the next frames start at once, and when those say which frame will likely be the
+next keyframe, that frame's edge and pending flows start too, all while the keyframe's BA runs on the main
+thread; the main loop takes what it needs from them and decides everything itself, so the result is the
+same with any number of workers. The global BA uses every core (`global_threads`).
+
 Poses inside are world-to-camera (the BA's convention); the result is camera-to-world, world = the
 first keyframe's camera, in metres when the depth prior was used, else with |t| of the second keyframe = 1.
 """
