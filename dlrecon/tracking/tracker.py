@@ -130,6 +130,8 @@ class Tracker:
         self._generation = 0                          # bumped by each new keyframe: older read-ahead guesses are void
         self._decided: dict[int, bool] = {}           # frame -> the read-ahead's guess "keyframe"
         self._guessed: dict[int, dict] = {}           # frame -> the keyframe flows started for it on that guess
+        self._flows_ahead: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # read-ahead (flow, confidence) in so far
+        self._ahead_key: Optional[tuple] = None       # (ordinal, frame, grey image) of the keyframe read ahead from
         self.selector = KeyframeSelector(cfg.keyframe_flow, cfg.keyframe_max_gap, cfg.keyframe_min_confident)
         self.graph = KeyframeGraph()
         self.kf_frames: list[int] = []
@@ -238,25 +240,38 @@ class Tracker:
             for job in self._guessed.values():
                 for fut in job["futures"]:
                     fut.cancel()
-            self._guessed, self._decided, self._ahead = {}, {}, {}
+            self._guessed, self._decided, self._ahead, self._flows_ahead = {}, {}, {}, {}
+            self._ahead_key = None
             if self.pool.executor is None:   # no workers: nothing would run ahead, every flow is made when needed
                 return
+            self._ahead_key = (len(self.kf_frames), frame, gray)
             last = min(self.inputs.count, frame + 1 + min(FLOW_AHEAD, self.cfg.keyframe_max_gap))
             k = len(self.kf_frames)
             self._ahead = {t: self.pool.submit(self._ahead_task, self._generation, k, frame, gray, t)
                            for t in range(frame + 1, last)}
 
     def _ahead_task(self, generation: int, k: int, frame: int, gray: np.ndarray, t: int):
-        """A read-ahead flow from keyframe k (at `frame`) to frame t, then the guess whether t comes next."""
+        """A read-ahead flow from keyframe k (at `frame`) to frame t, then the guess whether t comes next
+        (once k has its first P_k: without it a walker's flow would make most guesses wrong)."""
         f, conf = self._frame_flow(gray, t)
-        prob = self.result_prob.get(frame) if self.cfg.use_probability else None   # P_k may not be there yet
-        share = 1.0 if prob is None else 1.0 - cv2.resize(prob, (self.tw, self.th), interpolation=cv2.INTER_AREA)
-        is_kf = self.selector.is_keyframe(t, frame, flow_magnitude(f, conf * share), confident_fraction(conf))
         with self._lock:
             if generation == self._generation:
-                self._decided[t] = is_kf
-                self._guess_next(k, frame, gray)
+                self._flows_ahead[t] = (f, conf)
+                self._guess(k, frame, gray)
         return f, conf
+
+    def _guess(self, k: int, frame: int, gray: np.ndarray) -> None:
+        """(under the lock) Guess "keyframe or not" for every read-ahead flow that is in, with the P_k of
+        keyframe k (at `frame`) as it is now, then start the next keyframe's flows on the first yes."""
+        prob = self.result_prob.get(frame) if self.cfg.use_probability else None
+        if self.cfg.use_probability and prob is None:
+            return   # `_set_sampson` calls again once P_k is there
+        share = 1.0 if prob is None else 1.0 - cv2.resize(prob, (self.tw, self.th), interpolation=cv2.INTER_AREA)
+        for t, (f, conf) in self._flows_ahead.items():
+            if t not in self._decided:
+                self._decided[t] = self.selector.is_keyframe(t, frame, flow_magnitude(f, conf * share),
+                                                             confident_fraction(conf))
+        self._guess_next(k, frame, gray)
 
     def _guess_next(self, k: int, frame: int, gray: np.ndarray) -> None:
         """(under the lock) The first read-ahead frame whose guess says keyframe, after frames that all
@@ -339,6 +354,9 @@ class Tracker:
     def _set_sampson(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
         self.sampson[k] = (err, conf)
         self._set_probability(k, err, conf)
+        with self._lock:   # the read-ahead's guesses waited for this P_k
+            if self._ahead_key is not None and self._ahead_key[0] == k:
+                self._guess(*self._ahead_key)
 
     def _set_probability(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
         """P_k from a per-pixel error [th, tw] (ingest pixels) and the flow confidence [th, tw]."""
