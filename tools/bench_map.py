@@ -1,7 +1,7 @@
 """Benchmark of the map stage on generated scenes: the full method against the no-pruning ablation.
 
     python tools/bench_map.py [--presets moved_box,walk] [--seed 5] [--frames 100] [--width 320 --height 240]
-                              [--stride 4] [--work /tmp/bench_map] [--set map.key=value ...]
+                              [--stride 4] [--work /tmp/bench_map] [--reference] [--set map.key=value ...]
 
 The track input is the ground truth (poses, depth, labels, and P_k = 0.95 on objects that moved since
 the previous keyframe, else 0.05: dlrecon/scenes/oracle.py), so the figures measure mapping alone.
@@ -11,7 +11,16 @@ centres lie inside a moving object's volume at any time, model size, seconds per
 "PSNR moving": pixels any moving object covers at any time (its surface projected into each keyframe view,
 no occlusion test); "PSNR now": pixels the moving objects cover in that very frame (ground-truth labels);
 "PSNR rest": the pixels no moving object ever covers (the map's quality where pruning cannot matter);
+"PSNR moved": like "PSNR moving", but only over the pixels the transiently static objects (motion "moved": the
+box that rests, is carried, rests again) ever cover: where the paper's object-level pruning claim lies;
 "cov %": the share of the image that "PSNR moving" is taken over (a walker crossing the room covers half of it).
+Every PSNR is the mean over keyframes of the PSNR over that keyframe's mask, against its clean plate.
+
+--reference adds a row "static ref": the same command on the `static` preset of the same seed (the same room,
+camera path and sensor noise, no moving objects at all; its frames equal the dynamic scene's clean plates),
+scored on the dynamic scene's masks and clean plates. It is what a map can reach where nothing ever moved:
+the ceiling for the full method's PSNR columns, whatever the pruning does.
+"ms/frame" is wall time of the map stage per input frame, "cpu ms" its process CPU time per input frame.
 """
 
 from __future__ import annotations
@@ -50,15 +59,17 @@ def _part_points(part: dict, n: int = 600) -> np.ndarray:
     return (q * np.asarray(part["size"], float)) @ T[:3, :3].T + T[:3, 3]
 
 
-def ever_covered(scene: Path, frames: FrameSet, view: int, step: int = 2) -> np.ndarray:
-    """[H, W] bool: pixels of keyframe `view` onto which a moving object's surface projects at any time
-    (no occlusion test: a conservative superset), dilated by one pixel."""
+def ever_covered(scene: Path, frames: FrameSet, view: int, step: int = 2, motions=("moving", "moved")) -> np.ndarray:
+    """[H, W] bool: pixels of keyframe `view` onto which the surface of an object whose motion is in `motions`
+    projects at any time (no occlusion test: a conservative superset), dilated by two pixels."""
     dyn = load_dynamic(scene)
     pose = frames.ground_truth()[0][view]
     w2c = np.linalg.inv(pose)
     k = frames.intrinsics
     mask = np.zeros((frames.height, frames.width), np.uint8)
     for obj in dyn["objects"].values():
+        if obj.get("motion") not in motions:
+            continue
         for rec in obj["frames"][::step]:
             for part in rec["parts"]:
                 p = _part_points(part) @ w2c[:3, :3].T + w2c[:3, 3]
@@ -78,7 +89,8 @@ def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
     return float(-10 * np.log10(max(np.mean(d**2), 1e-12))) if d.size else float("nan")
 
 
-def run_variant(scene: Path, work: Path, stride: int, overrides: list[str], p_moving: float) -> dict:
+def run_variant(scene: Path, work: Path, stride: int, overrides: list[str], p_moving: float) -> tuple[dict, float]:
+    """Run the chain (oracle precompute and track) and the map stage; the manifest and the map stage's CPU seconds."""
     stages = [
         ingest.STAGE,
         Stage("precompute", ("ingest",), (), lambda ctx: write_oracle_precompute(ctx.inputs["ingest"], ctx.out)),
@@ -90,28 +102,36 @@ def run_variant(scene: Path, work: Path, stride: int, overrides: list[str], p_mo
     folder.create()
     folder.set_source(scene)
     cfg = apply_overrides(Config(), overrides)
+    cpu = 0.0
     with folder.lock():
         for stage in stages:
             if stage.name == "map" or folder.state(stage.name, cfg).state != "done":
+                c0 = time.process_time()
                 manifest = folder.run_stage(stage, cfg)
-    return manifest
+                cpu = time.process_time() - c0
+    return manifest, cpu
 
 
-def evaluate(scene: Path, run: Path, manifest: dict, covered: dict[int, np.ndarray]) -> dict:
+def evaluate(scene: Path, run: Path, manifest: dict, cpu_s: float, covered: dict[int, np.ndarray],
+             moved: dict[int, np.ndarray], truth: FrameSet | None = None) -> dict:
+    """Scores of the map in `run`; `truth`: the frames whose clean plates and labels score it (default: the run's own)."""
     frames = FrameSet(run / "ingest")
-    objects = frames.objects() or {}
+    truth = truth or frames
+    objects = truth.objects() or {}
     movers = [int(k) for k, v in objects.items() if v.get("motion") in ("moving", "moved")]
-    all_p, mov_p, now_p, rest_p, share = [], [], [], [], []
+    all_p, mov_p, now_p, rest_p, moved_p, share = [], [], [], [], [], []
     for f, mask in covered.items():
         render = cv2.imread(str(run / "map" / "renders" / f"{f:06d}.png"))[:, :, ::-1]
-        clean = frames.clean(f)
+        clean = truth.clean(f)
         all_p.append(psnr(render, clean))
         share.append(mask.mean())
         if mask.any():
             mov_p.append(psnr(render, clean, mask))
         if not mask.all():
             rest_p.append(psnr(render, clean, ~mask))
-        now = np.isin(frames.label(f), movers)
+        if moved[f].any():
+            moved_p.append(psnr(render, clean, moved[f]))
+        now = np.isin(truth.label(f), movers)
         if now.any():
             now_p.append(psnr(render, clean, now))
     g = np.load(run / "map" / "gaussians.npz")
@@ -122,12 +142,14 @@ def evaluate(scene: Path, run: Path, manifest: dict, covered: dict[int, np.ndarr
         "psnr_clean_moving": float(np.mean(mov_p)) if mov_p else float("nan"),
         "psnr_clean_now": float(np.mean(now_p)) if now_p else float("nan"),
         "psnr_clean_rest": float(np.mean(rest_p)) if rest_p else float("nan"),
+        "psnr_clean_moved": float(np.mean(moved_p)) if moved_p else float("nan"),
         "covered_share": float(np.mean(share)),
         "inside_share": float(inside.mean()),
         "gaussians": int(len(g["means"])),
         "model_mb": (run / "map" / "gaussians.npz").stat().st_size / 2**20,
         "s_per_keyframe": manifest["wall_time_s"] / s["keyframes"],
         "ms_per_frame": 1000 * manifest["wall_time_s"] / frames.count,
+        "cpu_ms_per_frame": 1000 * cpu_s / frames.count,
         "removed": s["dynamic_objects"],
     }
 
@@ -142,36 +164,52 @@ def main(argv=None) -> int:
     ap.add_argument("--stride", type=int, default=4, help="keyframe every n-th frame")
     ap.add_argument("--p-moving", type=float, default=0.95, help="oracle P_k on moving objects (a less sure tracker: lower)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_map"))
+    ap.add_argument("--reference", action="store_true", help="also map the static preset of the same seed (the ceiling)")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args(argv)
-    rows = []
+    rows, reference = [], []
     for preset in args.presets.split(","):
         scene = args.work / f"{preset}_{args.width}x{args.height}_{args.frames}_s{args.seed}" / "scene"
         if not scene.exists():
             write_scene(scene, preset, args.width, args.height, args.frames, 15.0, args.seed, video=False)
-        covered = None
+        covered = moved = frames = None
         for name, extra in VARIANTS.items():
             run = scene.parent / f"run_{name}_p{args.p_moving:g}"
             t0 = time.perf_counter()
-            manifest = run_variant(scene, run, args.stride, extra + args.overrides, args.p_moving)
+            manifest, cpu = run_variant(scene, run, args.stride, extra + args.overrides, args.p_moving)
             if covered is None:
                 frames = FrameSet(run / "ingest")
                 kfs = np.load(run / "track" / "poses.npz")["keyframes"].tolist()
                 covered = {f: ever_covered(scene, frames, f) for f in kfs}
-            row = {"preset": preset, "variant": name, **evaluate(scene, run, manifest, covered)}
+                moved = {f: ever_covered(scene, frames, f, motions=("moved",)) for f in kfs}
+            row = {"preset": preset, "variant": name, **evaluate(scene, run, manifest, cpu, covered, moved)}
+            row["wall_s"] = time.perf_counter() - t0
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+        if args.reference:
+            ref = args.work / f"static_{args.width}x{args.height}_{args.frames}_s{args.seed}"
+            if not (ref / "scene").exists():
+                write_scene(ref / "scene", "static", args.width, args.height, args.frames, 15.0, args.seed, video=False)
+            run = ref / f"run_full_p{args.p_moving:g}"
+            t0 = time.perf_counter()
+            if not reference:  # one static map serves every preset of this seed
+                reference.extend(run_variant(ref / "scene", run, args.stride, args.overrides, args.p_moving))
+            row = {"preset": preset, "variant": "static ref",
+                   **evaluate(scene, run, *reference, covered, moved, truth=frames)}
             row["wall_s"] = time.perf_counter() - t0
             rows.append(row)
             print(json.dumps(row), flush=True)
     print()
     print(f"map stage, GT poses/depth/labels/P as track input, {args.width}x{args.height}, {args.frames} frames, "
           f"keyframe every {args.stride}, seed {args.seed}, oracle P on movers {args.p_moving:g}")
-    print(f"{'preset':<10}{'variant':<12}{'PSNR clean':>11}{'PSNR moving':>12}{'PSNR now':>9}{'PSNR rest':>10}{'cov %':>6}"
-          f"{'inside %':>9}{'Gaussians':>10}{'MB':>7}{'s/kf':>7}{'ms/frame':>9}  removed")
+    print(f"{'preset':<10}{'variant':<12}{'PSNR clean':>11}{'PSNR moving':>12}{'PSNR now':>9}{'PSNR rest':>10}"
+          f"{'PSNR moved':>11}{'cov %':>6}{'inside %':>9}{'Gaussians':>10}{'MB':>7}{'s/kf':>7}{'ms/frame':>9}"
+          f"{'cpu ms':>7}  removed")
     for r in rows:
         print(f"{r['preset']:<10}{r['variant']:<12}{r['psnr_clean']:>11.2f}{r['psnr_clean_moving']:>12.2f}"
-              f"{r['psnr_clean_now']:>9.2f}{r['psnr_clean_rest']:>10.2f}{100 * r['covered_share']:>6.0f}"
-              f"{100 * r['inside_share']:>9.2f}{r['gaussians']:>10d}{r['model_mb']:>7.2f}{r['s_per_keyframe']:>7.2f}"
-              f"{r['ms_per_frame']:>9.0f}  {r['removed']}")
+              f"{r['psnr_clean_now']:>9.2f}{r['psnr_clean_rest']:>10.2f}{r['psnr_clean_moved']:>11.2f}"
+              f"{100 * r['covered_share']:>6.0f}{100 * r['inside_share']:>9.2f}{r['gaussians']:>10d}{r['model_mb']:>7.2f}"
+              f"{r['s_per_keyframe']:>7.2f}{r['ms_per_frame']:>9.0f}{r['cpu_ms_per_frame']:>7.0f}  {r['removed']}")
     return 0
 
 
