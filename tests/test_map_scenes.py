@@ -6,10 +6,13 @@ import json
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from dlrecon.config import Config, apply_overrides
 from dlrecon.io.exr import read_exr_channel
+from dlrecon.gaussians import rasterize
 from dlrecon.io.frames import FrameSet
+from dlrecon.mapping.keyframes import camera_for
 from dlrecon.scenes import points_inside_dynamic, write_scene
 from dlrecon.scenes.oracle import write_oracle_precompute, write_oracle_track
 from pipelines import cli, ingest
@@ -99,6 +102,19 @@ def test_moved_box_is_removed_and_the_table_stays(moved_box_scene, tmp_path):
     tables = [int(k) for k, v in objects.items() if v["class"] == "table"]
     near = np.all(np.abs(g["means"][:, :2] - (lo + hi)[:2] / 2) < 0.4, axis=1) & (g["means"][:, 2] < lo[2] + 0.05)
     assert np.isin(g["label"][near], tables).sum() > 50
+    # where the box stood before it was carried off, the final map shows what is behind it: opaque, static
+    # labels, at depths behind the box's surface (no hole, no box remnant under another label in front)
+    frames = FrameSet(run / "ingest")
+    first = frames.label(0) == box
+    t = {k: torch.from_numpy(g[k]).float() for k in ("means", "log_scales", "quats", "opacity_logits", "colors")}
+    out = rasterize(t["means"], t["log_scales"], t["quats"], t["opacity_logits"], t["colors"],
+                    camera_for(frames.ground_truth()[0][0], frames.intrinsics), labels=torch.from_numpy(g["label"]).long())
+    alpha = out.alpha.numpy()[first]
+    behind = (out.depth.numpy() / np.maximum(out.alpha.numpy(), 1e-6))[first] / frames.depth(0)[first]
+    # measured here: 83% of these pixels at alpha > 0.9 (96% on the 320x240 bench scene, seed 0)
+    assert first.sum() > 10 and (alpha > 0.5).mean() > 0.75, alpha
+    assert not np.isin(out.label.numpy()[first], [0, box, person]).any()
+    assert np.median(behind) > 1.0 and (behind < 0.97).mean() < 0.1, np.percentile(behind, [10, 50, 90])
     # artifacts: one render and one P_post per keyframe; P_post is 1 on a confirmed object's pixels later on
     keyframes = np.load(run / "track" / "poses.npz")["keyframes"]
     assert len(list((run / "map" / "renders").glob("*.png"))) == len(keyframes)
