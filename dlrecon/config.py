@@ -88,10 +88,12 @@ class TrackConfig:
     proximity_radius: float = param(2.0, min=0.0)  # "close": centre distance in median keyframe steps
     proximity_angle: float = param(30.0, min=0.0, max=180.0)  # "close": viewing directions within degrees
     window: int = param(8, min=2)                # keyframes in the sliding local BA window
-    # LM iterations (each stops early once the cost falls by < 1e-6 relative): 3 / 6 left crowd seed 6 at
-    # 2.7 cm and held-out seed 11 at 9.2 cm (a scale drift the BA had not finished undoing); 6 / 20: 0.73 and
-    # 1.8 cm, the other tuning seeds within 0.03 cm (on crowd s11 every window used all 6: the cost still fell 0.1-3% per step)
-    window_iters: int = param(6, min=1)          # LM iterations per local window BA
+    # LM iterations (each stops early once the cost falls by < 1e-6 relative; on crowd s11 every window used
+    # all it had: the cost still fell 0.1-3% per step). Window 3 / global 6 left crowd seed 6 at 2.7 cm and
+    # held-out seed 11 at 9.2 cm (a scale drift the BA had not finished undoing); 6 / 20: 0.73 and 1.8 cm.
+    # With the longest-baseline gauge, window 4 and 6 gave the same ATE on crowd 1-6 / moved_box 1-3 (mean
+    # 0.427 / 0.425 cm); 4 chosen for speed. 3 was as good there but held-out crowd s11 went to 6.9 cm with it
+    window_iters: int = param(4, min=1)          # LM iterations per local window BA
     global_iters: int = param(20, min=0)         # LM iterations of the final global BA
     global_threads: int = param(0, min=0)        # torch threads of the final global BA (0: one per core; the window BAs run on one, beside the flow workers)
     cauchy_width: float = param(0.5, min=1e-3)   # Cauchy robust loss width c in pixels (tracking resolution)
