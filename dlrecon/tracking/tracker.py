@@ -263,10 +263,9 @@ class Tracker:
     def _guess(self, k: int, frame: int, gray: np.ndarray) -> None:
         """(under the lock) Guess "keyframe or not" for every read-ahead flow that is in, with the P_k of
         keyframe k (at `frame`) as it is now, then start the next keyframe's flows on the first yes."""
-        prob = self.result_prob.get(frame) if self.cfg.use_probability else None
-        if self.cfg.use_probability and prob is None:
+        if self.cfg.use_probability and frame not in self.result_prob:
             return   # `_set_sampson` calls again once P_k is there
-        share = 1.0 if prob is None else 1.0 - cv2.resize(prob, (self.tw, self.th), interpolation=cv2.INTER_AREA)
+        share = self._share_of(frame)
         for t, (f, conf) in self._flows_ahead.items():
             if t not in self._decided:
                 self._decided[t] = self.selector.is_keyframe(t, frame, flow_magnitude(f, conf * share),
@@ -326,11 +325,13 @@ class Tracker:
         """1 - P_k of keyframe k at the tracking resolution [th, tw] (1 before k has a P_k, or without the
         probability): flow on pixels that P_k calls dynamic does not make keyframes, so a walker close to
         the camera does not crowd the graph with short, translation-blind baselines."""
-        frame = self.kf_frames[k]
-        if not self.cfg.use_probability or frame not in self.result_prob:
+        return self._share_of(self.kf_frames[k])
+
+    def _share_of(self, frame: int) -> np.ndarray | float:
+        prob = self.result_prob.get(frame) if self.cfg.use_probability else None
+        if prob is None:
             return 1.0
-        p = cv2.resize(self.result_prob[frame], (self.tw, self.th), interpolation=cv2.INTER_AREA)
-        return 1.0 - p
+        return 1.0 - cv2.resize(prob, (self.tw, self.th), interpolation=cv2.INTER_AREA)
 
     def _add_link(self, a: int, b: int, f: np.ndarray, back: np.ndarray, kind: str) -> float:
         """Edges (a, b) and (b, a) from the flows a -> b and b -> a; returns the mean confidence."""
