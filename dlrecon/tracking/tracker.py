@@ -244,9 +244,9 @@ class Tracker:
             self._ahead_key = None
             if self.pool.executor is None:   # no workers: nothing would run ahead, every flow is made when needed
                 return
-            self._ahead_key = (len(self.kf_frames), frame, gray)
-            last = min(self.inputs.count, frame + 1 + min(FLOW_AHEAD, self.cfg.keyframe_max_gap))
             k = len(self.kf_frames)
+            self._ahead_key = (k, frame, gray)
+            last = min(self.inputs.count, frame + 1 + min(FLOW_AHEAD, self.cfg.keyframe_max_gap))
             self._ahead = {t: self.pool.submit(self._ahead_task, self._generation, k, frame, gray, t)
                            for t in range(frame + 1, last)}
 
