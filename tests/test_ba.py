@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from dlrecon.geometry import se3
+from dlrecon.tracking import ba as ba_module
 from dlrecon.tracking.ba import (Camera, DepthPrior, ScaleGauge, Schur, _solve_spd, bundle_adjust, motion_cost,
                                  motion_only, reproject)
 
@@ -78,8 +79,9 @@ def test_schur_layout_gives_every_edge_its_own_slot():
     assert lay.slot_pose[:, 0].tolist() == [0, 1, 2, 3]
 
 
+@pytest.mark.parametrize("backend", ["cpp", "torch"])
 @pytest.mark.parametrize("with_prior", [False, True])
-def test_converges_to_ground_truth_from_perturbed_start(with_prior):
+def test_converges_to_ground_truth_from_perturbed_start(with_prior, backend):
     rays, poses, disps, ii, jj, targets = _scene()
     init_p, init_d = _perturbed(poses, disps)
     fixed = torch.zeros(len(poses), dtype=torch.bool)
@@ -90,7 +92,7 @@ def test_converges_to_ground_truth_from_perturbed_start(with_prior):
     else:
         prior, gauge = None, ScaleGauge(1, float(poses[1, :3, 3].norm()))
     res = bundle_adjust(init_p, init_d, rays, CAM, ii, jj, targets, weights, fixed, iters=25, width=0.5,
-                        prior=prior, gauge=gauge)
+                        prior=prior, gauge=gauge, backend=backend)
     assert res.log[0]["cost"] > 1.0
     assert (res.poses - poses).abs().max() < 1e-4
     assert (res.disps - disps).abs().max() < 1e-4
@@ -98,12 +100,72 @@ def test_converges_to_ground_truth_from_perturbed_start(with_prior):
     assert res.poses.dtype == res.disps.dtype == torch.float64
     # the float32 per-pixel work against its float64 twin: the same steps to within float32 rounding
     twin = bundle_adjust(init_p, init_d, rays, CAM, ii, jj, targets, weights, fixed, iters=3, width=0.5,
-                         prior=prior, gauge=gauge, work_dtype=torch.float64)
+                         prior=prior, gauge=gauge, work_dtype=torch.float64, backend=backend)
     low = bundle_adjust(init_p, init_d, rays, CAM, ii, jj, targets, weights, fixed, iters=3, width=0.5,
-                        prior=prior, gauge=gauge)
+                        prior=prior, gauge=gauge, backend=backend)
     assert (twin.poses - init_p).abs().max() > 1e-3          # three steps move the poses ...
     assert (low.poses - twin.poses).abs().max() < 1e-5       # ... and the two precisions agree on them
     assert [e["cost"] for e in low.log] == pytest.approx([e["cost"] for e in twin.log], rel=1e-2, abs=1e-5)
+
+
+def _awkward_state(dtype):
+    """A perturbed scene with noisy targets, zero and random weights, a non-positive inverse depth and
+    pixels behind the target camera (all the branches of the projection's validity test)."""
+    rays, poses, disps, ii, jj, targets = _scene(K=5, seed=3)
+    init_p, init_d = _perturbed(poses, disps, seed=4)
+    g = torch.Generator().manual_seed(5)
+    targets = targets + 0.7 * torch.randn(targets.shape, generator=g, dtype=torch.float64)
+    weights = torch.rand(targets.shape[:2], generator=g, dtype=torch.float64)
+    weights[:, ::7] = 0
+    init_d[1, :5] = -0.2
+    init_d[2, 10:20] = 50.0      # 2 cm from camera 2: behind its neighbours for the larger baselines
+    return (rays.to(dtype), init_p, init_d.to(dtype), ii, jj, targets.to(dtype), weights.to(dtype))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_cpp_kernels_match_the_torch_twin(dtype):
+    rays, poses, disps, ii, jj, targets, weights = _awkward_state(dtype)
+    rep = reproject(poses, disps, rays, ii, jj, CAM, jacobians=False)
+    assert not bool(rep.valid.all()) and bool(rep.valid.any())
+    layout = Schur.layout(ii, jj, len(poses))
+    native = ba_module.EXTENSION.load()
+    tol = dict(rtol=1e-9, atol=1e-9) if dtype == torch.float64 else dict(rtol=2e-4, atol=2e-3)
+    args = (poses, disps, rays, ii, jj, CAM, targets, weights, 0.5, None, None)
+    cost_t, rmse_t, kept_t = ba_module._total_cost(*args)
+    cost_c, rmse_c, kept_c = ba_module._total_cost(*args, native=native)
+    assert cost_c == pytest.approx(cost_t, rel=tol["rtol"]) and rmse_c == pytest.approx(rmse_t, rel=tol["rtol"])
+    lin_t = ba_module._linearize(kept_t, disps, rays, ii, CAM, targets, weights, 0.5, layout)
+    lin_c = ba_module._linearize(kept_c, disps, rays, ii, CAM, targets, weights, 0.5, layout, native=native)
+    for name, a, b in zip(["T_ji", "H_jj", "v_j", "C", "g", "Yp"], lin_t, lin_c):
+        assert a.shape == b.shape and a.dtype == b.dtype, name
+        scale = float(a.abs().max())
+        torch.testing.assert_close(b / scale, a / scale, **tol, msg=name)
+    # the twin's shortcut J_i = -J_j Ad(T_ji) against the J_i that reproject builds per pixel
+    full = reproject(poses, disps, rays, ii, jj, CAM)
+    w = weights * full.valid * ba_module.cauchy_weights(kept_t[1], 0.5)
+    Ji = torch.where(full.valid[..., None, None], full.Ji, 0)
+    Jd = torch.where(full.valid[..., None], full.Jd, 0)
+    Ad = se3.adjoint(lin_t[0]).to(torch.float64)
+    H_ii = (ba_module.flat(Ji * w[..., None, None]).transpose(1, 2) @ ba_module.flat(Ji)).to(torch.float64)
+    torch.testing.assert_close(Ad.transpose(1, 2) @ lin_t[1] @ Ad, H_ii, rtol=1e-3 if dtype == torch.float32 else 1e-9,
+                               atol=1e-2 if dtype == torch.float32 else 1e-7)
+    y0 = torch.zeros(len(poses), rays.shape[0], 6, dtype=dtype).index_add_(0, ii, ba_module._rows_dot(Ji * w[..., None, None], Jd))
+    scale = float(y0.abs().max())
+    torch.testing.assert_close(lin_c[5][..., :6] / scale, y0 / scale, **tol)
+
+
+def test_cpp_and_torch_backends_take_the_same_steps():
+    rays, poses, disps, ii, jj, targets, weights = _awkward_state(torch.float64)
+    fixed = torch.zeros(len(poses), dtype=torch.bool)
+    fixed[0] = True
+    gauge = ScaleGauge(1, float(poses[1, :3, 3].norm()))
+    runs = [bundle_adjust(poses, disps, rays, CAM, ii, jj, targets, weights, fixed, iters=4, gauge=gauge,
+                          work_dtype=torch.float64, backend=b) for b in ("torch", "cpp")]
+    assert (runs[0].poses - poses).abs().max() > 1e-3
+    assert (runs[0].poses - runs[1].poses).abs().max() < 1e-9
+    assert (runs[0].disps - runs[1].disps).abs().max() < 1e-8
+    with pytest.raises(ValueError, match="backend"):
+        bundle_adjust(poses, disps, rays, CAM, ii, jj, targets, weights, fixed, backend="cuda")
 
 
 def test_a_short_first_baseline_is_undone_when_the_longest_baseline_holds_the_scale():

@@ -159,9 +159,9 @@ def test_empty_and_behind_camera_render_background(backend):
 
 
 def test_auto_falls_back_to_twin_without_compiler(monkeypatch):
-    monkeypatch.setattr(gbackend, "_module", None)
-    monkeypatch.setattr(gbackend, "_failed", "no compiler (simulated)")
-    monkeypatch.setattr(gbackend.cpp_available, "_warned", False, raising=False)
+    monkeypatch.setattr(gbackend.EXTENSION, "_module", None)
+    monkeypatch.setattr(gbackend.EXTENSION, "_failed", "no compiler (simulated)")
+    monkeypatch.setattr(gbackend.EXTENSION, "_warned", False)
     params, _ = random_scene(20, torch.float32, extras=0)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

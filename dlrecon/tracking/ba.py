@@ -21,12 +21,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 import math
+from pathlib import Path
 from typing import Optional
 
 import numpy as np
 import torch
 
 from dlrecon.geometry import se3
+from dlrecon.native import Extension
 
 
 @dataclass
@@ -66,7 +68,8 @@ def reproject(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, ii: 
     """Project keyframe ii's grid pixels (rays [P, 3], inverse depths disps[ii] [E, P]) into keyframes jj.
 
     poses: [K, 4, 4] world-to-camera. Jacobians are for left updates exp(xi) T and d + delta: all three
-    with True, none with False, only Jj with "target" (motion-only fits), only Jd with "depth".
+    with True, none with False, only Jj with "target" (motion-only fits), only Jd with "depth", Jj and Jd
+    with "pair" (the BA, which moves Jj by Ad(T_ji) per edge instead of building Ji per pixel).
     """
     T_ji = poses[jj] @ se3.inverse(poses[ii])                       # [E, 4, 4] (in the poses' dtype)
     d = disps[ii]                                                    # [E, P]
@@ -96,9 +99,11 @@ def add_jacobians(out: Reprojection, cam: Camera, jacobians: bool | str = True) 
                           zero, fy * diz, -fy * diz * Y, -fy * (1 + Y * Y), fy * XY, fy * X], -1).view(*d.shape, 2, 6)
     if jacobians == "target":
         return out
+    out.Jd = _depth_jacobian(cam, iz, X, Y, t)
+    if jacobians == "pair":
+        return out
     # p = T_ji exp(-xi_i) [r; d] = exp(-Ad(T_ji) xi_i) p  ->  J_i = -J_j Ad(T_ji)
     out.Ji = (out.Jj.reshape(len(T_ji), -1, 6) @ -se3.adjoint(T_ji).to(d.dtype)).reshape(out.Jj.shape)
-    out.Jd = _depth_jacobian(cam, iz, X, Y, t)
     return out
 
 
@@ -217,28 +222,79 @@ def _solve_spd(A: torch.Tensor, b: torch.Tensor) -> Optional[torch.Tensor]:
     return torch.cholesky_solve(b[:, None], L)[:, 0]
 
 
-def _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior, gauge, keep: bool = False):
-    """(robust cost, weighted RMS residual in pixels) of a state; with `keep` also its projection and
-    residuals (rep, r [E, P, 2]), from which the next iteration's Jacobians are built."""
-    rep = reproject(poses, disps, rays, ii, jj, cam, jacobians=False)
-    r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
-    w = weights * rep.valid
-    cost = cauchy_cost(r, w, width)
+def _rt(T_ji: torch.Tensor) -> torch.Tensor:
+    """Edge poses [E, 4, 4] -> [E, 12] float64 rows (R row-major, t): what the C++ kernels take."""
+    return torch.cat([T_ji[:, :3, :3].reshape(-1, 9), T_ji[:, :3, 3]], 1).to(torch.float64).contiguous()
+
+
+def _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior, gauge, native=None):
+    """(robust cost, weighted RMS residual in pixels, kept) of a state. `kept` is what the next
+    iteration's linearisation starts from: the projection and residuals (rep, r [E, P, 2]) with the torch
+    twin, the edge poses T_ji [E, 4, 4] with the C++ kernels (`native`), which project again."""
+    if native is not None:
+        T_ji = poses[jj] @ se3.inverse(poses[ii])
+        sums = native.cost(_rt(T_ji), disps, ii, rays, targets, weights, cam.fx, cam.fy, cam.cx, cam.cy, width,
+                           torch.get_num_threads())
+        cost, wr, ws = (float(x) for x in sums)
+        kept = T_ji
+    else:
+        rep = reproject(poses, disps, rays, ii, jj, cam, jacobians=False)
+        r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
+        w = weights * rep.valid
+        cost = float(cauchy_cost(r, w, width))
+        wr, ws = float((w * (r * r).sum(-1)).sum(dtype=torch.float64)), float(w.sum(dtype=torch.float64))
+        kept = (rep, r)
     if prior is not None:
-        cost = cost + prior.weight * (prior.mask * (disps - prior.inv_depth) ** 2).sum(dtype=torch.float64)
+        cost += float(prior.weight * (prior.mask * (disps - prior.inv_depth) ** 2).sum(dtype=torch.float64))
     if gauge is not None:
-        cost = cost + gauge.weight * (poses[gauge.index, :3, 3].norm() - gauge.norm) ** 2
-    rmse = torch.sqrt((w * (r * r).sum(-1)).sum(dtype=torch.float64) / w.sum(dtype=torch.float64).clamp(min=1e-12))
-    if keep:
-        return float(cost), float(rmse), (rep, r)
-    return float(cost), float(rmse)
+        cost += float(gauge.weight * (poses[gauge.index, :3, 3].norm() - gauge.norm) ** 2)
+    return cost, math.sqrt(wr / max(ws, 1e-12)), kept
+
+
+def _linearize(kept, disps, rays, ii, cam, targets, weights, width, layout: "Schur", native=None):
+    """The per-pixel terms of the normal equations at a state (`kept` from `_total_cost`), with W the
+    IRLS (Cauchy) weights: (T_ji [E, 4, 4], H_jj = J_j^T W J_j [E, 6, 6] and v_j = J_j^T W r [E, 6] per
+    edge (float64), the depth diagonal C [K, P] = sum J_d^T W J_d, its gradient g [K, P] = sum J_d^T W r,
+    and the coupling E in the slots of each source keyframe, Yp [K, P, 6S]). Only J_j and J_d are built
+    per pixel: J_i = -J_j Ad(T_ji) with one adjoint per edge, so J_i^T W J_d = -Ad^T J_j^T W J_d.
+    From the C++ kernels (`native`) or their torch twin: the same equations."""
+    K, P = disps.shape
+    S = layout.slot_pose.shape[1]
+    if native is not None:
+        T_ji = kept
+        H, v, C, g, Yp = native.linearize(_rt(T_ji), disps, ii, layout.edge_slot, S, rays, targets, weights,
+                                          cam.fx, cam.fy, cam.cx, cam.cy, width, torch.get_num_threads())
+        return T_ji, H, v, C, g, Yp
+    rep, r = kept
+    E = len(ii)
+    rep = add_jacobians(rep, cam, "pair")
+    w = weights * rep.valid * cauchy_weights(r, width)                                    # [E, P]
+    Jj, Jd = rep.Jj, rep.Jd
+    if not bool(rep.valid.all()):  # behind-camera pixels weigh 0 already; zero their Jacobians too
+        Jj = torch.where(rep.valid[..., None, None], Jj, 0)
+        Jd = torch.where(rep.valid[..., None], Jd, 0)
+    wJj, wJd = Jj * w[..., None, None], Jd * w[..., None]
+    T_ji = rep.parts[0]
+    H = (flat(wJj).transpose(1, 2) @ flat(Jj)).to(torch.float64)
+    v = (flat(wJj).transpose(1, 2) @ r.reshape(E, P * 2, 1))[..., 0].to(torch.float64)
+    C = torch.zeros(K, P, dtype=disps.dtype).index_add_(0, ii, _dot2(wJd, Jd))
+    g = torch.zeros(K, P, dtype=disps.dtype).index_add_(0, ii, _dot2(wJd, r))
+    q = _rows_dot(wJj, Jd)                                                                 # [E, P, 6]
+    Y = torch.zeros(K, S, P, 6, dtype=disps.dtype)
+    Y[:, 0].index_add_(0, ii, q @ -se3.adjoint(T_ji).to(disps.dtype))
+    Y[ii, layout.edge_slot] = q
+    return T_ji, H, v, C, g, Y.permute(0, 2, 1, 3).reshape(K, P, S * 6)
+
+
+EXTENSION = Extension("dlrecon_ba", [Path(__file__).parent / "csrc" / "ba.cpp"], "bundle adjustment kernels")
 
 
 def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, cam: Camera,
                   ii: torch.Tensor, jj: torch.Tensor, targets: torch.Tensor, weights: torch.Tensor,
                   fixed: torch.Tensor, iters: int = 8, width: float = 0.5, prior: Optional[DepthPrior] = None,
                   gauge: Optional[ScaleGauge] = None, lam: float = 1e-4, min_disp: float = 1e-6,
-                  rel_tol: float = 1e-6, max_attempts: int = 6, work_dtype: torch.dtype = torch.float32) -> BAResult:
+                  rel_tol: float = 1e-6, max_attempts: int = 6, work_dtype: torch.dtype = torch.float32,
+                  backend: str = "auto") -> BAResult:
     """Levenberg-Marquardt on poses [K, 4, 4] (world-to-camera) and inverse depths disps [K, P].
 
     Edges ii, jj [E] (long), flow targets [E, P, 2] (pixels) for ii's grid pixels (rays [P, 3]) in jj,
@@ -248,15 +304,24 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
     Poses, the pose system and its solve, and every cost stay in the poses' dtype (float64); the per-pixel
     work (projections, Jacobians, the depth block, the Schur products) runs in `work_dtype`: float32 halves
     its memory traffic, float64 gives the full-precision twin (the tests compare the two).
+    backend: "cpp" runs the per-pixel projection, cost and linearisation in one C++ pass per edge
+    (csrc/ba.cpp), "torch" in the PyTorch twin, "auto" the C++ kernels when they build (else the twin,
+    with one warning).
     """
     K, P = disps.shape
     E = len(ii)
     assert poses.shape == (K, 4, 4), f"poses: expected [{K}, 4, 4], got {tuple(poses.shape)}"
     assert rays.shape == (P, 3), f"rays: expected [{P}, 3], got {tuple(rays.shape)}"
     assert targets.shape == (E, P, 2) and weights.shape == (E, P), "targets [E, P, 2] and weights [E, P]"
+    if backend not in ("auto", "cpp", "torch"):
+        raise ValueError(f"backend must be auto, cpp or torch, got {backend!r}")
+    native = None
+    if backend == "cpp" or (backend == "auto" and EXTENSION.available()):
+        native = EXTENSION.load()
     f64 = poses.dtype
-    poses, disps = poses.clone(), disps.to(work_dtype, copy=True)
-    rays, targets, weights = rays.to(work_dtype), targets.to(work_dtype), weights.to(work_dtype)
+    poses, disps = poses.clone(), disps.to(work_dtype, copy=True).contiguous()
+    rays, targets = rays.to(work_dtype).contiguous(), targets.to(work_dtype).contiguous()
+    weights, ii, jj = weights.to(work_dtype).contiguous(), ii.contiguous(), jj.contiguous()
     if prior is not None:
         prior = DepthPrior(prior.inv_depth.to(work_dtype), prior.mask.to(work_dtype), prior.weight)
     free = torch.nonzero(~fixed)[:, 0]
@@ -264,34 +329,23 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
     layout = Schur.layout(ii, jj, K)
     S = layout.slot_pose.shape[1]
     log = []
-    cost, rmse, (rep, r) = _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior, gauge, keep=True)
+    cost, rmse, kept = _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior, gauge, native)
     for it in range(iters):
-        # ---- residuals [E, P, 2] (kept from the cost of the accepted state), Jacobians, IRLS weights
-        rep = add_jacobians(rep, cam)
-        w = weights * rep.valid * cauchy_weights(r, width)                                    # [E, P]
-        Ji, Jj, Jd = rep.Ji, rep.Jj, rep.Jd
-        if not bool(rep.valid.all()):  # behind-camera pixels weigh 0 already; zero their Jacobians too
-            Ji = torch.where(rep.valid[..., None, None], Ji, 0)
-            Jj = torch.where(rep.valid[..., None, None], Jj, 0)
-            Jd = torch.where(rep.valid[..., None], Jd, 0)
-        wJi, wJj, wJd = Ji * w[..., None, None], Jj * w[..., None, None], Jd * w[..., None]
-
-        # ---- normal equations: pose block B [K, K, 6, 6], gradient v [K, 6]
+        # ---- per-pixel terms at the accepted state (see `_linearize`)
+        T_ji, Hjj, vj, C, g, Yp = _linearize(kept, disps, rays, ii, cam, targets, weights, width, layout, native)
+        # ---- normal equations: pose block B [K, K, 6, 6], gradient v [K, 6]; with J_i = -J_j Ad:
+        # H_ii = Ad^T H_jj Ad, H_ij = -Ad^T H_jj, v_i = -Ad^T v_j
+        Ad = se3.adjoint(T_ji).to(f64)                                                         # [E, 6, 6]
+        AdT = Ad.transpose(1, 2)
+        Hij = -AdT @ Hjj
         B = torch.zeros(K * K, 6, 6, dtype=f64)
-        B.index_add_(0, ii * K + ii, (flat(wJi).transpose(1, 2) @ flat(Ji)).to(f64))
-        B.index_add_(0, ii * K + jj, (flat(wJi).transpose(1, 2) @ flat(Jj)).to(f64))
-        B.index_add_(0, jj * K + ii, (flat(wJj).transpose(1, 2) @ flat(Ji)).to(f64))
-        B.index_add_(0, jj * K + jj, (flat(wJj).transpose(1, 2) @ flat(Jj)).to(f64))
+        B.index_add_(0, ii * K + ii, -Hij @ Ad)
+        B.index_add_(0, ii * K + jj, Hij)
+        B.index_add_(0, jj * K + ii, Hij.transpose(1, 2))
+        B.index_add_(0, jj * K + jj, Hjj)
         v = torch.zeros(K, 6, dtype=f64)
-        v.index_add_(0, ii, (flat(wJi).transpose(1, 2) @ r.reshape(E, P * 2, 1))[..., 0].to(f64))
-        v.index_add_(0, jj, (flat(wJj).transpose(1, 2) @ r.reshape(E, P * 2, 1))[..., 0].to(f64))
-        # depth block C [K, P] (diagonal), its gradient g [K, P], coupling E in slots Y [K, S, P, 6]
-        C = torch.zeros(K, P, dtype=work_dtype).index_add_(0, ii, _dot2(wJd, Jd))
-        g = torch.zeros(K, P, dtype=work_dtype).index_add_(0, ii, _dot2(wJd, r))
-        Y = torch.zeros(K, S, P, 6, dtype=work_dtype)
-        Y[:, 0].index_add_(0, ii, _rows_dot(wJi, Jd))
-        Y[ii, layout.edge_slot] = _rows_dot(wJj, Jd)
-        Yp = Y.permute(0, 2, 1, 3).reshape(K, P, S * 6)                           # [K, P, 6S]
+        v.index_add_(0, ii, (-AdT @ vj[..., None])[..., 0])
+        v.index_add_(0, jj, vj)
         if prior is not None:
             C = C + prior.weight * prior.mask
             g = g + prior.weight * prior.mask * (prior.inv_depth - disps)
@@ -332,11 +386,11 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
             new_poses = poses.clone()
             new_poses[free] = se3.exp(xi[free]) @ poses[free]
             new_disps = (disps + delta).clamp(min=min_disp)
-            new_cost, new_rmse, new_rep = _total_cost(new_poses, new_disps, rays, ii, jj, cam, targets, weights, width,
-                                                      prior, gauge, keep=True)
+            new_cost, new_rmse, new_kept = _total_cost(new_poses, new_disps, rays, ii, jj, cam, targets, weights,
+                                                       width, prior, gauge, native)
             if new_cost <= cost and torch.isfinite(torch.tensor(new_cost)):
                 gain = cost - new_cost
-                poses, disps, cost, rmse, (rep, r) = new_poses, new_disps, new_cost, new_rmse, new_rep
+                poses, disps, cost, rmse, kept = new_poses, new_disps, new_cost, new_rmse, new_kept
                 lam = max(lam / 3, 1e-7)
                 accepted = True
                 break
