@@ -308,9 +308,11 @@ def test_motion_cost_is_zero_at_the_true_pose_and_sums_its_sources():
     assert each[0] == pytest.approx(float(hand), rel=1e-9)
 
 
-def test_motion_problem_normal_equations_match_the_dense_ba_jacobians():
+@pytest.mark.parametrize("backend", ["cpp", "torch"])
+def test_motion_problem_normal_equations_match_the_dense_ba_jacobians(backend):
     """The motion-only fit works on world points: its H and b equal those built from `reproject`'s
-    target Jacobians (the BA's own, checked against finite differences above), Cauchy weights included."""
+    target Jacobians (the BA's own, checked against finite differences above), Cauchy weights included;
+    its cost is the sum of Cauchy costs of the same residuals (C++ kernels and numpy twin alike)."""
     from dlrecon.tracking.ba import MotionProblem, cauchy_weights
     rays, poses, disps, _, _, _ = _scene(K=4)
     src = torch.tensor([0, 1, 2])
@@ -320,7 +322,10 @@ def test_motion_problem_normal_equations_match_the_dense_ba_jacobians():
     w = torch.rand(3, rays.shape[0], generator=g, dtype=torch.float64)
     w[0, :50] = 0.0   # dropped points change nothing
     off = se3.exp(torch.tensor([0.02, -0.01, 0.01, 0.005, 0.0, -0.01], dtype=torch.float64)) @ poses[3]
-    H, b = MotionProblem(poses[src], disps[src], rays, CAM, targets, w).normal_equations(off, 0.5)
+    problem = MotionProblem(poses[src], disps[src], rays, CAM, targets, w, backend=backend)
+    assert (problem.native is not None) == (backend == "cpp")
+    H, b = problem.normal_equations(off, 0.5)
+    cost, rmse = problem.cost(off.numpy(), 0.5)
     both = torch.cat([poses[src], off[None]])
     rep = reproject(both, disps[src], rays, torch.arange(3), torch.full((3,), 3), CAM, jacobians="target")
     r = targets - rep.uv
@@ -329,6 +334,9 @@ def test_motion_problem_normal_equations_match_the_dense_ba_jacobians():
     wr = wc.reshape(-1).repeat_interleave(2)
     torch.testing.assert_close(torch.from_numpy(H), (J * wr[:, None]).T @ J, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(torch.from_numpy(b), (J * wr[:, None]).T @ r.reshape(-1), rtol=1e-9, atol=1e-9)
+    s2 = (r * r).sum(-1)
+    assert cost == pytest.approx(float((w * 0.5 * 0.25 * torch.log1p(s2 / 0.25)).sum()), rel=1e-10)
+    assert rmse == pytest.approx(float(((w * s2).sum() / w.sum()).sqrt()), rel=1e-10)
     # and its one-twist exp is the torch module's
     from dlrecon.tracking.ba import _exp_single
     for xi in ([0.1, -0.2, 0.3, 0.4, -0.5, 0.6], [0.1, 0.0, 0.0, 1e-5, 0.0, -2e-5]):

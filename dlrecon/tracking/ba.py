@@ -419,18 +419,26 @@ def _exp_single(xi: np.ndarray) -> np.ndarray:
     return T
 
 
+def _pose64(T: torch.Tensor | np.ndarray) -> torch.Tensor:
+    """A pose as a contiguous float64 [4, 4] tensor (what the motion kernels take)."""
+    if isinstance(T, torch.Tensor):
+        return T.to(torch.float64).contiguous()
+    return torch.from_numpy(np.ascontiguousarray(T, np.float64))
+
+
 class MotionProblem:
     """Fitting one pose (world-to-camera [4, 4]) to M source keyframes' grid points seen in it.
 
     src_poses [M, 4, 4], src_disps [M, P], targets [M, P, 2] (where each source pixel lands in the frame),
     weights [M, P] (torch, float64). The source points are moved to world coordinates once, homogeneous
     (X, d) = T_src^-1 [r, d]; each evaluation then only transforms them by the pose. Points of weight 0
-    are dropped. The arithmetic is numpy float64: a few thousand points, where torch's per-call overhead
-    outweighed the work (the same equations as the dense BA's target Jacobians; tested against them).
+    are dropped. The arithmetic is float64, in one C++ loop per evaluation (csrc/ba.cpp; `backend` as in
+    `bundle_adjust`) or in its numpy twin: a few thousand points, where torch's per-call overhead outweighed
+    the work (the same equations as the dense BA's target Jacobians; tested against them).
     """
 
     def __init__(self, src_poses: torch.Tensor, src_disps: torch.Tensor, rays: torch.Tensor, cam: Camera,
-                 targets: torch.Tensor, weights: torch.Tensor):
+                 targets: torch.Tensor, weights: torch.Tensor, backend: str = "auto"):
         inv = se3.inverse(src_poses)                                                     # camera-to-world
         X = rays[None] @ inv[:, :3, :3].transpose(1, 2) + inv[:, None, :3, 3] * src_disps[..., None]   # [M, P, 3]
         keep = ((weights > 0) & (src_disps > 0)).reshape(-1)
@@ -440,6 +448,11 @@ class MotionProblem:
         self.tu, self.tv = target[:, 0].astype(np.float64), target[:, 1].astype(np.float64)
         self.w = weights.reshape(-1)[keep].numpy().astype(np.float64)
         self.cam = cam
+        self.native = None
+        if backend == "cpp" or (backend == "auto" and EXTENSION.available()):
+            self.native = EXTENSION.load()
+            self.pts = torch.from_numpy(np.ascontiguousarray(np.column_stack([self.X, self.d, self.tu, self.tv])))
+            self.wt = torch.from_numpy(self.w)
 
     def _project(self, T: np.ndarray):
         cam = self.cam
@@ -456,6 +469,11 @@ class MotionProblem:
 
     def cost(self, T: torch.Tensor | np.ndarray, width: float) -> tuple[float, float]:
         """(robust Cauchy cost, weighted RMS residual in pixels) of pose T."""
+        if self.native is not None:
+            cam = self.cam
+            cost, wr, ws = self.native.motion_cost(self.pts, self.wt, _pose64(T), cam.fx, cam.fy, cam.cx, cam.cy,
+                                                   width).tolist()
+            return cost, math.sqrt(wr / max(ws, 1e-12))
         ru, rv, valid, _, _, _ = self._project(np.asarray(T, np.float64))
         w = self.w * valid
         s2 = ru * ru + rv * rv
@@ -466,6 +484,9 @@ class MotionProblem:
     def normal_equations(self, T: torch.Tensor | np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
         """Gauss-Newton H [6, 6] and b [6] for a left update exp(xi) T, with IRLS (Cauchy) weights."""
         fx, fy = self.cam.fx, self.cam.fy
+        if self.native is not None:
+            H, b = self.native.motion_normal(self.pts, self.wt, _pose64(T), fx, fy, self.cam.cx, self.cam.cy, width)
+            return H.numpy(), b.numpy()
         ru, rv, valid, X, Y, iz = self._project(np.asarray(T, np.float64))
         w = self.w * valid / (1.0 + (ru * ru + rv * rv) / (width * width))
         diz, XY = self.d * iz, X * Y

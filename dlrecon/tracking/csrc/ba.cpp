@@ -203,11 +203,103 @@ std::vector<torch::Tensor> ba_linearize(torch::Tensor Rt, torch::Tensor disps, t
   return {H, v, C, g, Y};
 }
 
+// ---- motion-only fits (ba.py's MotionProblem): one pose T = [R | t] (world-to-camera) against world
+// points in homogeneous form (X, d) with flow targets; the same projection and Jacobian rows as above.
+// pts [N, 6] float64 rows (X_x, X_y, X_z, d, target_u, target_v), w [N] float64 (every d > 0).
+
+struct MotionPixel {
+  double X, Y, iz, ru, rv;
+  bool valid;
+};
+
+inline MotionPixel motion_project(const double* T, const double* q, const Cam& c) {
+  const double px = T[0] * q[0] + T[1] * q[1] + T[2] * q[2] + T[3] * q[3];
+  const double py = T[4] * q[0] + T[5] * q[1] + T[6] * q[2] + T[7] * q[3];
+  const double pz = T[8] * q[0] + T[9] * q[1] + T[10] * q[2] + T[11] * q[3];
+  MotionPixel m;
+  m.valid = pz > 1e-6 * q[3] && pz > 0;
+  m.iz = m.valid ? 1.0 / pz : 1.0;
+  m.X = px * m.iz, m.Y = py * m.iz;
+  m.ru = q[4] - (c.fx * m.X + c.cx), m.rv = q[5] - (c.fy * m.Y + c.cy);
+  m.valid = m.valid && std::isfinite(m.ru) && std::isfinite(m.rv);
+  if (!m.valid) m.ru = m.rv = 0;
+  return m;
+}
+
+void check_motion(const torch::Tensor& pts, const torch::Tensor& w, const torch::Tensor& T) {
+  TORCH_CHECK(pts.dtype() == torch::kFloat64 && pts.dim() == 2 && pts.size(1) == 6 && pts.is_contiguous(),
+              "pts: [N, 6] float64, contiguous");
+  TORCH_CHECK(w.dtype() == torch::kFloat64 && w.numel() == pts.size(0) && w.is_contiguous(), "w: [N] float64");
+  TORCH_CHECK(T.dtype() == torch::kFloat64 && T.numel() == 16 && T.is_contiguous(), "T: [4, 4] float64");
+}
+
+// (cost, sum w s2, sum w) [3] of pose T.
+torch::Tensor motion_cost(torch::Tensor pts, torch::Tensor w, torch::Tensor T, double fx, double fy, double cx,
+                          double cy, double width) {
+  check_motion(pts, w, T);
+  const Cam cam{fx, fy, cx, cy};
+  const double* q = pts.data_ptr<double>();
+  const double* wt = w.data_ptr<double>();
+  const double* Tp = T.data_ptr<double>();
+  const double c2 = width * width;
+  double cost = 0, wr = 0, ws = 0;
+  for (int64_t n = 0; n < pts.size(0); ++n) {
+    const MotionPixel m = motion_project(Tp, q + 6 * n, cam);
+    const double a = m.valid ? wt[n] : 0.0, s2 = m.ru * m.ru + m.rv * m.rv;
+    cost += a * std::log1p(s2 / c2);
+    wr += a * s2;
+    ws += a;
+  }
+  auto out = torch::empty({3}, torch::kFloat64);
+  double* o = out.data_ptr<double>();
+  o[0] = 0.5 * c2 * cost, o[1] = wr, o[2] = ws;
+  return out;
+}
+
+// Gauss-Newton H [6, 6] and b [6] of pose T for a left update, with IRLS (Cauchy) weights.
+std::vector<torch::Tensor> motion_normal(torch::Tensor pts, torch::Tensor w, torch::Tensor T, double fx, double fy,
+                                         double cx, double cy, double width) {
+  check_motion(pts, w, T);
+  const Cam cam{fx, fy, cx, cy};
+  const double* q = pts.data_ptr<double>();
+  const double* wt = w.data_ptr<double>();
+  const double* Tp = T.data_ptr<double>();
+  const double c2 = width * width;
+  double h[21] = {0}, b[6] = {0};
+  for (int64_t n = 0; n < pts.size(0); ++n) {
+    const MotionPixel m = motion_project(Tp, q + 6 * n, cam);
+    if (!m.valid) continue;
+    const double a = wt[n] / (1.0 + (m.ru * m.ru + m.rv * m.rv) / c2);
+    const double diz = q[6 * n + 3] * m.iz, XY = m.X * m.Y;
+    const double ju[6] = {fx * diz, 0.0, -fx * diz * m.X, -fx * XY, fx * (1 + m.X * m.X), -fx * m.Y};
+    const double jv[6] = {0.0, fy * diz, -fy * diz * m.Y, -fy * (1 + m.Y * m.Y), fy * XY, fy * m.X};
+    int k = 0;
+    for (int r = 0; r < 6; ++r) {
+      const double au = a * ju[r], av = a * jv[r];
+      b[r] += au * m.ru + av * m.rv;
+      for (int c = r; c < 6; ++c) h[k++] += au * ju[c] + av * jv[c];
+    }
+  }
+  auto H = torch::empty({6, 6}, torch::kFloat64);
+  auto v = torch::empty({6}, torch::kFloat64);
+  double* Hp = H.data_ptr<double>();
+  int k = 0;
+  for (int r = 0; r < 6; ++r) {
+    v.data_ptr<double>()[r] = b[r];
+    for (int c = r; c < 6; ++c, ++k) Hp[6 * r + c] = Hp[6 * c + r] = h[k];
+  }
+  return {H, v};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   // The kernels touch no Python object: let other Python threads (the flow workers) run meanwhile.
   m.def("cost", &ba_cost, "Robust cost of the BA's edges", py::call_guard<py::gil_scoped_release>());
   m.def("linearize", &ba_linearize, "Normal-equation terms of the BA's edges",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("motion_cost", &motion_cost, "Robust cost of a motion-only fit's pose",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("motion_normal", &motion_normal, "Normal equations of a motion-only fit's pose",
         py::call_guard<py::gil_scoped_release>());
 }
