@@ -244,7 +244,8 @@ def test_failed_cholesky_is_reported_and_an_unconstrained_pose_raises_damping_no
     assert res.log[0]["accepted"]
 
 
-def test_rigid_residual_sees_motion_along_the_epipolar_line():
+@pytest.mark.parametrize("backend", ["cpp", "torch"])
+def test_rigid_residual_sees_motion_along_the_epipolar_line(backend):
     import numpy as np
     from dlrecon.geometry.epipolar import sampson_error
     from dlrecon.tracking.ba import rigid_residual
@@ -275,7 +276,7 @@ def test_rigid_residual_sees_motion_along_the_epipolar_line():
     assert samp[mover.numpy()].max() < 1e-6
     # the BA would give the mover one depth (here the one that explains edge 2 -> 1 exactly): edge 2 -> 0 disagrees
     conf = torch.ones(2, P, dtype=torch.float64)
-    err, use = rigid_residual(poses, d_to_1, rays, CAM, 2, [1, 0], targets, conf)
+    err, use = rigid_residual(poses, d_to_1, rays, CAM, 2, [1, 0], targets, conf, backend=backend)
     assert err.shape == (2, P) and bool(use.all())
     res = err.amax(0)
     assert float(res[~mover].max()) < 1e-9
@@ -284,10 +285,22 @@ def test_rigid_residual_sees_motion_along_the_epipolar_line():
     assert float(err[0, mover].min()) > 0.1 and float(err[1, mover].min()) > 0.1
     # an edge below the confidence threshold does not count (and does not pull the depth)
     conf[1, mover] = 0.1
-    err, use = rigid_residual(poses, d_to_1, rays, CAM, 2, [1, 0], targets, conf)
+    err, use = rigid_residual(poses, d_to_1, rays, CAM, 2, [1, 0], targets, conf, backend=backend)
     assert not bool(use[1, mover].any()) and float(err[:, mover].max()) < 1e-6
-    err, use = rigid_residual(poses, disps, rays, CAM, 2, [], targets, conf)
+    err, use = rigid_residual(poses, disps, rays, CAM, 2, [], targets, conf, backend=backend)
     assert err.shape == (0, P)
+
+
+def test_rigid_residual_kernel_matches_the_torch_code():
+    from dlrecon.tracking.ba import rigid_residual
+    rays, poses, disps, ii, jj, targets, weights = _awkward_state(torch.float64)
+    others = [0, 1, 3]
+    tg = targets[(ii == 2) & torch.isin(jj, torch.tensor(others))]
+    conf = weights[(ii == 2) & torch.isin(jj, torch.tensor(others))]
+    runs = [rigid_residual(poses, disps, rays, CAM, 2, others, tg, conf, backend=b) for b in ("torch", "cpp")]
+    assert bool(runs[0][1].any()) and not bool(runs[0][1].all())
+    assert torch.equal(runs[0][1], runs[1][1])
+    torch.testing.assert_close(runs[1][0], runs[0][0], rtol=1e-9, atol=1e-9)
 
 
 def test_motion_cost_is_zero_at_the_true_pose_and_sums_its_sources():

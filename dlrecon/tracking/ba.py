@@ -110,7 +110,7 @@ def add_jacobians(out: Reprojection, cam: Camera, jacobians: bool | str = True) 
 def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, cam: Camera, source: int,
                    others: list[int], targets: torch.Tensor, confidence: torch.Tensor,
                    min_confidence: float = 0.5, depth_iters: int = 3,
-                   min_disp: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+                   min_disp: float = 1e-6, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
     """How far the flow of keyframe `source`'s grid pixels strays from the best rigid-motion prediction.
 
     poses [K, 4, 4] (world-to-camera), disps [K, P]; for each keyframe j in `others`, targets[n] [P, 2] is
@@ -121,12 +121,19 @@ def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor,
     Returns (err [E, P] = |flow target - prediction| in pixels, use [E, P] bool: valid and confidence above
     `min_confidence`; err is 0 where not use). With one edge the error is about the distance to the
     epipolar line; with several, one depth has to explain them all, so motion along the lines shows too.
+    backend: as in `bundle_adjust` (the C++ kernel takes float64 depths; other dtypes use the torch code).
     """
     P = disps.shape[1]
     if not others:
         return torch.zeros(0, P, dtype=disps.dtype), torch.zeros(0, P, dtype=torch.bool)
     ii = torch.full((len(others),), source, dtype=torch.long)
     jj = torch.tensor(others, dtype=torch.long)
+    f64 = torch.float64
+    if (backend == "cpp" or (backend == "auto" and EXTENSION.available())) and disps.dtype == f64:
+        T_ji = poses[jj] @ se3.inverse(poses[ii])
+        return EXTENSION.load().rigid_residual(_rt(T_ji), disps[source].contiguous(), rays.to(f64).contiguous(),
+                                               targets.to(f64).contiguous(), confidence.to(f64).contiguous(),
+                                               min_confidence, depth_iters, min_disp, cam.fx, cam.fy, cam.cx, cam.cy)
     d = disps.clone()
     for _ in range(depth_iters):
         rep = reproject(poses, d, rays, ii, jj, cam, jacobians="depth")

@@ -291,12 +291,65 @@ std::vector<torch::Tensor> motion_normal(torch::Tensor pts, torch::Tensor w, tor
   return {H, v};
 }
 
+// ---- ba.py's rigid_residual: per pixel of a source keyframe, its inverse depth re-fitted to its confident
+// edges by Gauss-Newton (poses held), then each edge's distance between flow target and rigid prediction.
+// Rt [E, 12], d0 [P], rays [P, 3], targets [E, P, 2], conf [E, P], all float64.
+std::vector<torch::Tensor> rigid_residual(torch::Tensor Rt, torch::Tensor d0, torch::Tensor rays, torch::Tensor targets,
+                                          torch::Tensor conf, double min_conf, int64_t iters, double min_disp,
+                                          double fx, double fy, double cx, double cy) {
+  const int64_t E = Rt.size(0), P = d0.numel();
+  for (const auto* x : {&Rt, &d0, &rays, &targets, &conf})
+    TORCH_CHECK(x->dtype() == torch::kFloat64 && x->is_contiguous() && x->device().is_cpu(),
+                "rigid_residual: contiguous float64 CPU tensors");
+  TORCH_CHECK(Rt.dim() == 2 && Rt.size(1) == 12 && rays.size(0) == P && targets.size(0) == E &&
+              targets.size(1) == P && conf.size(0) == E && conf.size(1) == P, "rigid_residual: shapes");
+  const Cam cam{fx, fy, cx, cy};
+  auto err = torch::zeros({E, P}, torch::kFloat64);
+  auto use = torch::zeros({E, P}, torch::kBool);
+  const double* rt = Rt.data_ptr<double>();
+  const double* dp = d0.data_ptr<double>();
+  const double* ray = rays.data_ptr<double>();
+  const double* tg = targets.data_ptr<double>();
+  const double* cf = conf.data_ptr<double>();
+  double* ep = err.data_ptr<double>();
+  bool* up = use.data_ptr<bool>();
+  std::vector<double> R(9 * E), t(3 * E);
+  for (int64_t e = 0; e < E; ++e) edge_pose(rt + 12 * e, R.data() + 9 * e, t.data() + 3 * e);
+  for (int64_t p = 0; p < P; ++p) {
+    double d = dp[p];
+    for (int64_t it = 0; it < iters; ++it) {
+      double h = 0, g = 0;
+      for (int64_t e = 0; e < E; ++e) {
+        const Proj<double> q = project(R.data() + 9 * e, t.data() + 3 * e, ray + 3 * p, d, tg + (e * P + p) * 2, cam);
+        if (!q.valid || !(cf[e * P + p] > min_conf)) continue;
+        const double* te = t.data() + 3 * e;
+        const double du = fx * q.iz * (te[0] - q.X * te[2]), dv = fy * q.iz * (te[1] - q.Y * te[2]);
+        h += du * du + dv * dv;
+        g += du * q.ru + dv * q.rv;
+      }
+      d = std::max(d + (h > 1e-12 ? g / h : 0.0), min_disp);
+    }
+    for (int64_t e = 0; e < E; ++e) {
+      const double* target = tg + (e * P + p) * 2;
+      const Proj<double> q = project(R.data() + 9 * e, t.data() + 3 * e, ray + 3 * p, d, target, cam);
+      const double u = cam.fx * q.X + cam.cx, v = cam.fy * q.Y + cam.cy;
+      const double r = std::hypot(target[0] - u, target[1] - v);
+      const bool ok = q.valid && cf[e * P + p] > min_conf && std::isfinite(r);
+      up[e * P + p] = ok;
+      ep[e * P + p] = ok ? r : 0.0;
+    }
+  }
+  return {err, use};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   // The kernels touch no Python object: let other Python threads (the flow workers) run meanwhile.
   m.def("cost", &ba_cost, "Robust cost of the BA's edges", py::call_guard<py::gil_scoped_release>());
   m.def("linearize", &ba_linearize, "Normal-equation terms of the BA's edges",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("rigid_residual", &rigid_residual, "Rigid-motion residuals of a keyframe's flows",
         py::call_guard<py::gil_scoped_release>());
   m.def("motion_cost", &motion_cost, "Robust cost of a motion-only fit's pose",
         py::call_guard<py::gil_scoped_release>());
