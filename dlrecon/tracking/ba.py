@@ -1,4 +1,4 @@
-"""Dense bundle adjustment over a keyframe graph (DROID-SLAM style), in plain PyTorch.
+"""Dense bundle adjustment over a keyframe graph (DROID-SLAM style), in PyTorch with C++ per-pixel passes.
 
 Unknowns: world-to-camera poses T_k [K, 4, 4] and inverse depths d_k [K, P] on a grid of P pixels per
 keyframe. Each edge (i, j) says where i's grid pixels land in j (flow targets u~_ij [P, 2]) and how much
@@ -15,6 +15,10 @@ The normal equations split into a small dense pose block B, a diagonal inverse-d
 coupling E; the Schur complement (B - E C^-1 E^T) xi = v - E C^-1 w gives the poses, back-substitution
 the depths. E is kept per keyframe ("slots": the keyframe's own pose and the poses its edges point to),
 so memory grows with edges x pixels, never keyframes^2 x pixels.
+
+The per-pixel passes (projection and robust cost, the linearisation, the motion-only fits' sums, the
+rigid residual) run as C++ loops (csrc/ba.cpp, built on first use by `dlrecon.native`); the torch and
+numpy code beside each is its twin, used without a compiler and held equal to it by the tests.
 """
 
 from __future__ import annotations
