@@ -355,3 +355,22 @@ def test_motion_problem_normal_equations_match_the_dense_ba_jacobians(backend):
     for xi in ([0.1, -0.2, 0.3, 0.4, -0.5, 0.6], [0.1, 0.0, 0.0, 1e-5, 0.0, -2e-5]):
         xi = torch.tensor(xi, dtype=torch.float64)
         torch.testing.assert_close(torch.from_numpy(_exp_single(xi.numpy())), se3.exp(xi), rtol=0, atol=1e-14)
+
+
+def test_auto_backend_falls_back_to_the_twin_without_a_compiler(monkeypatch):
+    import warnings
+    rays, poses, disps, ii, jj, targets, weights = _awkward_state(torch.float64)
+    fixed = torch.zeros(len(poses), dtype=torch.bool)
+    fixed[0] = True
+    gauge = ScaleGauge(1, float(poses[1, :3, 3].norm()))
+    twin = bundle_adjust(poses, disps, rays, CAM, ii, jj, targets, weights, fixed, iters=2, gauge=gauge, backend="torch")
+    monkeypatch.setattr(ba_module.EXTENSION, "_module", None)
+    monkeypatch.setattr(ba_module.EXTENSION, "_failed", "no compiler (simulated)")
+    monkeypatch.setattr(ba_module.EXTENSION, "_warned", False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        auto = bundle_adjust(poses, disps, rays, CAM, ii, jj, targets, weights, fixed, iters=2, gauge=gauge)
+    assert any("falling back" in str(w.message) for w in caught)
+    assert torch.equal(auto.poses, twin.poses) and torch.equal(auto.disps, twin.disps)
+    with pytest.raises(RuntimeError, match="no compiler"):
+        bundle_adjust(poses, disps, rays, CAM, ii, jj, targets, weights, fixed, iters=2, gauge=gauge, backend="cpp")
