@@ -57,6 +57,7 @@ class PrecomputeConfig:
     iou_weight: float = param(0.5, min=0.0, max=1.0)  # share of IoU in the fused score (rest: appearance)
     tau_reid: float = param(0.9, min=0.0, max=1.0)  # appearance similarity that gives an object out of view its id back
     group_after: int = param(2, min=1)           # frames in which the segmenter shows two parts as one region before they are one object
+    motion_group_after: int = param(3, min=1)    # frames in which two adjacent parts both move (graph motion cue) before they are one object
     graph_k: float = param(400.0, min=1.0)       # graph segmenter: scale of the initial regions (larger: bigger)
     graph_merge: float = param(20.0, min=0.0)    # graph segmenter: boundary cost under which neighbours merge
     graph_min_area: float = param(0.002, min=0.0, max=1.0)  # graph segmenter: smallest region, share of the image

@@ -173,6 +173,28 @@ def test_parts_shown_together_in_enough_frames_become_one_object():
     assert assoc.aliases() == {}
 
 
+def _run_moving(assoc, frames, moving):
+    """The two-part figure always split (a top and a bottom that colour keeps apart); `moving` is the share the
+    segmenter saw moving for both parts (0 for the background)."""
+    emb = HistogramEmbedder()
+    out = []
+    for i in range(frames):
+        rgb, labels = _two_part(i, False)
+        out.append(assoc.step(i, rgb, labels, ["unknown"] * 3, emb(rgb, labels, 3), [0.0, moving, moving])[1:].tolist())
+    return out
+
+
+def test_adjacent_parts_seen_moving_together_become_one_object():
+    assoc = Associator(AssociationParams(motion_group_after=3))
+    seen = _run_moving(assoc, 5, 1.0)
+    assert seen[0] == [1, 2, 3] and seen[1] == [1, 2, 3]       # two frames of moving together: still two ids
+    assert seen[2] == [1, 2, 2] and seen[4] == [1, 2, 2]       # the third: grouped under the older id
+    assert assoc.aliases() == {3: 2}
+    # the background next to them does not move: never grouped; parts that do not move stay apart
+    assoc = Associator(AssociationParams(motion_group_after=3))
+    assert _run_moving(assoc, 5, 0.2)[-1] == [1, 2, 3] and assoc.aliases() == {}
+
+
 def test_objects_of_other_classes_or_looks_get_new_ids():
     assoc = Associator(AssociationParams())
     emb = HistogramEmbedder()

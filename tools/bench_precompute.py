@@ -7,7 +7,9 @@ SCENE is a folder written by tools/make_scene.py. Matching: for each ground-trut
 0.1 % of the image), the predicted id with the largest IoU; "mean IoU" averages those. An id switch is a change of
 an object's matched id (IoU >= 0.3) between consecutive frames where it is matched. "person main id": for each
 person, the share of its frames whose most common predicted id (over the person's pixels) is the person's most
-common one overall (1.0 = one id through the sequence), averaged over persons.
+common one overall (1.0 = one id through the sequence), averaged over persons; "person ids": the number of
+distinct ids that are a person's most common one in some frame, and "changes": how often that id changes from one
+frame to the next, per 100 frames (both averaged over persons; 1 and 0 for a walker that keeps one id).
 """
 
 from __future__ import annotations
@@ -65,8 +67,12 @@ def evaluate(preds: list[np.ndarray], gts: list[np.ndarray], moving: set[int], p
                     switches += 1
                 last[o] = j
     main = [max(d.count(v) for v in set(d)) / len(d) for d in dominant.values()]
-    return {"miou": float(np.mean(ious)), "miou_moving": float(np.mean(ious_mov)) if ious_mov else float("nan"),
-            "switches_per_100": 100.0 * switches / len(preds), "person_main": float(np.mean(main)) if main else float("nan")}
+    nan = float("nan")
+    return {"miou": float(np.mean(ious)), "miou_moving": float(np.mean(ious_mov)) if ious_mov else nan,
+            "switches_per_100": 100.0 * switches / len(preds), "person_main": float(np.mean(main)) if main else nan,
+            "person_ids": float(np.mean([len(set(d)) for d in dominant.values()])) if dominant else nan,
+            "person_changes": float(np.mean([100.0 * sum(a != b for a, b in zip(d, d[1:])) / len(preds)
+                                             for d in dominant.values()])) if dominant else nan}
 
 
 def main() -> int:
@@ -105,7 +111,7 @@ def main() -> int:
                 e = emb(rgb, p.labels, len(p))
                 t_seg.append(time.perf_counter() - t)
                 t = time.perf_counter()
-                lut = assoc.step(i, rgb, p.labels, p.classes, e)
+                lut = assoc.step(i, rgb, p.labels, p.classes, e, p.moving)
                 t_assoc.append(time.perf_counter() - t)
                 preds.append(lut[p.labels])
             rename = assoc.renaming()  # parts grouped later: renamed in every frame, as the stage does
@@ -113,7 +119,8 @@ def main() -> int:
             r = evaluate(preds, [f[2] for f in frames], moving, persons)
             print(f"  {name:28s} segment {1000 * np.median(t_seg):6.1f} ms/frame  associate {1000 * np.median(t_assoc):5.1f} "
                   f"ms/frame  miou {r['miou']:.3f}  moving {r['miou_moving']:.3f}  id switches/100 frames "
-                  f"{r['switches_per_100']:.1f}  person main id {r['person_main']:.2f}  objects {assoc.next_id - 1}")
+                  f"{r['switches_per_100']:.1f}  person main id {r['person_main']:.2f}  person ids {r['person_ids']:.1f}  "
+                  f"changes/100 frames {r['person_changes']:.0f}  objects {assoc.next_id - 1}")
     return 0
 
 

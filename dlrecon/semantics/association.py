@@ -21,6 +21,10 @@ that id back (re-entry), else a new id.
 Parts that the segmenter shows as one region in `group_after` frames (one mask covering most of each) are one
 object from then on: their ids are grouped under the oldest one (`root`), an object's appearance is the best
 match over its parts', and `aliases()` gives the renaming for the frames labelled before the grouping.
+When the segmenter says which share of each mask moves against the camera (the graph segmenter's motion cue),
+two more grouping rules use it, since a walker's torso, legs and head keep apart in colour frame after frame:
+two small objects that both move and share a boundary in `motion_group_after` frames are grouped, and two that
+both moved in the frame before are grouped after `moving_group_after` frames of the covering rule above.
 """
 
 from __future__ import annotations
@@ -57,6 +61,9 @@ class AssociationParams:
     group_after: int = 2       # frames in which one mask covers two objects before they are grouped as one
     group_cover: float = 0.8   # share of each object that mask must cover
     group_max_area: float = 0.1  # only objects smaller than this share of the image are grouped (parts, not walls)
+    motion_group_after: int = 3  # frames in which two adjacent objects are both seen moving before they are one object
+    moving_group_after: int = 1  # ... when both were seen moving in the frame before
+    moving_share: float = 0.5  # share of a mask's pixels the segmenter saw moving for the mask to count as moving
     embedding_momentum: float = 0.7  # an object's embedding keeps this share of its past on each update
     long_side: int = 160       # working size of flow and overlaps, pixels
     flow_preset: str = "medium"  # DIS preset of the warp (dlrecon.flow.dis)
@@ -74,6 +81,8 @@ class Associator:
         self._parent: dict[int, int] = {}            # part id -> the id it was grouped under
         self._members: dict[int, list[int]] = {}     # root id -> its part ids (itself first)
         self._comerged: dict[tuple[int, int], int] = {}
+        self._comoving: dict[tuple[int, int], int] = {}
+        self._moving: set[int] = set()               # objects seen moving in the previous frame
         self._flow = DisFlow(self.p.flow_preset)
 
     def root(self, tid: int) -> int:
@@ -110,8 +119,25 @@ class Associator:
                 for y in range(x + 1, len(js)):
                     pair = (min(in_view[js[x]], in_view[js[y]]), max(in_view[js[x]], in_view[js[y]]))
                     self._comerged[pair] = c = self._comerged.get(pair, 0) + 1
-                    if c >= self.p.group_after:
+                    moving = pair[0] in self._moving and pair[1] in self._moving
+                    if c >= (self.p.moving_group_after if moving else self.p.group_after):
                         self._group(*pair)
+
+    def _note_comoving(self, ids: np.ndarray, moving_obj: set[int]) -> None:
+        """Count the frames in which two objects that both move share a boundary in the id map ids int [h, w];
+        group them after `motion_group_after` (a walker's torso and legs, which colour keeps apart)."""
+        if len(moving_obj) < 2:
+            return
+        pairs = set()
+        for a, b in ((ids[:, :-1], ids[:, 1:]), (ids[:-1], ids[1:])):
+            diff = a != b
+            for x, y in set(zip(a[diff].tolist(), b[diff].tolist())):
+                if x in moving_obj and y in moving_obj:
+                    pairs.add((min(x, y), max(x, y)))
+        for pair in pairs:
+            self._comoving[pair] = c = self._comoving.get(pair, 0) + 1
+            if c >= self.p.motion_group_after:
+                self._group(*pair)
 
     def _small(self, shape: tuple[int, int]) -> tuple[int, int]:
         H, W = shape
@@ -136,10 +162,11 @@ class Associator:
         return tid
 
     def step(self, index: int, rgb: np.ndarray, labels: np.ndarray, classes: list[str],
-             embeddings: np.ndarray) -> np.ndarray:
+             embeddings: np.ndarray, moving: Optional[list[float]] = None) -> np.ndarray:
         """Assign ids to frame `index`'s instances.
 
-        rgb uint8 [H, W, 3]; labels uint16 [H, W] (k = instance k-1, 0 = none); classes [N]; embeddings [N, D].
+        rgb uint8 [H, W, 3]; labels uint16 [H, W] (k = instance k-1, 0 = none); classes [N]; embeddings [N, D];
+        moving [N] (optional) the share of each instance's pixels the segmenter saw moving.
         Returns lut int64 [N + 1]: object id of each local label (lut[0] = 0).
         """
         n = len(classes)
@@ -229,6 +256,14 @@ class Associator:
                 lut[k + 1] = self._new_track(index, classes[k], embeddings[k])
         part_of = lut.copy()                                        # the part each mask updates
         lut[1:] = [self.root(int(t)) for t in lut[1:]]
+        if moving is not None and n:
+            ids = lut[local]
+            area = np.bincount(ids.ravel(), minlength=int(lut.max()) + 1)
+            small = self.p.group_max_area * ids.size
+            self._moving = {int(lut[k + 1]) for k in range(n)
+                            if moving[k] > self.p.moving_share and area[lut[k + 1]] < small}
+            self._note_comoving(ids, self._moving)
+            lut[1:] = [self.root(int(t)) for t in lut[1:]]
 
         # update the parts seen: embedding from their largest piece
         areas = np.bincount(local.ravel(), minlength=n + 1)

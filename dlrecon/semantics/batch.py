@@ -190,7 +190,7 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
         depth_dir.mkdir()
     dataset_ids = cfg.segmenter == "dataset"
     assoc = Associator(AssociationParams(tau_sim=cfg.tau_sim, iou_weight=cfg.iou_weight, tau_reid=cfg.tau_reid,
-                                         group_after=cfg.group_after))
+                                         group_after=cfg.group_after, motion_group_after=cfg.motion_group_after))
     classes_of = class_table(frames) if dataset_ids else {}
     table: dict[int, dict] = {}
     seg_s, assoc_s = [], []
@@ -200,7 +200,8 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
         if dataset_ids:  # the dataset's ids are already stable: used as they are
             ids = DatasetSegmenter(frames).ids(i)
         else:
-            lut = assoc.step(i, frames.rgb(i), res.packed.labels, res.packed.classes, res.embeddings)
+            lut = assoc.step(i, frames.rgb(i), res.packed.labels, res.packed.classes, res.embeddings,
+                             res.packed.moving)
             if lut.max() > np.iinfo(np.uint16).max:
                 raise DlreconError("precompute: more than 65535 objects; raise precompute.graph_merge")
             ids = lut.astype(np.uint16)[res.packed.labels]

@@ -260,6 +260,12 @@ class GraphSegmenter:
 
     def label_map(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0) -> np.ndarray:
         """int32 [H, W] region labels 0..n-1 for rgb uint8 [H, W, 3] (+ depth float32 [H, W] metres)."""
+        return self.segment(rgb, depth, index)[0]
+
+    def segment(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None,
+                index: int = 0) -> tuple[np.ndarray, Optional[np.ndarray]]:
+        """(labels int32 [H, W] 0..n-1, float [n] share of each region's pixels seen moving, None without a
+        motion cue) for rgb uint8 [H, W, 3] (+ depth float32 [H, W] metres)."""
         H, W = rgb.shape[:2]
         s = min(1.0, self.p.long_side / max(H, W))
         w, h = max(1, round(W * s)), max(1, round(H * s))
@@ -306,10 +312,15 @@ class GraphSegmenter:
         if mv is not None and geo is not None:
             merged = merge_moving(merged, moving_regions(merged, mv, self.p.motion_share),
                                   cv2.GaussianBlur(geo, (0, 0), 1.0)[..., None], self.p.motion_depth_jump)
+        share = None
+        if mv is not None:
+            n = int(merged.max()) + 1
+            share = np.bincount(merged.ravel(), mv.ravel(), n) / np.maximum(np.bincount(merged.ravel(), minlength=n), 1)
         if s < 1:
             merged = cv2.resize(merged.astype(np.uint16), (W, H), interpolation=cv2.INTER_NEAREST).astype(np.int32)
-        return merged
+        return merged, share
 
     def __call__(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0) -> list[Instance]:
-        labels = self.label_map(rgb, depth, index)
-        return [Instance(labels == k) for k in range(int(labels.max()) + 1) if (labels == k).any()]
+        labels, share = self.segment(rgb, depth, index)
+        return [Instance(labels == k, moving=0.0 if share is None else float(share[k]))
+                for k in range(int(labels.max()) + 1) if (labels == k).any()]

@@ -12,11 +12,13 @@ UNKNOWN = "unknown"
 
 @dataclass
 class Instance:
-    """One segment: mask bool [H, W], a class name ("unknown" when the segmenter knows none), a score in [0, 1]."""
+    """One segment: mask bool [H, W], a class name ("unknown" when the segmenter knows none), a score in [0, 1],
+    and the share of its pixels that the segmenter's motion cue saw moving against the camera (0 without a cue)."""
 
     mask: np.ndarray
     cls: str = UNKNOWN
     score: float = 1.0
+    moving: float = 0.0
 
 
 class Segmenter(Protocol):
@@ -36,6 +38,7 @@ class Packed:
     labels: np.ndarray
     classes: list[str] = field(default_factory=list)
     scores: list[float] = field(default_factory=list)
+    moving: list[float] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.classes)
@@ -54,15 +57,17 @@ def pack(instances: list[Instance], shape: tuple[int, int]) -> Packed:
     present[np.unique(labels)] = True
     present[0] = False
     remap = np.zeros(len(instances) + 1, np.uint16)
-    classes, scores = [], []
+    classes, scores, moving = [], [], []
     for n, k in enumerate(order):
         if present[n + 1]:
             classes.append(instances[k].cls)
             scores.append(float(instances[k].score))
+            moving.append(float(instances[k].moving))
             remap[n + 1] = len(classes)
-    return Packed(remap[labels], classes, scores)
+    return Packed(remap[labels], classes, scores, moving)
 
 
 def unpack(packed: Packed) -> list[Instance]:
     """The instances of a packed map, in label order."""
-    return [Instance(packed.labels == k + 1, c, s) for k, (c, s) in enumerate(zip(packed.classes, packed.scores))]
+    return [Instance(packed.labels == k + 1, c, s, m)
+            for k, (c, s, m) in enumerate(zip(packed.classes, packed.scores, packed.moving))]

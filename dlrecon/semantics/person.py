@@ -44,5 +44,5 @@ class PersonSegmenter:
         for inst in self.base(rgb, depth, index):  # person masks win where they overlap the default segments
             rest = inst.mask & ~taken
             if rest.sum() >= min_px:
-                out.append(Instance(rest, inst.cls, min(inst.score, 0.5)))
+                out.append(Instance(rest, inst.cls, min(inst.score, 0.5), inst.moving))
         return out
