@@ -93,12 +93,12 @@ def test_a_failing_frame_is_reported_with_its_index(tmp_path, video):
 def walk_scene(tmp_path_factory):
     from dlrecon.scenes import write_scene
     root = tmp_path_factory.mktemp("walk") / "scene"
-    write_scene(root, "walk", 320, 240, 30, 15.0, 7, workers=2)
+    write_scene(root, "walk", 320, 240, 40, 15.0, 7, workers=2)
     return root
 
 
 @pytest.mark.slow
-def test_walking_person_keeps_its_ids_with_the_default_segmenter(tmp_path, walk_scene):
+def test_a_walking_person_keeps_one_id_with_the_default_segmenter(tmp_path, walk_scene):
     run = tmp_path / "run"
     run_cli("process", walk_scene, "-o", run, "--until", "precompute", "-q", check=0, timeout=300)
     objects = json.loads((walk_scene / "objects.json").read_text())
@@ -106,16 +106,17 @@ def test_walking_person_keeps_its_ids_with_the_default_segmenter(tmp_path, walk_
     assert person
     for pid in person:
         dominant = []
-        for i in range(30):
+        for i in range(40):
             gt = cv2.imread(str(sorted((run / "ingest" / "labels").iterdir())[i]), cv2.IMREAD_UNCHANGED) == pid
             if gt.sum() < 200:
                 continue
             pred = cv2.imread(str(run / "precompute" / "labels" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
             ids, counts = np.unique(pred[gt], return_counts=True)
             dominant.append(int(ids[counts.argmax()]))
-        # the default segmenter cuts a person into parts (head, torso, legs) that split and re-join; the merge
-        # rule and the grouping of parts keep the person's main id in most frames. The goal is one id in every
-        # frame; on this scene the association before those rules kept its main id in 11 of 30 frames (4 ids).
-        main = max(set(dominant), key=dominant.count)
-        assert len(dominant) >= 20 and len(set(dominant)) <= 3 and dominant.count(main) >= 0.6 * len(dominant), \
-            str(dominant)
+        # the default segmenter cuts a walker into parts (head, torso, legs) that colour keeps apart; parts that
+        # the motion cue (rigid, with the scene's depth) sees moving side by side are grouped into one object, so
+        # the person's most common id is the same in every frame of this 40-frame scene. Measured: 1 id in all 40
+        # frames; without the moving-parts rules 2 ids (13 frames, then 27). Not yet over 100 frames: on walk
+        # seeds 0-3 the main id holds in 72% of the frames, on held-out seeds 13-15 in 35-58%
+        # (tools/bench_precompute.py --frames 100)
+        assert len(dominant) >= 30 and len(set(dominant)) == 1, str(dominant)
