@@ -178,8 +178,12 @@ def _run_moving(assoc, frames, moving):
     segmenter saw moving for both parts (0 for the background)."""
     emb = HistogramEmbedder()
     out = []
+    rng = np.random.default_rng(0)
+    grain = rng.integers(-25, 25, (80, 30, 1))     # texture that moves with the figure, so its flow is measurable
     for i in range(frames):
         rgb, labels = _two_part(i, False)
+        x0 = 20 + 3 * i
+        rgb[20:100, x0:x0 + 30] = np.clip(rgb[20:100, x0:x0 + 30].astype(int) + grain, 0, 255).astype(np.uint8)
         out.append(assoc.step(i, rgb, labels, ["unknown"] * 3, emb(rgb, labels, 3), [0.0, moving, moving])[1:].tolist())
     return out
 
@@ -193,6 +197,22 @@ def test_adjacent_parts_seen_moving_together_become_one_object():
     # the background next to them does not move: never grouped; parts that do not move stay apart
     assoc = Associator(AssociationParams(motion_group_after=3))
     assert _run_moving(assoc, 5, 0.2)[-1] == [1, 2, 3] and assoc.aliases() == {}
+
+
+def test_adjacent_movers_that_move_apart_stay_two_objects():
+    # a red block moving right above a green one moving left, touching for the first frames: both move, but
+    # their mean flows differ by 6 px per frame (two walkers passing, not the parts of one)
+    assoc = Associator(AssociationParams(motion_group_after=2))
+    emb = HistogramEmbedder()
+    for i in range(4):
+        rgb = textured_background(120, 160).copy()
+        labels = np.ones((120, 160), np.uint16)
+        rgb[20:60, 60 + 3 * i:100 + 3 * i] = (220, 30, 30)
+        labels[20:60, 60 + 3 * i:100 + 3 * i] = 2
+        rgb[60:100, 60 - 3 * i:100 - 3 * i] = (30, 200, 30)
+        labels[60:100, 60 - 3 * i:100 - 3 * i] = 3
+        assoc.step(i, rgb, labels, ["unknown"] * 3, emb(rgb, labels, 3), [0.0, 1.0, 1.0])
+    assert assoc.aliases() == {}
 
 
 def test_objects_of_other_classes_or_looks_get_new_ids():

@@ -23,8 +23,9 @@ object from then on: their ids are grouped under the oldest one (`root`), an obj
 match over its parts', and `aliases()` gives the renaming for the frames labelled before the grouping.
 When the segmenter says which share of each mask moves against the camera (the graph segmenter's motion cue),
 two more grouping rules use it, since a walker's torso, legs and head keep apart in colour frame after frame:
-two small objects that both move and share a boundary in `motion_group_after` frames are grouped, and two that
-both moved in the frame before are grouped after `moving_group_after` frames of the covering rule above.
+two small objects that both move, share a boundary and move alike (mean flows within `comoving_flow`) in
+`motion_group_after` frames are grouped, and two that both moved in the frame before are grouped after
+`moving_group_after` frames of the covering rule above.
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ class AssociationParams:
     group_max_area: float = 0.1  # only objects smaller than this share of the image are grouped (parts, not walls)
     motion_group_after: int = 3  # frames in which two adjacent objects are both seen moving before they are one object
     moving_group_after: int = 1  # ... when both were seen moving in the frame before
+    comoving_flow: float = 1.0  # ... and whose mean flows differ by less than this, pixels at long_side (not two walkers)
     moving_share: float = 0.5  # share of a mask's pixels the segmenter saw moving for the mask to count as moving
     embedding_momentum: float = 0.7  # an object's embedding keeps this share of its past on each update
     long_side: int = 160       # working size of flow and overlaps, pixels
@@ -83,6 +85,7 @@ class Associator:
         self._comerged: dict[tuple[int, int], int] = {}
         self._comoving: dict[tuple[int, int], int] = {}
         self._moving: set[int] = set()               # objects seen moving in the previous frame
+        self._last_flow: Optional[np.ndarray] = None  # this frame's flow to the previous one, at the working size
         self._flow = DisFlow(self.p.flow_preset)
 
     def root(self, tid: int) -> int:
@@ -124,16 +127,23 @@ class Associator:
                         self._group(*pair)
 
     def _note_comoving(self, ids: np.ndarray, moving_obj: set[int]) -> None:
-        """Count the frames in which two objects that both move share a boundary in the id map ids int [h, w];
-        group them after `motion_group_after` (a walker's torso and legs, which colour keeps apart)."""
+        """Count the frames in which two objects that both move share a boundary in the id map ids int [h, w]
+        and move alike (mean flow to the previous frame within `comoving_flow`); group them after
+        `motion_group_after` (a walker's torso and legs, which colour keeps apart)."""
         if len(moving_obj) < 2:
             return
+        mean_flow = None
+        if self._last_flow is not None:
+            flat = ids.ravel()
+            count = np.maximum(np.bincount(flat), 1)
+            mean_flow = np.stack([np.bincount(flat, self._last_flow[..., c].ravel()) / count for c in range(2)], 1)
         pairs = set()
         for a, b in ((ids[:, :-1], ids[:, 1:]), (ids[:-1], ids[1:])):
             diff = a != b
             for x, y in set(zip(a[diff].tolist(), b[diff].tolist())):
                 if x in moving_obj and y in moving_obj:
-                    pairs.add((min(x, y), max(x, y)))
+                    if mean_flow is None or np.linalg.norm(mean_flow[x] - mean_flow[y]) < self.p.comoving_flow:
+                        pairs.add((min(x, y), max(x, y)))
         for pair in pairs:
             self._comoving[pair] = c = self._comoving.get(pair, 0) + 1
             if c >= self.p.motion_group_after:
@@ -149,6 +159,7 @@ class Associator:
         if self._prev_ids is None:
             return None
         flow = self._flow(gray, self._prev_gray)  # current -> previous
+        self._last_flow = flow
         h, w = gray.shape
         gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         warped = cv2.remap(self._prev_ids.astype(np.float32), gx + flow[..., 0], gy + flow[..., 1],
