@@ -117,6 +117,6 @@ def test_a_walking_person_keeps_one_id_with_the_default_segmenter(tmp_path, walk
         # the motion cue (rigid, with the scene's depth) sees moving side by side are grouped into one object, so
         # the person's most common id is the same in every frame of this 40-frame scene. Measured: 1 id in all 40
         # frames; without the moving-parts rules 2 ids (13 frames, then 27). Not yet over 100 frames: on walk
-        # seeds 0-3 the main id holds in 72% of the frames, on held-out seeds 13-15 in 35-58%
+        # seeds 0-3 the main id holds in 64% of the frames, on held-out seeds 13-15 in 35-58%
         # (tools/bench_precompute.py --frames 100)
         assert len(dominant) >= 30 and len(set(dominant)) == 1, str(dominant)
