@@ -50,6 +50,15 @@ inline Proj<T> project(const T R[9], const T t[3], const T* ray, T d, const T* t
   return p;
 }
 
+// The upper triangle h [21] (row by row) and b [6] of a 6x6 normal system -> the full H [36] and v [6].
+inline void store_normal(const double h[21], const double b[6], double* H, double* v) {
+  int n = 0;
+  for (int r = 0; r < 6; ++r) {
+    v[r] = b[r];
+    for (int c = r; c < 6; ++c, ++n) H[6 * r + c] = H[6 * c + r] = h[n];
+  }
+}
+
 template <typename T>
 inline void edge_pose(const double* Rt, T R[9], T t[3]) {
   for (int k = 0; k < 9; ++k) R[k] = T(Rt[k]);
@@ -131,11 +140,7 @@ void linearize_edge(const double* rt, const T* d, const T* ray, const T* tg, con
       y[3 + c] -= m[0] * R[c] + m[1] * R[3 + c] + m[2] * R[6 + c];
     }
   }
-  int n = 0;
-  for (int r = 0; r < 6; ++r) {
-    vp[r] = b[r];
-    for (int c = r; c < 6; ++c, ++n) Hp[6 * r + c] = Hp[6 * c + r] = h[n];
-  }
+  store_normal(h, b, Hp, vp);
 }
 
 template <typename T>
@@ -226,26 +231,32 @@ inline MotionPixel motion_project(const double* T, const double* q, const Cam& c
   return m;
 }
 
-void check_motion(const torch::Tensor& pts, const torch::Tensor& w, const torch::Tensor& T) {
-  TORCH_CHECK(pts.dtype() == torch::kFloat64 && pts.dim() == 2 && pts.size(1) == 6 && pts.is_contiguous(),
-              "pts: [N, 6] float64, contiguous");
-  TORCH_CHECK(w.dtype() == torch::kFloat64 && w.numel() == pts.size(0) && w.is_contiguous(), "w: [N] float64");
-  TORCH_CHECK(T.dtype() == torch::kFloat64 && T.numel() == 16 && T.is_contiguous(), "T: [4, 4] float64");
-}
+// A motion-only fit's inputs, checked: N points (pts rows), their weights, the pose T row-major.
+struct MotionInput {
+  const double* q;
+  const double* w;
+  const double* T;
+  int64_t N;
+
+  MotionInput(const torch::Tensor& pts, const torch::Tensor& wt, const torch::Tensor& pose) {
+    TORCH_CHECK(pts.dtype() == torch::kFloat64 && pts.dim() == 2 && pts.size(1) == 6 && pts.is_contiguous(),
+                "pts: [N, 6] float64, contiguous");
+    TORCH_CHECK(wt.dtype() == torch::kFloat64 && wt.numel() == pts.size(0) && wt.is_contiguous(), "w: [N] float64");
+    TORCH_CHECK(pose.dtype() == torch::kFloat64 && pose.numel() == 16 && pose.is_contiguous(), "T: [4, 4] float64");
+    q = pts.data_ptr<double>(), w = wt.data_ptr<double>(), T = pose.data_ptr<double>(), N = pts.size(0);
+  }
+};
 
 // (cost, sum w s2, sum w) [3] of pose T.
 torch::Tensor motion_cost(torch::Tensor pts, torch::Tensor w, torch::Tensor T, double fx, double fy, double cx,
                           double cy, double width) {
-  check_motion(pts, w, T);
+  const MotionInput in(pts, w, T);
   const Cam cam{fx, fy, cx, cy};
-  const double* q = pts.data_ptr<double>();
-  const double* wt = w.data_ptr<double>();
-  const double* Tp = T.data_ptr<double>();
   const double c2 = width * width;
   double cost = 0, wr = 0, ws = 0;
-  for (int64_t n = 0; n < pts.size(0); ++n) {
-    const MotionPixel m = motion_project(Tp, q + 6 * n, cam);
-    const double a = m.valid ? wt[n] : 0.0, s2 = m.ru * m.ru + m.rv * m.rv;
+  for (int64_t n = 0; n < in.N; ++n) {
+    const MotionPixel m = motion_project(in.T, in.q + 6 * n, cam);
+    const double a = m.valid ? in.w[n] : 0.0, s2 = m.ru * m.ru + m.rv * m.rv;
     cost += a * std::log1p(s2 / c2);
     wr += a * s2;
     ws += a;
@@ -259,18 +270,14 @@ torch::Tensor motion_cost(torch::Tensor pts, torch::Tensor w, torch::Tensor T, d
 // Gauss-Newton H [6, 6] and b [6] of pose T for a left update, with IRLS (Cauchy) weights.
 std::vector<torch::Tensor> motion_normal(torch::Tensor pts, torch::Tensor w, torch::Tensor T, double fx, double fy,
                                          double cx, double cy, double width) {
-  check_motion(pts, w, T);
-  const Cam cam{fx, fy, cx, cy};
-  const double* q = pts.data_ptr<double>();
-  const double* wt = w.data_ptr<double>();
-  const double* Tp = T.data_ptr<double>();
+  const MotionInput in(pts, w, T);
   const double c2 = width * width;
   double h[21] = {0}, b[6] = {0};
-  for (int64_t n = 0; n < pts.size(0); ++n) {
-    const MotionPixel m = motion_project(Tp, q + 6 * n, cam);
+  for (int64_t n = 0; n < in.N; ++n) {
+    const MotionPixel m = motion_project(in.T, in.q + 6 * n, Cam{fx, fy, cx, cy});
     if (!m.valid) continue;
-    const double a = wt[n] / (1.0 + (m.ru * m.ru + m.rv * m.rv) / c2);
-    const double diz = q[6 * n + 3] * m.iz, XY = m.X * m.Y;
+    const double a = in.w[n] / (1.0 + (m.ru * m.ru + m.rv * m.rv) / c2);
+    const double diz = in.q[6 * n + 3] * m.iz, XY = m.X * m.Y;
     const double ju[6] = {fx * diz, 0.0, -fx * diz * m.X, -fx * XY, fx * (1 + m.X * m.X), -fx * m.Y};
     const double jv[6] = {0.0, fy * diz, -fy * diz * m.Y, -fy * (1 + m.Y * m.Y), fy * XY, fy * m.X};
     int k = 0;
@@ -282,12 +289,7 @@ std::vector<torch::Tensor> motion_normal(torch::Tensor pts, torch::Tensor w, tor
   }
   auto H = torch::empty({6, 6}, torch::kFloat64);
   auto v = torch::empty({6}, torch::kFloat64);
-  double* Hp = H.data_ptr<double>();
-  int k = 0;
-  for (int r = 0; r < 6; ++r) {
-    v.data_ptr<double>()[r] = b[r];
-    for (int c = r; c < 6; ++c, ++k) Hp[6 * r + c] = Hp[6 * c + r] = h[k];
-  }
+  store_normal(h, b, H.data_ptr<double>(), v.data_ptr<double>());
   return {H, v};
 }
 
