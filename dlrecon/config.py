@@ -147,10 +147,10 @@ class MapConfig:
     lr_quats: float = param(0.001, min=0.0)
     lr_opacity: float = param(0.05, min=0.0)
     lr_colors: float = param(0.01, min=0.0)
-    # torch + OpenMP threads; 0 = all cores. The old ~10x loss of 2 threads was OpenMP spin-waiting, gone with
-    # OMP_WAIT_POLICY=PASSIVE (dlrecon/__init__.py); with it, at load average 5.5-6 on 2 cores, 1 thread: 43 s
-    # for the sample's 25 keyframes, 2 threads: 48 s
-    threads: int = param(1, min=0)
+    # torch + OpenMP threads; 0 = all cores (OMP_WAIT_POLICY=PASSIVE, dlrecon/__init__.py, keeps idle threads from
+    # spinning). Quiet 2-core machine, bench_map moved_box seed 5: 1 thread 1026 ms per frame, 2 threads 786 ms;
+    # only under a load of 5-6 on 2 cores did 1 thread win (43 s against 48 s for the sample's 25 keyframes)
+    threads: int = param(0, min=0)
 
 
 @dataclass

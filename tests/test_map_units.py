@@ -8,7 +8,8 @@ import torch
 
 from dlrecon.config import Config, apply_overrides
 from dlrecon.geometry.camera import Intrinsics
-from dlrecon.gaussians.losses import iso_loss, mapping_loss, ssim_map
+from dlrecon.gaussians import backend as gbackend
+from dlrecon.gaussians.losses import iso_loss, mapping_loss, mapping_loss_torch, ssim_map
 from dlrecon.gaussians.model import GaussianMap
 from dlrecon.gaussians.projection import project_gaussians
 from dlrecon.mapping.keyframes import Keyframe, MapInputs, camera_for
@@ -153,6 +154,59 @@ def test_loss_weighting_and_iso():
     assert float(mapping_loss(c, depth, t, tdepth, w, 0.5, 0.0)) == pytest.approx((0.25 * 8 + 1.0 * 8) / 16)
     ls = torch.log(torch.tensor([[1.0, 2.0, 3.0], [2.0, 2.0, 2.0]]))
     assert float(iso_loss(ls)) == pytest.approx((1 + 0 + 1) / 2)
+
+
+def _loss_inputs(h, w, dtype, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    c = torch.rand(h, w, 3, generator=g, dtype=dtype)
+    t = (c + 0.1 * torch.randn(h, w, 3, generator=g, dtype=dtype)).clamp(0, 1)
+    depth = torch.rand(h, w, generator=g, dtype=dtype) + 1
+    tdepth = torch.rand(h, w, generator=g, dtype=dtype) + 1
+    tdepth[torch.rand(h, w, generator=g) < 0.2] = 0  # no measurement there
+    return c.requires_grad_(), depth.requires_grad_(), t, tdepth, torch.rand(h, w, generator=g, dtype=dtype)
+
+
+@pytest.mark.parametrize("size", [(120, 160), (7, 9), (12, 11), (30, 23)])  # under and around the 11-tap window
+@pytest.mark.parametrize("with_depth", [True, False])
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 2e-6)])
+def test_cpp_loss_matches_twin_value_and_gradient(size, with_depth, dtype, tol):
+    c, depth, t, tdepth, w = _loss_inputs(*size, dtype)
+    results = []
+    for backend in ("cpp", "torch"):
+        c.grad = depth.grad = None
+        loss = mapping_loss(c, depth, t, tdepth if with_depth else None, w, 0.5, 0.2, backend=backend)
+        (2.5 * loss).backward()  # the upstream gradient scales the kernel's stored one
+        g_depth = depth.grad if depth.grad is not None else torch.zeros_like(depth)
+        results.append((loss.detach(), c.grad.clone(), g_depth.clone()))
+    (l_cpp, gc_cpp, gd_cpp), (l_ref, gc_ref, gd_ref) = results
+    torch.testing.assert_close(l_cpp, l_ref, rtol=tol, atol=tol)
+    torch.testing.assert_close(gc_cpp, gc_ref, rtol=0, atol=tol * float(gc_ref.abs().max()))
+    torch.testing.assert_close(gd_cpp, gd_ref, rtol=0, atol=tol * max(float(gd_ref.abs().max()), 1e-30))
+    assert float(gc_ref.abs().max()) > 0 and (not with_depth or float(gd_ref.abs().max()) > 0)
+
+
+def test_cpp_loss_gradient_against_finite_differences():
+    c, depth, t, tdepth, w = _loss_inputs(9, 13, torch.float64, seed=3)
+    f = lambda a, d: mapping_loss(a, d, t, tdepth, w, 0.5, 0.2, backend="cpp")  # noqa: E731
+    assert torch.autograd.gradcheck(f, (c, depth), eps=1e-7, atol=1e-7)
+
+
+def test_cpp_loss_refuses_what_it_cannot_differentiate_and_auto_falls_back(monkeypatch):
+    c, depth, t, tdepth, w = _loss_inputs(8, 8, torch.float32)
+    with pytest.raises(ValueError, match="C\\+\\+ loss"):
+        mapping_loss(c, depth, t.requires_grad_(), tdepth, w, 0.5, 0.2, backend="cpp")
+    with pytest.raises(ValueError, match="backend"):
+        mapping_loss(c, depth, t, tdepth, w, 0.5, 0.2, backend="cuda")
+    ref = mapping_loss_torch(c, depth, t, tdepth, w, 0.5, 0.2)
+    auto = mapping_loss(c, depth, t, tdepth, w, 0.5, 0.2)  # a target with a gradient: the twin
+    assert float(auto.detach()) == pytest.approx(float(ref.detach()), rel=1e-5)
+    monkeypatch.setattr(gbackend.EXTENSION, "_module", None)
+    monkeypatch.setattr(gbackend.EXTENSION, "_failed", "no compiler (simulated)")
+    monkeypatch.setattr(gbackend.EXTENSION, "_warned", False)
+    t = t.detach()
+    with pytest.warns(RuntimeWarning, match="twin"):
+        out = mapping_loss(c, depth, t, tdepth, w, 0.5, 0.2)
+    assert float(out.detach()) == pytest.approx(float(mapping_loss_torch(c, depth, t, tdepth, w, 0.5, 0.2).detach()))
 
 
 def test_seeds_project_back_to_their_pixels():

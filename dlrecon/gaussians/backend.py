@@ -1,4 +1,4 @@
-"""The C++ projection and rasterizer (`csrc/*.cpp`), built and cached by `dlrecon.native`."""
+"""The C++ projection, rasterizer and mapping loss (`csrc/*.cpp`), built and cached by `dlrecon.native`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from types import ModuleType
 
 from dlrecon.native import Extension
 
-SOURCES = [Path(__file__).parent / "csrc" / name for name in ("rasterize.cpp", "projection.cpp")]
+SOURCES = [Path(__file__).parent / "csrc" / name for name in ("rasterize.cpp", "projection.cpp", "loss.cpp")]
 EXTENSION = Extension("dlrecon_rasterize", SOURCES, "Gaussian rasterizer")
 
 

@@ -6,12 +6,18 @@
 
 The photometric and depth terms are per-pixel maps, weighted by (1 - P) and
 averaged over the image; the depth term counts only pixels with a measurement.
+
+`mapping_loss` runs the C++ kernel (csrc/loss.cpp: value and gradient in one pass, about 10x
+faster than autograd through the blur matrices) when it is built and the inputs are CPU tensors;
+`mapping_loss_torch` is its twin, the definition of the maths.
 """
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor
+
+from . import backend as _backend
 
 SSIM_WINDOW = 11  # Gaussian window of the usual SSIM (Wang et al. 2004)
 SSIM_SIGMA = 1.5
@@ -72,8 +78,55 @@ def mapping_loss(
     weight: Tensor,  # [H, W] the (1 - P) weight (ones for the ablation)
     lambda_c: float,
     lambda_ssim: float,
+    backend: str = "auto",  # "cpp", "torch", or "auto": cpp for CPU tensors when it builds
 ) -> Tensor:
-    """The image part of the loss (everything but lambda_reg L_iso), a scalar."""
+    """The image part of the loss (everything but lambda_reg L_iso), a scalar; differentiable in
+    color and depth (the targets and the weight are data)."""
+    if backend not in ("auto", "cpp", "torch"):
+        raise ValueError(f"unknown loss backend {backend!r}")
+    tensors = [t for t in (color, depth, target_color, target_depth, weight) if t is not None]
+    data_grad = any(t.requires_grad for t in tensors[2:])
+    usable = all(t.device.type == "cpu" and t.dtype == color.dtype for t in tensors) and color.dtype in (
+        torch.float32, torch.float64) and not data_grad
+    if backend == "cpp" and not usable:
+        raise ValueError("the C++ loss needs CPU tensors of one float dtype and no gradient for targets or weight")
+    if backend == "torch" or not usable or (backend == "auto" and not _backend.cpp_available()):
+        return mapping_loss_torch(color, depth, target_color, target_depth, weight, lambda_c, lambda_ssim)
+    return _MappingLossCpp.apply(color, depth, target_color, target_depth, weight, float(lambda_c), float(lambda_ssim))
+
+
+class _MappingLossCpp(torch.autograd.Function):
+    """csrc/loss.cpp: the loss and its gradient in one call; backward scales the stored gradient."""
+
+    @staticmethod
+    def forward(ctx, color, depth, target_color, target_depth, weight, lambda_c, lambda_ssim):
+        ext = _backend.load_extension()
+        empty = color.new_zeros(0)
+        need = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
+        loss, g_color, g_depth = ext.mapping_loss(
+            color.contiguous(), depth.contiguous(), target_color.contiguous(),
+            empty if target_depth is None else target_depth.contiguous(), weight.contiguous(),
+            lambda_c, lambda_ssim, need, torch.get_num_threads(),
+        )
+        ctx.save_for_backward(g_color, g_depth)
+        return loss
+
+    @staticmethod
+    def backward(ctx, grad):
+        g_color, g_depth = ctx.saved_tensors
+        return grad * g_color, grad * g_depth, None, None, None, None, None
+
+
+def mapping_loss_torch(
+    color: Tensor,  # [H, W, 3] rendered
+    depth: Tensor,  # [H, W] rendered (sum d_i a_i T_i)
+    target_color: Tensor,  # [H, W, 3]
+    target_depth: Tensor | None,  # [H, W], 0 = no measurement; None = no depth term
+    weight: Tensor,  # [H, W] the (1 - P) weight (ones for the ablation)
+    lambda_c: float,
+    lambda_ssim: float,
+) -> Tensor:
+    """`mapping_loss` with autograd: the twin of the C++ kernel."""
     l1 = (color - target_color).abs().mean(dim=2)
     l_color = (1 - lambda_ssim) * l1 + lambda_ssim * (1 - ssim_map(color, target_color))
     if target_depth is None:

@@ -805,6 +805,11 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor l
                                             torch::Tensor g_means2d, torch::Tensor g_conics, torch::Tensor g_depths,
                                             torch::Tensor g_opacities, int64_t num_threads);
 
+// loss.cpp
+std::vector<torch::Tensor> mapping_loss(torch::Tensor color, torch::Tensor depth, torch::Tensor tcolor,
+                                        torch::Tensor tdepth, torch::Tensor weight, double lambda_c,
+                                        double lambda_ssim, bool need_grad, int64_t num_threads);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   // The kernels touch no Python object: let other Python threads run meanwhile.
   m.def("forward", &rasterize_forward, "Rasterize 2D Gaussians (forward)",
@@ -814,5 +819,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("project_forward", &project_forward, "EWA projection of 3D Gaussians (forward)",
         py::call_guard<py::gil_scoped_release>());
   m.def("project_backward", &project_backward, "EWA projection of 3D Gaussians (backward)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("mapping_loss", &mapping_loss, "The mapping loss (L1 + SSIM colour, masked depth) and its gradient",
         py::call_guard<py::gil_scoped_release>());
 }
