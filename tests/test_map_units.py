@@ -122,6 +122,31 @@ def test_optimizer_state_follows_gaussians():
     assert len(gmap.arrays()["means"]) == len(gmap)
 
 
+def test_adam_equals_torch_optim_adam_step_for_step():
+    from dlrecon.gaussians.optim import Adam
+
+    g = torch.Generator().manual_seed(1)
+    start = [torch.randn(20, 3, generator=g), torch.randn(20, generator=g)]
+    ours = [t.clone().requires_grad_() for t in start]
+    ref = [t.clone().requires_grad_() for t in start]
+    groups = lambda ps: [{"params": [ps[0]], "lr": 0.01, "name": "a"}, {"params": [ps[1]], "lr": 0.3, "name": "b"}]  # noqa: E731
+    opt, opt_ref = Adam(groups(ours), eps=1e-15), torch.optim.Adam(groups(ref), eps=1e-15)
+    for it in range(12):
+        for ps, o in ((ours, opt), (ref, opt_ref)):
+            o.zero_grad(set_to_none=True)
+            loss = (ps[0] ** 3).sum() + (torch.sin(ps[1]) * (it + 1)).sum()
+            if it == 5:  # a step where one group has no gradient leaves it and its state untouched
+                loss = (ps[0] ** 3).sum()
+            loss.backward()
+            o.step()
+    for a, b in zip(ours, ref):
+        torch.testing.assert_close(a.detach(), b.detach(), rtol=0, atol=1e-6)
+        torch.testing.assert_close(opt.state[a]["exp_avg_sq"], opt_ref.state[b]["exp_avg_sq"], rtol=1e-6, atol=0)
+    assert opt.state[ours[1]]["step"] == 11 and opt.state[ours[0]]["step"] == 12
+    with pytest.raises(ValueError, match="learning rate"):
+        Adam([{"params": [ours[0]]}])
+
+
 def test_add_checks_shapes():
     gmap = GaussianMap(LRS)
     with pytest.raises(ValueError, match="colors"):

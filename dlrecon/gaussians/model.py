@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .optim import Adam
 from .projection import quat_to_rotmat
 
 # name -> trailing shape, for the trainable parameters and the per-Gaussian attributes
@@ -50,7 +51,7 @@ class GaussianMap:
             k: torch.zeros((0, *s), dtype=dtype, requires_grad=True) for k, s in PARAMS.items()
         }
         self.attrs: dict[str, Tensor] = {k: torch.zeros((0, *s), dtype=dt) for k, (s, dt) in ATTRS.items()}
-        self.optimizer = torch.optim.Adam(
+        self.optimizer = Adam(
             [{"params": [self.params[k]], "lr": lrs[k], "name": k} for k in PARAMS], eps=1e-15
         )
 
