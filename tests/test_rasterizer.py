@@ -158,6 +158,22 @@ def test_empty_and_behind_camera_render_background(backend):
             assert t.grad is None or (t.grad == 0).all()  # the twin may leave unused inputs without grad
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_depth_order_is_torch_stable_argsort(dtype):
+    ext = gbackend.load_extension()
+    g = torch.Generator().manual_seed(4)
+    d = torch.randn(5000, generator=g, dtype=dtype) * 3
+    d[:300] = d[300:600]  # ties keep their index order
+    d[7], d[8], d[9], d[10] = -0.0, 0.0, float("inf"), -float("inf")
+    d[11] = -0.0
+    assert torch.equal(ext.depth_order(d), torch.argsort(d, stable=True))
+    same = torch.full((40,), 2.5, dtype=dtype)  # every pass skipped: identity
+    assert torch.equal(ext.depth_order(same), torch.arange(40))
+    assert ext.depth_order(torch.zeros(0, dtype=dtype)).numel() == 0
+    with pytest.raises(RuntimeError, match="float32 or float64"):
+        ext.depth_order(torch.zeros(3, dtype=torch.int32))
+
+
 def test_auto_falls_back_to_twin_without_compiler(monkeypatch):
     monkeypatch.setattr(gbackend.EXTENSION, "_module", None)
     monkeypatch.setattr(gbackend.EXTENSION, "_failed", "no compiler (simulated)")

@@ -115,7 +115,7 @@ def _blend_2d(means2d, conics, opacities, features, depths, width, height, label
     if backend == "torch":
         out = rasterize_2d_reference(means2d, conics, opacities, features, depths, width, height, labels)
         return out["features"], out["contributors"], out["top_index"], out.get("label"), out["visible"]
-    order = torch.argsort(depths.detach(), stable=True)
+    order = _backend.load_extension().depth_order(depths.detach())  # = torch.argsort(depths, stable=True)
     lab = labels.long().contiguous() if labels is not None else torch.empty(0, dtype=torch.int64)
     feat, _, ncon, top, label, visible = _RasterizeCpp.apply(
         means2d.contiguous(), conics.contiguous(), opacities.contiguous(), features.contiguous(), order, lab,

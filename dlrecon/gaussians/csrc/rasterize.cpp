@@ -759,7 +759,51 @@ void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics, con
   }
 }
 
+// Stable ascending order of the depths (torch.argsort(depths, stable=True)): LSD radix sort on the
+// float bits mapped to unsigned integers of the same order (sign bit flipped for positives, all bits
+// for negatives), 8 bits a pass, passes whose digit is the same for every key skipped.
+template <typename scalar_t, typename key_t>
+torch::Tensor depth_order_impl(const torch::Tensor& depths) {
+  const int64_t n = depths.numel();
+  const scalar_t* d = depths.data_ptr<scalar_t>();
+  constexpr int BITS = 8 * sizeof(key_t);
+  std::vector<key_t> key(n), key2(n);
+  std::vector<int64_t> idx(n), idx2(n);
+  for (int64_t i = 0; i < n; ++i) {
+    key_t u = 0;  // -0 sorts as +0, a tie as in torch
+    if (d[i] != scalar_t(0)) std::memcpy(&u, d + i, sizeof(key_t));
+    key[i] = (u >> (BITS - 1)) ? ~u : (u | (key_t(1) << (BITS - 1)));
+    idx[i] = i;
+  }
+  for (int shift = 0; shift < BITS; shift += 8) {
+    int64_t count[257] = {0};
+    for (int64_t i = 0; i < n; ++i) ++count[((key[i] >> shift) & 255) + 1];
+    bool one_digit = false;
+    for (int b = 1; b <= 256; ++b) one_digit |= count[b] == n;
+    if (one_digit) continue;
+    for (int b = 1; b <= 256; ++b) count[b] += count[b - 1];
+    for (int64_t i = 0; i < n; ++i) {
+      const int64_t dst = count[(key[i] >> shift) & 255]++;
+      key2[dst] = key[i];
+      idx2[dst] = idx[i];
+    }
+    key.swap(key2);
+    idx.swap(idx2);
+  }
+  auto out = torch::empty({n}, torch::kInt64);
+  std::memcpy(out.data_ptr<int64_t>(), idx.data(), n * sizeof(int64_t));
+  return out;
+}
+
 }  // namespace
+
+torch::Tensor depth_order(torch::Tensor depths) {
+  TORCH_CHECK(depths.dim() == 1 && depths.device().is_cpu(), "depths must be a [N] CPU tensor");
+  depths = depths.contiguous();
+  if (depths.scalar_type() == torch::kFloat32) return depth_order_impl<float, uint32_t>(depths);
+  TORCH_CHECK(depths.scalar_type() == torch::kFloat64, "depths must be float32 or float64");
+  return depth_order_impl<double, uint64_t>(depths);
+}
 
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities,
                                              torch::Tensor features, torch::Tensor order, torch::Tensor labels,
@@ -819,6 +863,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("project_forward", &project_forward, "EWA projection of 3D Gaussians (forward)",
         py::call_guard<py::gil_scoped_release>());
   m.def("project_backward", &project_backward, "EWA projection of 3D Gaussians (backward)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("depth_order", &depth_order, "Stable ascending order of [N] depths (radix sort)",
         py::call_guard<py::gil_scoped_release>());
   m.def("mapping_loss", &mapping_loss, "The mapping loss (L1 + SSIM colour, masked depth) and its gradient",
         py::call_guard<py::gil_scoped_release>());
