@@ -117,16 +117,9 @@ class _MappingLossCpp(torch.autograd.Function):
         return grad * g_color, grad * g_depth, None, None, None, None, None
 
 
-def mapping_loss_torch(
-    color: Tensor,  # [H, W, 3] rendered
-    depth: Tensor,  # [H, W] rendered (sum d_i a_i T_i)
-    target_color: Tensor,  # [H, W, 3]
-    target_depth: Tensor | None,  # [H, W], 0 = no measurement; None = no depth term
-    weight: Tensor,  # [H, W] the (1 - P) weight (ones for the ablation)
-    lambda_c: float,
-    lambda_ssim: float,
-) -> Tensor:
-    """`mapping_loss` with autograd: the twin of the C++ kernel."""
+def mapping_loss_torch(color: Tensor, depth: Tensor, target_color: Tensor, target_depth: Tensor | None,
+                       weight: Tensor, lambda_c: float, lambda_ssim: float) -> Tensor:
+    """`mapping_loss` with autograd (same arguments and shapes): the twin of the C++ kernel."""
     l1 = (color - target_color).abs().mean(dim=2)
     l_color = (1 - lambda_ssim) * l1 + lambda_ssim * (1 - ssim_map(color, target_color))
     if target_depth is None:
