@@ -7,9 +7,9 @@
 The photometric and depth terms are per-pixel maps, weighted by (1 - P) and
 averaged over the image; the depth term counts only pixels with a measurement.
 
-`mapping_loss` runs the C++ kernel (csrc/loss.cpp: value and gradient in one pass, about 10x
-faster than autograd through the blur matrices) when it is built and the inputs are CPU tensors;
-`mapping_loss_torch` is its twin, the definition of the maths.
+`mapping_loss` runs the C++ kernel (csrc/loss.cpp: value and gradient in one pass; at 160x120
+2.4-3.3 ms against 15-23 ms through autograd and the blur matrices) when it is built and the
+inputs are CPU tensors; `mapping_loss_torch` is its twin, the definition of the maths.
 """
 
 from __future__ import annotations

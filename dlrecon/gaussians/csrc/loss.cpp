@@ -30,12 +30,12 @@ constexpr double C2 = 0.03 * 0.03;
 // One direction of the 1D blur (or its adjoint) over n samples.
 template <typename scalar_t>
 struct Band {
-  int n = 0, lo = 0, hi = 0;            // outputs in [lo, hi) use the plain kernel
+  int lo = 0, hi = 0;                   // outputs in [lo, hi) use the plain kernel
   scalar_t g[TAPS];                     // the normalised window
   std::vector<int> idx;                 // [n][TAPS] input index per tap (border outputs)
   std::vector<scalar_t> w;              // [n][TAPS] weight per tap (0 for unused taps)
 
-  Band(int n_, bool adjoint) : n(n_), idx((size_t)n_ * TAPS, 0), w((size_t)n_ * TAPS, 0) {
+  Band(int n, bool adjoint) : idx((size_t)n * TAPS, 0), w((size_t)n * TAPS, 0) {
     double gd[TAPS], sum = 0;
     for (int t = 0; t < TAPS; ++t) sum += gd[t] = std::exp(-double((t - HALF) * (t - HALF)) / (2 * SIGMA * SIGMA));
     for (int t = 0; t < TAPS; ++t) g[t] = scalar_t(gd[t] / sum);
