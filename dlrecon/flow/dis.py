@@ -13,10 +13,13 @@ from dlrecon.errors import DlreconError
 
 PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
            "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, "fine": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
-# "fine": MEDIUM carried down to the full resolution (MEDIUM stops at half), with a sparser patch grid and
-# fewer descent steps to pay for it. On generated 320x240 rooms its 8x8-cell mean flow was 0.29 px from the
-# true static flow against MEDIUM's 0.43, at about 2.5x MEDIUM's time
-FINE = {"finest_scale": 0, "patch_stride": 4, "descent_iterations": 12}
+# "fine": MEDIUM's patch search carried down to the full resolution (MEDIUM stops at half), with a sparser
+# patch grid and fewer descent steps to pay for it; then the variational refinement runs once, at the full
+# resolution only, with two fixed-point iterations (DIS would run five at every level). On crowd seeds 1, 3
+# and moved_box 1 (54 pairs 3-10 frames apart, static pixels against the generator's true flow) 52% of the
+# pixels came within 0.25 px (DIS's own five-at-every-level: 55%, MEDIUM: 46%) at 0.68x the time; the
+# track stage's ATE over crowd 1-6 / moved_box 1-3 went from a mean 0.427 cm (max 0.71) to 0.391 (0.66).
+FINE = {"finest_scale": 0, "patch_stride": 4, "descent_iterations": 12, "refine_iterations": 2}
 
 
 def to_gray(rgb: np.ndarray) -> np.ndarray:
@@ -81,13 +84,21 @@ class DisFlow:
         if preset not in PRESETS:
             raise DlreconError(f"track.flow_preset: unknown DIS preset '{preset}' (one of {', '.join(PRESETS)})")
         self.dis = cv2.DISOpticalFlow.create(PRESETS[preset])
+        self.refine = None
         if preset == "fine":
             self.dis.setFinestScale(FINE["finest_scale"])
             self.dis.setPatchStride(FINE["patch_stride"])
             self.dis.setGradientDescentIterations(FINE["descent_iterations"])
+            self.refine = cv2.VariationalRefinement.create()
+            for name in ("Alpha", "Delta", "Gamma"):   # the weights DIS itself would use at this preset
+                getattr(self.refine, "set" + name)(getattr(self.dis, "getVariationalRefinement" + name)())
+            self.refine.setFixedPointIterations(FINE["refine_iterations"])
+            self.refine.setSorIterations(5)             # DIS's own inner count
+            self.dis.setVariationalRefinementIterations(0)
 
     def __call__(self, gray1: np.ndarray, gray2: np.ndarray) -> np.ndarray:
-        return self.dis.calc(gray1, gray2, None)
+        flow = self.dis.calc(gray1, gray2, None)
+        return flow if self.refine is None else self.refine.calc(gray1, gray2, flow)
 
     def pair(self, gray1: np.ndarray, gray2: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(forward [H, W, 2], backward [H, W, 2], forward confidence [H, W]) between two grey images."""
