@@ -100,7 +100,7 @@ class TrackConfig:
     cauchy_width: float = param(0.5, min=1e-3)   # Cauchy robust loss width c in pixels (tracking resolution)
     init_width: float = param(4.0, min=1e-3)     # a new keyframe's pose is first fitted under this wider Cauchy width (pixels)
     depth_weight: float = param(1.0, min=0.0)    # lambda_D: weight of the inverse-depth prior (px^2 per (1/m)^2); 10 -> 1 on moved_box 1-3 / crowd 1-2 with depth: SE(3) ATE 0.08-0.16 cm lower on each
-    fundamental_samples: int = param(8000, min=16)  # flow correspondences sampled for the robust F
+    fundamental_samples: int = param(4000, min=16)  # flow correspondences sampled for the robust F (8000 -> 4000: MAGSAC 0.55x the time; ATE over crowd 1-6 / moved_box 1-3 mean 0.391 -> 0.392 cm, max 0.662 -> 0.673)
     fundamental_threshold: float = param(1.0, min=1e-3)  # MAGSAC inlier distance in pixels (tracking resolution)
     reprojection_cue: bool = True                # after each window BA, P_k also from the flow's residual against the rigid prediction (BA depth + poses); false: the paper's Sampson-only P_k
     refresh_members: int = param(4, min=1)       # after a window BA, P_k is refreshed for this many newest window members
