@@ -7,7 +7,7 @@ from scipy.stats import chi2
 
 from dlrecon.flow.dis import DisFlow, forward_backward_confidence, photometric_confidence
 from dlrecon.geometry.epipolar import dense_sampson, fundamental_from_flow, sampson_error
-from dlrecon.probability.pixel import aggregate_objects, chi2_probability, object_probability
+from dlrecon.probability.pixel import LabelGroups, aggregate_objects, chi2_probability, object_probability
 
 # A camera moving along x: epipolar lines are the image rows, x2^T F x1 = v1 - v2.
 F_SIDEWAYS = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -120,3 +120,16 @@ def test_fine_flow_is_closer_to_a_known_subpixel_shift_than_medium():
         f = DisFlow(preset)(img1, img2)
         err[preset] = float(np.mean(np.linalg.norm(f[inner] - [2.35, -1.6], axis=-1)))
     assert err["fine"] < 0.1 and err["fine"] < err["medium"], err
+def test_label_groups_found_once_give_the_same_aggregation():
+    rng = np.random.default_rng(5)
+    labels = rng.integers(0, 6, (24, 32)).astype(np.uint16)
+    groups = LabelGroups(labels)
+    for _ in range(3):   # one grouping, several probability maps (as after each window BA)
+        prob = rng.uniform(0, 1, labels.shape).astype(np.float32)
+        conf = rng.uniform(0, 1, labels.shape).astype(np.float32)
+        a, per_a = aggregate_objects(prob, labels, conf, 0.5)
+        b, per_b = aggregate_objects(prob, groups, conf, 0.5)
+        np.testing.assert_array_equal(a, b)
+        assert per_a == per_b and sorted(per_a) == [1, 2, 3, 4, 5]
+    with pytest.raises(AssertionError):
+        aggregate_objects(np.zeros((24, 31), np.float32), groups)

@@ -54,6 +54,16 @@ def test_flow_on_dynamic_pixels_does_not_make_a_keyframe():
     assert flow_magnitude(flow, conf * static) == pytest.approx(2.0)
 
 
+def test_flow_magnitude_is_the_median_length_of_the_confident_flow():
+    rng = np.random.default_rng(3)
+    for shape in [(7, 9), (8, 8), (31, 40)]:   # odd and even counts of confident pixels
+        flow = rng.normal(0.0, 4.0, (*shape, 2)).astype(np.float32)
+        conf = rng.uniform(0.0, 1.0, shape).astype(np.float32)
+        expected = np.median(np.linalg.norm(flow, axis=-1)[conf > 0.5])
+        assert flow_magnitude(flow, conf) == expected
+    assert flow_magnitude(flow, np.zeros(shape, np.float32)) == float("inf")   # confident nowhere
+
+
 def test_constant_velocity_start_continues_the_last_motion_over_the_frame_gap():
     tr = _tracker()
     step = se3.exp(torch.tensor([0.1, 0.0, 0.02, 0.0, 0.01, 0.0], dtype=torch.float64))

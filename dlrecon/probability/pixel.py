@@ -40,9 +40,22 @@ def object_probability(values: np.ndarray) -> float:
     return 0.5 * (at(0.25) + at(0.5))
 
 
-def aggregate_objects(prob: np.ndarray, labels: np.ndarray | None, confidence: np.ndarray | None = None,
+class LabelGroups:
+    """The pixels of each object of a label map [H, W], found once (a stable sort of the flat labels) and
+    reused by every `aggregate_objects` call on the same map."""
+
+    def __init__(self, labels: np.ndarray):
+        self.shape = labels.shape
+        flat = labels.ravel()
+        self.order = np.argsort(flat, kind="stable")
+        self.ids, starts = np.unique(flat[self.order], return_index=True)
+        self.bounds = list(zip(starts, np.append(starts[1:], len(self.order))))
+
+
+def aggregate_objects(prob: np.ndarray, labels: np.ndarray | LabelGroups | None, confidence: np.ndarray | None = None,
                       min_confidence: float = 0.5, min_share: float = 0.1) -> tuple[np.ndarray, dict[int, float]]:
-    """P_k [H, W] from P~ [H, W] and instance labels [H, W] (0 = none): each object's mask gets its p_o.
+    """P_k [H, W] from P~ [H, W] and instance labels [H, W] (0 = none) or their `LabelGroups`: each
+    object's mask gets its p_o.
 
     With `confidence` [H, W] (flow confidence in [0, 1]), p_o is read from the object's pixels whose
     confidence exceeds `min_confidence`, unless fewer than `min_share` of its pixels qualify (then from
@@ -51,21 +64,18 @@ def aggregate_objects(prob: np.ndarray, labels: np.ndarray | None, confidence: n
     out = np.asarray(prob, np.float32).copy()
     if labels is None:
         return out, {}
-    assert labels.shape == prob.shape, f"labels: expected {prob.shape}, got {labels.shape}"
-    flat_l = labels.ravel()
+    groups = labels if isinstance(labels, LabelGroups) else LabelGroups(labels)
+    assert groups.shape == prob.shape, f"labels: expected {prob.shape}, got {groups.shape}"
     flat_p = out.ravel()
     voter = None
     if confidence is not None:
         assert confidence.shape == prob.shape, f"confidence: expected {prob.shape}, got {confidence.shape}"
         voter = np.asarray(confidence).ravel() > min_confidence
-    order = np.argsort(flat_l, kind="stable")
-    ids, starts = np.unique(flat_l[order], return_index=True)
-    ends = np.append(starts[1:], len(order))
     per_object = {}
-    for oid, s, e in zip(ids, starts, ends):
+    for oid, (s, e) in zip(groups.ids, groups.bounds):
         if oid == 0:
             continue
-        members = order[s:e]
+        members = groups.order[s:e]
         votes = members
         if voter is not None:
             confident = members[voter[members]]

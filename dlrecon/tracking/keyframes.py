@@ -16,11 +16,14 @@ def flow_magnitude(flow: np.ndarray, confidence: np.ndarray, min_confidence: flo
     The median, not the mean: a large object moving alone in front of a still camera moves less
     than half of the image and so does not trigger a keyframe.
     """
-    mag = np.linalg.norm(flow, axis=-1)
     keep = confidence > min_confidence
     if keep.sum() < 0.05 * keep.size:  # flow confident almost nowhere: the view changed a lot
         return float("inf")
-    return float(np.median(mag[keep]))
+    x, y = flow[..., 0], flow[..., 1]
+    sq = (x * x + y * y)[keep]   # squared lengths: the middle ones are found first, and only they pay for a root
+    n = len(sq)
+    mid = [n // 2] if n % 2 else [n // 2 - 1, n // 2]
+    return float(np.mean(np.sqrt(np.partition(sq, mid)[mid])))
 
 
 class KeyframeSelector:

@@ -44,7 +44,7 @@ from dlrecon.geometry.camera import Intrinsics
 from dlrecon.geometry.epipolar import (dense_sampson, fundamental_from_flow, relative_pose_from_flow,
                                        triangulate_inverse_depth)
 from dlrecon.io.frames import working_size
-from dlrecon.probability.pixel import aggregate_objects, chi2_probability
+from dlrecon.probability.pixel import LabelGroups, aggregate_objects, chi2_probability
 from dlrecon.tracking.ba import (Camera, DepthPrior, MotionProblem, ScaleGauge, bundle_adjust, motion_only,
                                  rigid_residual)
 from dlrecon.tracking.filler import interpolated_world_to_cam
@@ -125,6 +125,7 @@ class Tracker:
         self.pool = FlowPool(1)
         self._grays: dict[int, np.ndarray] = {}      # grey images of the frames the flow workers read ahead
         self._ahead: dict[int, Future] = {}           # frame -> (flow, confidence) from the last keyframe, started early
+        self._groups: dict[int, LabelGroups | None] = {}   # frame -> its label groups (newest keyframes)
         self._older: list[tuple[int, Future, Future]] = []   # a new keyframe's flows to and from older keyframes
         self._lock = threading.Lock()                 # guards the read-ahead's guesses below
         self._generation = 0                          # bumped by each new keyframe: older read-ahead guesses are void
@@ -364,7 +365,7 @@ class Tracker:
         frame = self.kf_frames[k]
         p_tilde = chi2_probability(err, self.cfg.sigma)
         p_full = cv2.resize(p_tilde, (self.W, self.H), interpolation=cv2.INTER_LINEAR)
-        labels = self.inputs.labels(frame)
+        labels = self._labels_of(frame)
         conf_full = None
         if labels is not None and self.cfg.vote_confidence > 0:
             conf_full = cv2.resize(conf.astype(np.float32), (self.W, self.H), interpolation=cv2.INTER_LINEAR)
@@ -379,6 +380,16 @@ class Tracker:
                 if frame not in self.feedback_used:
                     self.feedback_used.append(frame)
         self.prob_grid[k] = self._pool_full(self._dilated(used))
+
+    def _labels_of(self, frame: int) -> LabelGroups | None:
+        """The label groups of a keyframe, kept for the newest `window` keyframes (P_k is set again after
+        each of their window BAs); None without labels."""
+        if frame not in self._groups:
+            labels = self.inputs.labels(frame)
+            self._groups[frame] = None if labels is None else LabelGroups(labels)
+            for old in sorted(self._groups)[:-self.cfg.window]:
+                del self._groups[old]
+        return self._groups[frame]
 
     def _reprojection_probability(self, k: int, members: list[int]) -> None:
         """Refresh P_k once a window BA has given keyframe k depths and poses: the error per pixel is the
