@@ -196,7 +196,7 @@ class Tracker:
             for old in [f for f in list(self._grays) if f <= t]:   # workers may add frames meanwhile
                 self._grays.pop(old, None)
             if t == 0:
-                self._prefetch(t, gray)
+                self._prefetch(t, gray, 0)
                 self._add_keyframe(t, gray, None)
                 continue
             last = len(self.kf_frames) - 1
@@ -205,9 +205,7 @@ class Tracker:
             self.links[t] = [(last, self.grid.targets(f), self.grid.pool(conf))]
             if self.selector.is_keyframe(t, self.kf_frames[last], flow_magnitude(f, conf * self._static_share(last)),
                                          confident_fraction(conf)):
-                pair = self._keyframe_flows(last, t, gray, f)
-                self._prefetch(t, gray)   # the next frames' flows to this keyframe run during its BA
-                self._add_keyframe(t, gray, pair)
+                self._add_keyframe(t, gray, self._keyframe_flows(last, t, gray, f))
             else:
                 self.pending.append((t, gray))
         if len(self.kf_frames) == 1:  # a single keyframe: nothing to adjust, every frame at the origin
@@ -229,8 +227,8 @@ class Tracker:
         f = self.pool.flow(self.cfg.flow_preset, ref, gray)
         return f, photometric_confidence(ref, gray, f, self.cfg.photo_tau)
 
-    def _prefetch(self, frame: int, gray: np.ndarray) -> None:
-        """Once `frame` is a keyframe (ordinal len(kf_frames), not yet appended), the flows from it to the
+    def _prefetch(self, frame: int, gray: np.ndarray, k: int) -> None:
+        """Once `frame` is keyframe k (ordinal), the flows from it to the
         next `FLOW_AHEAD` frames start on the workers, and so do, once those flows say which frame will
         likely be the next keyframe, that frame's keyframe flows (`_guess_next`). Whatever the main loop
         does not use is dropped: the flows are the same either way, only their timing changes."""
@@ -245,7 +243,6 @@ class Tracker:
             self._ahead_key = None
             if self.pool.executor is None:   # no workers: nothing would run ahead, every flow is made when needed
                 return
-            k = len(self.kf_frames)
             self._ahead_key = (k, frame, gray)
             last = min(self.inputs.count, frame + 1 + min(FLOW_AHEAD, self.cfg.keyframe_max_gap))
             self._ahead = {t: self.pool.submit(self._ahead_task, self._generation, k, frame, gray, t)
@@ -454,8 +451,10 @@ class Tracker:
         for m, fut_f, fut_b in self._older:   # flows started by `_keyframe_flows`
             self._add_link(m, k, fut_f.result(), fut_b.result(), "sequential")
         self._older = []
-        # k's fundamental matrix runs on a worker while k's pose is fitted (which reads only older keyframes' P)
+        # k's fundamental matrix runs on a worker while k's pose is fitted (which reads only older keyframes' P),
+        # queued before the next frames' flows to k, which then run during k's BA
         sampson = self.pool.submit(self._sampson_error, frame, back, conf_b)
+        self._prefetch(frame, gray, k)
         if k == 1:
             self._probability(0, f, conf)
         self._initialise(k, prior)
