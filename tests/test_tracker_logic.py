@@ -130,3 +130,25 @@ def test_flow_pool_gives_the_flows_of_one_dis_and_passes_errors_on():
         with pytest.raises(cv2.error):
             bad.result()
         pool.close()
+
+
+def test_flow_pool_runs_the_lowest_priority_number_first_and_cancels_what_waits_on_close():
+    import threading
+
+    from dlrecon.flow.dis import FlowPool
+    pool = FlowPool(2)
+    gate, other, order = threading.Event(), threading.Event(), []
+    blockers = [pool.submit(gate.wait), pool.submit(other.wait)]   # both workers busy
+    late = [pool.submit(order.append, name, priority=p) for name, p in [("ahead-1", 2), ("needed", 1), ("ahead-2", 2), ("urgent", 0)]]
+    gate.set()                                               # one worker takes the queue, one task at a time
+    for fut in late:
+        fut.result(timeout=10)
+    other.set()
+    blockers[1].result(timeout=10)
+    assert order == ["urgent", "needed", "ahead-1", "ahead-2"]   # equal priorities keep their order
+    gate.clear()
+    running = [pool.submit(gate.wait) for _ in range(2)]
+    waiting = pool.submit(order.append, "never")
+    threading.Timer(0.2, gate.set).start()
+    pool.close()                                            # waits for the running tasks, drops the queued one
+    assert waiting.cancelled() and all(f.done() for f in running) and "never" not in order

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import threading
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from typing import Callable
 
 import cv2
@@ -110,12 +112,14 @@ class DisFlow:
 class FlowPool:
     """DIS flows computed on worker threads (OpenCV releases the GIL while it computes, so on two cores
     two flows, or a flow and the BA's torch work, run at once). Each thread keeps its own DisFlow per
-    preset (one DIS object must not run two flows at a time). With `workers` <= 1 every task runs at
-    once in the calling thread; either way the flows are the same."""
+    preset (one DIS object must not run two flows at a time). Tasks wait in a priority queue: a lower
+    `priority` runs first, equal ones in the order they came (the tracker puts the work its main thread
+    waits for next ahead of flows it reads ahead). With `workers` <= 1 every task runs at once in the
+    calling thread; either way the flows are the same."""
 
     def __init__(self, workers: int):
         self.local = threading.local()
-        self.executor = ThreadPoolExecutor(workers, thread_name_prefix="dis") if workers > 1 else None
+        self.executor = _PriorityExecutor(workers) if workers > 1 else None
 
     def flow(self, preset: str, gray1: np.ndarray, gray2: np.ndarray) -> np.ndarray:
         """Flow 1 -> 2 [H, W, 2] in the calling thread, with that thread's DIS object for `preset`."""
@@ -124,7 +128,7 @@ class FlowPool:
             cache[preset] = DisFlow(preset)
         return cache[preset](gray1, gray2)
 
-    def submit(self, fn: Callable, *args) -> Future:
+    def submit(self, fn: Callable, *args, priority: int = 1) -> Future:
         """fn(*args) on a worker (inside it, `flow` uses the worker's own DIS objects); a finished future
         without workers. An exception is raised by the future's `result()`."""
         if self.executor is None:
@@ -134,12 +138,60 @@ class FlowPool:
             except Exception as exc:  # noqa: BLE001 - handed to the caller through result()
                 fut.set_exception(exc)
             return fut
-        return self.executor.submit(fn, *args)
+        return self.executor.submit(priority, fn, args)
 
-    def submit_flow(self, preset: str, gray1: np.ndarray, gray2: np.ndarray) -> Future:
-        return self.submit(self.flow, preset, gray1, gray2)
+    def submit_flow(self, preset: str, gray1: np.ndarray, gray2: np.ndarray, priority: int = 1) -> Future:
+        return self.submit(self.flow, preset, gray1, gray2, priority=priority)
 
     def close(self) -> None:
         if self.executor is not None:
-            self.executor.shutdown(wait=True, cancel_futures=True)
+            self.executor.shutdown()
             self.executor = None
+
+
+class _PriorityExecutor:
+    """`workers` threads taking (priority, arrival) order from one heap of tasks; a task whose future was
+    cancelled before it started is skipped. `shutdown` cancels what has not started and joins the threads."""
+
+    def __init__(self, workers: int):
+        self.heap: list = []
+        self.count = itertools.count()
+        self.cond = threading.Condition()
+        self.closed = False
+        self.threads = [threading.Thread(target=self._work, name=f"dis-{i}", daemon=True) for i in range(workers)]
+        for t in self.threads:
+            t.start()
+
+    def submit(self, priority: int, fn: Callable, args: tuple) -> Future:
+        fut: Future = Future()
+        with self.cond:
+            if self.closed:
+                raise RuntimeError("the flow pool is closed")
+            heapq.heappush(self.heap, (priority, next(self.count), fut, fn, args))
+            self.cond.notify()
+        return fut
+
+    def _work(self) -> None:
+        while True:
+            with self.cond:
+                while not self.heap and not self.closed:
+                    self.cond.wait()
+                if not self.heap:
+                    return
+                _, _, fut, fn, args = heapq.heappop(self.heap)
+            if not fut.set_running_or_notify_cancel():
+                continue
+            try:
+                fut.set_result(fn(*args))
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller through result()
+                fut.set_exception(exc)
+
+    def shutdown(self) -> None:
+        with self.cond:
+            self.closed = True
+            for _, _, fut, _, _ in self.heap:
+                fut.cancel()
+            self.heap.clear()
+            self.cond.notify_all()
+        for t in self.threads:
+            t.join()

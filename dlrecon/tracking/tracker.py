@@ -19,7 +19,9 @@ Threads: DIS flows run on `flow_threads` workers (OpenCV releases the GIL). Once
 the flows from it to the next frames start at once, and when those say which frame will likely be the
 next keyframe, that frame's edge and pending flows start too, all while the keyframe's BA runs on the main
 thread; the main loop takes what it needs from them and decides everything itself, so the result is the
-same with any number of workers. The global BA uses every core (`global_threads`).
+same with any number of workers. The workers' queue runs by priority: a keyframe's fundamental matrix
+first, then the flows the main loop needs now, then the read-ahead. The global BA uses every core
+(`global_threads`).
 
 Poses inside are world-to-camera (the BA's convention); the result is camera-to-world, world = the
 first keyframe's camera, in metres when the depth prior was used, else with |t| of the second keyframe = 1.
@@ -53,6 +55,7 @@ from dlrecon.tracking.grid import Grid
 from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flow_magnitude
 
 FLOW_AHEAD = 4           # frames whose flow to a new keyframe is started while its BA runs
+URGENT, NEEDED, READ_AHEAD = 0, 1, 2   # worker queue priorities: what the main thread waits for next first
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
 
 
@@ -245,7 +248,7 @@ class Tracker:
                 return
             self._ahead_key = (k, frame, gray)
             last = min(self.inputs.count, frame + 1 + min(FLOW_AHEAD, self.cfg.keyframe_max_gap))
-            self._ahead = {t: self.pool.submit(self._ahead_task, self._generation, k, frame, gray, t)
+            self._ahead = {t: self.pool.submit(self._ahead_task, self._generation, k, frame, gray, t, priority=READ_AHEAD)
                            for t in range(frame + 1, last)}
 
     def _ahead_task(self, generation: int, k: int, frame: int, gray: np.ndarray, t: int):
@@ -279,19 +282,22 @@ class Tracker:
             if self._decided[t]:
                 if t not in self._guessed:
                     self._guessed[t] = self._start_keyframe_flows(k, gray, self._gray_cached(t),
-                                                                  [(u, self._gray_cached(u)) for u in range(frame + 1, t)])
+                                                                  [(u, self._gray_cached(u)) for u in range(frame + 1, t)],
+                                                                  READ_AHEAD)
                 return
 
-    def _start_keyframe_flows(self, last: int, ref: np.ndarray, gray: np.ndarray, pending: list) -> dict:
+    def _start_keyframe_flows(self, last: int, ref: np.ndarray, gray: np.ndarray, pending: list,
+                              priority: int = NEEDED) -> dict:
         """Submit the flows a new keyframe (grey image `gray`) needs when keyframe `last` (grey `ref`) was
         the last one and `pending` [(frame, grey)] came between."""
         edge = self.cfg.edge_flow_preset
-        job = {"fwd": self.pool.submit_flow(edge, ref, gray) if edge != self.cfg.flow_preset else None,
-               "bwd": self.pool.submit_flow(edge, gray, ref)}
+
+        def submit(preset, a, b):
+            return self.pool.submit_flow(preset, a, b, priority=priority)
+        job = {"fwd": submit(edge, ref, gray) if edge != self.cfg.flow_preset else None, "bwd": submit(edge, gray, ref)}
         older = [m for m in range(last - 1, last - self.cfg.graph_previous, -1) if m >= 0]
-        job["older"] = [(m, self.pool.submit_flow(edge, self.kf_gray[m], gray), self.pool.submit_flow(edge, gray, self.kf_gray[m]))
-                        for m in older]
-        job["pending"] = [(t, self.pool.submit_flow(self.cfg.flow_preset, gray, g), g) for t, g in pending]
+        job["older"] = [(m, submit(edge, self.kf_gray[m], gray), submit(edge, gray, self.kf_gray[m])) for m in older]
+        job["pending"] = [(t, submit(self.cfg.flow_preset, gray, g), g) for t, g in pending]
         job["futures"] = [f for f in (job["fwd"], job["bwd"]) if f is not None] + \
             [f for _, a, b in job["older"] for f in (a, b)] + [f for _, f, _ in job["pending"]]
         return job
@@ -453,7 +459,7 @@ class Tracker:
         self._older = []
         # k's fundamental matrix runs on a worker while k's pose is fitted (which reads only older keyframes' P),
         # queued before the next frames' flows to k, which then run during k's BA
-        sampson = self.pool.submit(self._sampson_error, frame, back, conf_b)
+        sampson = self.pool.submit(self._sampson_error, frame, back, conf_b, priority=URGENT)
         self._prefetch(frame, gray, k)
         if k == 1:
             self._probability(0, f, conf)
