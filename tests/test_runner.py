@@ -16,7 +16,7 @@ from pipelines.runner import RunFolder, Stage
 
 def test_process_writes_a_complete_manifest_and_resumes(tmp_path, video, cli):
     run = tmp_path / "run"
-    first = cli("process", video, "-o", run, check=0)
+    first = cli("process", video, "-o", run, check=0, timeout=300)   # the whole chain: 120 s ran out on a loaded machine
     assert "ingest" in first.stderr
     m = json.loads((run / "ingest" / "manifest.json").read_text())
     for key in ("stage", "dlrecon_version", "config", "config_hash", "inputs", "files", "wall_time_s",
