@@ -44,6 +44,8 @@ from pipelines import ingest  # noqa: E402
 from pipelines import map as map_stage  # noqa: E402
 from pipelines.runner import RunFolder, Stage  # noqa: E402
 
+import machine_speed  # noqa: E402  (tools/, beside this script)
+
 VARIANTS = {"full": [], "no-pruning": ["map.use_pruning=false"]}
 
 
@@ -167,6 +169,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reference", action="store_true", help="also map the static preset of the same seed (the ceiling)")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args(argv)
+    print(machine_speed.line("before"), flush=True)
     rows, reference = [], []
     for preset in args.presets.split(","):
         scene = args.work / f"{preset}_{args.width}x{args.height}_{args.frames}_s{args.seed}" / "scene"
@@ -210,6 +213,7 @@ def main(argv=None) -> int:
               f"{r['psnr_clean_now']:>9.2f}{r['psnr_clean_rest']:>10.2f}{r['psnr_clean_moved']:>11.2f}"
               f"{100 * r['covered_share']:>6.0f}{100 * r['inside_share']:>9.2f}{r['gaussians']:>10d}{r['model_mb']:>7.2f}"
               f"{r['s_per_keyframe']:>7.2f}{r['ms_per_frame']:>9.0f}{r['cpu_ms_per_frame']:>7.0f}  {r['removed']}")
+    print(machine_speed.line("after"))
     return 0
 
 

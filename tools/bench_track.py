@@ -34,6 +34,8 @@ from dlrecon.io.sources import open_source  # noqa: E402
 from dlrecon.scenes import write_scene  # noqa: E402
 from dlrecon.tracking.tracker import Tracker, TrackInputs  # noqa: E402
 
+import machine_speed  # noqa: E402  (tools/, beside this script)
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -153,6 +155,7 @@ def main(argv=None) -> int:
     if args.sample:
         scenes.append(("sample", REPO / "sample_data" / "room_moved_box"))
 
+    print(machine_speed.line("before"), flush=True)
     rows = []
     for name, folder in scenes:
         fs = ingest(folder, args.cache / "ingest" / name.replace(" ", "_"))
@@ -180,6 +183,7 @@ def main(argv=None) -> int:
         pm = "" if np.isnan(r["p_moving"]) else f"{r['p_moving']:.2f} / {r['p_static']:.2f}"
         print(f"| {name} | {path:.2f} | {label} | {100 * r['ate']:.2f} | {r['posed']}/{r['frames']} | "
               f"{r['ms_cpu']:.0f} | {r['ms_wall']:.0f} | {pm} |")
+    print(machine_speed.line("after"))
     return 0
 
 
