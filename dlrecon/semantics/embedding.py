@@ -12,6 +12,7 @@ from typing import Optional
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from dlrecon.errors import DlreconError
 from dlrecon.models.onnx import OnnxModel, image_tensor
@@ -22,6 +23,21 @@ def similarity(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if len(a) == 0 or len(b) == 0:
         return np.zeros((len(a), len(b)), np.float32)
     return np.clip(a @ b.T, 0.0, 1.0)
+
+
+def mask_boxes(labels: np.ndarray, count: int) -> list[Optional[tuple[slice, slice]]]:
+    """labels uint16 [H, W] (k = instance k-1) -> per instance its bounding box grown by 10 % of its height and
+    width on each side (clipped to the image) as (rows, cols) slices, or None for an instance without pixels."""
+    H, W = labels.shape
+    out = []
+    for box in ndimage.find_objects(labels, max_label=count):
+        if box is None:
+            out.append(None)
+            continue
+        (y0, y1), (x0, x1) = (box[0].start, box[0].stop), (box[1].start, box[1].stop)
+        py, px = (y1 - y0) // 10, (x1 - x0) // 10
+        out.append((slice(max(0, y0 - py), min(H, y1 + py)), slice(max(0, x0 - px), min(W, x1 + px))))
+    return out
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -71,17 +87,12 @@ class OnnxEmbedder:
         self.size = fixed if fixed else (input_size, input_size)
 
     def __call__(self, rgb: np.ndarray, labels: np.ndarray, count: int) -> np.ndarray:
-        H, W = rgb.shape[:2]
         out = []
-        for k in range(1, count + 1):
-            ys, xs = np.nonzero(labels == k)
-            if len(ys) == 0:
+        for box in mask_boxes(labels, count):
+            if box is None:
                 out.append(None)
                 continue
-            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-            py, px = (y1 - y0) // 10, (x1 - x0) // 10
-            crop = rgb[max(0, y0 - py):min(H, y1 + py), max(0, x0 - px):min(W, x1 + px)]
-            crop = cv2.resize(crop, (self.size[1], self.size[0]), interpolation=cv2.INTER_AREA)
+            crop = cv2.resize(rgb[box], (self.size[1], self.size[0]), interpolation=cv2.INTER_AREA)
             y = self.model.run(image_tensor(crop))[0]
             y = np.asarray(y, np.float32).reshape(-1)
             if not np.isfinite(y).all():
