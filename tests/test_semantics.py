@@ -10,7 +10,7 @@ from dlrecon.depth.providers import OnnxDepth
 from dlrecon.flow.dis import DisFlow
 from dlrecon.errors import DlreconError
 from dlrecon.semantics.association import AssociationParams, Associator
-from dlrecon.semantics.embedding import HistogramEmbedder, OnnxEmbedder, similarity
+from dlrecon.semantics.embedding import HistogramEmbedder, OnnxEmbedder, mask_boxes, similarity
 from dlrecon.semantics.graph import GraphSegmenter, merge_moving, rigid_motion_residual
 from dlrecon.semantics.instances import Instance, pack, unpack
 from dlrecon.semantics.yolo import YoloSegmenter, letterbox, names_from_metadata, nms
@@ -231,6 +231,15 @@ def test_histogram_similarity_separates_colours():
     e = HistogramEmbedder()(rgb, labels, 3)
     s = similarity(e, e)
     assert s[0, 1] > 0.99 and s[0, 2] < 0.3
+
+
+def test_mask_boxes_are_padded_by_a_tenth_and_clipped():
+    labels = np.zeros((50, 60), np.uint16)
+    labels[10:30, 20:50] = 1  # 20 x 30 pixels: padded by 2 rows and 3 columns
+    labels[45:50, 0:10] = 3   # at the corner: clipped
+    assert mask_boxes(labels, 3) == [(slice(8, 32), slice(17, 53)), None, (slice(45, 50), slice(0, 11))]
+    assert mask_boxes(labels, 1) == [(slice(8, 32), slice(17, 53))]
+    assert mask_boxes(labels, 0) == []
 
 
 def test_yolo_layout_model_gives_masks_classes_and_scores(tmp_path):

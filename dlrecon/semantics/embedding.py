@@ -28,6 +28,8 @@ def similarity(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def mask_boxes(labels: np.ndarray, count: int) -> list[Optional[tuple[slice, slice]]]:
     """labels uint16 [H, W] (k = instance k-1) -> per instance its bounding box grown by 10 % of its height and
     width on each side (clipped to the image) as (rows, cols) slices, or None for an instance without pixels."""
+    if count <= 0:  # find_objects reads max_label 0 as "every label"
+        return []
     H, W = labels.shape
     out = []
     for box in ndimage.find_objects(labels, max_label=count):
