@@ -24,7 +24,7 @@ from dlrecon.io.exr import write_exr
 from dlrecon.io.frames import FrameSet, frame_name
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.dataset import DatasetSegmenter, class_table
-from dlrecon.semantics.embedding import HistogramEmbedder, OnnxEmbedder
+from dlrecon.semantics.embedding import HistogramEmbedder, MobileNetEmbedder, OnnxEmbedder
 from dlrecon.semantics.graph import GraphParams, GraphSegmenter
 from dlrecon.semantics.instances import Packed, pack
 from dlrecon.semantics.preview import preview_strip
@@ -60,8 +60,11 @@ def make_segmenter(cfg: PrecomputeConfig, frames: FrameSet, threads: int = 1, de
 
 
 def make_embedder(cfg: PrecomputeConfig, threads: int = 1):
+    """The configured embedder: a callable (rgb, labels, count) -> [count, D] unit rows."""
     if cfg.embedder == "onnx":
         return OnnxEmbedder(cfg.embedder_model, threads=threads)
+    if cfg.embedder == "mobilenet":
+        return MobileNetEmbedder(threads=threads)
     return HistogramEmbedder()
 
 
@@ -180,7 +183,7 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
     make_segmenter(cfg, frames, depth_kind=depth_kind)
     make_embedder(cfg)
     make_depth(depth_kind, frames, cfg.depth_model)
-    uses_model = "onnx" in (cfg.segmenter, cfg.embedder, depth_kind)
+    uses_model = "onnx" in (cfg.segmenter, cfg.embedder, depth_kind) or cfg.embedder == "mobilenet"
     workers = auto_workers(cfg.workers, frames.count, 1500.0 if uses_model else 400.0)
 
     (out / "labels").mkdir(parents=True)
