@@ -1,7 +1,7 @@
-"""Precompute benchmark: ms/frame of each segmenter and of association at the scene's resolution (640x480
+"""Precompute benchmark: ms/frame of each segmenter, embedder and of association at the scene's resolution (640x480
 recommended), and against generator ground truth the mean IoU of matched objects and id switches per 100 frames.
 
-    python tools/bench_precompute.py SCENE [SCENE ...] [--frames 40] [--homography]
+    python tools/bench_precompute.py SCENE [SCENE ...] [--frames 40] [--homography] [--embedder histogram mobilenet]
 
 SCENE is a folder written by tools/make_scene.py. Matching: for each ground-truth object in each frame (at least
 0.1 % of the image), the predicted id with the largest IoU; "mean IoU" averages those. An id switch is a change of
@@ -25,8 +25,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from dlrecon.config import PrecomputeConfig  # noqa: E402
 from dlrecon.semantics.association import AssociationParams, Associator  # noqa: E402
-from dlrecon.semantics.embedding import HistogramEmbedder  # noqa: E402
+from dlrecon.semantics.batch import make_embedder  # noqa: E402
 from dlrecon.semantics.graph import GraphParams, GraphSegmenter  # noqa: E402
 from dlrecon.semantics.instances import pack  # noqa: E402
 
@@ -80,6 +81,8 @@ def main() -> int:
     ap.add_argument("scenes", nargs="+", type=Path)
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--homography", action="store_true", help="also run the colour-only path with the homography motion cue")
+    ap.add_argument("--embedder", nargs="+", default=["histogram"], choices=("histogram", "mobilenet"),
+                    help="appearance embedders to run each variant with (precompute.embedder)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     # (depth, motion cue): the stage's default with depth is the rigid cue; without depth, no cue
@@ -99,17 +102,22 @@ def main() -> int:
         # the dataset reader: ids as given (the reference the others are scored against)
         ref = evaluate([f[2] for f in frames], [f[2] for f in frames], moving)
         print(f"  {'dataset labels':24s} miou {ref['miou']:.3f}  (reference)")
-        for name, (use_depth, motion) in variants.items():
+        runs = [(f"{name}, {e}" if len(args.embedder) > 1 else name, v, e)
+                for name, v in variants.items() for e in args.embedder]
+        width = max(28, *(len(r[0]) for r in runs))
+        for name, (use_depth, motion), embedder in runs:
             nxt = (lambda i: frames[i + 1 if i + 1 < len(frames) else i - 1][0]) if motion else None
             seg = GraphSegmenter(GraphParams(), nxt, K if motion == "rigid" else None)
-            emb = HistogramEmbedder()
+            emb = make_embedder(PrecomputeConfig(embedder=embedder))
             assoc = Associator(AssociationParams())
-            preds, t_seg, t_assoc = [], [], []
+            preds, t_seg, t_emb, t_assoc = [], [], [], []
             for i, (rgb, depth, _) in enumerate(frames):
                 t = time.perf_counter()
                 p = pack(seg(rgb, depth if use_depth else None, i), rgb.shape[:2])
-                e = emb(rgb, p.labels, len(p))
                 t_seg.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                e = emb(rgb, p.labels, len(p))
+                t_emb.append(time.perf_counter() - t)
                 t = time.perf_counter()
                 lut = assoc.step(i, rgb, p.labels, p.classes, e, p.moving)
                 t_assoc.append(time.perf_counter() - t)
@@ -117,8 +125,8 @@ def main() -> int:
             rename = assoc.renaming()  # parts grouped later: renamed in every frame, as the stage does
             preds = [rename[p] for p in preds]
             r = evaluate(preds, [f[2] for f in frames], moving, persons)
-            print(f"  {name:28s} segment {1000 * np.median(t_seg):6.1f} ms/frame  associate {1000 * np.median(t_assoc):5.1f} "
-                  f"ms/frame  miou {r['miou']:.3f}  moving {r['miou_moving']:.3f}  id switches/100 frames "
+            print(f"  {name:{width}s} segment {1000 * np.median(t_seg):6.1f} ms/frame  embed {1000 * np.median(t_emb):6.1f}  "
+                  f"associate {1000 * np.median(t_assoc):5.1f} ms/frame  miou {r['miou']:.3f}  moving {r['miou_moving']:.3f}  id switches/100 frames "
                   f"{r['switches_per_100']:.1f}  person main id {r['person_main']:.2f}  person ids {r['person_ids']:.1f}  "
                   f"changes/100 frames {r['person_changes']:.0f}  objects {assoc.next_id - 1}")
     return 0
