@@ -87,7 +87,7 @@ def reid_weights_path() -> Optional[Path]:
     """The shipped weights file of the installed package, or None when the package is not installed."""
     try:
         root = importlib.resources.files(PACKAGE)
-    except ModuleNotFoundError:
+    except ImportError:
         return None
     path = root.joinpath(*WEIGHTS)
     return Path(str(path)) if path.is_file() else None
