@@ -312,3 +312,44 @@ def test_person_segmenter_without_mediapipe_says_how_to_install():
     from dlrecon.semantics.person import PersonSegmenter
     with pytest.raises(DlreconError, match=r"dlrecon\[person\]"):
         PersonSegmenter(GraphSegmenter())
+
+
+def _sorting_relabel(labels):
+    uniq, inv = np.unique(labels, return_inverse=True)
+    return inv.reshape(labels.shape), len(uniq)
+
+
+def test_region_graph_helpers_equal_their_sorting_versions(monkeypatch):
+    """_relabel and _boundaries count instead of sorting; both give what np.unique gives, and the union-find
+    roots by pointer jumping equal the roots found one by one."""
+    from dlrecon.semantics import graph as G
+    rng = np.random.default_rng(3)
+    labels = cv2.resize(rng.integers(0, 400, (30, 40)).astype(np.uint16), (160, 120),
+                        interpolation=cv2.INTER_NEAREST).astype(np.int32) * 3   # gaps in the values
+    feat = rng.random((120, 160, 2)).astype(np.float32)
+    got, n = G._relabel(labels)
+    want, m = _sorting_relabel(labels)
+    assert n == m and np.array_equal(got, want)
+    counted = G._boundaries(got, feat, n)
+    monkeypatch.setattr(G, "BINCOUNT_CODES", 0)   # force the sorting branch
+    sorted_ = G._boundaries(got, feat, n)
+    for a, b in zip(counted, sorted_):
+        assert np.array_equal(a, b)
+    parent = [0] * 1 + [int(rng.integers(0, i)) if rng.random() < 0.7 else i for i in range(1, 300)]
+    one_by_one = [G._find(list(parent), i) for i in range(300)]
+    assert G._roots(np.asarray(parent)).tolist() == one_by_one
+
+
+def test_merging_keeps_a_moving_part_moving_through_the_rounds():
+    """merge_regions carries the moving flags of merged parts (any part moving -> the region moves) and never
+    joins a moving region to a still one."""
+    from dlrecon.semantics.graph import merge_regions
+    labels = np.zeros((40, 60), np.int32)
+    labels[:, 20:40] = 1
+    labels[:, 40:] = 2
+    labels[:20, 40:] = 3
+    flat = np.zeros((40, 60, 1), np.float32)   # no colour or depth jumps anywhere: everything may merge
+    out = merge_regions(labels, flat, flat, threshold=1.0, min_area=1, moving=np.array([False, False, True, True]))
+    assert len(np.unique(out)) == 2
+    assert len(np.unique(out[:, :40])) == 1 and len(np.unique(out[:, 40:])) == 1
+    assert out[0, 0] != out[0, 50]

@@ -34,8 +34,11 @@ log = logging.getLogger("dlrecon")
 Progress = Callable[[Iterable, int, str], Iterable]
 
 
-def make_segmenter(cfg: PrecomputeConfig, frames: FrameSet, threads: int = 1, depth_kind: str = "none"):
-    """The configured segmenter: a callable (rgb, depth, index) -> list[Instance]."""
+def make_segmenter(cfg: PrecomputeConfig, frames: FrameSet, threads: int = 1, depth_kind: str = "none",
+                   read_rgb: Optional[Callable[[int], np.ndarray]] = None):
+    """The configured segmenter: a callable (rgb, depth, index) -> list[Instance]. `read_rgb(index)` reads the
+    frames the motion cue looks ahead to (default `frames.rgb`)."""
+    read_rgb = read_rgb or frames.rgb
     if cfg.segmenter == "dataset":
         return DatasetSegmenter(frames)
     if cfg.segmenter == "onnx":
@@ -51,7 +54,7 @@ def make_segmenter(cfg: PrecomputeConfig, frames: FrameSet, threads: int = 1, de
     if motion != "off" and frames.count > 1:
         def next_frame(index: int) -> Optional[np.ndarray]:
             j = index + 1 if index + 1 < frames.count else index - 1  # the last frame looks back
-            return frames.rgb(j)
+            return read_rgb(j)
     graph = GraphSegmenter(params, next_frame, frames.intrinsics.K if motion == "rigid" else None)
     if cfg.segmenter == "person":
         from dlrecon.semantics.person import PersonSegmenter
@@ -74,28 +77,42 @@ class FrameResult:
     packed: Packed
     embeddings: np.ndarray
     seconds: float
+    rgb: np.ndarray  # the decoded frame, so that the association need not read it again
 
 
 class FrameWorker:
-    """Everything per frame: depth (written as EXR), segmentation, embeddings. Built once per process."""
+    """Everything per frame: depth (written as EXR), segmentation, embeddings. Built once per process.
+
+    Workers take runs of consecutive frames (see `segment_frames`): the frame the motion cue read ahead is
+    the next one's own frame, so the last two decoded frames are kept."""
 
     def __init__(self, ingest: Path, cfg: PrecomputeConfig, depth_kind: str, depth_dir: Optional[Path]):
         cv2.setNumThreads(1)
         self.frames = FrameSet(ingest)
-        self.segment = make_segmenter(cfg, self.frames, depth_kind=depth_kind)
+        self._decoded: dict[int, np.ndarray] = {}
+        self.segment = make_segmenter(cfg, self.frames, depth_kind=depth_kind, read_rgb=self.rgb)
         self.embed = make_embedder(cfg)
         self.depth = make_depth(depth_kind, self.frames, cfg.depth_model)
         self.depth_dir = depth_dir
 
+    def rgb(self, index: int) -> np.ndarray:
+        img = self._decoded.get(index)
+        if img is None:
+            img = self.frames.rgb(index)
+            if len(self._decoded) >= 2:
+                self._decoded.pop(min(self._decoded))
+            self._decoded[index] = img
+        return img
+
     def __call__(self, index: int) -> FrameResult:
         t = time.perf_counter()
-        rgb = self.frames.rgb(index)
+        rgb = self.rgb(index)
         depth = self.depth(index, rgb) if self.depth is not None else None
         if depth is not None and self.depth_dir is not None:
             write_exr(self.depth_dir / frame_name(index, "exr"), {"Z": depth})
         packed = pack(self.segment(rgb, depth, index), rgb.shape[:2])
         emb = self.embed(rgb, packed.labels, len(packed))
-        return FrameResult(index, packed, emb, time.perf_counter() - t)
+        return FrameResult(index, packed, emb, time.perf_counter() - t, rgb)
 
 
 _worker: Optional[FrameWorker] = None
@@ -150,8 +167,11 @@ def segment_frames(ingest: Path, cfg: PrecomputeConfig, depth_kind: str, depth_d
         return
     # never fork: a fork taken while OpenCV's or OpenMP's thread pools are alive deadlocks the child
     ctx = mp.get_context("forkserver") if "forkserver" in mp.get_all_start_methods() else mp.get_context("spawn")
+    # runs of consecutive frames per task (each worker decodes a frame once, see FrameWorker), small enough
+    # that every worker gets several
+    chunk = max(1, min(8, frames.count // (4 * workers)))
     with ctx.Pool(workers, initializer=_init_worker, initargs=args) as pool:
-        for r in progress(pool.imap(_run_one, indices, chunksize=1), frames.count, "precompute"):
+        for r in progress(pool.imap(_run_one, indices, chunksize=chunk), frames.count, "precompute"):
             yield check(r)
 
 
@@ -160,9 +180,16 @@ def _write_label(path: Path, ids: np.ndarray) -> None:
         raise DlreconError(f"cannot write {path}")
 
 
-def _count(table: dict[int, dict], i: int, ids: np.ndarray, cls_of: Callable[[int], str]) -> None:
-    """Add frame i's id map to the per-object table of objects.json (first/last frame, frames seen, pixels)."""
-    uniq, counts = np.unique(ids, return_counts=True)
+def _id_counts(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ids present in an id map and their pixel counts."""
+    counts = np.bincount(ids.ravel())
+    uniq = np.flatnonzero(counts)
+    return uniq, counts[uniq]
+
+
+def _count(table: dict[int, dict], i: int, uniq: np.ndarray, counts: np.ndarray, cls_of: Callable[[int], str]) -> None:
+    """Add frame i's ids and pixel counts to the per-object table of objects.json (first/last frame, frames seen,
+    pixels)."""
     for oid, c in zip(uniq.tolist(), counts.tolist()):
         if oid == 0:
             continue
@@ -196,6 +223,7 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
                                          group_after=cfg.group_after, motion_group_after=cfg.motion_group_after))
     classes_of = class_table(frames) if dataset_ids else {}
     table: dict[int, dict] = {}
+    seen: list[tuple[np.ndarray, np.ndarray]] = []  # per frame: ids and pixel counts
     seg_s, assoc_s = [], []
     for res in segment_frames(ingest, cfg, depth_kind, depth_dir, workers, progress):
         t = time.perf_counter()
@@ -203,24 +231,26 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
         if dataset_ids:  # the dataset's ids are already stable: used as they are
             ids = DatasetSegmenter(frames).ids(i)
         else:
-            lut = assoc.step(i, frames.rgb(i), res.packed.labels, res.packed.classes, res.embeddings,
-                             res.packed.moving)
+            lut = assoc.step(i, res.rgb, res.packed.labels, res.packed.classes, res.embeddings, res.packed.moving)
             if lut.max() > np.iinfo(np.uint16).max:
                 raise DlreconError("precompute: more than 65535 objects; raise precompute.graph_merge")
             ids = lut.astype(np.uint16)[res.packed.labels]
         _write_label(out / "labels" / frame_name(i, "png"), ids)
-        _count(table, i, ids, lambda oid: classes_of.get(oid, "unknown") if dataset_ids else assoc.tracks[oid].cls)
+        seen.append(_id_counts(ids))
+        _count(table, i, *seen[-1], lambda oid: classes_of.get(oid, "unknown") if dataset_ids else assoc.tracks[oid].cls)
         assoc_s.append(time.perf_counter() - t)
         seg_s.append(res.seconds)
     aliases = {} if dataset_ids else assoc.aliases()
     if aliases:  # parts grouped into one object after some frames were written: rename them there too
         lut = assoc.renaming().astype(np.uint16)
         table = {}
-        for i in range(frames.count):
-            path = out / "labels" / frame_name(i, "png")
-            ids = lut[cv2.imread(str(path), cv2.IMREAD_UNCHANGED)]
-            _write_label(path, ids)
-            _count(table, i, ids, lambda oid: assoc.tracks[oid].cls)
+        for i, (uniq, counts) in enumerate(seen):
+            renamed = lut[uniq]
+            if (renamed != uniq).any():  # only frames that hold a renamed id are read and written again
+                path = out / "labels" / frame_name(i, "png")
+                _write_label(path, lut[cv2.imread(str(path), cv2.IMREAD_UNCHANGED)])
+            uniq, where = np.unique(renamed, return_inverse=True)
+            _count(table, i, uniq, np.bincount(where, counts).astype(np.int64), lambda oid: assoc.tracks[oid].cls)
     objects = {str(k): table[k] for k in sorted(table)}
     (out / "objects.json").write_text(json.dumps(objects, indent=1))
     preview_strip(frames, out / "labels", out / "preview.png")

@@ -46,6 +46,10 @@ class GraphParams:
     motion_depth_jump: float = 12.0  # adjacent moving regions merge under this mean boundary log-depth jump (colour units)
 
 
+# _boundaries counts region pairs in a table of n^2 bins up to this size (64 MB of int64), else sorts them
+BINCOUNT_CODES = 1 << 23
+
+
 def _lab(rgb: np.ndarray) -> np.ndarray:
     """float32 [h, w, 3] CIELAB through the 8-bit conversion (L*255/100, a+128, b+128), the fast path."""
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
@@ -81,9 +85,11 @@ def _normals(depth: np.ndarray, fov_deg: float = 65.0) -> np.ndarray:
 
 
 def _relabel(labels: np.ndarray) -> tuple[np.ndarray, int]:
-    """Consecutive labels 0..n-1."""
-    uniq, inv = np.unique(labels, return_inverse=True)
-    return inv.reshape(labels.shape).astype(np.int32), len(uniq)
+    """Consecutive labels 0..n-1 (labels >= 0), in the order of the old values: np.unique's inverse, found by
+    counting instead of sorting."""
+    present = np.bincount(labels.ravel()) > 0
+    lut = (np.cumsum(present) - 1).astype(np.int32)
+    return lut[labels], int(present.sum())
 
 
 def _boundaries(labels: np.ndarray, feat: np.ndarray, n: int):
@@ -97,19 +103,40 @@ def _boundaries(labels: np.ndarray, feat: np.ndarray, n: int):
         jumps.append(np.linalg.norm(fa[diff] - fb[diff], axis=1))
     codes = np.concatenate(pairs)
     jump = np.concatenate(jumps)
-    uniq, inv, length = np.unique(codes, return_inverse=True, return_counts=True)
-    mean_jump = np.bincount(inv, jump, len(uniq)) / length
+    if n * n <= BINCOUNT_CODES:  # counting over every possible pair beats sorting the boundary pixels
+        counts = np.bincount(codes, minlength=n * n)
+        uniq = np.flatnonzero(counts)
+        length = counts[uniq]
+        mean_jump = np.bincount(codes, jump, n * n)[uniq] / length
+    else:
+        uniq, inv, length = np.unique(codes, return_inverse=True, return_counts=True)
+        mean_jump = np.bincount(inv, jump, len(uniq)) / length
     return uniq // n, uniq % n, length, mean_jump
 
 
-def _region_means(labels: np.ndarray, feat: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+def _planes(feat: np.ndarray) -> list[np.ndarray]:
+    """The channels of feat [h, w, C] as contiguous float64 rows, the weights np.bincount wants."""
+    return [np.ascontiguousarray(feat[..., c], dtype=np.float64).ravel() for c in range(feat.shape[2])]
+
+
+def _region_means(labels: np.ndarray, planes: list[np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
     flat = labels.ravel()
     area = np.bincount(flat, minlength=n).astype(np.float64)
-    means = np.stack([np.bincount(flat, feat[..., c].ravel(), n) for c in range(feat.shape[2])], 1)
+    means = np.stack([np.bincount(flat, plane, n) for plane in planes], 1)
     return means / np.maximum(area, 1)[:, None], area
 
 
-def _find(parent: np.ndarray, i: int) -> int:
+def _roots(parent: np.ndarray) -> np.ndarray:
+    """The root of every node of a union-find forest whose parents have lower indices (pointer jumping)."""
+    roots = parent.copy()
+    while True:
+        nxt = roots[roots]
+        if np.array_equal(nxt, roots):
+            return roots
+        roots = nxt
+
+
+def _find(parent: list[int], i: int) -> int:
     while parent[i] != i:
         parent[i] = parent[parent[i]]
         i = parent[i]
@@ -127,20 +154,21 @@ def merge_regions(labels: np.ndarray, region_feat: np.ndarray, edge_feat: np.nda
     Returns consecutive int32 labels."""
     labels, n = _relabel(labels)
     move = None if moving is None else np.asarray(moving, bool)
+    planes = _planes(region_feat)
     for r in range(rounds + 1):
         if n <= 1:
             break
         a, b, length, jump = _boundaries(labels, edge_feat, n)
-        means, area = _region_means(labels, region_feat, n)
+        means, area = _region_means(labels, planes, n)
         cost = jump + np.linalg.norm(means[a] - means[b], axis=1)
         if move is not None:
             cost = np.where(move[a] != move[b], np.inf, cost)
-        parent = np.arange(n)
+        parent = list(range(n))  # Python ints: the loops below index scalars
         if r < rounds:  # threshold merging, cheapest boundaries first
-            for i in np.argsort(cost):
-                if cost[i] >= threshold:
-                    break
-                ra, rb = _find(parent, a[i]), _find(parent, b[i])
+            order = np.argsort(cost)
+            order = order[cost[order] < threshold]
+            for ai, bi in zip(a[order].tolist(), b[order].tolist()):
+                ra, rb = _find(parent, ai), _find(parent, bi)
                 if ra != rb:
                     parent[max(ra, rb)] = min(ra, rb)
         else:  # small regions join the neighbour with the cheapest boundary (longest if tied)
@@ -150,17 +178,20 @@ def merge_regions(labels: np.ndarray, region_feat: np.ndarray, edge_feat: np.nda
             key = cost - 1e-6 * length
             best = np.full(n, -1)
             best_key = np.full(n, np.inf)
-            for i in np.argsort(key)[::-1]:  # cheapest last, so it wins
-                for s, o in ((a[i], b[i]), (b[i], a[i])):
-                    if small[s] and np.isfinite(key[i]) and key[i] <= best_key[s]:
-                        best[s], best_key[s] = o, key[i]
-            for s in np.nonzero(small & (best >= 0))[0]:
-                rs, ro = _find(parent, s), _find(parent, best[s])
+            order = np.argsort(key)[::-1]  # cheapest last, so it wins
+            order = order[np.isfinite(key[order]) & (small[a[order]] | small[b[order]])]
+            for ai, bi, ki in zip(a[order].tolist(), b[order].tolist(), key[order].tolist()):
+                for s, o in ((ai, bi), (bi, ai)):
+                    if small[s] and ki <= best_key[s]:
+                        best[s], best_key[s] = o, ki
+            for s, o in zip(*[v.tolist() for v in (np.nonzero(small & (best >= 0))[0], best[small & (best >= 0)])]):
+                rs, ro = _find(parent, s), _find(parent, o)
                 if rs != ro:
                     parent[max(rs, ro)] = min(rs, ro)
-        roots = np.array([_find(parent, i) for i in range(n)])
-        if move is not None:
-            move = np.array([move[roots == i].any() for i in np.unique(roots)]) if len(roots) else move
+        roots = _roots(np.asarray(parent))
+        if move is not None and len(roots):
+            # a merged region moves when any of its parts did
+            move = (np.bincount(roots, move, n) > 0)[np.bincount(roots, minlength=n) > 0]
         labels, n = _relabel(roots[labels])
     return labels
 
@@ -231,13 +262,13 @@ def merge_moving(labels: np.ndarray, moving: np.ndarray, geo: np.ndarray, max_ju
     if moving.sum() < 2:
         return labels
     a, b, _, jump = _boundaries(labels, geo, n)
-    parent = np.arange(n)
-    for i in np.nonzero(moving[a] & moving[b] & (jump < max_jump))[0]:
-        ra, rb = _find(parent, a[i]), _find(parent, b[i])
+    parent = list(range(n))
+    pick = moving[a] & moving[b] & (jump < max_jump)
+    for ai, bi in zip(a[pick].tolist(), b[pick].tolist()):
+        ra, rb = _find(parent, ai), _find(parent, bi)
         if ra != rb:
             parent[max(ra, rb)] = min(ra, rb)
-    roots = np.array([_find(parent, i) for i in range(n)])
-    return _relabel(roots[labels])[0]
+    return _relabel(_roots(np.asarray(parent))[labels])[0]
 
 
 class GraphSegmenter:
@@ -322,5 +353,5 @@ class GraphSegmenter:
 
     def __call__(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0) -> list[Instance]:
         labels, share = self.segment(rgb, depth, index)
-        return [Instance(labels == k, moving=0.0 if share is None else float(share[k]))
-                for k in range(int(labels.max()) + 1) if (labels == k).any()]
+        present = np.flatnonzero(np.bincount(labels.ravel()))
+        return [Instance(labels == k, moving=0.0 if share is None else float(share[k])) for k in present.tolist()]

@@ -54,7 +54,7 @@ def pack(instances: list[Instance], shape: tuple[int, int]) -> Packed:
             raise ValueError(f"instance mask has shape {m.shape}, expected {tuple(shape)}")
         labels[m] = n + 1
     present = np.zeros(len(instances) + 1, bool)
-    present[np.unique(labels)] = True
+    present[np.bincount(labels.ravel(), minlength=len(instances) + 1) > 0] = True
     present[0] = False
     remap = np.zeros(len(instances) + 1, np.uint16)
     classes, scores, moving = [], [], []
