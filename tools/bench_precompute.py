@@ -2,6 +2,12 @@
 recommended), and against generator ground truth the mean IoU of matched objects and id switches per 100 frames.
 
     python tools/bench_precompute.py SCENE [SCENE ...] [--frames 40] [--homography] [--embedder histogram mobilenet]
+        [--onnx-model MODEL.onnx] [--onnx-shaped]
+
+Segmenters timed: graph (the default; with depth and the rigid motion cue, without the cue, colour only),
+dataset (the scene's label maps as instances), onnx on a user's model (--onnx-model) or on an untrained
+model with yolov8n-seg's shapes (--onnx-shaped: the adapter's own cost). person needs mediapipe, which
+pins numpy<2 and so is not in this environment.
 
 SCENE is a folder written by tools/make_scene.py. Matching: for each ground-truth object in each frame (at least
 0.1 % of the image), the predicted id with the largest IoU; "mean IoU" averages those. An id switch is a change of
@@ -17,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,7 +36,10 @@ from dlrecon.config import PrecomputeConfig  # noqa: E402
 from dlrecon.semantics.association import AssociationParams, Associator  # noqa: E402
 from dlrecon.semantics.batch import make_embedder  # noqa: E402
 from dlrecon.semantics.graph import GraphParams, GraphSegmenter  # noqa: E402
-from dlrecon.semantics.instances import pack  # noqa: E402
+from dlrecon.semantics.instances import Instance, pack  # noqa: E402
+from dlrecon.semantics.yolo import YoloSegmenter  # noqa: E402
+
+import machine_speed  # noqa: E402  (tools/, beside this script)
 
 
 def load(root: Path, n: int):
@@ -76,6 +86,65 @@ def evaluate(preds: list[np.ndarray], gts: list[np.ndarray], moving: set[int], p
                                              for d in dominant.values()])) if dominant else nan}
 
 
+def median_ms(fn, frames) -> float:
+    times = []
+    for f in frames:
+        t = time.perf_counter()
+        fn(f)
+        times.append(time.perf_counter() - t)
+    return 1000.0 * float(np.median(times))
+
+
+def run_stage(scene: Path, frames: int) -> tuple[float, dict]:
+    """Ingest the scene's first `frames` frames and run the precompute stage on them with its default
+    configuration (worker processes and all): (wall seconds of the precompute stage, its summary)."""
+    from dlrecon.config import Config
+    from pipelines import ingest
+    from pipelines import precompute
+    from pipelines.runner import RunFolder
+
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = RunFolder(Path(tmp) / "run", [ingest.STAGE, precompute.STAGE])
+        folder.create()
+        folder.set_source(scene)
+        cfg = Config()
+        cfg.ingest.max_frames = frames
+        with folder.lock():
+            folder.run_stage(ingest.STAGE, cfg)
+            t = time.perf_counter()
+            manifest = folder.run_stage(precompute.STAGE, cfg)
+            wall = time.perf_counter() - t
+        return wall, manifest["summary"]
+
+
+def shaped_yolo_model(path: Path) -> Path:
+    """An untrained ONNX model with yolov8n-seg's outputs at 640x640 (8400 anchors, 80 classes, 32 prototypes
+    at 160x160): twelve anchors score 0.9 on fixed boxes, the rest 0.01, so the segmenter decodes, suppresses
+    and paints a realistic number of masks, and the timing is the adapter's own work beside a tiny network."""
+    import torch
+
+    class Shaped(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            g = torch.Generator().manual_seed(0)
+            det = torch.full((4 + 80 + 32, 8400), 0.01)
+            det[:4] = torch.rand(4, 8400, generator=g) * torch.tensor([[640.0], [640.0], [120.0], [120.0]])
+            det[4 + 80:] = torch.randn(32, 8400, generator=g)
+            for k in range(12):
+                det[:4, k] = torch.tensor([60.0 + 45 * k, 120.0 + 30 * (k % 4), 80.0, 120.0])
+                det[4 + k % 80, k] = 0.9
+            self.register_buffer("det", det[None])
+            self.register_buffer("protos", torch.randn(1, 32, 160, 160, generator=g))
+
+        def forward(self, x):
+            z = 0.0 * x.mean()
+            return self.det + z, self.protos + z
+
+    torch.onnx.export(Shaped().eval(), torch.rand(1, 3, 640, 640), str(path), input_names=["images"],
+                      output_names=["output0", "output1"], dynamo=False, opset_version=17)
+    return path
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scenes", nargs="+", type=Path)
@@ -83,8 +152,19 @@ def main() -> int:
     ap.add_argument("--homography", action="store_true", help="also run the colour-only path with the homography motion cue")
     ap.add_argument("--embedder", nargs="+", default=["histogram"], choices=("histogram", "mobilenet"),
                     help="appearance embedders to run each variant with (precompute.embedder)")
+    ap.add_argument("--onnx-model", type=Path, help="also time precompute.segmenter=onnx on this YOLOv8-seg model")
+    ap.add_argument("--stage", action="store_true",
+                    help="also run the precompute stage itself (ingest, then precompute with its defaults and worker "
+                         "processes) on the first --frames frames, and print its wall ms per frame")
+    ap.add_argument("--onnx-shaped", action="store_true",
+                    help="also time the onnx segmenter's own work (letterbox, decoding, NMS, masks) on an untrained "
+                         "model with yolov8n-seg's output shapes (needs the onnx test dependency)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    print(machine_speed.line("before"), flush=True)
+    onnx_models = [("onnx " + args.onnx_model.name, args.onnx_model)] if args.onnx_model else []
+    if args.onnx_shaped:
+        onnx_models.append(("onnx, yolov8n-seg shapes", shaped_yolo_model(Path(tempfile.mkdtemp()) / "shaped.onnx")))
     # (depth, motion cue): the stage's default with depth is the rigid cue; without depth, no cue
     variants = {"graph rgb+depth (default)": (True, "rigid"), "graph rgb+depth, no motion": (True, None),
                 "graph rgb (default)": (False, None)}
@@ -101,7 +181,18 @@ def main() -> int:
         print(f"\n{root.name}: {len(frames)} frames {w}x{h}")
         # the dataset reader: ids as given (the reference the others are scored against)
         ref = evaluate([f[2] for f in frames], [f[2] for f in frames], moving)
-        print(f"  {'dataset labels':24s} miou {ref['miou']:.3f}  (reference)")
+        t_dataset = median_ms(lambda f: pack([Instance(f[2] == i, "unknown", 1.0) for i in np.unique(f[2]) if i > 0],
+                                             f[2].shape), frames)
+        if args.stage:
+            wall, summary = run_stage(root, args.frames)
+            print(f"  {'precompute stage':24s} {1000 * wall / summary['frames']:6.1f} ms/frame wall over "
+                  f"{summary['frames']} frames ({summary['workers']} workers, segmenter {summary['segmenter']}, "
+                  f"depth {summary['depth']}; in the workers {summary['segment_ms_per_frame']:.0f} ms/frame "
+                  f"segmentation, {summary['associate_ms_per_frame']:.0f} ms/frame association)", flush=True)
+        print(f"  {'dataset labels':24s} miou {ref['miou']:.3f}  (reference)  segment {t_dataset:6.1f} ms/frame")
+        for name, model in onnx_models:
+            seg = YoloSegmenter(str(model))
+            print(f"  {name:24s} segment {median_ms(lambda f: pack(seg(f[0]), f[0].shape[:2]), frames):6.1f} ms/frame")
         runs = [(f"{name}, {e}" if len(args.embedder) > 1 else name, v, e)
                 for name, v in variants.items() for e in args.embedder]
         width = max(28, *(len(r[0]) for r in runs))
@@ -129,6 +220,7 @@ def main() -> int:
                   f"associate {1000 * np.median(t_assoc):5.1f} ms/frame  miou {r['miou']:.3f}  moving {r['miou_moving']:.3f}  id switches/100 frames "
                   f"{r['switches_per_100']:.1f}  person main id {r['person_main']:.2f}  person ids {r['person_ids']:.1f}  "
                   f"changes/100 frames {r['person_changes']:.0f}  objects {assoc.next_id - 1}")
+    print(machine_speed.line("after"))
     return 0
 
 
