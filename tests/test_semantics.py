@@ -330,11 +330,20 @@ def test_region_graph_helpers_equal_their_sorting_versions(monkeypatch):
     got, n = G._relabel(labels)
     want, m = _sorting_relabel(labels)
     assert n == m and np.array_equal(got, want)
-    counted = G._boundaries(got, feat, n)
+    counted = G._boundaries(got, G._jumps(feat), n)
     monkeypatch.setattr(G, "BINCOUNT_CODES", 0)   # force the sorting branch
-    sorted_ = G._boundaries(got, feat, n)
+    sorted_ = G._boundaries(got, G._jumps(feat), n)
     for a, b in zip(counted, sorted_):
         assert np.array_equal(a, b)
+    # region 0's boundary jumps, by hand: the mean |feat(p) - feat(q)| over its pixel pairs with other regions
+    h_pairs = (got[:, :-1] != got[:, 1:]) & ((got[:, :-1] == counted[0][0]) & (got[:, 1:] == counted[1][0])
+                                             | (got[:, 1:] == counted[0][0]) & (got[:, :-1] == counted[1][0]))
+    v_pairs = (got[:-1] != got[1:]) & ((got[:-1] == counted[0][0]) & (got[1:] == counted[1][0])
+                                       | (got[1:] == counted[0][0]) & (got[:-1] == counted[1][0]))
+    jh = np.linalg.norm(feat[:, :-1] - feat[:, 1:], axis=2)[h_pairs]
+    jv = np.linalg.norm(feat[:-1] - feat[1:], axis=2)[v_pairs]
+    assert counted[2][0] == len(jh) + len(jv)
+    assert np.isclose(counted[3][0], np.concatenate([jh, jv]).mean())
     parent = [0] * 1 + [int(rng.integers(0, i)) if rng.random() < 0.7 else i for i in range(1, 300)]
     one_by_one = [G._find(list(parent), i) for i in range(300)]
     assert G._roots(np.asarray(parent)).tolist() == one_by_one

@@ -8,7 +8,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from dlrecon.errors import DlreconError
 
@@ -27,6 +26,8 @@ def poses_to_tum(poses: np.ndarray) -> np.ndarray:
     """[N, 4, 4] camera-to-world -> [N, 7] (tx ty tz qx qy qz qw)."""
     poses = np.asarray(poses, float)
     assert poses.ndim == 3 and poses.shape[1:] == (4, 4), f"poses must be [N, 4, 4], got {poses.shape}"
+    from scipy.spatial.transform import Rotation  # 0.75 s to import: only when poses are read or written
+
     quat = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x, y, z, w
     quat *= np.where(quat[:, 3:4] < 0, -1.0, 1.0)  # one sign convention: w >= 0
     return np.concatenate([poses[:, :3, 3], quat], axis=1)
@@ -38,6 +39,8 @@ def tum_to_poses(rows: np.ndarray) -> np.ndarray:
     assert rows.ndim == 2 and rows.shape[1] == 7, f"rows must be [N, 7], got {rows.shape}"
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     if len(rows):
+        from scipy.spatial.transform import Rotation
+
         poses[:, :3, :3] = Rotation.from_quat(rows[:, 3:7]).as_matrix()
         poses[:, :3, 3] = rows[:, :3]
     return poses

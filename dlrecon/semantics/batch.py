@@ -167,6 +167,10 @@ def segment_frames(ingest: Path, cfg: PrecomputeConfig, depth_kind: str, depth_d
         return
     # never fork: a fork taken while OpenCV's or OpenMP's thread pools are alive deadlocks the child
     ctx = mp.get_context("forkserver") if "forkserver" in mp.get_all_start_methods() else mp.get_context("spawn")
+    if ctx.get_start_method() == "forkserver":
+        # the server imports only what a worker needs, not the caller's __main__ (the CLI's would import torch:
+        # seconds before the first frame)
+        ctx.set_forkserver_preload([__name__])
     # runs of consecutive frames per task (each worker decodes a frame once, see FrameWorker), small enough
     # that every worker gets several
     chunk = max(1, min(8, frames.count // (4 * workers)))

@@ -92,17 +92,22 @@ def _relabel(labels: np.ndarray) -> tuple[np.ndarray, int]:
     return lut[labels], int(present.sum())
 
 
-def _boundaries(labels: np.ndarray, feat: np.ndarray, n: int):
-    """Adjacent region pairs (a < b) with boundary length and mean feature jump across the boundary."""
-    pairs, jumps = [], []
-    for la, lb, fa, fb in ((labels[:, :-1], labels[:, 1:], feat[:, :-1], feat[:, 1:]),
-                           (labels[:-1], labels[1:], feat[:-1], feat[1:])):
+def _jumps(feat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """|feat(p) - feat(q)| for every horizontal and every vertical pixel pair of feat [h, w, C]."""
+    return np.linalg.norm(feat[:, :-1] - feat[:, 1:], axis=2), np.linalg.norm(feat[:-1] - feat[1:], axis=2)
+
+
+def _boundaries(labels: np.ndarray, jumps: tuple[np.ndarray, np.ndarray], n: int):
+    """Adjacent region pairs (a < b) with boundary length and mean feature jump across the boundary
+    (`jumps`: `_jumps` of the feature)."""
+    pairs, along = [], []
+    for la, lb, jump in ((labels[:, :-1], labels[:, 1:], jumps[0]), (labels[:-1], labels[1:], jumps[1])):
         diff = la != lb
         a, b = la[diff].astype(np.int64), lb[diff].astype(np.int64)
         pairs.append(np.minimum(a, b) * n + np.maximum(a, b))
-        jumps.append(np.linalg.norm(fa[diff] - fb[diff], axis=1))
+        along.append(jump[diff])
     codes = np.concatenate(pairs)
-    jump = np.concatenate(jumps)
+    jump = np.concatenate(along)
     if n * n <= BINCOUNT_CODES:  # counting over every possible pair beats sorting the boundary pixels
         counts = np.bincount(codes, minlength=n * n)
         uniq = np.flatnonzero(counts)
@@ -155,10 +160,11 @@ def merge_regions(labels: np.ndarray, region_feat: np.ndarray, edge_feat: np.nda
     labels, n = _relabel(labels)
     move = None if moving is None else np.asarray(moving, bool)
     planes = _planes(region_feat)
+    jumps = _jumps(edge_feat)
     for r in range(rounds + 1):
         if n <= 1:
             break
-        a, b, length, jump = _boundaries(labels, edge_feat, n)
+        a, b, length, jump = _boundaries(labels, jumps, n)
         means, area = _region_means(labels, planes, n)
         cost = jump + np.linalg.norm(means[a] - means[b], axis=1)
         if move is not None:
@@ -261,7 +267,7 @@ def merge_moving(labels: np.ndarray, moving: np.ndarray, geo: np.ndarray, max_ju
     n = int(labels.max()) + 1
     if moving.sum() < 2:
         return labels
-    a, b, _, jump = _boundaries(labels, geo, n)
+    a, b, _, jump = _boundaries(labels, _jumps(geo), n)
     parent = list(range(n))
     pick = moving[a] & moving[b] & (jump < max_jump)
     for ai, bi in zip(a[pick].tolist(), b[pick].tolist()):
