@@ -120,3 +120,40 @@ def test_a_walking_person_keeps_one_id_with_the_default_segmenter(tmp_path, walk
         # seeds 0-3 the main id holds in 64% of the frames, on held-out seeds 13-15 in 35-58%
         # (tools/bench_precompute.py --frames 100)
         assert len(dominant) >= 30 and len(set(dominant)) == 1, str(dominant)
+
+
+MAIN_SCRIPT = '''
+import os
+import sys
+from pathlib import Path
+
+if __name__ == "__mp_main__":  # a worker importing this script, as spawn and forkserver children do
+    with open(os.environ["DLRECON_TEST_MARK"], "a") as f:
+        f.write("imported by a worker\\n")
+
+from dlrecon.config import PrecomputeConfig
+from dlrecon.semantics.batch import run_precompute
+
+if __name__ == "__main__":
+    run_precompute(Path(sys.argv[1]), Path(sys.argv[2]), PrecomputeConfig(workers=2))
+'''
+
+
+def test_precompute_workers_do_not_import_the_callers_main_module(tmp_path, video):
+    """The workers need only the batch module: the `dlrecon` command's main module would import every stage
+    (torch included) in each worker before its first frame."""
+    import os
+    import subprocess
+    import sys
+    from conftest import REPO
+    run = tmp_path / "run"
+    run_cli("process", video, "-o", run, "--until", "ingest", "-q", check=0)
+    script = tmp_path / "main_script.py"
+    script.write_text(MAIN_SCRIPT)
+    mark = tmp_path / "mark.txt"
+    env = dict(os.environ, PYTHONPATH=str(REPO), DLRECON_TEST_MARK=str(mark))
+    proc = subprocess.run([sys.executable, str(script), str(run / "ingest"), str(tmp_path / "out")], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert len(list((tmp_path / "out" / "labels").iterdir())) == 12
+    assert not mark.exists(), mark.read_text()

@@ -4,10 +4,13 @@ then sequential association into ids stable over time; writes the `precompute/` 
 
 from __future__ import annotations
 
+import contextlib
+import importlib.machinery
 import json
 import logging
 import multiprocessing as mp
 import os
+import sys
 import time
 import traceback
 from dataclasses import dataclass
@@ -174,9 +177,34 @@ def segment_frames(ingest: Path, cfg: PrecomputeConfig, depth_kind: str, depth_d
     # runs of consecutive frames per task (each worker decodes a frame once, see FrameWorker), small enough
     # that every worker gets several
     chunk = max(1, min(8, frames.count // (4 * workers)))
-    with ctx.Pool(workers, initializer=_init_worker, initargs=args) as pool:
+    with _main_not_imported():
+        pool = ctx.Pool(workers, initializer=_init_worker, initargs=args)
+    with pool:
         for r in progress(pool.imap(_run_one, indices, chunksize=chunk), frames.count, "precompute"):
             yield check(r)
+
+
+@contextlib.contextmanager
+def _main_not_imported():
+    """Worker processes started inside do not import the caller's __main__ module.
+
+    A forkserver or spawn child imports the parent's main module (as __mp_main__) so that functions defined
+    there can be unpickled. The workers need only this module; the `dlrecon` command's main module imports
+    every stage, torch included: 5 s per worker before its first frame. A main module whose spec is named
+    "__main__" is skipped, as for `python -c`."""
+    main = sys.modules.get("__main__")
+    if main is None:
+        yield
+        return
+    had, spec = hasattr(main, "__spec__"), getattr(main, "__spec__", None)
+    main.__spec__ = importlib.machinery.ModuleSpec("__main__", None)
+    try:
+        yield
+    finally:
+        if had:
+            main.__spec__ = spec
+        else:
+            del main.__spec__
 
 
 def _write_label(path: Path, ids: np.ndarray) -> None:
