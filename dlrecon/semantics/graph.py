@@ -190,7 +190,8 @@ def merge_regions(labels: np.ndarray, region_feat: np.ndarray, edge_feat: np.nda
                 for s, o in ((ai, bi), (bi, ai)):
                     if small[s] and ki <= best_key[s]:
                         best[s], best_key[s] = o, ki
-            for s, o in zip(*[v.tolist() for v in (np.nonzero(small & (best >= 0))[0], best[small & (best >= 0)])]):
+            joining = np.nonzero(small & (best >= 0))[0]
+            for s, o in zip(joining.tolist(), best[joining].tolist()):
                 rs, ro = _find(parent, s), _find(parent, o)
                 if rs != ro:
                     parent[max(rs, ro)] = min(rs, ro)
