@@ -171,8 +171,8 @@ def segment_frames(ingest: Path, cfg: PrecomputeConfig, depth_kind: str, depth_d
     # never fork: a fork taken while OpenCV's or OpenMP's thread pools are alive deadlocks the child
     ctx = mp.get_context("forkserver") if "forkserver" in mp.get_all_start_methods() else mp.get_context("spawn")
     if ctx.get_start_method() == "forkserver":
-        # the server imports only what a worker needs, not the caller's __main__ (the CLI's would import torch:
-        # seconds before the first frame)
+        # the server imports this module once and every worker forked from it starts with it loaded
+        # (`_main_not_imported` keeps the caller's __main__ out of both)
         ctx.set_forkserver_preload([__name__])
     # runs of consecutive frames per task (each worker decodes a frame once, see FrameWorker), small enough
     # that every worker gets several
