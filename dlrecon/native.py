@@ -1,25 +1,31 @@
-"""Builds, caches and loads dlrecon's C++ extensions (the rasterizer, the bundle adjustment's kernels).
+"""Builds, caches and loads dlrecon's C++ extensions (the rasterizer, the bundle adjustment's kernels) and its
+plain C-ABI libraries (the graph segmentation).
 
 An extension is compiled once per source/flags/torch version with `torch.utils.cpp_extension.load`
 into a persistent cache (DLRECON_EXTENSIONS_DIR, default ~/.cache/dlrecon/extensions); later processes
 import the cached library directly: the cache key is a hash of the sources, flags, CPU ISA flags, torch
 and Python versions (a few kB read, no compiler, no ninja). Importing this module never compiles anything.
 Every extension has a PyTorch twin that its callers fall back to when it cannot be built.
+
+A `SharedLibrary` is one C++ file with an `extern "C"` interface, compiled by the system compiler ($CXX, else
+c++) into the same cache and loaded with ctypes: no torch, so processes that need no tensors (the precompute
+workers) stay light. Its callers fall back to a library routine when it cannot be built.
 """
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import importlib.util
 import logging
 import os
 import platform
+import shutil
+import subprocess
 import sys
 import warnings
 from pathlib import Path
 from types import ModuleType
-
-import torch
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +77,8 @@ class Extension:
         self._warned = False
 
     def name(self) -> str:
+        import torch
+
         h = hashlib.sha256()
         h.update(_cpu_flags())
         for source in self.sources:
@@ -118,5 +126,68 @@ class Extension:
         except RuntimeError as exc:
             if not self._warned:
                 warnings.warn(f"{exc}; falling back to the (slow) PyTorch twin", RuntimeWarning, stacklevel=3)
+                self._warned = True
+            return False
+
+
+# no -fopenmp: a library called from worker processes that are already one per core
+LIBRARY_FLAGS = ["-O3", "-std=c++17", "-march=native", "-fno-trapping-math", "-shared", "-fPIC"]
+
+
+class SharedLibrary:
+    """One C++ source with an `extern "C"` interface, built into the cache and loaded with ctypes (see the module
+    docstring); `what` names it in messages."""
+
+    def __init__(self, prefix: str, source: Path, what: str):
+        self.prefix, self.source, self.what = prefix, Path(source), what
+        self._lib: ctypes.CDLL | None = None
+        self._failed: str | None = None
+        self._warned = False
+
+    def name(self) -> str:
+        h = hashlib.sha256()
+        h.update(_cpu_flags())
+        h.update(self.source.read_bytes())
+        h.update(" ".join(LIBRARY_FLAGS).encode())
+        h.update(os.environ.get("CXX", "c++").encode())
+        return f"{self.prefix}_{h.hexdigest()[:12]}"
+
+    def load(self) -> ctypes.CDLL:
+        """The loaded library, compiling it on first use; raises RuntimeError if it cannot be built."""
+        if self._lib is not None:
+            return self._lib
+        if self._failed is not None:
+            raise RuntimeError(self._failed)
+        name = self.name()
+        built = cache_dir() / name / f"{name}.so"
+        try:
+            if not built.exists():
+                compiler = shutil.which(os.environ.get("CXX", "c++"))
+                if compiler is None:
+                    raise RuntimeError("no C++ compiler found (set CXX)")
+                built.parent.mkdir(parents=True, exist_ok=True)
+                # a private name, then an atomic rename: processes that build at once never load a partial file
+                partial = built.with_name(f".{built.name}.{os.getpid()}")
+                done = subprocess.run([compiler, *LIBRARY_FLAGS, str(self.source), "-o", str(partial)],
+                                      capture_output=True, text=True)
+                if done.returncode != 0:
+                    partial.unlink(missing_ok=True)
+                    errors = [line for line in done.stderr.splitlines() if "error" in line]
+                    raise RuntimeError(errors[0].strip() if errors else f"{compiler} exited with {done.returncode}")
+                os.replace(partial, built)
+            self._lib = ctypes.CDLL(str(built))
+        except (OSError, RuntimeError) as exc:
+            self._failed = f"the C++ {self.what} could not be built or loaded: {exc}"
+            raise RuntimeError(self._failed) from exc
+        return self._lib
+
+    def available(self, fallback: str) -> bool:
+        """True when the library is (or can be) loaded; warns once, naming `fallback`, when it cannot."""
+        try:
+            self.load()
+            return True
+        except RuntimeError as exc:
+            if not self._warned:
+                warnings.warn(f"{exc}; falling back to {fallback}", RuntimeWarning, stacklevel=3)
                 self._warned = True
             return False

@@ -362,3 +362,148 @@ def test_merging_keeps_a_moving_part_moving_through_the_rounds():
     assert len(np.unique(out)) == 2
     assert len(np.unique(out[:, :40])) == 1 and len(np.unique(out[:, 40:])) == 1
     assert out[0, 0] != out[0, 50]
+
+
+def _scene_features(seed=5, h=120, w=160):
+    """A textured frame with a few flat shapes as Lab + log-depth float features (noise keeps edge weights
+    distinct, so that tie order cannot matter) and the depth that goes with it."""
+    from dlrecon.semantics import graph as G
+    rng = np.random.default_rng(seed)
+    rgb = textured_background(h, w, seed).copy()
+    depth = np.full((h, w), 3.0, np.float32)
+    for y, x, c, z in ((20, 30, (200, 40, 40), 1.5), (60, 90, (40, 180, 60), 2.0), (70, 10, (230, 230, 230), 2.5)):
+        rgb[y:y + 40, x:x + 50] = c
+        depth[y:y + 40, x:x + 50] = z
+    lab = G._lab(rgb) + rng.normal(0, 0.5, (h, w, 3)).astype(np.float32)
+    return np.dstack([lab, np.log(depth)[..., None] * 120.0]).astype(np.float32), rgb, depth
+
+
+def test_our_graph_segmentation_equals_opencvs():
+    """The C++ Felzenszwalb-Huttenlocher (counting sort) gives OpenCV ximgproc's labels, with and without the
+    small-region pass, on 3 and 4 channels."""
+    from dlrecon.semantics import graph as G
+    if not G.FELZENSZWALB.available("OpenCV"):
+        pytest.skip("no C++ compiler")
+    feat, _, _ = _scene_features()
+    for channels, k, min_size in ((4, 400.0, 60), (3, 150.0, 1), (4, 1000.0, 200)):
+        x = np.ascontiguousarray(feat[..., :channels])
+        want = cv2.ximgproc.segmentation.createGraphSegmentation(0.8, k, min_size).processImage(x)
+        got = G.felzenszwalb(x, 0.8, k, min_size)
+        assert got.dtype == np.int32 and got.max() > 3
+        assert np.array_equal(got, want), (channels, k, min_size)
+    sizes = np.bincount(G.felzenszwalb(feat, 0.8, 400.0, 60).ravel())
+    assert sizes.min() >= 60
+
+
+def _pixel_merge_regions(labels, region_feat, edge_feat, threshold, min_area, moving=None, rounds=3):
+    """The twin of merge_regions that reads every pixel again in every round (its first version)."""
+    from dlrecon.semantics import graph as G
+    labels, n = G._relabel(labels)
+    move = None if moving is None else np.asarray(moving, bool)
+    jumps = G._jumps(edge_feat)
+    for r in range(rounds + 1):
+        if n <= 1:
+            break
+        a, b, length, jump = G._boundaries(labels, jumps, n)
+        flat = labels.ravel()
+        area = np.bincount(flat, minlength=n).astype(np.float64)
+        means = np.stack([np.bincount(flat, region_feat[..., c].ravel().astype(np.float64), n)
+                          for c in range(region_feat.shape[2])], 1) / np.maximum(area, 1)[:, None]
+        cost = jump + np.linalg.norm(means[a] - means[b], axis=1)
+        if move is not None:
+            cost = np.where(move[a] != move[b], np.inf, cost)
+        parent = list(range(n))
+        if r < rounds:
+            for i in np.argsort(cost):
+                if cost[i] >= threshold:
+                    break
+                ra, rb = G._find(parent, int(a[i])), G._find(parent, int(b[i]))
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+        else:
+            small = area < min_area
+            best = {}
+            for i in np.argsort(cost - 1e-6 * length):
+                if not np.isfinite(cost[i]):
+                    break
+                for s, o in ((int(a[i]), int(b[i])), (int(b[i]), int(a[i]))):
+                    if small[s] and s not in best:
+                        best[s] = o
+            for s, o in sorted(best.items()):
+                rs, ro = G._find(parent, s), G._find(parent, o)
+                if rs != ro:
+                    parent[max(rs, ro)] = min(rs, ro)
+        roots = np.array([G._find(parent, i) for i in range(n)])
+        if move is not None:
+            move = np.array([move[roots == k].any() for k in np.unique(roots)])
+        labels, n = G._relabel(roots[labels])
+    return labels
+
+
+def test_region_merging_on_the_region_graph_equals_merging_on_the_pixels():
+    """merge_regions reads the pixels once and then sums over merged parts; its twin reads every pixel in every
+    round. The same regions come out, with and without moving flags."""
+    from dlrecon.semantics import graph as G
+    if not G.FELZENSZWALB.available("OpenCV"):
+        pytest.skip("no C++ compiler")
+    feat, _, _ = _scene_features(seed=8)
+    start = G.felzenszwalb(feat, 0.8, 150.0, 20)
+    n = int(start.max()) + 1
+    assert n > 30
+    region_feat = np.dstack([feat[..., :3] * 0.25, G._normals(np.exp(feat[..., 3] / 120.0)) * 30.0])
+    edge_feat = np.dstack([feat[..., 3:], feat[..., :3] * 0.25])
+    moving = np.random.default_rng(1).random(n) < 0.2
+    for threshold, flags in ((20.0, None), (12.0, moving), (35.0, moving)):
+        got = G.merge_regions(start, region_feat, edge_feat, threshold, 400, flags)
+        want = _pixel_merge_regions(start, region_feat, edge_feat, threshold, 400, flags)
+        assert got.max() + 1 < n
+        assert np.array_equal(got, want), threshold
+
+
+def test_graph_segmenter_packs_its_label_map_as_its_instances_would_pack():
+    """GraphSegmenter.packed (no mask per region) equals pack() of its instances; segment_packed uses it, and the
+    OpenCV fallback (no compiler) gives the same labels."""
+    from dlrecon.semantics import graph as G
+    from dlrecon.semantics.instances import segment_packed
+    _, rgb, depth = _scene_features(seed=2, h=240, w=320)
+    rgb2 = np.roll(rgb, 3, axis=1)
+    K = np.array([[250.0, 0, 160], [0, 250.0, 120], [0, 0, 1]])
+    seg = GraphSegmenter(G.GraphParams(long_side=160), lambda i: rgb2, K)  # labels upsampled 2x
+    direct = segment_packed(seg, rgb, depth, 0)
+    packed = pack(seg(rgb, depth, 0), rgb.shape[:2])
+    assert np.array_equal(direct.labels, packed.labels) and direct.labels.dtype == np.uint16
+    assert (direct.classes, direct.scores, direct.moving) == (packed.classes, packed.scores, packed.moving)
+    assert len(direct) > 3 and set(np.unique(direct.labels)) == set(range(1, len(direct) + 1))
+    if G.FELZENSZWALB.available("OpenCV"):
+        fallback = GraphSegmenter(G.GraphParams(long_side=160), lambda i: rgb2, K)
+        fallback._gs = cv2.ximgproc.segmentation.createGraphSegmentation(0.8, 400.0, 60)
+        assert np.array_equal(fallback.packed(rgb, depth, 0).labels, direct.labels)
+
+
+def test_shared_library_builds_once_loads_from_the_cache_and_reports_compiler_errors(tmp_path, monkeypatch):
+    import ctypes
+    from dlrecon.native import SharedLibrary
+    monkeypatch.setenv("DLRECON_EXTENSIONS_DIR", str(tmp_path / "cache"))
+    good = tmp_path / "good.cpp"
+    good.write_text('extern "C" int dl_twice(int x) { return 2 * x; }\n')
+    lib = SharedLibrary("good", good, "test library")
+    if not lib.available("nothing"):
+        pytest.skip("no C++ compiler")
+    lib.load().dl_twice.restype = ctypes.c_int
+    assert lib.load().dl_twice(21) == 42
+    built = list((tmp_path / "cache").glob("good_*/good_*.so"))
+    assert len(built) == 1 and not list((tmp_path / "cache").glob("good_*/.*"))  # no partial file left
+    stamp = built[0].stat().st_mtime_ns
+    assert SharedLibrary("good", good, "test library").load().dl_twice(4) == 8  # a new process: from the cache
+    assert built[0].stat().st_mtime_ns == stamp
+    bad = tmp_path / "bad.cpp"
+    bad.write_text('extern "C" int dl_broken( { return; }\n')
+    broken = SharedLibrary("bad", bad, "broken library")
+    with pytest.raises(RuntimeError, match=r"C\+\+ broken library could not be built.*error"):
+        broken.load()
+    with pytest.warns(RuntimeWarning, match="falling back to the twin"):
+        assert not broken.available("the twin")
+    assert not list((tmp_path / "cache").glob("bad_*/*"))
+    monkeypatch.setenv("CXX", "no-such-compiler-here")
+    with pytest.raises(RuntimeError, match=r"no C\+\+ compiler found \(set CXX\)"):
+        SharedLibrary("good", good, "test library").load()

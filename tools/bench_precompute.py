@@ -36,7 +36,7 @@ from dlrecon.config import PrecomputeConfig  # noqa: E402
 from dlrecon.semantics.association import AssociationParams, Associator  # noqa: E402
 from dlrecon.semantics.batch import make_embedder  # noqa: E402
 from dlrecon.semantics.graph import GraphParams, GraphSegmenter  # noqa: E402
-from dlrecon.semantics.instances import Instance, pack  # noqa: E402
+from dlrecon.semantics.instances import Instance, pack, segment_packed  # noqa: E402
 from dlrecon.semantics.yolo import YoloSegmenter  # noqa: E402
 
 import machine_speed  # noqa: E402  (tools/, beside this script)
@@ -204,7 +204,7 @@ def main() -> int:
             preds, t_seg, t_emb, t_assoc = [], [], [], []
             for i, (rgb, depth, _) in enumerate(frames):
                 t = time.perf_counter()
-                p = pack(seg(rgb, depth if use_depth else None, i), rgb.shape[:2])
+                p = segment_packed(seg, rgb, depth if use_depth else None, i)
                 t_seg.append(time.perf_counter() - t)
                 t = time.perf_counter()
                 e = emb(rgb, p.labels, len(p))

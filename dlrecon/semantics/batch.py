@@ -29,7 +29,7 @@ from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.dataset import DatasetSegmenter, class_table
 from dlrecon.semantics.embedding import HistogramEmbedder, MobileNetEmbedder, OnnxEmbedder
 from dlrecon.semantics.graph import GraphParams, GraphSegmenter
-from dlrecon.semantics.instances import Packed, pack
+from dlrecon.semantics.instances import Packed, segment_packed
 from dlrecon.semantics.preview import preview_strip
 
 log = logging.getLogger("dlrecon")
@@ -113,7 +113,7 @@ class FrameWorker:
         depth = self.depth(index, rgb) if self.depth is not None else None
         if depth is not None and self.depth_dir is not None:
             write_exr(self.depth_dir / frame_name(index, "exr"), {"Z": depth})
-        packed = pack(self.segment(rgb, depth, index), rgb.shape[:2])
+        packed = segment_packed(self.segment, rgb, depth, index)
         emb = self.embed(rgb, packed.labels, len(packed))
         return FrameResult(index, packed, emb, time.perf_counter() - t, rgb)
 

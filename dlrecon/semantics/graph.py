@@ -1,6 +1,7 @@
 """The weights-free default segmenter: graph segmentation on colour (+ depth), merged into object-sized regions.
 
-1. OpenCV's graph segmentation (Felzenszwalb-Huttenlocher) runs at a reduced working size on CIELAB colour and,
+1. Graph segmentation (Felzenszwalb-Huttenlocher: OpenCV contrib's algorithm, run by our C++ library that sorts
+   the edges by counting; OpenCV's own where no compiler is found) runs at a reduced working size on CIELAB colour and,
    when depth is given, on log-depth scaled so that a relative depth step weighs like a colour step: depth edges
    separate objects whose colours match their background.
 2. A region adjacency graph merges neighbours whose shared boundary is weak (small colour and depth jumps across
@@ -19,14 +20,19 @@ Every pixel belongs to exactly one region; all regions have class "unknown".
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Optional
 
 import cv2
 import numpy as np
 
 from dlrecon.flow.dis import DisFlow
-from dlrecon.semantics.instances import Instance
+from dlrecon.native import SharedLibrary
+from dlrecon.semantics.instances import UNKNOWN, Instance, Packed
+
+FELZENSZWALB = SharedLibrary("felzenszwalb", Path(__file__).parent / "csrc" / "felzenszwalb.cpp", "graph segmentation")
 
 
 @dataclass
@@ -84,6 +90,21 @@ def _normals(depth: np.ndarray, fov_deg: float = 65.0) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-9)
 
 
+def felzenszwalb(feat: np.ndarray, sigma: float, k: float, min_size: int) -> np.ndarray:
+    """int32 [h, w] region labels 0..n-1 (numbered in raster order of their first pixel) of feat [h, w] or
+    [h, w, C]: Gaussian smoothing by `sigma` px, then the 4-connected Felzenszwalb-Huttenlocher segmentation with
+    scale `k` and minimum region size `min_size`, as OpenCV's ximgproc GraphSegmentation computes it (the same
+    partition up to the order of equal edge weights). Needs the C++ library (FELZENSZWALB.available)."""
+    lib = FELZENSZWALB.load()
+    smooth = cv2.GaussianBlur(np.asarray(feat, np.float32), (0, 0), sigma, sigmaY=sigma)
+    smooth = np.ascontiguousarray(smooth.reshape(feat.shape[0], feat.shape[1], -1))
+    h, w, c = smooth.shape
+    out = np.empty((h, w), np.int32)
+    lib.dl_felzenszwalb(smooth.ctypes.data_as(ctypes.c_void_p), ctypes.c_int(h), ctypes.c_int(w), ctypes.c_int(c),
+                        ctypes.c_float(k), ctypes.c_int(min_size), out.ctypes.data_as(ctypes.c_void_p))
+    return out
+
+
 def _relabel(labels: np.ndarray) -> tuple[np.ndarray, int]:
     """Consecutive labels 0..n-1 (labels >= 0), in the order of the old values: np.unique's inverse, found by
     counting instead of sorting."""
@@ -97,9 +118,9 @@ def _jumps(feat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.linalg.norm(feat[:, :-1] - feat[:, 1:], axis=2), np.linalg.norm(feat[:-1] - feat[1:], axis=2)
 
 
-def _boundaries(labels: np.ndarray, jumps: tuple[np.ndarray, np.ndarray], n: int):
-    """Adjacent region pairs (a < b) with boundary length and mean feature jump across the boundary
-    (`jumps`: `_jumps` of the feature)."""
+def _pair_sums(labels: np.ndarray, jumps: tuple[np.ndarray, np.ndarray], n: int):
+    """Adjacent region pairs (a < b, in increasing a * n + b) with boundary length (pixel pairs straddling it) and
+    the sum of the feature jumps across it (`jumps`: `_jumps` of the feature)."""
     pairs, along = [], []
     for la, lb, jump in ((labels[:, :-1], labels[:, 1:], jumps[0]), (labels[:-1], labels[1:], jumps[1])):
         diff = la != lb
@@ -112,23 +133,23 @@ def _boundaries(labels: np.ndarray, jumps: tuple[np.ndarray, np.ndarray], n: int
         counts = np.bincount(codes, minlength=n * n)
         uniq = np.flatnonzero(counts)
         length = counts[uniq]
-        mean_jump = np.bincount(codes, jump, n * n)[uniq] / length
+        jump_sum = np.bincount(codes, jump, n * n)[uniq]
     else:
         uniq, inv, length = np.unique(codes, return_inverse=True, return_counts=True)
-        mean_jump = np.bincount(inv, jump, len(uniq)) / length
-    return uniq // n, uniq % n, length, mean_jump
+        jump_sum = np.bincount(inv, jump, len(uniq))
+    return uniq // n, uniq % n, length, jump_sum
+
+
+def _boundaries(labels: np.ndarray, jumps: tuple[np.ndarray, np.ndarray], n: int):
+    """Adjacent region pairs (a < b) with boundary length and mean feature jump across the boundary
+    (`jumps`: `_jumps` of the feature)."""
+    a, b, length, jump_sum = _pair_sums(labels, jumps, n)
+    return a, b, length, jump_sum / length
 
 
 def _planes(feat: np.ndarray) -> list[np.ndarray]:
     """The channels of feat [h, w, C] as contiguous float64 rows, the weights np.bincount wants."""
     return [np.ascontiguousarray(feat[..., c], dtype=np.float64).ravel() for c in range(feat.shape[2])]
-
-
-def _region_means(labels: np.ndarray, planes: list[np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
-    flat = labels.ravel()
-    area = np.bincount(flat, minlength=n).astype(np.float64)
-    means = np.stack([np.bincount(flat, plane, n) for plane in planes], 1)
-    return means / np.maximum(area, 1)[:, None], area
 
 
 def _roots(parent: np.ndarray) -> np.ndarray:
@@ -156,17 +177,20 @@ def merge_regions(labels: np.ndarray, region_feat: np.ndarray, edge_feat: np.nda
     cost(a, b) = |mean region_feat(a) - mean region_feat(b)| + mean |edge_feat(p) - edge_feat(q)| over the pixel
     pairs (p, q) straddling their boundary; region_feat [h, w, C1], edge_feat [h, w, C2] float32.
     `moving` bool [n] (per input region) forbids merging moving with static regions.
+    The pixels are read once: a merged region's feature sums, area and boundaries are the sums over its parts.
     Returns consecutive int32 labels."""
     labels, n = _relabel(labels)
     move = None if moving is None else np.asarray(moving, bool)
-    planes = _planes(region_feat)
-    jumps = _jumps(edge_feat)
+    flat = labels.ravel()
+    area = np.bincount(flat, minlength=n).astype(np.float64)
+    sums = np.stack([np.bincount(flat, plane, n) for plane in _planes(region_feat)], 1)
+    a, b, length, jump_sum = _pair_sums(labels, _jumps(edge_feat), n)
+    region = np.arange(n)  # the current region of every input region
     for r in range(rounds + 1):
         if n <= 1:
             break
-        a, b, length, jump = _boundaries(labels, jumps, n)
-        means, area = _region_means(labels, planes, n)
-        cost = jump + np.linalg.norm(means[a] - means[b], axis=1)
+        means = sums / np.maximum(area, 1)[:, None]
+        cost = jump_sum / length + np.linalg.norm(means[a] - means[b], axis=1)
         if move is not None:
             cost = np.where(move[a] != move[b], np.inf, cost)
         parent = list(range(n))  # Python ints: the loops below index scalars
@@ -199,8 +223,19 @@ def merge_regions(labels: np.ndarray, region_feat: np.ndarray, edge_feat: np.nda
         if move is not None and len(roots):
             # a merged region moves when any of its parts did
             move = (np.bincount(roots, move, n) > 0)[np.bincount(roots, minlength=n) > 0]
-        labels, n = _relabel(roots[labels])
-    return labels
+        new, m = _relabel(roots)  # in the order of the roots, the lowest index of each merged region
+        area = np.bincount(new, area, m)
+        sums = np.stack([np.bincount(new, sums[:, c], m) for c in range(sums.shape[1])], 1)
+        a, b = np.minimum(new[a], new[b]), np.maximum(new[a], new[b])
+        inside = a == b
+        codes = (a * m + b)[~inside]
+        uniq, inv = np.unique(codes, return_inverse=True)
+        length = np.bincount(inv, length[~inside], len(uniq)).astype(np.int64)
+        jump_sum = np.bincount(inv, jump_sum[~inside], len(uniq))
+        a, b = uniq // m, uniq % m
+        region = new[region]
+        n = m
+    return region[labels].astype(np.int32)
 
 
 def motion_mask(flow: np.ndarray, threshold: float) -> np.ndarray:
@@ -294,7 +329,14 @@ class GraphSegmenter:
         # built once per segmenter (a worker process), not per frame: the rigid cue wants the finer flow
         self._rigid_flow = DisFlow("medium")
         self._homography_flow = DisFlow("fast")
-        self._gs = cv2.ximgproc.segmentation.createGraphSegmentation(params.sigma, params.k, params.min_size)
+        self._gs = None
+        if not FELZENSZWALB.available("OpenCV's graph segmentation (slower)"):
+            self._gs = cv2.ximgproc.segmentation.createGraphSegmentation(params.sigma, params.k, params.min_size)
+
+    def _initial(self, feat: np.ndarray) -> np.ndarray:
+        if self._gs is not None:
+            return self._gs.processImage(feat)
+        return felzenszwalb(feat, self.p.sigma, self.p.k, self.p.min_size)
 
     def label_map(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0) -> np.ndarray:
         """int32 [H, W] region labels 0..n-1 for rgb uint8 [H, W, 3] (+ depth float32 [H, W] metres)."""
@@ -318,7 +360,7 @@ class GraphSegmenter:
             if filled is not None:
                 geo = (np.log(np.maximum(filled, 1e-3)) * self.p.depth_scale)[..., None]
         feat = lab if geo is None else np.dstack([lab, geo])
-        labels = self._gs.processImage(feat)
+        labels = self._initial(feat)
         moving = None
         mv = None
         if self.next_frame is not None:
@@ -362,3 +404,13 @@ class GraphSegmenter:
         labels, share = self.segment(rgb, depth, index)
         present = np.flatnonzero(np.bincount(labels.ravel()))
         return [Instance(labels == k, moving=0.0 if share is None else float(share[k])) for k in present.tolist()]
+
+    def packed(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0) -> Packed:
+        """pack(self(rgb, depth, index)) without a mask per region: the label map renumbered from 1."""
+        labels, share = self.segment(rgb, depth, index)
+        counts = np.bincount(labels.ravel())
+        present = np.flatnonzero(counts)  # a region may vanish in the upsampling
+        lut = np.zeros(len(counts), np.uint16)
+        lut[present] = np.arange(1, len(present) + 1)
+        moving = [0.0] * len(present) if share is None else share[present].astype(float).tolist()
+        return Packed(lut[labels], [UNKNOWN] * len(present), [1.0] * len(present), moving)

@@ -67,6 +67,16 @@ def pack(instances: list[Instance], shape: tuple[int, int]) -> Packed:
     return Packed(remap[labels], classes, scores, moving)
 
 
+def segment_packed(segmenter: Segmenter, rgb: np.ndarray, depth: Optional[np.ndarray] = None,
+                   index: int = 0) -> Packed:
+    """The segmenter's instances of one frame, packed. A segmenter that computes a label map may give it directly
+    through a `packed(rgb, depth, index)` method (no mask per instance); it must equal pack(segmenter(...))."""
+    direct = getattr(segmenter, "packed", None)
+    if direct is not None:
+        return direct(rgb, depth, index)
+    return pack(segmenter(rgb, depth, index), rgb.shape[:2])
+
+
 def unpack(packed: Packed) -> list[Instance]:
     """The instances of a packed map, in label order."""
     return [Instance(packed.labels == k + 1, c, s, m)
