@@ -32,6 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from dlrecon.allocator import keep_freed_memory  # noqa: E402
 from dlrecon.config import PrecomputeConfig  # noqa: E402
 from dlrecon.semantics.association import AssociationParams, Associator  # noqa: E402
 from dlrecon.semantics.batch import make_embedder  # noqa: E402
@@ -161,6 +162,8 @@ def main() -> int:
                          "model with yolov8n-seg's output shapes (needs the onnx test dependency)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    # as the stage's worker processes do, so that the timings here are theirs
+    print(f"glibc keeps freed memory (dlrecon.allocator): {keep_freed_memory()}")
     print(machine_speed.line("before"), flush=True)
     onnx_models = [("onnx " + args.onnx_model.name, args.onnx_model)] if args.onnx_model else []
     if args.onnx_shaped:

@@ -20,6 +20,7 @@ from typing import Callable, Iterable, Optional
 import cv2
 import numpy as np
 
+from dlrecon.allocator import keep_freed_memory
 from dlrecon.config import PrecomputeConfig
 from dlrecon.depth.providers import make_depth, resolve_depth_kind
 from dlrecon.errors import DlreconError
@@ -91,6 +92,7 @@ class FrameWorker:
 
     def __init__(self, ingest: Path, cfg: PrecomputeConfig, depth_kind: str, depth_dir: Optional[Path]):
         cv2.setNumThreads(1)
+        keep_freed_memory()  # frame-sized temporaries reuse freed memory (dlrecon.allocator)
         self.frames = FrameSet(ingest)
         self._decoded: dict[int, np.ndarray] = {}
         self.segment = make_segmenter(cfg, self.frames, depth_kind=depth_kind, read_rgb=self.rgb)
@@ -238,6 +240,7 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
     """Write labels/, objects.json, depth/ (when a provider ran) and preview.png into `out`; return a summary."""
     frames = FrameSet(ingest)
     depth_kind = resolve_depth_kind(cfg.depth, frames)
+    keep_freed_memory()  # the association here churns through frame-sized arrays too
     # build once here: a bad model path or broken file fails at once, before any worker starts
     make_segmenter(cfg, frames, depth_kind=depth_kind)
     make_embedder(cfg)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import ctypes
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -76,18 +77,34 @@ def _fill_holes(depth: np.ndarray) -> Optional[np.ndarray]:
     return lut[idx]
 
 
+@lru_cache(maxsize=4)
+def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """(ys, xs) float32 [h, w] pixel coordinates, read-only, cached per size."""
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    ys.setflags(write=False)
+    xs.setflags(write=False)
+    return ys, xs
+
+
 def _normals(depth: np.ndarray, fov_deg: float = 65.0) -> np.ndarray:
     """float32 [h, w, 3] unit surface normals from depth [h, w] metres (focal length from a nominal field of view:
-    only normal differences matter here)."""
+    only normal differences matter here): the cross product of the 3D points' Sobel derivatives along x and y."""
     h, w = depth.shape
     f = 0.5 * w / np.tan(np.radians(fov_deg) / 2)
     z = cv2.GaussianBlur(depth, (0, 0), 1.5)
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    pts = np.dstack([(xs - w / 2) / f * z, (ys - h / 2) / f * z, z]).astype(np.float32)
+    ys, xs = _pixel_grid(h, w)
+    pts = np.empty((h, w, 3), np.float32)
+    np.multiply((xs - w / 2) / f, z, out=pts[..., 0])
+    np.multiply((ys - h / 2) / f, z, out=pts[..., 1])
+    pts[..., 2] = z
     dx = cv2.Sobel(pts, cv2.CV_32F, 1, 0, ksize=3)
     dy = cv2.Sobel(pts, cv2.CV_32F, 0, 1, ksize=3)
-    n = np.cross(dx, dy)
-    return n / np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-9)
+    n = np.empty_like(dx)
+    for c, (i, j) in enumerate(((1, 2), (2, 0), (0, 1))):  # n = dx x dy, as np.cross computes it
+        np.subtract(dx[..., i] * dy[..., j], dx[..., j] * dy[..., i], out=n[..., c])
+    norm = np.sqrt(n[..., 0] * n[..., 0] + n[..., 1] * n[..., 1] + n[..., 2] * n[..., 2])
+    n /= np.maximum(norm, 1e-9)[..., None]
+    return n
 
 
 def felzenszwalb(feat: np.ndarray, sigma: float, k: float, min_size: int) -> np.ndarray:
@@ -279,7 +296,7 @@ def rigid_motion_residual(flow: np.ndarray, depth: np.ndarray, K: np.ndarray,
     _, rvec, tvec = cv2.solvePnP(pts[inl[:, 0]], uv[inl[:, 0]], K, None, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE)
     R = cv2.Rodrigues(rvec)[0].astype(np.float32)
     t = tvec.ravel().astype(np.float32)
-    gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
+    gy, gx = _pixel_grid(h, w)
     valid = depth > 0
     z = np.where(valid, depth, 1.0).astype(np.float32)
     x, y = (gx - cx) / fx * z, (gy - cy) / fy * z
