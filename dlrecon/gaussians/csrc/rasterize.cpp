@@ -44,14 +44,15 @@ struct Bins {
 
 template <typename scalar_t>
 Bins bin_gaussians(const scalar_t* means2d, const scalar_t* conics, const scalar_t* opac,
-                   const int64_t* order, int64_t n, int width, int height) {
+                   const int64_t* order, int64_t n, int width, int height, int num_threads) {
   Bins bins;
   bins.tiles_x = (width + TILE - 1) / TILE;
   bins.tiles_y = (height + TILE - 1) / TILE;
   const int64_t ntiles = (int64_t)bins.tiles_x * bins.tiles_y;
   bins.boxes.resize(n);
-  std::vector<int64_t> count(ntiles + 1, 0);
   bins.gauss_start.assign(n + 1, 0);
+  // The boxes (logs and square roots in double) in parallel; the counts and the fill below are integer work.
+#pragma omp parallel for schedule(static) num_threads(num_threads)
   for (int64_t g = 0; g < n; ++g) {
     Box box{1, 0, 1, 0};
     const double o = opac[g];
@@ -76,12 +77,15 @@ Bins bin_gaussians(const scalar_t* means2d, const scalar_t* conics, const scalar
       }
     }
     bins.boxes[g] = box;
-    if (box.x0 <= box.x1) {
-      const int tx0 = box.x0 / TILE, tx1 = box.x1 / TILE, ty0 = box.y0 / TILE, ty1 = box.y1 / TILE;
-      for (int ty = ty0; ty <= ty1; ++ty)
-        for (int tx = tx0; tx <= tx1; ++tx) count[(int64_t)ty * bins.tiles_x + tx + 1]++;
-      bins.gauss_start[g + 1] = (int64_t)(tx1 - tx0 + 1) * (ty1 - ty0 + 1);
-    }
+    if (box.x0 <= box.x1)
+      bins.gauss_start[g + 1] = (int64_t)(box.x1 / TILE - box.x0 / TILE + 1) * (box.y1 / TILE - box.y0 / TILE + 1);
+  }
+  std::vector<int64_t> count(ntiles + 1, 0);
+  for (int64_t g = 0; g < n; ++g) {
+    const Box& box = bins.boxes[g];
+    if (box.x0 > box.x1) continue;
+    for (int ty = box.y0 / TILE; ty <= box.y1 / TILE; ++ty)
+      for (int tx = box.x0 / TILE; tx <= box.x1 / TILE; ++tx) count[(int64_t)ty * bins.tiles_x + tx + 1]++;
   }
   for (int64_t t = 0; t < ntiles; ++t) count[t + 1] += count[t];
   for (int64_t g = 0; g < n; ++g) bins.gauss_start[g + 1] += bins.gauss_start[g];
@@ -405,7 +409,7 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
   const int mode = !vote ? VOTE_NONE : (lmax - lmin < VOTE_DENSE ? VOTE_DENSE_MODE : VOTE_PAIRS);
   const int lspan = mode == VOTE_DENSE_MODE ? (int)(lmax - lmin + 1) : 0;
 
-  Bins bins = bin_gaussians<scalar_t>(means2d, conics, opac, order_t.data_ptr<int64_t>(), n, width, height);
+  Bins bins = bin_gaussians<scalar_t>(means2d, conics, opac, order_t.data_ptr<int64_t>(), n, width, height, num_threads);
   const int64_t ntiles = (int64_t)bins.tiles_x * bins.tiles_y;
   const int64_t pairs = bins.tile_start[ntiles];
 
@@ -518,13 +522,16 @@ struct BwdTile {
   alignas(64) scalar_t last_alpha[TILE_PIX];
   alignas(64) int32_t last[TILE_PIX];
   std::vector<scalar_t> accum, last_f, dL;  // [k][TILE_PIX]
+  // one Gaussian's gradient sums per tile column, [6 + k][TILE]: mean x, y, conic a, b, c, opacity, features;
+  // summed over the columns once per (tile, Gaussian) instead of a horizontal sum per row
+  std::vector<scalar_t> gacc;
 };
 
 // The backward of forward_row: columns [ws, ws + L) of one tile row, walking Gaussians back to front.
 template <typename scalar_t, int KT, int L>
 __attribute__((always_inline)) inline void backward_row(BwdTile<scalar_t>& st, int row, int ws, int la, int lb, int px0, int32_t j, scalar_t mx,
                          scalar_t dy, scalar_t a, scalar_t b, scalar_t c, scalar_t o, const scalar_t* f, int k_rt,
-                         scalar_t* gr, scalar_t* gfeat, int& any) {
+                         scalar_t* __restrict__ gacc, int& any) {
   const int k = KT > 0 ? KT : k_rt;
   scalar_t* __restrict__ T = st.T + row + ws;
   scalar_t* __restrict__ last_alpha = st.last_alpha + row + ws;
@@ -561,34 +568,37 @@ __attribute__((always_inline)) inline void backward_row(BwdTile<scalar_t>& st, i
     scalar_t* __restrict__ last_f = st.last_f.data() + ch * TILE_PIX + row + ws;
     const scalar_t* __restrict__ dL = st.dL.data() + ch * TILE_PIX + row + ws;
     const scalar_t fc = f[ch];
-    scalar_t gsum = 0;
-#pragma omp simd reduction(+ : gsum)
+    scalar_t* __restrict__ gf = gacc + (6 + ch) * TILE + ws;
+#pragma omp simd
     for (int i = 0; i < L; ++i) {
       const bool ok = okm[i] != scalar_t(0);
       const scalar_t acc = lam[i] * last_f[i] + (scalar_t(1) - lam[i]) * accum[i];
       accum[i] = ok ? acc : accum[i];
       last_f[i] = ok ? fc : last_f[i];
       dlda[i] += ok ? (fc - acc) * dL[i] : scalar_t(0);
-      gsum += wl[i] * dL[i];
+      gf[i] += wl[i] * dL[i];
     }
-    gfeat[ch] += gsum;
   }
-  scalar_t g0 = 0, g1 = 0, g2 = 0, g3 = 0, g4 = 0, g5 = 0;
-#pragma omp simd reduction(+ : g0, g1, g2, g3, g4, g5)
+  scalar_t* __restrict__ g0 = gacc + ws;
+  scalar_t* __restrict__ g1 = g0 + TILE;
+  scalar_t* __restrict__ g2 = g0 + 2 * TILE;
+  scalar_t* __restrict__ g3 = g0 + 3 * TILE;
+  scalar_t* __restrict__ g4 = g0 + 4 * TILE;
+  scalar_t* __restrict__ g5 = g0 + 5 * TILE;
+#pragma omp simd
   for (int i = 0; i < L; ++i) {
     // clamped alpha has no gradient
     const bool free = (okm[i] != scalar_t(0)) && (raw_[i] <= scalar_t(ALPHA_MAX));
     const scalar_t dL_dalpha = dlda[i] * Tl[i];
     const scalar_t dL_dpower = free ? dL_dalpha * raw_[i] : scalar_t(0);
     const scalar_t dx = dx_[i];
-    g0 += dL_dpower * (-a * dx - b * dy);
-    g1 += dL_dpower * (-c * dy - b * dx);
-    g2 += dL_dpower * scalar_t(-0.5) * dx * dx;
-    g3 += dL_dpower * (-dx * dy);
-    g4 += dL_dpower * scalar_t(-0.5) * dy * dy;
-    g5 += free ? dL_dalpha * G_[i] : scalar_t(0);
+    g0[i] += dL_dpower * (-a * dx - b * dy);
+    g1[i] += dL_dpower * (-c * dy - b * dx);
+    g2[i] += dL_dpower * scalar_t(-0.5) * dx * dx;
+    g3[i] += dL_dpower * (-dx * dy);
+    g4[i] += dL_dpower * scalar_t(-0.5) * dy * dy;
+    g5[i] += free ? dL_dalpha * G_[i] : scalar_t(0);
   }
-  gr[0] += g0, gr[1] += g1, gr[2] += g2, gr[3] += g3, gr[4] += g4, gr[5] += g5;
 }
 
 template <typename scalar_t, int KT>
@@ -622,9 +632,7 @@ void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scala
       for (int ch = 0; ch < k; ++ch) dL[ch * TILE_PIX + p] = grad_feat[q * k + ch];
     }
   const int64_t s0 = tile_start[tile];
-  scalar_t gf[KT > 0 ? KT : 64];
-  std::vector<scalar_t> gf_heap(KT > 0 || k <= 64 ? 0 : k);
-  scalar_t* gfeat = KT > 0 || k <= 64 ? gf : gf_heap.data();
+  scalar_t* __restrict__ gacc = st.gacc.data();
   for (int j = max_last; j >= 0; --j) {
     const int64_t s = s0 + j;
     if (j >= PREFETCH) {
@@ -642,8 +650,7 @@ void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scala
     const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2], o = opac[g];
     const scalar_t* f = feat + (int64_t)g * k;
     const double r = -2.0 * (double)power_floor<scalar_t>(o), det = (double)a * c - (double)b * b;
-    scalar_t gr[6] = {0, 0, 0, 0, 0, 0};  // mean x, y, conic a, b, c, opacity
-    for (int ch = 0; ch < k; ++ch) gfeat[ch] = 0;
+    std::fill(gacc, gacc + (size_t)G * TILE, scalar_t(0));
     int any = 0;
     for (int y = y0; y <= y1; ++y) {
       const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
@@ -652,15 +659,18 @@ void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scala
       const int la = xa - px0, lb = xb - px0, row = (y - py0) * TILE;
       if (lb - la < 8) {
         const int ws = std::min(la, TILE - 8);
-        backward_row<scalar_t, KT, 8>(st, row, ws, la, lb, px0, j, mx, dy, a, b, c, o, f, k, gr, gfeat, any);
+        backward_row<scalar_t, KT, 8>(st, row, ws, la, lb, px0, j, mx, dy, a, b, c, o, f, k, gacc, any);
       } else {
-        backward_row<scalar_t, KT, TILE>(st, row, 0, la, lb, px0, j, mx, dy, a, b, c, o, f, k, gr, gfeat, any);
+        backward_row<scalar_t, KT, TILE>(st, row, 0, la, lb, px0, j, mx, dy, a, b, c, o, f, k, gacc, any);
       }
     }
     if (any) {
       scalar_t* sl = slots + (size_t)rank[s] * G;
-      for (int e = 0; e < 6; ++e) sl[e] = gr[e];
-      for (int ch = 0; ch < k; ++ch) sl[6 + ch] = gfeat[ch];
+      for (int e = 0; e < G; ++e) {
+        scalar_t sum = 0;
+        for (int i = 0; i < TILE; ++i) sum += gacc[e * TILE + i];
+        sl[e] = sum;
+      }
     }
   }
 }
@@ -702,6 +712,7 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
     st->accum.resize((size_t)k * TILE_PIX);
     st->last_f.resize((size_t)k * TILE_PIX);
     st->dL.resize((size_t)k * TILE_PIX);
+    st->gacc.resize((size_t)G * TILE);
 #pragma omp for schedule(dynamic, 2)
     for (int64_t tile = 0; tile < ntiles; ++tile) {
 #define DLRECON_BWD(KT)                                                                                          \
