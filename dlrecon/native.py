@@ -67,8 +67,32 @@ def _import_built(name: str, path: Path) -> ModuleType:
     return module
 
 
-class Extension:
+class _Built:
+    """What an extension and a shared library have in common: `load()` (raises RuntimeError when the code
+    cannot be built) and `available()`, which warns once."""
+
+    fallback = "its fallback"  # what the callers use instead, for the warning
+    _warned = False
+
+    def load(self):
+        raise NotImplementedError
+
+    def available(self, fallback: str | None = None) -> bool:
+        """True when the code is (or can be) loaded; warns once, naming `fallback`, when it cannot."""
+        try:
+            self.load()
+            return True
+        except RuntimeError as exc:
+            if not self._warned:
+                warnings.warn(f"{exc}; falling back to {fallback or self.fallback}", RuntimeWarning, stacklevel=3)
+                self._warned = True
+            return False
+
+
+class Extension(_Built):
     """One C++ extension: `prefix` names its cache folder, `what` names it in messages."""
+
+    fallback = "the (slow) PyTorch twin"
 
     def __init__(self, prefix: str, sources: list[Path], what: str):
         self.prefix, self.sources, self.what = prefix, list(sources), what
@@ -118,23 +142,13 @@ class Extension:
             raise RuntimeError(self._failed) from exc
         return self._module
 
-    def available(self) -> bool:
-        """True when the extension is (or can be) loaded; warns once when it cannot."""
-        try:
-            self.load()
-            return True
-        except RuntimeError as exc:
-            if not self._warned:
-                warnings.warn(f"{exc}; falling back to the (slow) PyTorch twin", RuntimeWarning, stacklevel=3)
-                self._warned = True
-            return False
 
 
 # no -fopenmp: a library called from worker processes that are already one per core
 LIBRARY_FLAGS = ["-O3", "-std=c++17", "-march=native", "-fno-trapping-math", "-shared", "-fPIC"]
 
 
-class SharedLibrary:
+class SharedLibrary(_Built):
     """One C++ source with an `extern "C"` interface, built into the cache and loaded with ctypes (see the module
     docstring); `what` names it in messages."""
 
@@ -180,14 +194,3 @@ class SharedLibrary:
             self._failed = f"the C++ {self.what} could not be built or loaded: {exc}"
             raise RuntimeError(self._failed) from exc
         return self._lib
-
-    def available(self, fallback: str) -> bool:
-        """True when the library is (or can be) loaded; warns once, naming `fallback`, when it cannot."""
-        try:
-            self.load()
-            return True
-        except RuntimeError as exc:
-            if not self._warned:
-                warnings.warn(f"{exc}; falling back to {fallback}", RuntimeWarning, stacklevel=3)
-                self._warned = True
-            return False
