@@ -24,6 +24,7 @@ import shutil
 import subprocess
 import sys
 import warnings
+from abc import ABC, abstractmethod
 from pathlib import Path
 from types import ModuleType
 
@@ -67,15 +68,16 @@ def _import_built(name: str, path: Path) -> ModuleType:
     return module
 
 
-class _Built:
+class _Built(ABC):
     """What an extension and a shared library have in common: `load()` (raises RuntimeError when the code
     cannot be built) and `available()`, which warns once."""
 
     fallback = "its fallback"  # what the callers use instead, for the warning
     _warned = False
 
+    @abstractmethod
     def load(self):
-        raise NotImplementedError
+        """The loaded code; RuntimeError when it cannot be built or loaded."""
 
     def available(self, fallback: str | None = None) -> bool:
         """True when the code is (or can be) loaded; warns once, naming `fallback`, when it cannot."""
