@@ -32,10 +32,19 @@ def working_size(width: int, height: int, long_side: int) -> tuple[int, int]:
     return max(1, round(width * scale)), max(1, round(height * scale))
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
+# PNG settings of the frames and label maps the stages write and read again: zlib level 1 and the "up" filter on
+# every row. Against libpng's adaptive filter choice (640x480 frames of a generated scene, OpenCV 5.1): writing
+# 43-48 -> 35-37 ms, reading 15 -> 11 ms, files 5% larger; uint16 label maps: writing 10 -> 4 ms, same size.
+# An OpenCV without the filter flag keeps its default.
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1] + (
+    [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP] if hasattr(cv2, "IMWRITE_PNG_FILTER") else [])
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """Write an RGB uint8 [H, W, 3] or a single-channel (uint8 / uint16) image losslessly."""
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+    if not cv2.imwrite(str(path), image, PNG_PARAMS):
         raise DlreconError(f"cannot write {path}")
 
 
@@ -80,7 +89,7 @@ def write_frameset(out: Path, source: Source, cfg: IngestConfig,
     has_labels = has_clean = False
     for k, frame in enumerate(progress(source.frames(indices), len(indices), "ingest")):
         rgb = cv2.resize(frame.rgb, (width, height), interpolation=cv2.INTER_AREA) if resize else frame.rgb
-        _write_png(out / "frames" / frame_name(k, "png"), rgb)
+        write_png(out / "frames" / frame_name(k, "png"), rgb)
         if frame.depth is not None:
             depth = cv2.resize(frame.depth, (width, height), interpolation=cv2.INTER_NEAREST) if resize else frame.depth
             (out / "depth").mkdir(exist_ok=True)
@@ -88,12 +97,12 @@ def write_frameset(out: Path, source: Source, cfg: IngestConfig,
         if frame.label is not None:
             label = cv2.resize(frame.label, (width, height), interpolation=cv2.INTER_NEAREST) if resize else frame.label
             (out / "labels").mkdir(exist_ok=True)
-            _write_png(out / "labels" / frame_name(k, "png"), label.astype(np.uint16))
+            write_png(out / "labels" / frame_name(k, "png"), label.astype(np.uint16))
             has_labels = True
         if frame.clean is not None:
             clean = cv2.resize(frame.clean, (width, height), interpolation=cv2.INTER_AREA) if resize else frame.clean
             (out / "clean").mkdir(exist_ok=True)
-            _write_png(out / "clean" / frame_name(k, "png"), clean)
+            write_png(out / "clean" / frame_name(k, "png"), clean)
             has_clean = True
         stamps.append(frame.timestamp)
         names.append(frame.name)

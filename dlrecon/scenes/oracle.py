@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from dlrecon.io.exr import write_exr
-from dlrecon.io.frames import FrameSet, frame_name
+from dlrecon.io.frames import FrameSet, frame_name, write_png
 from dlrecon.scenes.dynamic import load_dynamic
 
 BA_DOWNSCALE = 8  # track/depth lies on the 1/8 BA grid
@@ -31,7 +31,7 @@ def write_oracle_precompute(ingest_dir: Path, out: Path) -> dict:
     table: dict[int, dict] = {}
     for f in range(frames.count):
         lab = frames.label(f)
-        cv2.imwrite(str(out / "labels" / frame_name(f, "png")), lab.astype(np.uint16))
+        write_png(out / "labels" / frame_name(f, "png"), lab.astype(np.uint16))
         ids, counts = np.unique(lab, return_counts=True)
         for i, c in zip(ids.tolist(), counts.tolist()):
             if i == 0:

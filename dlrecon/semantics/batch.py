@@ -25,7 +25,7 @@ from dlrecon.config import PrecomputeConfig
 from dlrecon.depth.providers import make_depth, resolve_depth_kind
 from dlrecon.errors import DlreconError
 from dlrecon.io.exr import write_exr
-from dlrecon.io.frames import FrameSet, frame_name
+from dlrecon.io.frames import FrameSet, frame_name, write_png
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.dataset import DatasetSegmenter, class_table
 from dlrecon.semantics.embedding import HistogramEmbedder, MobileNetEmbedder, OnnxEmbedder
@@ -209,11 +209,6 @@ def _main_not_imported():
             del main.__spec__
 
 
-def _write_label(path: Path, ids: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), ids.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-        raise DlreconError(f"cannot write {path}")
-
-
 def _id_counts(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The ids present in an id map and their pixel counts."""
     counts = np.bincount(ids.ravel())
@@ -270,7 +265,7 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
             if lut.max() > np.iinfo(np.uint16).max:
                 raise DlreconError("precompute: more than 65535 objects; raise precompute.graph_merge")
             ids = lut.astype(np.uint16)[res.packed.labels]
-        _write_label(out / "labels" / frame_name(i, "png"), ids)
+        write_png(out / "labels" / frame_name(i, "png"), ids)
         seen.append(_id_counts(ids))
         _count(table, i, *seen[-1], lambda oid: classes_of.get(oid, "unknown") if dataset_ids else assoc.tracks[oid].cls)
         assoc_s.append(time.perf_counter() - t)
@@ -283,7 +278,7 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
             renamed = lut[uniq]
             if (renamed != uniq).any():  # only frames that hold a renamed id are read and written again
                 path = out / "labels" / frame_name(i, "png")
-                _write_label(path, lut[cv2.imread(str(path), cv2.IMREAD_UNCHANGED)])
+                write_png(path, lut[cv2.imread(str(path), cv2.IMREAD_UNCHANGED)])
             uniq, where = np.unique(renamed, return_inverse=True)
             _count(table, i, uniq, np.bincount(where, counts).astype(np.int64), lambda oid: assoc.tracks[oid].cls)
     objects = {str(k): table[k] for k in sorted(table)}
