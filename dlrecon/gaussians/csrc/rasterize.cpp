@@ -290,15 +290,24 @@ __attribute__((always_inline)) inline int forward_row(FwdTile<scalar_t>& st, int
     const bool ok = (lx >= la) && (lx <= lb) && (power <= scalar_t(0)) && (alpha >= scalar_t(ALPHA_MIN)) && (done[i] == 0);
     const bool stop = ok && (test_T < scalar_t(T_MIN));
     const bool con = ok && !stop;
-    const scalar_t w = con ? alpha * Tp : scalar_t(0);
+    // The per-lane updates as products with 0 / 1 (exact), not `x[i] = c ? y : x[i]`: GCC makes masked
+    // stores of those, and vmaskmovps stores are slow on AMD cores (a quarter of this loop's time).
+    const scalar_t cf = con ? scalar_t(1) : scalar_t(0);
+    const int32_t ci = con;
+    const scalar_t w = alpha * Tp * cf;
     wrow[i] = w;
-    T[i] = con ? test_T : Tp;
+    T[i] = Tp * (scalar_t(1) - alpha * cf);
     done[i] |= stop;
-    last[i] = con ? j : last[i];
-    ncon[i] += con;
-    const bool better = w > topw[i];
-    topw[i] = better ? w : topw[i];
-    top[i] = better ? g : top[i];
+    const int32_t l0 = last[i];
+    last[i] = l0 + ci * (j - l0);
+    ncon[i] += ci;
+    const scalar_t tw = topw[i];
+    const bool better = w > tw;
+    const scalar_t bf = better ? scalar_t(1) : scalar_t(0);
+    const int32_t bi = better;
+    topw[i] = bf * w + (scalar_t(1) - bf) * tw;
+    const int32_t t0 = top[i];
+    top[i] = t0 + bi * (g - t0);
     stops += stop;
     an |= con;
   }
@@ -547,12 +556,15 @@ __attribute__((always_inline)) inline void backward_row(BwdTile<scalar_t>& st, i
     const scalar_t raw = o * G;
     const scalar_t alpha = vmin(scalar_t(ALPHA_MAX), raw);
     const bool ok = (lx >= la) && (lx <= lb) && (j <= last[i]) && (power <= scalar_t(0)) && (alpha >= scalar_t(ALPHA_MIN));
-    const scalar_t Tp = ok ? T[i] / (scalar_t(1) - alpha) : T[i];  // transmittance in front of g
+    // updates as exact products with 0 / 1, as in forward_row (no masked stores)
+    const scalar_t okf = ok ? scalar_t(1) : scalar_t(0);
+    const scalar_t Tp = T[i] / (scalar_t(1) - alpha * okf);  // transmittance in front of g
     T[i] = Tp;
-    okm[i] = ok ? scalar_t(1) : scalar_t(0);
-    lam[i] = last_alpha[i];
-    last_alpha[i] = ok ? alpha : last_alpha[i];
-    wl[i] = ok ? alpha * Tp : scalar_t(0);
+    okm[i] = okf;
+    const scalar_t la0 = last_alpha[i];
+    lam[i] = la0;
+    last_alpha[i] = okf * alpha + (scalar_t(1) - okf) * la0;
+    wl[i] = alpha * Tp * okf;
     Tl[i] = Tp;
     dlda[i] = 0;
     dx_[i] = dx;
@@ -571,11 +583,12 @@ __attribute__((always_inline)) inline void backward_row(BwdTile<scalar_t>& st, i
     scalar_t* __restrict__ gf = gacc + (6 + ch) * TILE + ws;
 #pragma omp simd
     for (int i = 0; i < L; ++i) {
-      const bool ok = okm[i] != scalar_t(0);
-      const scalar_t acc = lam[i] * last_f[i] + (scalar_t(1) - lam[i]) * accum[i];
-      accum[i] = ok ? acc : accum[i];
-      last_f[i] = ok ? fc : last_f[i];
-      dlda[i] += ok ? (fc - acc) * dL[i] : scalar_t(0);
+      const scalar_t okf = okm[i];
+      const scalar_t a0 = accum[i], l0 = last_f[i];
+      const scalar_t acc = lam[i] * l0 + (scalar_t(1) - lam[i]) * a0;
+      accum[i] = okf * acc + (scalar_t(1) - okf) * a0;
+      last_f[i] = okf * fc + (scalar_t(1) - okf) * l0;
+      dlda[i] += okf * ((fc - acc) * dL[i]);
       gf[i] += wl[i] * dL[i];
     }
   }
