@@ -100,7 +100,6 @@ class Extension(_Built):
         self.prefix, self.sources, self.what = prefix, list(sources), what
         self._module: ModuleType | None = None
         self._failed: str | None = None
-        self._warned = False
 
     def name(self) -> str:
         import torch
@@ -145,7 +144,6 @@ class Extension(_Built):
         return self._module
 
 
-
 # no -fopenmp: a library called from worker processes that are already one per core
 LIBRARY_FLAGS = ["-O3", "-std=c++17", "-march=native", "-fno-trapping-math", "-shared", "-fPIC"]
 
@@ -158,7 +156,6 @@ class SharedLibrary(_Built):
         self.prefix, self.source, self.what = prefix, Path(source), what
         self._lib: ctypes.CDLL | None = None
         self._failed: str | None = None
-        self._warned = False
 
     def name(self) -> str:
         h = hashlib.sha256()

@@ -53,7 +53,7 @@ class GraphParams:
     motion_depth_jump: float = 12.0  # adjacent moving regions merge under this mean boundary log-depth jump (colour units)
 
 
-# _boundaries counts region pairs in a table of n^2 bins up to this size (64 MB of int64), else sorts them
+# _pair_sums counts region pairs in a table of n^2 bins up to this size (64 MB of int64), else sorts them
 BINCOUNT_CODES = 1 << 23
 
 

@@ -157,6 +157,17 @@ inline bool row_span(double mx, double dy, double a, double b, double det, doubl
 template <typename T>
 inline T fast_exp(T x);
 
+// The row loops' per-lane updates: `a` where the lane flag f (0 or 1) is set, else `b`, as arithmetic. Exact for
+// f in {0, 1} and finite values. Not `x[i] = c ? y : x[i]`: GCC makes masked stores of that form, and
+// vmaskmovps stores are slow on AMD cores (a quarter of the forward's time).
+template <typename T>
+inline T pick(T f, T a, T b) {
+  return f * a + (T(1) - f) * b;
+}
+inline int32_t pick(int32_t f, int32_t a, int32_t b) {
+  return b + f * (a - b);
+}
+
 // By-value min/max: std::min binds references, which makes `omp simd` loops spill and not vectorise.
 template <typename T>
 inline T vmin(T x, T y) {
@@ -290,24 +301,21 @@ __attribute__((always_inline)) inline int forward_row(FwdTile<scalar_t>& st, int
     const bool ok = (lx >= la) && (lx <= lb) && (power <= scalar_t(0)) && (alpha >= scalar_t(ALPHA_MIN)) && (done[i] == 0);
     const bool stop = ok && (test_T < scalar_t(T_MIN));
     const bool con = ok && !stop;
-    // The per-lane updates as products with 0 / 1 (exact), not `x[i] = c ? y : x[i]`: GCC makes masked
-    // stores of those, and vmaskmovps stores are slow on AMD cores (a quarter of this loop's time).
+    // per-lane updates through pick(), so that every store is a plain one
     const scalar_t cf = con ? scalar_t(1) : scalar_t(0);
     const int32_t ci = con;
     const scalar_t w = alpha * Tp * cf;
     wrow[i] = w;
     T[i] = Tp * (scalar_t(1) - alpha * cf);
     done[i] |= stop;
-    const int32_t l0 = last[i];
-    last[i] = l0 + ci * (j - l0);
+    last[i] = pick(ci, j, last[i]);
     ncon[i] += ci;
     const scalar_t tw = topw[i];
     const bool better = w > tw;
     const scalar_t bf = better ? scalar_t(1) : scalar_t(0);
     const int32_t bi = better;
-    topw[i] = bf * w + (scalar_t(1) - bf) * tw;
-    const int32_t t0 = top[i];
-    top[i] = t0 + bi * (g - t0);
+    topw[i] = pick(bf, w, tw);
+    top[i] = pick(bi, g, top[i]);
     stops += stop;
     an |= con;
   }
@@ -556,14 +564,14 @@ __attribute__((always_inline)) inline void backward_row(BwdTile<scalar_t>& st, i
     const scalar_t raw = o * G;
     const scalar_t alpha = vmin(scalar_t(ALPHA_MAX), raw);
     const bool ok = (lx >= la) && (lx <= lb) && (j <= last[i]) && (power <= scalar_t(0)) && (alpha >= scalar_t(ALPHA_MIN));
-    // updates as exact products with 0 / 1, as in forward_row (no masked stores)
+    // per-lane updates through pick(), as in forward_row
     const scalar_t okf = ok ? scalar_t(1) : scalar_t(0);
     const scalar_t Tp = T[i] / (scalar_t(1) - alpha * okf);  // transmittance in front of g
     T[i] = Tp;
     okm[i] = okf;
     const scalar_t la0 = last_alpha[i];
     lam[i] = la0;
-    last_alpha[i] = okf * alpha + (scalar_t(1) - okf) * la0;
+    last_alpha[i] = pick(okf, alpha, la0);
     wl[i] = alpha * Tp * okf;
     Tl[i] = Tp;
     dlda[i] = 0;
@@ -586,8 +594,8 @@ __attribute__((always_inline)) inline void backward_row(BwdTile<scalar_t>& st, i
       const scalar_t okf = okm[i];
       const scalar_t a0 = accum[i], l0 = last_f[i];
       const scalar_t acc = lam[i] * l0 + (scalar_t(1) - lam[i]) * a0;
-      accum[i] = okf * acc + (scalar_t(1) - okf) * a0;
-      last_f[i] = okf * fc + (scalar_t(1) - okf) * l0;
+      accum[i] = pick(okf, acc, a0);
+      last_f[i] = pick(okf, fc, l0);
       dlda[i] += okf * ((fc - acc) * dL[i]);
       gf[i] += wl[i] * dL[i];
     }
