@@ -61,7 +61,11 @@ class PrecomputeConfig:
     graph_k: float = param(400.0, min=1.0)       # graph segmenter: scale of the initial regions (larger: bigger)
     graph_merge: float = param(20.0, min=0.0)    # graph segmenter: boundary cost under which neighbours merge
     graph_min_area: float = param(0.002, min=0.0, max=1.0)  # graph segmenter: smallest region, share of the image
-    motion: str = param("auto", choices=("auto", "rigid", "homography", "off"))  # graph segmenter's motion cue (flow to the next frame): rigid needs depth; auto = rigid with depth, else off
+    motion: str = param("auto", choices=("auto", "rigid", "homography", "off"))  # graph segmenter's motion cue: rigid needs depth (flow to the next frame); homography: flow to motion_gap frames ahead against the camera's planar motions (monocular); auto = rigid with depth, else homography
+    # --- not in the paper: the monocular motion cue, the background and the person channel
+    motion_gap: int = param(2, min=1)            # homography cue: frames between the two of the flow (the mover's signal grows with it)
+    max_share: float = param(0.3, min=0.0, max=1.0)  # a still region larger than this share of the image is background (id 0), never an object
+    person: str = param("auto", choices=("auto", "off"))  # graph segmenter: a "person" channel from mediapipe's bundled selfie model when it imports (auto), else none
     depth: str = param("auto", choices=("auto", "dataset", "onnx", "none"))
     depth_model: Optional[str] = None            # model file for depth=onnx (RGB [1,3,H,W] in [0,1] -> metres)
     workers: int = param(0, min=0)               # worker processes; 0 = by cores and memory

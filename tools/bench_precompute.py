@@ -1,21 +1,22 @@
-"""Precompute benchmark: ms/frame of each segmenter, embedder and of association at the scene's resolution (640x480
-recommended), and against generator ground truth the mean IoU of matched objects and id switches per 100 frames.
+"""Precompute benchmark: the monocular path first (no depth, default settings), per world and per object class,
+against generator ground truth; then the same with ground-truth depth (a diagnostic); ms/frame of segmentation,
+embedding and association at the scene's resolution (640x480 for the timing target).
 
-    python tools/bench_precompute.py SCENE [SCENE ...] [--frames 40] [--homography] [--embedder histogram mobilenet]
-        [--onnx-model MODEL.onnx] [--onnx-shaped]
+    python tools/bench_precompute.py SCENE [SCENE ...] [--frames 60] [--embedder histogram mobilenet]
+        [--onnx-model MODEL.onnx] [--onnx-shaped] [--stage] [--no-person] [--table]
 
-Segmenters timed: graph (the default; with depth and the rigid motion cue, without the cue, colour only),
-dataset (the scene's label maps as instances), onnx on a user's model (--onnx-model) or on an untrained
-model with yolov8n-seg's shapes (--onnx-shaped: the adapter's own cost). person needs mediapipe, which
-pins numpy<2 and so is not in this environment.
-
-SCENE is a folder written by tools/make_scene.py. Matching: for each ground-truth object in each frame (at least
-0.1 % of the image), the predicted id with the largest IoU; "mean IoU" averages those. An id switch is a change of
-an object's matched id (IoU >= 0.3) between consecutive frames where it is matched. "person main id": for each
-person, the share of its frames whose most common predicted id (over the person's pixels) is the person's most
-common one overall (1.0 = one id through the sequence), averaged over persons; "person ids": the number of
-distinct ids that are a person's most common one in some frame, and "changes": how often that id changes from one
-frame to the next, per 100 frames (both averaged over persons; 1 and 0 for a walker that keeps one id).
+Per moving or moved object (objects.json motion != static), over the frames where it is visible (at least 0.1 %
+of the image):
+- "IoU": the mean over those frames of its best-matching segment's IoU (predicted id 0, the background, never
+  matches);
+- "dominant": the share of those frames in which its best-matching id is its most common best-matching id;
+- "switches/100": changes of its best-matching id (IoU >= 0.3) between consecutive matched frames, per 100 frames;
+- "static leak": the mean over frames of the share of the static scene's pixels that the ids holding the mover
+  (its best-matching id, and any id whose pixels are mostly the mover's) hold, and the share of frames where
+  that exceeds 5 % (the target: a label that holds a mover holds no more than 5 % of the static scene).
+Variants: "mono" = the stage's default without depth (homography motion cue, person channel when mediapipe
+imports); "GT depth" = the default with the scene's depth (rigid cue), a diagnostic. The world is scene.json's
+`world` (else "room"). --table prints markdown rows per world, variant and class, averaged over objects.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import json
 import sys
 import tempfile
 import time
+import types
 from pathlib import Path
 
 import cv2
@@ -35,9 +37,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from dlrecon.allocator import keep_freed_memory  # noqa: E402
 from dlrecon.config import PrecomputeConfig  # noqa: E402
 from dlrecon.semantics.association import AssociationParams, Associator  # noqa: E402
-from dlrecon.semantics.batch import make_embedder  # noqa: E402
-from dlrecon.semantics.graph import GraphParams, GraphSegmenter  # noqa: E402
-from dlrecon.semantics.instances import Instance, pack, segment_packed  # noqa: E402
+from dlrecon.semantics.batch import make_embedder, make_segmenter  # noqa: E402
+from dlrecon.semantics.instances import pack, segment_packed  # noqa: E402
 from dlrecon.semantics.yolo import YoloSegmenter  # noqa: E402
 
 import machine_speed  # noqa: E402  (tools/, beside this script)
@@ -54,37 +55,43 @@ def load(root: Path, n: int):
                cv2.imread(str(l), cv2.IMREAD_UNCHANGED))
 
 
-def evaluate(preds: list[np.ndarray], gts: list[np.ndarray], moving: set[int], persons: set[int] = frozenset()) -> dict:
-    ious, ious_mov, switches, last, dominant = [], [], 0, {}, {}
+def evaluate(preds: list[np.ndarray], gts: list[np.ndarray], movers: dict[int, str]) -> dict[int, dict]:
+    """Per mover id (movers: {gt id: class}): IoU, dominant, switches_per_100, leak, leak_frames (module
+    docstring); preds and gts int id maps [H, W] per frame (pred 0 = background)."""
+    best: dict[int, list] = {o: [] for o in movers}
+    leak: dict[int, list] = {o: [] for o in movers}
+    moving_ids = list(movers)
     for pred, gt in zip(preds, gts):
         p = pred.astype(np.int64); g = gt.astype(np.int64)
-        for o in persons:
-            inside = p[g == o]
-            if inside.size >= 200:
-                dominant.setdefault(o, []).append(int(np.bincount(inside).argmax()))
-        n, m = int(p.max()) + 1, int(g.max()) + 1
+        n, m = int(p.max()) + 1, int(max(g.max(), max(moving_ids))) + 1
         joint = np.bincount(g.ravel() * n + p.ravel(), minlength=n * m).reshape(m, n)
         ga, pa = joint.sum(1), joint.sum(0)
         iou = joint / np.maximum(ga[:, None] + pa[None, :] - joint, 1)
         iou[:, 0] = 0
-        for o in range(1, m):
+        static_rows = np.ones(m, bool)
+        static_rows[moving_ids] = False
+        static_rows[0] = True  # unlabelled ground truth counts as static scene
+        static_px = joint[static_rows].sum(0)  # [n] static pixels per predicted id
+        for o in movers:
             if ga[o] < 0.001 * g.size:
                 continue
             j = int(iou[o].argmax())
-            ious.append(iou[o, j])
-            if o in moving:
-                ious_mov.append(iou[o, j])
-            if iou[o, j] >= 0.3:
-                if o in last and last[o] != j:
-                    switches += 1
-                last[o] = j
-    main = [max(d.count(v) for v in set(d)) / len(d) for d in dominant.values()]
-    nan = float("nan")
-    return {"miou": float(np.mean(ious)), "miou_moving": float(np.mean(ious_mov)) if ious_mov else nan,
-            "switches_per_100": 100.0 * switches / len(preds), "person_main": float(np.mean(main)) if main else nan,
-            "person_ids": float(np.mean([len(set(d)) for d in dominant.values()])) if dominant else nan,
-            "person_changes": float(np.mean([100.0 * sum(a != b for a, b in zip(d, d[1:])) / len(preds)
-                                             for d in dominant.values()])) if dominant else nan}
+            best[o].append((iou[o, j], j))
+            holders = {j} | {int(k) for k in np.flatnonzero(joint[o] > 0.5 * pa) if k > 0}
+            holders.discard(0)
+            leak[o].append(float(static_px[list(holders)].sum() / max(static_px.sum(), 1)) if holders else 0.0)
+    out = {}
+    for o, seq in best.items():
+        if not seq:
+            continue
+        ids = [j for _, j in seq]
+        dom = max(set(ids), key=ids.count)
+        matched = [j for v, j in seq if v >= 0.3]
+        switches = sum(a != b for a, b in zip(matched, matched[1:]))
+        out[o] = {"class": movers[o], "iou": float(np.mean([v for v, _ in seq])), "dominant": ids.count(dom) / len(ids),
+                  "switches_per_100": 100.0 * switches / len(preds), "leak": float(np.mean(leak[o])),
+                  "leak_frames": float(np.mean(np.asarray(leak[o]) > 0.05)), "visible": len(seq)}
+    return out
 
 
 def median_ms(fn, frames) -> float:
@@ -146,13 +153,19 @@ def shaped_yolo_model(path: Path) -> Path:
     return path
 
 
+def world_of(root: Path) -> str:
+    return json.loads((root / "scene.json").read_text()).get("world", "room")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scenes", nargs="+", type=Path)
-    ap.add_argument("--frames", type=int, default=40)
-    ap.add_argument("--homography", action="store_true", help="also run the colour-only path with the homography motion cue")
+    ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--embedder", nargs="+", default=["histogram"], choices=("histogram", "mobilenet"),
                     help="appearance embedders to run each variant with (precompute.embedder)")
+    ap.add_argument("--no-depth-diagnostic", action="store_true", help="skip the ground-truth-depth variant")
+    ap.add_argument("--no-person", action="store_true", help="precompute.person=off (no mediapipe channel)")
+    ap.add_argument("--table", action="store_true", help="print markdown rows per world, variant and class")
     ap.add_argument("--onnx-model", type=Path, help="also time precompute.segmenter=onnx on this YOLOv8-seg model")
     ap.add_argument("--stage", action="store_true",
                     help="also run the precompute stage itself (ingest, then precompute with its defaults and worker "
@@ -168,61 +181,71 @@ def main() -> int:
     onnx_models = [("onnx " + args.onnx_model.name, args.onnx_model)] if args.onnx_model else []
     if args.onnx_shaped:
         onnx_models.append(("onnx, yolov8n-seg shapes", shaped_yolo_model(Path(tempfile.mkdtemp()) / "shaped.onnx")))
-    # (depth, motion cue): the stage's default with depth is the rigid cue; without depth, no cue
-    variants = {"graph rgb+depth (default)": (True, "rigid"), "graph rgb+depth, no motion": (True, None),
-                "graph rgb (default)": (False, None)}
-    if args.homography:
-        variants["graph rgb+homography"] = (False, "homography")
+    # (depth given to the segmenter): the monocular default first, ground-truth depth as a diagnostic
+    variants = {"mono": False} if args.no_depth_diagnostic else {"mono": False, "GT depth": True}
+    rows: list[dict] = []
     for root in args.scenes:
         frames = list(load(root, args.frames))
         objects = json.loads((root / "objects.json").read_text())
-        moving = {int(k) for k, v in objects.items() if v.get("motion") != "static"}
-        persons = {int(k) for k, v in objects.items() if v.get("class") == "person"}
+        movers = {int(k): v.get("class", "unknown") for k, v in objects.items() if v.get("motion") != "static"}
         h, w = frames[0][0].shape[:2]
         cal = json.loads((root / "calibration.json").read_text())
         K = np.array([[cal["fx"], 0, cal["cx"]], [0, cal["fy"], cal["cy"]], [0, 0, 1.0]])
-        print(f"\n{root.name}: {len(frames)} frames {w}x{h}")
-        # the dataset reader: ids as given (the reference the others are scored against)
-        ref = evaluate([f[2] for f in frames], [f[2] for f in frames], moving)
-        t_dataset = median_ms(lambda f: pack([Instance(f[2] == i, "unknown", 1.0) for i in np.unique(f[2]) if i > 0],
-                                             f[2].shape), frames)
+        world = world_of(root)
+        print(f"\n{root.name} (world {world}): {len(frames)} frames {w}x{h}")
         if args.stage:
             wall, summary = run_stage(root, args.frames)
             print(f"  {'precompute stage':24s} {1000 * wall / summary['frames']:6.1f} ms/frame wall over "
                   f"{summary['frames']} frames ({summary['workers']} workers, segmenter {summary['segmenter']}, "
                   f"depth {summary['depth']}; in the workers {summary['segment_ms_per_frame']:.0f} ms/frame "
                   f"segmentation, {summary['associate_ms_per_frame']:.0f} ms/frame association)", flush=True)
-        print(f"  {'dataset labels':24s} miou {ref['miou']:.3f}  (reference)  segment {t_dataset:6.1f} ms/frame")
         for name, model in onnx_models:
             seg = YoloSegmenter(str(model))
             print(f"  {name:24s} segment {median_ms(lambda f: pack(seg(f[0]), f[0].shape[:2]), frames):6.1f} ms/frame")
-        runs = [(f"{name}, {e}" if len(args.embedder) > 1 else name, v, e)
-                for name, v in variants.items() for e in args.embedder]
-        width = max(28, *(len(r[0]) for r in runs))
-        for name, (use_depth, motion), embedder in runs:
-            nxt = (lambda i: frames[i + 1 if i + 1 < len(frames) else i - 1][0]) if motion else None
-            seg = GraphSegmenter(GraphParams(), nxt, K if motion == "rigid" else None)
-            emb = make_embedder(PrecomputeConfig(embedder=embedder))
-            assoc = Associator(AssociationParams())
-            preds, t_seg, t_emb, t_assoc = [], [], [], []
-            for i, (rgb, depth, _) in enumerate(frames):
-                t = time.perf_counter()
-                p = segment_packed(seg, rgb, depth if use_depth else None, i)
-                t_seg.append(time.perf_counter() - t)
-                t = time.perf_counter()
-                e = emb(rgb, p.labels, len(p))
-                t_emb.append(time.perf_counter() - t)
-                t = time.perf_counter()
-                lut = assoc.step(i, rgb, p.labels, p.classes, e, p.moving)
-                t_assoc.append(time.perf_counter() - t)
-                preds.append(lut[p.labels])
-            rename = assoc.renaming()  # parts grouped later: renamed in every frame, as the stage does
-            preds = [rename[p] for p in preds]
-            r = evaluate(preds, [f[2] for f in frames], moving, persons)
-            print(f"  {name:{width}s} segment {1000 * np.median(t_seg):6.1f} ms/frame  embed {1000 * np.median(t_emb):6.1f}  "
-                  f"associate {1000 * np.median(t_assoc):5.1f} ms/frame  miou {r['miou']:.3f}  moving {r['miou_moving']:.3f}  id switches/100 frames "
-                  f"{r['switches_per_100']:.1f}  person main id {r['person_main']:.2f}  person ids {r['person_ids']:.1f}  "
-                  f"changes/100 frames {r['person_changes']:.0f}  objects {assoc.next_id - 1}")
+        source = types.SimpleNamespace(count=len(frames), intrinsics=types.SimpleNamespace(K=K),
+                                       rgb=lambda i: frames[i][0])
+        for variant, use_depth in variants.items():
+            for embedder in args.embedder:
+                cfg = PrecomputeConfig(embedder=embedder, person="off" if args.no_person else "auto")
+                seg = make_segmenter(cfg, source, depth_kind="dataset" if use_depth else "none")
+                emb = make_embedder(cfg)
+                assoc = Associator(AssociationParams(tau_sim=cfg.tau_sim, iou_weight=cfg.iou_weight,
+                                                     tau_reid=cfg.tau_reid, group_after=cfg.group_after,
+                                                     motion_group_after=cfg.motion_group_after))
+                preds, t_seg, t_emb, t_assoc = [], [], [], []
+                for i, (rgb, depth, _) in enumerate(frames):
+                    t = time.perf_counter()
+                    p = segment_packed(seg, rgb, depth if use_depth else None, i)
+                    t_seg.append(time.perf_counter() - t)
+                    t = time.perf_counter()
+                    e = emb(rgb, p.labels, len(p))
+                    t_emb.append(time.perf_counter() - t)
+                    t = time.perf_counter()
+                    lut = assoc.step(i, rgb, p.labels, p.classes, e, p.moving)
+                    t_assoc.append(time.perf_counter() - t)
+                    preds.append(lut[p.labels])
+                rename = assoc.renaming()  # parts grouped later: renamed in every frame, as the stage does
+                preds = [rename[p] for p in preds]
+                classes = {int(k): assoc.tracks[int(k)].cls for k in np.unique(np.concatenate([np.unique(q) for q in preds])) if k}
+                per = evaluate(preds, [f[2] for f in frames], movers)
+                label = variant if len(args.embedder) == 1 else f"{variant}, {embedder}"
+                print(f"  {label:16s} segment {1000 * np.median(t_seg):6.1f} ms/frame  embed {1000 * np.median(t_emb):5.1f}  "
+                      f"associate {1000 * np.median(t_assoc):5.1f}  objects {len(classes)} "
+                      f"(person {sum(c == 'person' for c in classes.values())})", flush=True)
+                for o, r in per.items():
+                    print(f"    {r['class']:8s} #{o:<3d} IoU {r['iou']:.2f}  dominant {r['dominant']:.2f}  "
+                          f"switches/100 {r['switches_per_100']:5.1f}  static leak {r['leak']:.3f} "
+                          f"(> 5 %: {r['leak_frames']:.2f} of frames)  visible {r['visible']}")
+                    rows.append(dict(r, world=world, variant=label, scene=root.name,
+                                     ms=1000 * (np.median(t_seg) + np.median(t_emb) + np.median(t_assoc))))
+    if args.table and rows:
+        print("\n| world | variant | class | objects | IoU | dominant | switches/100 | static leak | frames leak > 5 % |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for key in sorted({(r["world"], r["variant"], r["class"]) for r in rows}, key=lambda k: (k[0], k[1] != "mono", k[2])):
+            sel = [r for r in rows if (r["world"], r["variant"], r["class"]) == key]
+            mean = lambda f: float(np.mean([r[f] for r in sel]))
+            print(f"| {key[0]} | {key[1]} | {key[2]} | {len(sel)} | {mean('iou'):.2f} (min {min(r['iou'] for r in sel):.2f}) | "
+                  f"{mean('dominant'):.2f} | {mean('switches_per_100'):.1f} | {mean('leak'):.3f} | {mean('leak_frames'):.2f} |")
     print(machine_speed.line("after"))
     return 0
 

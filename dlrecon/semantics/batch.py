@@ -48,21 +48,27 @@ def make_segmenter(cfg: PrecomputeConfig, frames: FrameSet, threads: int = 1, de
     if cfg.segmenter == "onnx":
         from dlrecon.semantics.yolo import YoloSegmenter
         return YoloSegmenter(cfg.segmenter_model, cfg.class_names, cfg.score_threshold, cfg.nms_iou, threads=threads)
-    params = GraphParams(k=cfg.graph_k, merge_threshold=cfg.graph_merge, min_area=cfg.graph_min_area)
+    params = GraphParams(k=cfg.graph_k, merge_threshold=cfg.graph_merge, min_area=cfg.graph_min_area,
+                         max_share=cfg.max_share)
     motion = cfg.motion
-    if motion == "auto":  # the homography cue reads parallax as motion: used only when asked for
-        motion = "rigid" if depth_kind != "none" else "off"
+    if motion == "auto":  # the rigid cue needs depth; without it, the camera's planar motions
+        motion = "rigid" if depth_kind != "none" else "homography"
     if motion == "rigid" and depth_kind == "none":
         raise DlreconError("precompute.motion=rigid needs depth: set precompute.depth (or precompute.motion=homography)")
     next_frame = None
     if motion != "off" and frames.count > 1:
+        gap = 1 if motion == "rigid" else min(cfg.motion_gap, frames.count - 1)
+
         def next_frame(index: int) -> Optional[np.ndarray]:
-            j = index + 1 if index + 1 < frames.count else index - 1  # the last frame looks back
-            return read_rgb(j)
+            j = index + gap if index + gap < frames.count else index - gap  # the last frames look back
+            return read_rgb(j) if j >= 0 else None
     graph = GraphSegmenter(params, next_frame, frames.intrinsics.K if motion == "rigid" else None)
     if cfg.segmenter == "person":
         from dlrecon.semantics.person import PersonSegmenter
         return PersonSegmenter(graph)
+    if cfg.person == "auto":
+        from dlrecon.semantics.person import person_channel
+        return person_channel(graph)
     return graph
 
 
@@ -87,14 +93,15 @@ class FrameResult:
 class FrameWorker:
     """Everything per frame: depth (written as EXR), segmentation, embeddings. Built once per process.
 
-    Workers take runs of consecutive frames (see `segment_frames`): the frame the motion cue read ahead is
-    the next one's own frame, so the last two decoded frames are kept."""
+    Workers take runs of consecutive frames (see `segment_frames`): the frames the motion cue read ahead are
+    the next ones' own frames, so the last `motion_gap` + 1 decoded frames are kept."""
 
     def __init__(self, ingest: Path, cfg: PrecomputeConfig, depth_kind: str, depth_dir: Optional[Path]):
         cv2.setNumThreads(1)
         keep_freed_memory()  # frame-sized temporaries reuse freed memory (dlrecon.allocator)
         self.frames = FrameSet(ingest)
         self._decoded: dict[int, np.ndarray] = {}
+        self.keep = 1 + max(1, cfg.motion_gap)  # this frame and the ones the motion cue read ahead
         self.segment = make_segmenter(cfg, self.frames, depth_kind=depth_kind, read_rgb=self.rgb)
         self.embed = make_embedder(cfg)
         self.depth = make_depth(depth_kind, self.frames, cfg.depth_model)
@@ -104,7 +111,7 @@ class FrameWorker:
         img = self._decoded.get(index)
         if img is None:
             img = self.frames.rgb(index)
-            if len(self._decoded) >= 2:
+            if len(self._decoded) >= self.keep:
                 self._decoded.pop(min(self._decoded))
             self._decoded[index] = img
         return img

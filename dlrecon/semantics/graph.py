@@ -13,9 +13,16 @@
    - `rigid` (needs depth and intrinsics): the camera's motion to the next frame from DIS flow and the depth by
      robust PnP; a pixel moves when its flow departs from the rigid prediction of its 3D point. Parallax is
      part of the prediction, so near still objects do not look like movers;
-   - `homography` (colour only): the flow minus the homography that best fits it (parallax reads as motion).
+   - `homography` (monocular, no depth): the flow to a frame `gap` ahead against up to `planes` homographies
+     fitted one after another by RANSAC (a room is walls, floor and furniture faces: each plane's parallax is
+     one homography), a pixel's residual being its distance to the best of them. The threshold is relative to
+     the frame's median residual (the parallax no plane explains), so a translating camera does not make the
+     whole scene move. The residual also enters the graph segmentation as a feature, so that a walker in front
+     of a wall of its own colour is cut from it; adjacent moving regions with alike mean flows are one object.
+5. A region (not seen moving) that covers more than `max_share` of the image is background: label -1, id 0
+   downstream, never an object the tracker could call dynamic.
 
-Every pixel belongs to exactly one region; all regions have class "unknown".
+Every pixel belongs to exactly one region or to the background; all regions have class "unknown".
 """
 
 from __future__ import annotations
@@ -51,6 +58,15 @@ class GraphParams:
     motion_threshold: float = 3.0  # px at the working size: flow residual that marks a pixel as moving
     motion_share: float = 0.5     # share of moving pixels that makes a region moving
     motion_depth_jump: float = 12.0  # adjacent moving regions merge under this mean boundary log-depth jump (colour units)
+    # --- the monocular (homography) cue and the geometry rules (not in the paper)
+    planes: int = 4               # homographies fitted one after another to the static scene's flow
+    plane_threshold: float = 1.0  # RANSAC inlier distance of each homography, px at the working size
+    mono_threshold: float = 1.5   # px at the working size: smallest residual that marks a pixel as moving
+    mono_relative: float = 2.5    # ... or this many times the frame's median residual, when larger (parallax)
+    motion_scale: float = 12.0    # residual / threshold (clipped to 2) -> colour units in the graph segmentation
+    comoving_flow: float = 2.0    # px at the working size: adjacent moving regions with closer mean flows merge
+    depth_edge: float = 9.0       # mean boundary log-depth jump (colour units: ~8 % step) that forbids a merge
+    max_share: float = 0.3        # a still region larger than this share of the image is background
 
 
 # _pair_sums counts region pairs in a table of n^2 bins up to this size (64 MB of int64), else sorts them
@@ -187,13 +203,15 @@ def _find(parent: list[int], i: int) -> int:
 
 
 def merge_regions(labels: np.ndarray, region_feat: np.ndarray, edge_feat: np.ndarray, threshold: float,
-                  min_area: int, moving: Optional[np.ndarray] = None, rounds: int = 3) -> np.ndarray:
+                  min_area: int, moving: Optional[np.ndarray] = None, rounds: int = 3,
+                  barrier_feat: Optional[np.ndarray] = None, barrier: float = np.inf) -> np.ndarray:
     """Merge adjacent regions of `labels` int [h, w] whose boundary cost is under `threshold`, then absorb
     regions smaller than `min_area` pixels.
 
     cost(a, b) = |mean region_feat(a) - mean region_feat(b)| + mean |edge_feat(p) - edge_feat(q)| over the pixel
     pairs (p, q) straddling their boundary; region_feat [h, w, C1], edge_feat [h, w, C2] float32.
-    `moving` bool [n] (per input region) forbids merging moving with static regions.
+    `moving` bool [n] (per input region) forbids merging moving with static regions; two regions whose boundary
+    has a mean jump of `barrier_feat` [h, w, C3] (log-depth) above `barrier` never merge (a depth edge).
     The pixels are read once: a merged region's feature sums, area and boundaries are the sums over its parts.
     Returns consecutive int32 labels."""
     labels, n = _relabel(labels)
@@ -202,6 +220,7 @@ def merge_regions(labels: np.ndarray, region_feat: np.ndarray, edge_feat: np.nda
     area = np.bincount(flat, minlength=n).astype(np.float64)
     sums = np.stack([np.bincount(flat, plane, n) for plane in _planes(region_feat)], 1)
     a, b, length, jump_sum = _pair_sums(labels, _jumps(edge_feat), n)
+    wall_sum = None if barrier_feat is None else _pair_sums(labels, _jumps(barrier_feat), n)[3]
     region = np.arange(n)  # the current region of every input region
     for r in range(rounds + 1):
         if n <= 1:
@@ -210,6 +229,8 @@ def merge_regions(labels: np.ndarray, region_feat: np.ndarray, edge_feat: np.nda
         cost = jump_sum / length + np.linalg.norm(means[a] - means[b], axis=1)
         if move is not None:
             cost = np.where(move[a] != move[b], np.inf, cost)
+        if wall_sum is not None:
+            cost = np.where(wall_sum / length > barrier, np.inf, cost)
         parent = list(range(n))  # Python ints: the loops below index scalars
         if r < rounds:  # threshold merging, cheapest boundaries first
             order = np.argsort(cost)
@@ -249,26 +270,53 @@ def merge_regions(labels: np.ndarray, region_feat: np.ndarray, edge_feat: np.nda
         uniq, inv = np.unique(codes, return_inverse=True)
         length = np.bincount(inv, length[~inside], len(uniq)).astype(np.int64)
         jump_sum = np.bincount(inv, jump_sum[~inside], len(uniq))
+        if wall_sum is not None:
+            wall_sum = np.bincount(inv, wall_sum[~inside], len(uniq))
         a, b = uniq // m, uniq % m
         region = new[region]
         n = m
     return region[labels].astype(np.int32)
 
 
-def motion_mask(flow: np.ndarray, threshold: float) -> np.ndarray:
-    """bool [h, w]: pixels whose flow [h, w, 2] to a later frame departs from the camera's homography by > threshold px."""
+def planar_residual(flow: np.ndarray, planes: int = 4, threshold: float = 1.0, step: int = 8,
+                    min_support: float = 0.08) -> Optional[np.ndarray]:
+    """float32 [h, w]: distance (pixels) of each pixel's flow [h, w, 2] from the best of up to `planes`
+    homographies of the camera's motion, fitted one after another by RANSAC (inlier distance `threshold` px) on
+    a grid of every `step`-th pixel, each on the points the ones before left over; a homography must hold at
+    least `min_support` of the grid. None when not even one is found.
+
+    A homography is the camera's motion exactly for a plane (or a pure rotation): a room's walls, floor and
+    furniture faces are each one, so the residual left is the movers' plus the parallax of what is not planar."""
     h, w = flow.shape[:2]
-    ys, xs = np.mgrid[0:h:8, 0:w:8]
+    ys, xs = np.mgrid[step // 2:h:step, step // 2:w:step]
     src = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float32)
     dst = src + flow[ys.ravel(), xs.ravel()]
-    H, _ = cv2.findHomography(src, dst, cv2.RANSAC, 1.0)
-    if H is None:
-        return np.zeros((h, w), bool)
-    gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
-    pts = np.stack([gx, gy], -1).reshape(-1, 1, 2)
-    pred = cv2.perspectiveTransform(pts, H).reshape(h, w, 2)
-    residual = np.linalg.norm(np.stack([gx, gy], -1) + flow - pred, axis=-1)
-    return residual > threshold
+    left = np.ones(len(src), bool)
+    gy, gx = _pixel_grid(h, w)
+    at = np.dstack([gx + flow[..., 0], gy + flow[..., 1]])
+    pts = np.dstack([gx, gy]).reshape(-1, 1, 2)
+    best = None
+    for _ in range(planes):
+        if left.sum() < max(8, min_support * len(src)):
+            break
+        H, inl = cv2.findHomography(src[left], dst[left], cv2.USAC_FAST, threshold)
+        if H is None or inl is None or inl.sum() < max(8, min_support * len(src)):
+            break
+        idx = np.flatnonzero(left)
+        left[idx[inl.ravel() > 0]] = False
+        d = at - cv2.perspectiveTransform(pts, H).reshape(h, w, 2)
+        r = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
+        best = r if best is None else np.minimum(best, r)
+    return best
+
+
+def motion_mask(flow: np.ndarray, threshold: float, planes: int = 4, relative: float = 0.0) -> np.ndarray:
+    """bool [h, w]: pixels whose flow [h, w, 2] departs from the camera's planar motion (`planar_residual`) by more
+    than `threshold` px, or `relative` times the frame's median residual when that is larger."""
+    res = planar_residual(flow, planes)
+    if res is None:
+        return np.zeros(flow.shape[:2], bool)
+    return res > max(threshold, relative * float(np.median(res)))
 
 
 def rigid_motion_residual(flow: np.ndarray, depth: np.ndarray, K: np.ndarray,
@@ -314,15 +362,24 @@ def moving_regions(labels: np.ndarray, moving_px: np.ndarray, share: float) -> n
     return frac > share
 
 
-def merge_moving(labels: np.ndarray, moving: np.ndarray, geo: np.ndarray, max_jump: float) -> np.ndarray:
+def merge_moving(labels: np.ndarray, moving: np.ndarray, geo: Optional[np.ndarray], max_jump: float,
+                 flow: Optional[np.ndarray] = None, max_flow: float = np.inf) -> np.ndarray:
     """Merge adjacent moving regions (moving: bool [n] per label of `labels` int [h, w], labels 0..n-1) whose
-    boundary has a mean jump of `geo` [h, w, 1] (log-depth in colour units) under `max_jump`."""
+    boundary has a mean jump of `geo` [h, w, 1] (log-depth in colour units) under `max_jump` (no depth: None),
+    and, with `flow` [h, w, 2], whose mean flows differ by less than `max_flow` px (two walkers stay two)."""
     n = int(labels.max()) + 1
     if moving.sum() < 2:
         return labels
+    if geo is None:
+        geo = np.zeros(labels.shape + (1,), np.float32)
     a, b, _, jump = _boundaries(labels, _jumps(geo), n)
     parent = list(range(n))
     pick = moving[a] & moving[b] & (jump < max_jump)
+    if flow is not None:
+        flat = labels.ravel()
+        count = np.maximum(np.bincount(flat, minlength=n), 1)
+        mean = np.stack([np.bincount(flat, flow[..., c].ravel(), n) / count for c in range(2)], 1)
+        pick &= np.linalg.norm(mean[a] - mean[b], axis=1) < max_flow
     for ai, bi in zip(a[pick].tolist(), b[pick].tolist()):
         ra, rb = _find(parent, ai), _find(parent, bi)
         if ra != rb:
@@ -361,8 +418,9 @@ class GraphSegmenter:
 
     def segment(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None,
                 index: int = 0) -> tuple[np.ndarray, Optional[np.ndarray]]:
-        """(labels int32 [H, W] 0..n-1, float [n] share of each region's pixels seen moving, None without a
-        motion cue) for rgb uint8 [H, W, 3] (+ depth float32 [H, W] metres)."""
+        """(labels int32 [H, W]: regions 0..n-1 and -1 for the background (module docstring, 5), float [n] share
+        of each region's pixels seen moving, None without a motion cue) for rgb uint8 [H, W, 3] (+ depth float32
+        [H, W] metres)."""
         H, W = rgb.shape[:2]
         s = min(1.0, self.p.long_side / max(H, W))
         w, h = max(1, round(W * s)), max(1, round(H * s))
@@ -376,26 +434,15 @@ class GraphSegmenter:
             filled = _fill_holes(dsmall)
             if filled is not None:
                 geo = (np.log(np.maximum(filled, 1e-3)) * self.p.depth_scale)[..., None]
+        mv, flow, res_feat = self._motion(small, dsmall, index, W, H)
         feat = lab if geo is None else np.dstack([lab, geo])
+        if res_feat is not None:  # the motion residual cuts regions where colour (and depth) cannot
+            feat = np.dstack([feat, res_feat])
         labels = self._initial(feat)
         moving = None
-        mv = None
-        if self.next_frame is not None:
-            nxt = self.next_frame(index)
-            if nxt is not None:
-                g0 = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
-                g1 = cv2.cvtColor(cv2.resize(nxt, (w, h), interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY)
-                if self.K is not None and dsmall is not None:
-                    Ks = self.K.copy()
-                    Ks[0] *= w / W
-                    Ks[1] *= h / H
-                    res = rigid_motion_residual(self._rigid_flow(g0, g1), dsmall, Ks)
-                    mv = None if res is None else res > self.p.motion_threshold
-                else:
-                    mv = motion_mask(self._homography_flow(g0, g1), self.p.motion_threshold)
-            if mv is not None:
-                labels = _relabel(labels)[0]
-                moving = moving_regions(labels, mv, self.p.motion_share)
+        if mv is not None:
+            labels = _relabel(labels)[0]
+            moving = moving_regions(labels, mv, self.p.motion_share)
         lab_s = cv2.GaussianBlur(lab, (0, 0), 1.0)
         if geo is None:
             region_feat = edge_feat = lab_s * self.p.colour_weight
@@ -405,29 +452,69 @@ class GraphSegmenter:
             region_feat = np.dstack([colour, _normals(filled) * self.p.normal_scale])
             edge_feat = np.dstack([cv2.GaussianBlur(geo, (0, 0), 1.0)[..., None], colour])
         merged = merge_regions(labels, region_feat, edge_feat, self.p.merge_threshold,
-                               int(self.p.min_area * w * h), moving)
-        if mv is not None and geo is not None:
-            merged = merge_moving(merged, moving_regions(merged, mv, self.p.motion_share),
-                                  cv2.GaussianBlur(geo, (0, 0), 1.0)[..., None], self.p.motion_depth_jump)
+                               int(self.p.min_area * w * h), moving, barrier_feat=geo, barrier=self.p.depth_edge)
+        if mv is not None:
+            blur = None if geo is None else cv2.GaussianBlur(geo, (0, 0), 1.0)[..., None]
+            merged = merge_moving(merged, moving_regions(merged, mv, self.p.motion_share), blur,
+                                  self.p.motion_depth_jump if blur is not None else np.inf,
+                                  flow, self.p.comoving_flow)
+        n = int(merged.max()) + 1
+        area = np.bincount(merged.ravel(), minlength=n)
         share = None
         if mv is not None:
-            n = int(merged.max()) + 1
-            share = np.bincount(merged.ravel(), mv.ravel(), n) / np.maximum(np.bincount(merged.ravel(), minlength=n), 1)
+            share = np.bincount(merged.ravel(), mv.ravel(), n) / np.maximum(area, 1)
+        # the background: still regions too large to be one object (a wall, or a room colour cannot split)
+        background = area > self.p.max_share * merged.size
+        if share is not None:
+            background &= share <= self.p.motion_share
+        keep = ~background
+        lut = np.where(keep, np.cumsum(keep), 0).astype(np.int32)  # 1..m for objects, 0 for the background
+        out = lut[merged]
+        if share is not None:
+            share = share[keep]
         if s < 1:
-            merged = cv2.resize(merged.astype(np.uint16), (W, H), interpolation=cv2.INTER_NEAREST).astype(np.int32)
-        return merged, share
+            out = cv2.resize(out.astype(np.uint16), (W, H), interpolation=cv2.INTER_NEAREST).astype(np.int32)
+        return out - 1, share
+
+    def _motion(self, small: np.ndarray, dsmall: Optional[np.ndarray], index: int, W: int, H: int):
+        """(moving pixels bool [h, w], flow [h, w, 2] of the homography cue, its residual as a feature [h, w, 1])
+        at the working size; Nones where there is no cue (no next frame) or a part does not apply."""
+        if self.next_frame is None:
+            return None, None, None
+        nxt = self.next_frame(index)
+        if nxt is None:
+            return None, None, None
+        h, w = small.shape[:2]
+        g0 = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
+        g1 = cv2.cvtColor(cv2.resize(nxt, (w, h), interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY)
+        if self.K is not None and dsmall is not None:
+            Ks = self.K.copy()
+            Ks[0] *= w / W
+            Ks[1] *= h / H
+            res = rigid_motion_residual(self._rigid_flow(g0, g1), dsmall, Ks)
+            return (None if res is None else res > self.p.motion_threshold), None, None
+        flow = self._homography_flow(g0, g1)
+        res = planar_residual(flow, self.p.planes, self.p.plane_threshold)
+        if res is None:
+            return None, None, None
+        # relative to the parallax that no plane explains (the median pixel: the static scene's)
+        thr = max(self.p.mono_threshold, self.p.mono_relative * float(np.median(res)))
+        feat = (np.minimum(res / thr, 2.0) * self.p.motion_scale)[..., None]
+        return res > thr, flow, feat
 
     def __call__(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0) -> list[Instance]:
         labels, share = self.segment(rgb, depth, index)
-        present = np.flatnonzero(np.bincount(labels.ravel()))
+        present = np.flatnonzero(np.bincount(labels.ravel() + 1)[1:])
         return [Instance(labels == k, moving=0.0 if share is None else float(share[k])) for k in present.tolist()]
 
     def packed(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0) -> Packed:
-        """pack(self(rgb, depth, index)) without a mask per region: the label map renumbered from 1."""
+        """pack(self(rgb, depth, index)) without a mask per region: the label map renumbered from 1 (0: the
+        background)."""
         labels, share = self.segment(rgb, depth, index)
-        counts = np.bincount(labels.ravel())
+        counts = np.bincount(labels.ravel() + 1)
+        counts[0] = 0
         present = np.flatnonzero(counts)  # a region may vanish in the upsampling
         lut = np.zeros(len(counts), np.uint16)
         lut[present] = np.arange(1, len(present) + 1)
-        moving = [0.0] * len(present) if share is None else share[present].astype(float).tolist()
-        return Packed(lut[labels], [UNKNOWN] * len(present), [1.0] * len(present), moving)
+        moving = [0.0] * len(present) if share is None else share[present - 1].astype(float).tolist()
+        return Packed(lut[labels + 1], [UNKNOWN] * len(present), [1.0] * len(present), moving)
