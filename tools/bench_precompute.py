@@ -164,6 +164,7 @@ def main() -> int:
     ap.add_argument("--embedder", nargs="+", default=["histogram"], choices=("histogram", "mobilenet"),
                     help="appearance embedders to run each variant with (precompute.embedder)")
     ap.add_argument("--no-depth-diagnostic", action="store_true", help="skip the ground-truth-depth variant")
+    ap.add_argument("--baseline", action="store_true", help="also the monocular path without a motion cue (motion=off)")
     ap.add_argument("--no-person", action="store_true", help="precompute.person=off (no mediapipe channel)")
     ap.add_argument("--table", action="store_true", help="print markdown rows per world, variant and class")
     ap.add_argument("--onnx-model", type=Path, help="also time precompute.segmenter=onnx on this YOLOv8-seg model")
@@ -182,7 +183,9 @@ def main() -> int:
     if args.onnx_shaped:
         onnx_models.append(("onnx, yolov8n-seg shapes", shaped_yolo_model(Path(tempfile.mkdtemp()) / "shaped.onnx")))
     # (depth given to the segmenter): the monocular default first, ground-truth depth as a diagnostic
-    variants = {"mono": False} if args.no_depth_diagnostic else {"mono": False, "GT depth": True}
+    variants = {"mono": (False, "auto")} if args.no_depth_diagnostic else {"mono": (False, "auto"), "GT depth": (True, "auto")}
+    if args.baseline:
+        variants["mono, motion off (the old default)"] = (False, "off")
     rows: list[dict] = []
     for root in args.scenes:
         frames = list(load(root, args.frames))
@@ -204,9 +207,9 @@ def main() -> int:
             print(f"  {name:24s} segment {median_ms(lambda f: pack(seg(f[0]), f[0].shape[:2]), frames):6.1f} ms/frame")
         source = types.SimpleNamespace(count=len(frames), intrinsics=types.SimpleNamespace(K=K),
                                        rgb=lambda i: frames[i][0])
-        for variant, use_depth in variants.items():
+        for variant, (use_depth, motion) in variants.items():
             for embedder in args.embedder:
-                cfg = PrecomputeConfig(embedder=embedder, person="off" if args.no_person else "auto")
+                cfg = PrecomputeConfig(embedder=embedder, person="off" if args.no_person else "auto", motion=motion)
                 seg = make_segmenter(cfg, source, depth_kind="dataset" if use_depth else "none")
                 emb = make_embedder(cfg)
                 assoc = Associator(AssociationParams(tau_sim=cfg.tau_sim, iou_weight=cfg.iou_weight,
@@ -229,7 +232,7 @@ def main() -> int:
                 classes = {int(k): assoc.tracks[int(k)].cls for k in np.unique(np.concatenate([np.unique(q) for q in preds])) if k}
                 per = evaluate(preds, [f[2] for f in frames], movers)
                 label = variant if len(args.embedder) == 1 else f"{variant}, {embedder}"
-                print(f"  {label:16s} segment {1000 * np.median(t_seg):6.1f} ms/frame  embed {1000 * np.median(t_emb):5.1f}  "
+                print(f"  {label:36s} segment {1000 * np.median(t_seg):6.1f} ms/frame  embed {1000 * np.median(t_emb):5.1f}  "
                       f"associate {1000 * np.median(t_assoc):5.1f}  objects {len(classes)} "
                       f"(person {sum(c == 'person' for c in classes.values())})", flush=True)
                 for o, r in per.items():

@@ -64,7 +64,7 @@ class GraphParams:
     mono_threshold: float = 1.5   # px at the working size: smallest residual that marks a pixel as moving
     mono_relative: float = 2.5    # ... or this many times the frame's median residual, when larger (parallax)
     motion_scale: float = 12.0    # residual / threshold (clipped to 2) -> colour units in the graph segmentation
-    comoving_flow: float = 2.0    # px at the working size: adjacent moving regions with closer mean flows merge
+    comoving_flow: float = 3.0    # px at the working size: adjacent moving regions with closer mean flows merge
     depth_edge: float = 9.0       # mean boundary log-depth jump (colour units: ~8 % step) that forbids a merge
     max_share: float = 0.3        # a still region larger than this share of the image is background
 
@@ -279,14 +279,17 @@ def merge_regions(labels: np.ndarray, region_feat: np.ndarray, edge_feat: np.nda
 
 
 def planar_residual(flow: np.ndarray, planes: int = 4, threshold: float = 1.0, step: int = 8,
-                    min_support: float = 0.08) -> Optional[np.ndarray]:
+                    min_support: float = 0.15) -> Optional[np.ndarray]:
     """float32 [h, w]: distance (pixels) of each pixel's flow [h, w, 2] from the best of up to `planes`
     homographies of the camera's motion, fitted one after another by RANSAC (inlier distance `threshold` px) on
     a grid of every `step`-th pixel, each on the points the ones before left over; a homography must hold at
     least `min_support` of the grid. None when not even one is found.
 
     A homography is the camera's motion exactly for a plane (or a pure rotation): a room's walls, floor and
-    furniture faces are each one, so the residual left is the movers' plus the parallax of what is not planar."""
+    furniture faces are each one, so the residual left is the movers' plus the parallax of what is not planar.
+    A mover that is itself planar and large (a walker seen side-on, a pushed box's face) would be explained by a
+    homography of its own, as a static plane at another depth would (from two frames the two cannot be told
+    apart): `min_support` keeps planes to what is larger than such a mover."""
     h, w = flow.shape[:2]
     ys, xs = np.mgrid[step // 2:h:step, step // 2:w:step]
     src = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float32)
@@ -441,6 +444,10 @@ class GraphSegmenter:
         labels = self._initial(feat)
         moving = None
         if mv is not None:
+            if flow is not None:  # monocular: cut every region along the (opened) moving pixels' outline
+                hard = cv2.morphologyEx((mv > self.p.motion_share).astype(np.uint8), cv2.MORPH_OPEN,
+                                        cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+                labels = labels.astype(np.int64) * 2 + hard  # (a label's pieces need not be connected)
             labels = _relabel(labels)[0]
             moving = moving_regions(labels, mv, self.p.motion_share)
         lab_s = cv2.GaussianBlur(lab, (0, 0), 1.0)
@@ -499,8 +506,9 @@ class GraphSegmenter:
             return None, None, None
         # relative to the parallax that no plane explains (the median pixel: the static scene's)
         thr = max(self.p.mono_threshold, self.p.mono_relative * float(np.median(res)))
-        feat = (np.minimum(res / thr, 2.0) * self.p.motion_scale)[..., None]
-        return res > thr, flow, feat
+        soft = np.minimum(res / thr, 2.0)
+        # a region moves when its mean residual passes the threshold: half of this soft share (2 = twice it)
+        return 0.5 * soft, flow, (soft * self.p.motion_scale)[..., None]
 
     def __call__(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0) -> list[Instance]:
         labels, share = self.segment(rgb, depth, index)
