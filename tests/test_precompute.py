@@ -58,7 +58,11 @@ def test_default_segmenter_runs_end_to_end_on_a_plain_video(tmp_path, video):
     labels = sorted((out / "labels").iterdir())
     assert len(labels) == 12 and not (out / "depth").exists()  # no depth input, no depth model: none
     maps = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in labels]
-    assert all(m.dtype == np.uint16 and (m > 0).all() for m in maps)
+    assert all(m.dtype == np.uint16 for m in maps)
+    # the moving disc (conftest.textured_frame) is an object, never the background (id 0, precompute.max_share)
+    yy, xx = np.mgrid[0:240, 0:320]
+    on_disc = [(m[(xx - (20 + 5 * i)) ** 2 + (yy - 120) ** 2 < 14 ** 2] > 0).mean() for i, m in enumerate(maps)]
+    assert sum(v > 0.9 for v in on_disc) >= 10, on_disc
     objects = json.loads((out / "objects.json").read_text())
     assert all(v["class"] == "unknown" and v["first_frame"] <= v["last_frame"] for v in objects.values())
     manifest = json.loads((out / "manifest.json").read_text())

@@ -61,7 +61,12 @@ def make_segmenter(cfg: PrecomputeConfig, frames: FrameSet, threads: int = 1, de
 
         def next_frame(index: int) -> Optional[np.ndarray]:
             j = index + gap if index + gap < frames.count else index - gap  # the last frames look back
-            return read_rgb(j) if j >= 0 else None
+            if j < 0:
+                return None
+            try:
+                return read_rgb(j)
+            except (cv2.error, OSError, DlreconError):  # an unreadable frame is reported by its own task
+                return None
     graph = GraphSegmenter(params, next_frame, frames.intrinsics.K if motion == "rigid" else None)
     if cfg.segmenter == "person":
         from dlrecon.semantics.person import PersonSegmenter
