@@ -65,7 +65,7 @@ class PrecomputeConfig:
     # --- not in the paper: the monocular motion cue, the background and the person channel
     motion_gap: int = param(2, min=1)            # homography cue: frames between the two of the flow (the mover's signal grows with it)
     max_share: float = param(0.3, min=0.0, max=1.0)  # a still region larger than this share of the image is background (id 0), never an object
-    person: str = param("auto", choices=("auto", "off"))  # graph segmenter: a "person" channel from mediapipe's bundled selfie model when it imports (auto), else none
+    person: str = param("off", choices=("auto", "off"))  # graph segmenter: a "person" channel from mediapipe's bundled selfie model when it imports (auto); off by default: on the generator's walkers it fires in 70-76 % of frames and the flickering class cost the walker its id (walk s7 with depth: dominant id 1.00 -> 0.40)
     depth: str = param("auto", choices=("auto", "dataset", "onnx", "none"))
     depth_model: Optional[str] = None            # model file for depth=onnx (RGB [1,3,H,W] in [0,1] -> metres)
     workers: int = param(0, min=0)               # worker processes; 0 = by cores and memory

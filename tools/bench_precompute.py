@@ -3,7 +3,7 @@ against generator ground truth; then the same with ground-truth depth (a diagnos
 embedding and association at the scene's resolution (640x480 for the timing target).
 
     python tools/bench_precompute.py SCENE [SCENE ...] [--frames 60] [--embedder histogram mobilenet]
-        [--onnx-model MODEL.onnx] [--onnx-shaped] [--stage] [--no-person] [--table]
+        [--onnx-model MODEL.onnx] [--onnx-shaped] [--stage] [--person] [--baseline] [--table]
 
 Per moving or moved object (objects.json motion != static), over the frames where it is visible (at least 0.1 %
 of the image):
@@ -14,8 +14,8 @@ of the image):
 - "static leak": the mean over frames of the share of the static scene's pixels that the ids holding the mover
   (its best-matching id, and any id whose pixels are mostly the mover's) hold, and the share of frames where
   that exceeds 5 % (the target: a label that holds a mover holds no more than 5 % of the static scene).
-Variants: "mono" = the stage's default without depth (homography motion cue, person channel when mediapipe
-imports); "GT depth" = the default with the scene's depth (rigid cue), a diagnostic. The world is scene.json's
+Variants: "mono" = the stage's default without depth (homography motion cue; --person adds the mediapipe
+person channel); --baseline adds the monocular path without a motion cue (the old default); "GT depth" = the default with the scene's depth (rigid cue), a diagnostic. The world is scene.json's
 `world` (else "room"). --table prints markdown rows per world, variant and class, averaged over objects.
 """
 
@@ -165,7 +165,7 @@ def main() -> int:
                     help="appearance embedders to run each variant with (precompute.embedder)")
     ap.add_argument("--no-depth-diagnostic", action="store_true", help="skip the ground-truth-depth variant")
     ap.add_argument("--baseline", action="store_true", help="also the monocular path without a motion cue (motion=off)")
-    ap.add_argument("--no-person", action="store_true", help="precompute.person=off (no mediapipe channel)")
+    ap.add_argument("--person", action="store_true", help="precompute.person=auto (the mediapipe channel, when it imports)")
     ap.add_argument("--table", action="store_true", help="print markdown rows per world, variant and class")
     ap.add_argument("--onnx-model", type=Path, help="also time precompute.segmenter=onnx on this YOLOv8-seg model")
     ap.add_argument("--stage", action="store_true",
@@ -209,7 +209,7 @@ def main() -> int:
                                        rgb=lambda i: frames[i][0])
         for variant, (use_depth, motion) in variants.items():
             for embedder in args.embedder:
-                cfg = PrecomputeConfig(embedder=embedder, person="off" if args.no_person else "auto", motion=motion)
+                cfg = PrecomputeConfig(embedder=embedder, person="auto" if args.person else "off", motion=motion)
                 seg = make_segmenter(cfg, source, depth_kind="dataset" if use_depth else "none")
                 emb = make_embedder(cfg)
                 assoc = Associator(AssociationParams(tau_sim=cfg.tau_sim, iou_weight=cfg.iou_weight,

@@ -6,8 +6,10 @@ opencv-contrib's cv2, whose ximgproc the default segmenter needs), beside absl-p
 and matplotlib. Each connected person blob becomes an instance of class "person" (only the model says so); the
 base segmenter's regions keep what the persons leave, class "unknown".
 
-`precompute.segmenter=person` needs it; the default graph segmenter adds the channel when it imports
-(`precompute.person=auto`, `person_channel`) and runs without it, after one warning, when it does not.
+`precompute.segmenter=person` needs it; with `precompute.person=auto` the graph segmenter adds the channel
+when it imports (`person_channel`) and runs without it, after one warning, when it does not. Not the default:
+on the generator's rendered walkers the model fires in 70-76 % of the frames, and a class that comes and goes
+costs the walker its id (docs/BENCH_PRECOMPUTE.md).
 """
 
 from __future__ import annotations
