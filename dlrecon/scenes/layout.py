@@ -15,6 +15,8 @@ from dlrecon.scenes import textures as tx
 from dlrecon.scenes.shapes import Box, Ellipsoid, RoomShell, rot_y, rot_z
 
 PRESETS = ("walk", "moved_box", "crowd", "static")
+PATHS = ("arc", "handheld", "walk", "fast")  # camera path presets; "arc" is the original path
+WORLDS = ("room", "hall")  # "room": the original textured room; "hall": see dlrecon/scenes/hall.py
 ROOM_LO = np.array([-3.5, -3.0, 0.0])
 ROOM_HI = np.array([3.5, 3.0, 2.7])
 LIGHT_POS = np.array([0.3, 0.2, 2.55])  # point light under the ceiling, metres
@@ -147,6 +149,56 @@ def camera_pose(s: float) -> np.ndarray:
     return look_at(pos, target)
 
 
+def _rot_axis(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues rotation [3, 3] about a unit axis by angle radians."""
+    k = np.asarray(axis, float)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
+
+
+def _shake(t: float, seed: int, amp: float, freqs=(0.7, 1.3, 2.1, 3.4)) -> np.ndarray:
+    """A smooth pseudo-random signal [3] in [-amp, amp] at time t seconds: sums of sines with seeded phases."""
+    phases = np.random.default_rng([seed, 11]).uniform(0, 2 * np.pi, (3, len(freqs)))
+    w = np.array([1.0, 0.6, 0.35, 0.2])[: len(freqs)]
+    return amp * (w[None] * np.sin(2 * np.pi * np.asarray(freqs)[None] * t + phases)).sum(1) / w.sum()
+
+
+def path_pose(path: str, s: float, t: float, seed: int) -> np.ndarray:
+    """Camera-to-world pose of a path preset at normalised time s in [0, 1] and t seconds.
+
+    handheld: the arc plus hand shake (position +-1.2 cm, rotation +-1.2 degrees, 0.7-3.4 Hz).
+    walk: the arc walked on foot: 1.8 steps/s with 3 cm of vertical bob, 2 cm of sway, 2.5 degrees of yaw sway.
+    fast: a 150 degree arc (5.9 m) covered in bursts (speed 0.15x to 1.85x its mean), with the view
+        swinging +-40 degrees in yaw (2.4 s period, up to 105 deg/s) and +-10 degrees in pitch.
+    """
+    if path == "handheld":
+        pose = camera_pose(s)
+        pose[:3, 3] += _shake(t, seed, 0.012)
+        rv = np.deg2rad(_shake(t + 17.0, seed + 1, 1.2))
+        pose[:3, :3] = pose[:3, :3] @ _rot_axis(rv / (np.linalg.norm(rv) + 1e-12), float(np.linalg.norm(rv)))
+        return pose
+    if path == "walk":
+        pose = camera_pose(s)
+        phase = 2 * np.pi * 1.8 * t  # one step per half period of the bob
+        right, fwd = pose[:3, 0], pose[:3, 2]
+        pose[:3, 3] += np.array([0, 0, 0.03 * (np.abs(np.sin(phase / 2)) - 0.5)]) + 0.02 * np.sin(phase / 4) * right
+        pose[:3, :3] = _rot_axis(np.array([0.0, 0.0, 1.0]), np.deg2rad(2.5) * np.sin(phase / 4 + 0.5)) @ pose[:3, :3]
+        return pose
+    if path == "fast":
+        n = 4.0  # bursts over the sequence
+        u = s + 0.85 * np.sin(2 * np.pi * n * s) / (2 * np.pi * n)  # monotonic: du/ds in [0.15, 1.85]
+        ang = np.deg2rad(185.0 + 150.0 * u)
+        pos = np.array([2.3 * np.cos(ang), 2.3 * np.sin(ang), 1.4 + 0.2 * np.sin(2.2 * np.pi * u)])
+        target = np.array([0.3 + 0.4 * np.sin(2 * np.pi * u), 0.3, 0.9])
+        pose = look_at(pos, target)
+        ph = np.random.default_rng([seed, 12]).uniform(0, 2 * np.pi, 2)
+        yaw = np.deg2rad(40.0) * np.sin(2 * np.pi * t / 2.4 + ph[0])
+        pitch = np.deg2rad(10.0) * np.sin(2 * np.pi * t / 3.1 + ph[1])
+        pose[:3, :3] = _rot_axis(np.array([0.0, 0.0, 1.0]), yaw) @ pose[:3, :3] @ _rot_axis(np.array([1.0, 0, 0]), pitch)
+        return pose
+    raise DlreconError(f"unknown camera path {path!r}; choose one of {', '.join(PATHS)}")
+
+
 @dataclass
 class Scene:
     """Everything needed to render frame i; built by `build_scene`."""
@@ -162,12 +214,24 @@ class Scene:
     movers: list  # Walker | CarriedBox
     objects: dict[int, SceneObject]
     light: np.ndarray = field(default_factory=lambda: LIGHT_POS.copy())
+    path: str = "arc"  # one of PATHS
+    path_seed: int = 0  # phases of the handheld shake and of the fast path's turns
+    light_rgb: np.ndarray | None = None  # [3] colour of the light; None: white (the original shading, bit for bit)
+    world: str = "room"
 
     def time(self, i: int) -> float:
         return i / self.fps
 
     def camera(self, i: int) -> np.ndarray:
-        return camera_pose(i / max(self.frames - 1, 1))
+        return self.camera_at(float(i))
+
+    def camera_at(self, f: float) -> np.ndarray:
+        """Camera-to-world pose at a (fractional) frame index f: sub-frame times serve motion blur and
+        rolling shutter."""
+        s = f / max(self.frames - 1, 1)
+        if self.path == "arc":
+            return camera_pose(s)
+        return path_pose(self.path, s, f / self.fps, self.path_seed)
 
     def dynamic_prims(self, i: int) -> list:
         out = []
@@ -175,10 +239,18 @@ class Scene:
             out.extend(m.parts(self.time(i)))
         return out
 
+    def dynamic_prims_at(self, t: float) -> list:
+        """The movers' primitives at time t seconds."""
+        out = []
+        for m in self.movers:
+            out.extend(m.parts(t))
+        return out
 
-def intrinsics(width: int, height: int) -> np.ndarray:
-    """Pinhole K with fx = fy = 0.8 W (64 degree horizontal field of view), centre at the image middle."""
-    f = 0.8 * width
+
+def intrinsics(width: int, height: int, fov_deg: float | None = None) -> np.ndarray:
+    """Pinhole K, square pixels, centre at the image middle. fov_deg: horizontal field of view in degrees;
+    None: fx = fy = 0.8 W (the original camera, 64.0 degrees)."""
+    f = 0.8 * width if fov_deg is None else 0.5 * width / np.tan(np.deg2rad(fov_deg) / 2.0)
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
@@ -251,12 +323,23 @@ def _walker_paths(preset: str, rng) -> list[LoopPath]:
 
 
 def build_scene(preset: str, width: int = 320, height: int = 240, frames: int = 100, fps: float = 15.0,
-                seed: int = 0) -> Scene:
-    """Build the room, its furniture and the preset's moving objects, seeded and deterministic."""
+                seed: int = 0, world: str = "room", path: str = "arc", fov_deg: float | None = None) -> Scene:
+    """Build the world, its furniture and the preset's moving objects, seeded and deterministic.
+
+    world: one of WORLDS; path: one of PATHS; fov_deg: horizontal field of view (None: 64 degrees)."""
     if preset not in PRESETS:
         raise DlreconError(f"unknown scene preset {preset!r}; choose one of {', '.join(PRESETS)}")
     if width < 8 or height < 8 or frames < 1 or fps <= 0:
         raise DlreconError("scene size must be at least 8x8 with >= 1 frame and fps > 0")
+    if path not in PATHS:
+        raise DlreconError(f"unknown camera path {path!r}; choose one of {', '.join(PATHS)}")
+    if world not in WORLDS:
+        raise DlreconError(f"unknown world {world!r}; choose one of {', '.join(WORLDS)}")
+    if fov_deg is not None and not 10.0 <= fov_deg <= 150.0:
+        raise DlreconError(f"field of view must lie in 10..150 degrees, got {fov_deg}")
+    if world != "room":
+        from dlrecon.scenes.hall import build_hall
+        return build_hall(preset, width, height, frames, fps, seed, path, fov_deg)
     rng = np.random.default_rng(seed)
     hue0 = float(rng.random())
     objects: dict[int, SceneObject] = {}
@@ -286,12 +369,13 @@ def build_scene(preset: str, width: int = 320, height: int = 240, frames: int = 
 
     movers = []
     duration = frames / fps
-    for path in _walker_paths(preset, rng):
+    for loop in _walker_paths(preset, rng):
         oid = add("person", "moving")
-        movers.append(Walker(oid, path, rng, hue_of(oid), height=float(rng.uniform(0.93, 1.07))))
+        movers.append(Walker(oid, loop, rng, hue_of(oid), height=float(rng.uniform(0.93, 1.07))))
     if preset == "moved_box":
         oid = add("box", "moved")
         movers.append(CarriedBox(oid, rng, hue_of(oid), start=(1.6, 1.75, 0.75 + 0.15), end=(-0.5, 1.9, 0.15),
                                  half=(0.2, 0.15, 0.15), yaw0=0.2, yaw1=-0.6,
                                  t_start=0.3 * duration, t_end=0.62 * duration))
-    return Scene(preset, width, height, frames, fps, seed, intrinsics(width, height), static, movers, objects)
+    return Scene(preset, width, height, frames, fps, seed, intrinsics(width, height, fov_deg), static, movers, objects,
+                 path=path, path_seed=seed)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dlrecon.scenes.layout import Scene
+from dlrecon.scenes.realism import distort_normalized, undistort_normalized
 
 SUB_OFFSETS = np.array([[0.0, 0.0], [-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]], np.float32)
 AMBIENT = 0.35  # share of light that does not depend on the surface normal
@@ -54,13 +55,16 @@ def _screen_rect(corners, K, pose, width, height):
     return v0, v1, u0, u1
 
 
-def trace(prims, origin, dirs, K, pose):
-    """Closest hit over prims. dirs [S, H, W, 3] -> t [S, H, W] (inf = miss), index [S, H, W] (-1 = miss)."""
+def trace(prims, origin, dirs, K, pose, rect=None):
+    """Closest hit over prims. dirs [S, H, W, 3] -> t [S, H, W] (inf = miss), index [S, H, W] (-1 = miss).
+
+    rect: corners -> (v0, v1, u0, u1) slice of dirs that may see the primitive (default: pinhole culling)."""
     S, H, W, _ = dirs.shape
     t_best = np.full((S, H, W), np.inf, np.float32)
     idx = np.full((S, H, W), -1, np.int32)
     for k, prim in enumerate(prims):
-        v0, v1, u0, u1 = _screen_rect(prim.corners(), K, pose, W, H)
+        corners = prim.corners()
+        v0, v1, u0, u1 = _screen_rect(corners, K, pose, W, H) if rect is None else rect(corners)
         if v1 <= v0 or u1 <= u0:
             continue
         sub = dirs[:, v0:v1, u0:u1]
@@ -72,8 +76,9 @@ def trace(prims, origin, dirs, K, pose):
     return t_best, idx
 
 
-def shade(prims, origin, dirs, t, idx, light):
-    """Colour [M, 3] and ids [M] for flat rays dirs [M, 3] with hits t [M], idx [M] (all idx >= 0)."""
+def shade(prims, origin, dirs, t, idx, light, light_rgb=None):
+    """Colour [M, 3] and ids [M] for flat rays dirs [M, 3] with hits t [M], idx [M] (all idx >= 0).
+    light_rgb [3]: the light's colour (None: white)."""
     colour = np.zeros((len(t), 3), np.float32)
     ids = np.zeros(len(t), np.int32)
     order = np.argsort(idx, kind="stable")
@@ -90,19 +95,37 @@ def shade(prims, origin, dirs, t, idx, light):
         to_light /= np.linalg.norm(to_light, axis=1, keepdims=True)
         lambert = np.clip(np.einsum("ij,ij->i", normal, to_light), 0.0, 1.0)
         colour[sel] = albedo * (AMBIENT + DIFFUSE * lambert)[:, None]
+        if light_rgb is not None:
+            colour[sel] *= light_rgb[None].astype(np.float32)
         ids[sel] = oid
     return np.clip(colour, 0.0, 1.0), ids
 
 
-def render_view(scene: Scene, i: int, pose: np.ndarray | None = None) -> View:
-    """Render frame i of the scene (at its own camera pose unless `pose`, camera-to-world 4x4, is given)."""
+def render_view(scene: Scene, i: int, pose: np.ndarray | None = None, effects=None) -> View:
+    """Render frame i of the scene (at its own camera pose unless `pose`, camera-to-world 4x4, is given).
+
+    effects: a realism.CameraEffects; its geometric part (blur, rolling shutter, distortion) is rendered
+    here (then `pose` must be None), its photometric part is the writer's."""
+    if effects is not None and effects.geometric:
+        if pose is not None:
+            raise ValueError("a pose override and geometric camera effects exclude each other")
+        return render_exposure(scene, i, effects)
     pose = scene.camera(i) if pose is None else pose
     H, W = scene.height, scene.width
     origin = pose[:3, 3].astype(np.float64)
     dirs = pixel_rays(scene.K, pose, W, H)
-    dyn = scene.dynamic_prims(i)
-    t_s, i_s = trace(scene.static_prims, origin, dirs, scene.K, pose)
-    t_d, i_d = trace(dyn, origin, dirs, scene.K, pose)
+    col, col_s, t, ids, front = _render_rays(scene, scene.dynamic_prims(i), origin, dirs, pose)
+    depth = np.where(np.isfinite(t[0]), t[0], 0.0).astype(np.float32)
+    return View(rgb=col[1:].mean(axis=0), clean=col_s[1:].mean(axis=0), depth=depth, labels=ids[0].astype(np.uint16),
+                dynamic_cover=front.any(axis=0))
+
+
+def _render_rays(scene: Scene, dyn: list, origin: np.ndarray, dirs: np.ndarray, pose: np.ndarray, rect=None):
+    """Trace and shade rays dirs [S, H, W, 3] from origin: colour and static-only colour [S, H, W, 3],
+    z-depth t [S, H, W] (inf = miss), ids [S, H, W], front [S, H, W] (a mover is hit)."""
+    S, H, W, _ = dirs.shape
+    t_s, i_s = trace(scene.static_prims, origin, dirs, scene.K, pose, rect)
+    t_d, i_d = trace(dyn, origin, dirs, scene.K, pose, rect)
     front = t_d < t_s  # a mover is closer than the static scene
 
     flat_dirs = dirs.reshape(-1, 3)
@@ -111,21 +134,95 @@ def render_view(scene: Scene, i: int, pose: np.ndarray | None = None) -> View:
     ids_s = np.zeros(flat_dirs.shape[0], np.int32)
     sel = np.nonzero(hit_s)[0]
     col_s[sel], ids_s[sel] = shade(scene.static_prims, origin, flat_dirs[sel], t_s.reshape(-1)[sel],
-                                   i_s.reshape(-1)[sel], scene.light)
+                                   i_s.reshape(-1)[sel], scene.light, scene.light_rgb)
     col = col_s.copy()
     ids = ids_s.copy()
     sel = np.nonzero(front.reshape(-1))[0]
     if sel.size:
-        col[sel], ids[sel] = shade(dyn, origin, flat_dirs[sel], t_d.reshape(-1)[sel], i_d.reshape(-1)[sel], scene.light)
+        col[sel], ids[sel] = shade(dyn, origin, flat_dirs[sel], t_d.reshape(-1)[sel], i_d.reshape(-1)[sel], scene.light,
+                                   scene.light_rgb)
+    return (col.reshape(S, H, W, 3), col_s.reshape(S, H, W, 3), np.where(front, t_d, t_s), ids.reshape(S, H, W), front)
 
-    S = dirs.shape[0]
-    col = col.reshape(S, H, W, 3)
-    col_s = col_s.reshape(S, H, W, 3)
-    t = np.where(front, t_d, t_s)[0]
-    depth = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
-    labels = ids.reshape(S, H, W)[0].astype(np.uint16)
-    return View(rgb=col[1:].mean(axis=0), clean=col_s[1:].mean(axis=0), depth=depth, labels=labels,
-                dynamic_cover=front.any(axis=0))
+
+def camera_directions(K: np.ndarray, width: int, height: int, offsets: np.ndarray, dist=None) -> np.ndarray:
+    """Camera-frame ray directions [S, H, W, 3] (z = 1) of pixel positions offset by offsets [S, 2];
+    with dist (k1, k2, p1, p2) the pixels are those of the distorted image."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    x = (u[None] + offsets[:, 0, None, None] - K[0, 2]) / K[0, 0]
+    y = (v[None] + offsets[:, 1, None, None] - K[1, 2]) / K[1, 1]
+    if dist is not None:
+        x, y = undistort_normalized(x, y, dist)
+    return np.stack([x, y, np.ones_like(x)], axis=-1).astype(np.float32)
+
+
+def _lens_rect(corners, K, pose, width, rows, dist, bounds):
+    """Slice (v0, v1, u0, u1) of the row band rows = (r0, r1) that may see a primitive with these corners,
+    for a distorted camera: the normalised bounding box (clipped to the image's, `bounds`) is drawn through
+    the lens along its boundary."""
+    r0, r1 = rows
+    if corners is None:
+        return 0, r1 - r0, 0, width
+    cam = (corners - pose[:3, 3]) @ pose[:3, :3]
+    if np.any(cam[:, 2] < 0.05):
+        return 0, r1 - r0, 0, width
+    x, y = cam[:, 0] / cam[:, 2], cam[:, 1] / cam[:, 2]
+    x0, x1 = max(x.min(), bounds[0]), min(x.max(), bounds[1])
+    y0, y1 = max(y.min(), bounds[2]), min(y.max(), bounds[3])
+    if x0 >= x1 or y0 >= y1:
+        return 0, 0, 0, 0
+    s = np.linspace(0.0, 1.0, 33)
+    bx = np.concatenate([x0 + (x1 - x0) * s, np.full_like(s, x1), x1 - (x1 - x0) * s, np.full_like(s, x0)])
+    by = np.concatenate([np.full_like(s, y0), y0 + (y1 - y0) * s, np.full_like(s, y1), y1 - (y1 - y0) * s])
+    if dist is not None:
+        bx, by = distort_normalized(bx, by, dist)
+    u, v = K[0, 0] * bx + K[0, 2], K[1, 1] * by + K[1, 2]
+    u0, u1 = int(max(0, np.floor(u.min()) - 2)), int(min(width, np.ceil(u.max()) + 3))
+    v0, v1 = int(max(r0, np.floor(v.min()) - 2)), int(min(r1, np.ceil(v.max()) + 3))
+    return v0 - r0, v1 - r0, u0, u1
+
+
+def render_exposure(scene: Scene, i: int, fx) -> View:
+    """Frame i through a camera with motion blur, rolling shutter and lens distortion (realism.CameraEffects).
+
+    Colour: the mean of the colour rays, each at its own instant of the exposure and sub-pixel offset; depth,
+    labels: the centre ray at the middle of the exposure of its row band; dynamic_cover: any ray hits a mover."""
+    H, W = scene.height, scene.width
+    n_col = fx.blur_samples if fx.blur > 0 else 4
+    offsets = np.concatenate([SUB_OFFSETS[:1], SUB_OFFSETS[1 + np.arange(n_col) % 4]]).astype(np.float64)
+    deltas = np.zeros(n_col + 1)  # frames, relative to the frame's instant
+    if fx.blur > 0:
+        deltas[1:] = fx.blur * ((np.arange(n_col) + 0.5) / n_col - 0.5)
+    dist = tuple(fx.distortion) if any(fx.distortion) else None
+    cam = camera_directions(scene.K, W, H, offsets, dist)
+    bounds = (cam[..., 0].min() - 1e-3, cam[..., 0].max() + 1e-3, cam[..., 1].min() - 1e-3, cam[..., 1].max() + 1e-3)
+    n_bands = min(fx.rs_bands, H) if fx.rolling_shutter > 0 else 1
+    edges = np.linspace(0, H, n_bands + 1).round().astype(int)
+
+    rgb = np.zeros((H, W, 3), np.float32)
+    clean = np.zeros((H, W, 3), np.float32)
+    depth = np.zeros((H, W), np.float32)
+    labels = np.zeros((H, W), np.uint16)
+    cover = np.zeros((H, W), bool)
+    for r0, r1 in zip(edges[:-1], edges[1:]):
+        if r1 <= r0:
+            continue
+        tau = fx.rolling_shutter * (0.5 * (r0 + r1) / H - 0.5)  # frames; the middle row is read at the frame's instant
+        for delta in np.unique(deltas):
+            group = np.nonzero(deltas == delta)[0]
+            f = i + tau + delta
+            pose = scene.camera_at(f)
+            dirs = cam[group, r0:r1] @ pose[:3, :3].T.astype(np.float32)
+            rect = lambda c, p=pose, rr=(r0, r1): _lens_rect(c, scene.K, p, W, rr, dist, bounds)  # noqa: E731
+            col, col_s, t, ids, front = _render_rays(scene, scene.dynamic_prims_at(f / scene.fps),
+                                                     pose[:3, 3].astype(np.float64), dirs, pose, rect)
+            colour = group >= 1
+            rgb[r0:r1] += col[colour].sum(0)
+            clean[r0:r1] += col_s[colour].sum(0)
+            cover[r0:r1] |= front.any(0)
+            if group[0] == 0:
+                depth[r0:r1] = np.where(np.isfinite(t[0]), t[0], 0.0)
+                labels[r0:r1] = ids[0].astype(np.uint16)
+    return View(rgb=rgb / n_col, clean=clean / n_col, depth=depth, labels=labels, dynamic_cover=cover)
 
 
 def sensor_noise(seed: int, frame: int, height: int, width: int) -> np.ndarray:
