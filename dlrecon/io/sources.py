@@ -200,6 +200,54 @@ def _read_list(folder: Path, name: str) -> list[tuple[float, Path]]:
     return entries
 
 
+DISTORTION_KEYS = ("k1", "k2", "p1", "p2", "k3")  # OpenCV's radial-tangential model, in calibration.json
+
+
+@dataclass
+class Undistortion:
+    """Undoes calibration.json's lens distortion: remap tables from the undistorted (pinhole) frame to the source.
+
+    The pinhole camera keeps the calibration's K when every undistorted pixel sees inside the source image
+    (barrel distortion), else it is OpenCV's optimal new matrix with no invalid pixels (alpha 0)."""
+
+    coefficients: np.ndarray   # [5] k1 k2 p1 p2 k3
+    intrinsics: Intrinsics     # of the undistorted frames, source resolution
+    map_x: np.ndarray          # [H, W] float32 source column of each undistorted pixel
+    map_y: np.ndarray          # [H, W] float32 source row
+
+    @staticmethod
+    def from_calibration(calib: dict, camera: Intrinsics, where: Path) -> "Optional[Undistortion]":
+        try:
+            coeffs = np.array([float(calib.get(k, 0.0)) for k in DISTORTION_KEYS])
+        except (TypeError, ValueError):
+            raise DlreconError(f"{where}: distortion {', '.join(DISTORTION_KEYS)} must be numbers") from None
+        if not np.all(np.isfinite(coeffs)):
+            raise DlreconError(f"{where}: distortion coefficients must be finite")
+        if not np.any(coeffs):
+            return None
+        size = (camera.width, camera.height)
+        K = camera.K
+        map_x, map_y = cv2.initUndistortRectifyMap(K, coeffs, None, K, size, cv2.CV_32FC1)
+        if not (map_x.min() >= 0 and map_y.min() >= 0 and map_x.max() <= size[0] - 1 and map_y.max() <= size[1] - 1):
+            K, _ = cv2.getOptimalNewCameraMatrix(K, coeffs, size, 0.0, size)
+            map_x, map_y = cv2.initUndistortRectifyMap(camera.K, coeffs, None, K, size, cv2.CV_32FC1)
+        pinhole = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), size[0], size[1],
+                             camera.source)
+        return Undistortion(coeffs, pinhole, map_x, map_y)
+
+    def image(self, img: Optional[np.ndarray]) -> Optional[np.ndarray]:
+        """Colour (frames, clean plates): bilinear."""
+        if img is None:
+            return None
+        return cv2.remap(img, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    def nearest(self, img: Optional[np.ndarray]) -> Optional[np.ndarray]:
+        """Labels and depth: nearest neighbour, so no id or depth is blended across an edge."""
+        if img is None:
+            return None
+        return cv2.remap(img, self.map_x, self.map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+
+
 class TumSource(Source):
     kind = "tum"
 
@@ -229,6 +277,9 @@ class TumSource(Source):
             self._gt = read_trajectory(path / "groundtruth.txt")
         first = read_image_rgb(self.rgb[0][1])
         self.height, self.width = first.shape[:2]
+        self.undistortion = None
+        if self.calibration is not None:
+            self.undistortion = Undistortion.from_calibration(self.calibration, self._calibrated_intrinsics(), calib)
 
     def count(self) -> int:
         return len(self.rgb)
@@ -236,11 +287,18 @@ class TumSource(Source):
     def has_depth(self) -> bool:
         return bool(self.depth_of)
 
+    def _calibrated_intrinsics(self) -> Intrinsics:
+        """calibration.json's camera at the source resolution."""
+        c = self.calibration
+        intr = Intrinsics(float(c["fx"]), float(c["fy"]), float(c["cx"]), float(c["cy"]),
+                          int(c.get("width", self.width)), int(c.get("height", self.height)), "dataset")
+        return intr.scaled(self.width, self.height) if (intr.width, intr.height) != (self.width, self.height) else intr
+
     def intrinsics(self) -> Intrinsics:
+        if self.undistortion is not None:
+            return self.undistortion.intrinsics  # the pinhole camera of the undistorted frames
         if self.calibration is not None:
-            c = self.calibration
-            intr = Intrinsics(float(c["fx"]), float(c["fy"]), float(c["cx"]), float(c["cy"]),
-                              int(c.get("width", self.width)), int(c.get("height", self.height)), "dataset")
+            intr = self._calibrated_intrinsics()
         else:
             name = self.path.resolve().name.lower()
             values = next((v for key, v in TUM_INTRINSICS.items() if key in name),
@@ -282,6 +340,10 @@ class TumSource(Source):
                 cands = [p for p in (clean_dir / f"{stem}.png", clean_dir / f"{stem}.jpg") if p.exists()]
                 if cands:
                     clean = read_image_rgb(cands[0])
+            if self.undistortion is not None:
+                u = self.undistortion
+                rgb, clean = u.image(rgb), u.image(clean)
+                depth, label = u.nearest(depth), u.nearest(label)
             yield SourceFrame(i, stamp, rgb_path.name, rgb, depth, label, clean)
 
 

@@ -49,7 +49,9 @@ class CameraEffects:
 
     @property
     def any(self) -> bool:
-        return self != CameraEffects()
+        """Whether any effect is on (sample and band counts of effects that are off do not count)."""
+        return (self.geometric or self.exposure_drift > 0 or self.wb_drift > 0 or self.vignetting > 0
+                or self.noise > 0 or self.h264_crf is not None)
 
     def check(self) -> "CameraEffects":
         if not (0 <= self.blur <= 1 and 0 <= self.rolling_shutter <= 1):
