@@ -12,7 +12,7 @@ from dlrecon.config import Config
 from dlrecon.io.frames import FrameSet, write_frameset
 from dlrecon.io.sources import open_source
 from dlrecon.scenes import LEVELS, CameraEffects, build_scene, effects_for, render_view, write_scene
-from dlrecon.scenes.layout import ROOM_HI, ROOM_LO
+from dlrecon.scenes.layout import ROOM_HI, ROOM_LO, intrinsics
 from dlrecon.scenes.realism import distort_normalized, distort_pixels, undistort_normalized
 from dlrecon.scenes.render import sensor_noise, to_uint8
 from dlrecon.scenes.writer import camera_images
@@ -101,16 +101,18 @@ def test_clean_plates_aligned_under_all_effects():
 
 
 def test_level2_renders_every_path():
+    base = build_scene("walk", 32, 24, frames=4, fps=15.0, seed=1)
     for path in ("handheld", "walk", "fast"):
-        scene = build_scene("walk", 32, 24, frames=4, fps=15.0, seed=1, path=path)
+        scene = dataclasses.replace(base, path=path)  # the path changes only the camera
         view, rgb, _ = camera_images(scene, 2, LEVEL2)
         assert rgb.shape == (24, 32, 3) and view.labels.min() > 0 and view.depth.min() > 0
 
 
 def test_paths_and_fov():
     n = 60
-    arc = build_scene("static", 32, 24, frames=n)
-    scenes = {p: build_scene("static", 32, 24, frames=n, seed=4, path=p) for p in ("arc", "handheld", "walk", "fast")}
+    arc = build_scene("static", 32, 24, frames=n, seed=4)
+    assert build_scene("static", 32, 24, frames=n, seed=4, path="fast").path == "fast"
+    scenes = {p: dataclasses.replace(arc, path=p) for p in ("arc", "handheld", "walk", "fast")}
     poses = {p: np.stack([s.camera(i) for i in range(n)]) for p, s in scenes.items()}
     np.testing.assert_allclose(poses["arc"], np.stack([arc.camera(i) for i in range(n)]))
     for p, ps in poses.items():
@@ -129,9 +131,9 @@ def test_paths_and_fov():
     assert steps(poses["fast"]).max() > 2.0 * steps(poses["arc"]).max()
     assert 0.003 < np.abs(poses["handheld"][:, :3, 3] - poses["arc"][:, :3, 3]).max() < 0.03
     assert np.ptp(poses["walk"][:, 2, 3] - poses["arc"][:, 2, 3]) > 0.02  # step bob
-    k40 = build_scene("static", 320, 240, frames=2, fov_deg=40.0).K
-    assert 2 * np.degrees(np.arctan(160.0 / k40[0, 0])) == pytest.approx(40.0)
-    assert build_scene("static", 320, 240, frames=2).K[0, 0] == pytest.approx(256.0)  # the original camera
+    k40 = build_scene("static", 32, 24, frames=2, fov_deg=40.0).K
+    assert 2 * np.degrees(np.arctan(16.0 / k40[0, 0])) == pytest.approx(40.0)
+    assert intrinsics(320, 240)[0, 0] == pytest.approx(256.0)  # the original camera
 
 
 def test_ingest_undistorts_frames_depth_and_labels(tmp_path):

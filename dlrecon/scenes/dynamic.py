@@ -4,10 +4,11 @@ File layout:
     {"timestamps": [N floats],
      "objects": {"<id>": {"class", "motion",
                           "frames": [{"aabb": [[xmin, ymin, zmin], [xmax, ymax, zmax]],
-                                      "parts": [{"shape": "ellipsoid" | "box",
+                                      "parts": [{"shape": "ellipsoid" | "box" | "cylinder",
                                                  "T": 4x4 part-to-world (row lists),
                                                  "size": radii | half extents [3], metres}]}]}}}
-A part's volume in its own frame is |q / size|^2 <= 1 (ellipsoid) or |q_k| <= size_k (box).
+A part's volume in its own frame is |q / size|^2 <= 1 (ellipsoid), |q_k| <= size_k (box) or
+hypot(q_x, q_y) <= size_0, |q_z| <= size_2 (cylinder; size = radius, radius, half height).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from dlrecon.errors import DlreconError
-from dlrecon.scenes.shapes import Box, Ellipsoid
+from dlrecon.scenes.shapes import Box, Cylinder, Ellipsoid
 
 
 def _part_record(prim) -> dict:
@@ -29,6 +30,8 @@ def _part_record(prim) -> dict:
         shape, size = "ellipsoid", prim.radii
     elif isinstance(prim, Box):
         shape, size = "box", prim.half
+    elif isinstance(prim, Cylinder):
+        shape, size = "cylinder", prim.size
     else:
         raise TypeError(f"no volume record for {type(prim).__name__}")
     return {"shape": shape, "T": np.round(T, 6).tolist(), "size": np.round(size, 6).tolist()}
@@ -70,6 +73,8 @@ def _inside_part(points: np.ndarray, part: dict, margin: float) -> np.ndarray:
     q = (points - T[:3, 3]) @ T[:3, :3]
     if part["shape"] == "ellipsoid":
         return np.einsum("ij,ij->i", q / size, q / size) <= 1.0
+    if part["shape"] == "cylinder":  # size: radius, radius, half height (local z is the axis)
+        return (np.hypot(q[:, 0], q[:, 1]) <= size[0]) & (np.abs(q[:, 2]) <= size[2])
     return np.all(np.abs(q) <= size, axis=1)
 
 

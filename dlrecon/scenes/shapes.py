@@ -162,3 +162,58 @@ class Ellipsoid:
     def contains(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
         q = (points - self.centre[None]) @ self.rot / (self.radii[None] + margin)
         return np.einsum("ij,ij->i", q, q) <= 1.0
+
+
+@dataclass
+class Cylinder:
+    """Capped cylinder: centre [3], rotation [3, 3] (local-to-world; local z is the axis), radius and
+    half height, metres."""
+
+    centre: np.ndarray
+    rot: np.ndarray
+    radius: float
+    half_height: float
+    obj_id: int
+    texture: Texture
+    uv_offset: float = 0.0
+
+    @property
+    def size(self) -> np.ndarray:
+        return np.array([self.radius, self.radius, self.half_height])
+
+    def corners(self) -> np.ndarray:
+        return _box_corners(self.centre, self.rot, self.size)
+
+    def hit(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        o = (self.rot.T @ (origin - self.centre)).astype(np.float32)
+        d = dirs @ self.rot.astype(np.float32)
+        r, hh = np.float32(self.radius), np.float32(self.half_height)
+        a = d[:, 0] ** 2 + d[:, 1] ** 2
+        b = d[:, 0] * o[0] + d[:, 1] * o[1]
+        c = o[0] ** 2 + o[1] ** 2 - r * r
+        disc = b * b - a * c
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_side = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+            z_side = o[2] + t_side * d[:, 2]
+            side_ok = (disc >= 0) & (a > 1e-12) & (t_side > EPS_T) & (np.abs(z_side) <= hh)
+            t_cap = np.where(d[:, 2] > 0, -hh - o[2], hh - o[2]) / d[:, 2]  # the cap that faces the origin
+            x_cap, y_cap = o[0] + t_cap * d[:, 0], o[1] + t_cap * d[:, 1]
+            cap_ok = (np.abs(d[:, 2]) > 1e-12) & (t_cap > EPS_T) & (x_cap ** 2 + y_cap ** 2 <= r * r)
+        t = np.where(side_ok, t_side, np.inf)
+        return np.where(cap_ok & (t_cap < t), t_cap, t).astype(np.float32)
+
+    def surface(self, points: np.ndarray, dirs: np.ndarray):
+        q = (points - self.centre[None]) @ self.rot
+        on_cap = np.abs(np.abs(q[:, 2]) - self.half_height) < 1e-3 * max(1.0, self.half_height)
+        on_cap &= q[:, 0] ** 2 + q[:, 1] ** 2 < (self.radius * (1 - 1e-3)) ** 2
+        n_local = np.where(on_cap[:, None], np.stack([0 * q[:, 0], 0 * q[:, 0], np.sign(q[:, 2])], 1),
+                           np.stack([q[:, 0], q[:, 1], 0 * q[:, 0]], 1) / self.radius)
+        normal = n_local @ self.rot.T
+        ang = np.arctan2(q[:, 1], q[:, 0])
+        u = np.where(on_cap, q[:, 0] + self.radius, (ang + np.pi) * self.radius) + self.uv_offset
+        v = np.where(on_cap, q[:, 1] + self.radius, self.half_height - q[:, 2])
+        return normal.astype(np.float32), self.texture.sample(u, v), np.full(len(points), self.obj_id, np.int32)
+
+    def contains(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        q = (points - self.centre[None]) @ self.rot
+        return (q[:, 0] ** 2 + q[:, 1] ** 2 <= (self.radius + margin) ** 2) & (np.abs(q[:, 2]) <= self.half_height + margin)

@@ -206,3 +206,68 @@ def skin(rng, hue: float) -> Texture:
     hair = int(0.09 / TEXEL_M)  # head uv runs from the crown downwards
     img[:hair] = hue_color(hue, 0.5, 0.25) * (0.6 + 0.8 * fractal_noise(rng, hair, n, cells=(8, 3)))[..., None]
     return Texture(np.clip(img, 0, 1).astype(np.float32))
+
+
+# ---- texture families of the second world ("hall"): unlike the room's noisy, hue-per-object look ----
+
+def checker(rng, w_m: float, h_m: float, hue: float, cell_m: float = 0.25) -> Texture:
+    """High-contrast checkerboard (dark / light of one hue) with faint grime."""
+    h, w = size_px(h_m), size_px(w_m)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32) * TEXEL_M
+    odd = ((np.floor(xx / cell_m) + np.floor(yy / cell_m)) % 2)[..., None]
+    dark, light = hue_color(hue, 0.5, 0.12), hue_color(hue, 0.15, 0.92)
+    img = dark * (1 - odd) + light * odd
+    img *= (0.95 + 0.1 * fractal_noise(rng, h, w, cells=(60, 12)))[..., None]
+    return Texture(np.clip(img, 0, 1).astype(np.float32))
+
+
+def stripes(rng, w_m: float, h_m: float, hue: float, period_m: float = 0.16, vertical: bool = True) -> Texture:
+    """Bold regular stripes of two saturated colours (a repeating pattern: flow's aperture problem)."""
+    h, w = size_px(h_m), size_px(w_m)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32) * TEXEL_M
+    band = (((xx if vertical else yy) % period_m) < period_m / 2)[..., None].astype(np.float32)
+    img = hue_color(hue, 0.8, 0.85) * band + hue_color(hue + 0.5, 0.7, 0.25) * (1 - band)
+    img *= (0.97 + 0.06 * fractal_noise(rng, h, w, cells=(40, 8)))[..., None]
+    return Texture(np.clip(img, 0, 1).astype(np.float32))
+
+
+def plain(rng, w_m: float, h_m: float, hue: float, val: float = 0.75) -> Texture:
+    """A nearly plain painted surface: +-3 % slow shading and +-1 % fine noise."""
+    h, w = size_px(h_m), size_px(w_m)
+    slow = fractal_noise(rng, h, w, cells=(200, 90))
+    fine = fractal_noise(rng, h, w, cells=(3, 1.5))
+    img = hue_color(hue, 0.25, val) * (0.97 + 0.06 * slow + 0.02 * (fine - 0.5))[..., None]
+    return Texture(np.clip(img, 0, 1).astype(np.float32))
+
+
+def photo_noise(rng, w_m: float, h_m: float, hue: float, size_m: float | None = None) -> Texture:
+    """Photographic-like clutter: 1/f (pink) noise in colour, tileable (filtered in the Fourier domain)."""
+    h, w = (size_px(h_m), size_px(w_m)) if size_m is None else (size_px(size_m), size_px(size_m))
+    fy = np.fft.fftfreq(h)[:, None]
+    fx = np.fft.fftfreq(w)[None, :]
+    amp = 1.0 / np.maximum(np.hypot(fx, fy), 1.0 / max(h, w))
+    amp[0, 0] = 0.0
+    img = np.empty((h, w, 3), np.float32)
+    shared = rng.normal(size=(h, w))
+    for c in range(3):  # channels share most of their structure, as in real photographs
+        white = 0.8 * shared + 0.6 * rng.normal(size=(h, w))
+        field = np.real(np.fft.ifft2(np.fft.fft2(white) * amp))
+        lo, hi = np.percentile(field, [1, 99])
+        img[..., c] = np.clip((field - lo) / max(hi - lo, 1e-9), 0, 1)
+    tint = hue_color(hue, 0.45, 1.0)
+    return Texture(np.clip(0.1 + 0.85 * img * tint[None, None], 0, 1).astype(np.float32))
+
+
+def marble(rng, w_m: float, h_m: float, hue: float) -> Texture:
+    """Light stone with dark, turbulent veins."""
+    h, w = size_px(h_m), size_px(w_m)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32) * TEXEL_M
+    turb = fractal_noise(rng, h, w, cells=(120, 50, 20, 8))
+    a = float(rng.uniform(0, np.pi))
+    veins = np.abs(np.sin((np.cos(a) * xx + np.sin(a) * yy) * 6.0 + 9.0 * turb)) ** 0.25
+    base = hue_color(hue, 0.12, 0.88)
+    vein = hue_color(hue + 0.05, 0.35, 0.3)
+    mix = (1 - veins)[..., None]
+    img = base * (1 - mix) + vein * mix
+    img *= (0.92 + 0.1 * fractal_noise(rng, h, w, cells=(30, 6)))[..., None]
+    return Texture(np.clip(img, 0, 1).astype(np.float32))
