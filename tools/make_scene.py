@@ -5,23 +5,26 @@
         [--world room|hall] [--path arc|handheld|walk|fast] [--fov DEG] [--realism 0|1|2] [effect flags]
 
 Worlds: room (the original textured room), hall (checkers, stripes, plain, photographic noise and marble
-surfaces, columns, a cart rolling on its own loop in moved_box and crowd, a warm light).
+surfaces, columns, plinths, a cart rolling its own loop in moved_box, a warm light).
 Paths: arc (the original 90 degree arc), handheld (arc + hand shake), walk (arc + step bob and sway),
 fast (150 degree arc in bursts, view swinging +-40 degrees: fast turns, large steps).
 
-Realism levels (each effect flag below overrides its level's value; 0 turns an effect off, and a level-2
-scene with every effect at 0 is the level-0 scene byte for byte):
+Realism levels (each effect flag below overrides its level's value; 0 turns an effect off (--h264-crf -1),
+and a level-2 scene with every effect off is the level-0 scene byte for byte):
   effect              flag                level 0   level 1   level 2
   motion blur         --blur              0         0.5       0.8     exposure / frame interval
   blur instants       --blur-samples      4         4         8
-  rolling shutter     --rolling-shutter   0         0         0.5     readout / frame interval
+  rolling shutter     --rolling-shutter   0         0         0.5     readout / frame interval, top row first
+  shutter row bands   --rs-bands          16        16        24
   exposure drift      --exposure-drift    0         0.15      0.35    stops
   white-balance drift --wb-drift          0         0         0.06    red / blue gain
   vignetting          --vignetting        0         0.2       0.4     light lost in the corners
   lens distortion     --distortion        0,0,0,0   0,0,0,0   -0.12,0.03,0.0006,-0.0004   k1,k2,p1,p2
   noise               --noise             2 (gauss) 3         5       8-bit read noise + shot noise
   H.264 video         --h264-crf          off(mp4v) off       28      x264 CRF of video.mp4; -1 = off
-Distortion goes to calibration.json (k1 k2 p1 p2); ingest undoes it. Details: dlrecon/scenes/realism.py.
+Distortion goes to calibration.json (k1 k2 p1 p2); ingest of the folder undoes it (video.mp4 stays distorted,
+as a phone's video would be). Ground-truth poses are the camera at the middle of the middle row's exposure.
+Details: dlrecon/scenes/realism.py.
 """
 
 from __future__ import annotations
@@ -68,6 +71,7 @@ def main(argv=None) -> int:
     fx.add_argument("--blur", type=float, default=None)
     fx.add_argument("--blur-samples", type=int, default=None)
     fx.add_argument("--rolling-shutter", type=float, default=None)
+    fx.add_argument("--rs-bands", type=int, default=None)
     fx.add_argument("--exposure-drift", type=float, default=None)
     fx.add_argument("--wb-drift", type=float, default=None)
     fx.add_argument("--vignetting", type=float, default=None)
@@ -78,7 +82,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     try:
         effects = effects_for(args.realism, blur=args.blur, blur_samples=args.blur_samples,
-                              rolling_shutter=args.rolling_shutter, exposure_drift=args.exposure_drift,
+                              rolling_shutter=args.rolling_shutter, rs_bands=args.rs_bands, exposure_drift=args.exposure_drift,
                               wb_drift=args.wb_drift, vignetting=args.vignetting, distortion=args.distortion,
                               noise=args.noise, h264_crf=args.h264_crf)
         write_scene(args.out, args.preset, args.width, args.height, args.frames, args.fps, args.seed,
