@@ -104,7 +104,7 @@ def test_level2_renders_every_path():
     base = build_scene("walk", 32, 24, frames=4, fps=15.0, seed=1)
     for path in ("handheld", "walk", "fast"):
         scene = dataclasses.replace(base, path=path)  # the path changes only the camera
-        view, rgb, _ = camera_images(scene, 2, LEVEL2)
+        view, rgb, _ = camera_images(scene, 2, dataclasses.replace(LEVEL2, rs_bands=6))  # fewer bands: quicker
         assert rgb.shape == (24, 32, 3) and view.labels.min() > 0 and view.depth.min() > 0
 
 

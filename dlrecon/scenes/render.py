@@ -144,9 +144,21 @@ def _render_rays(scene: Scene, dyn: list, origin: np.ndarray, dirs: np.ndarray, 
     return (col.reshape(S, H, W, 3), col_s.reshape(S, H, W, 3), np.where(front, t_d, t_s), ids.reshape(S, H, W), front)
 
 
+_DIRECTIONS: dict = {}  # camera_directions of this process, by camera (the lens inverse is iterative)
+
+
 def camera_directions(K: np.ndarray, width: int, height: int, offsets: np.ndarray, dist=None) -> np.ndarray:
     """Camera-frame ray directions [S, H, W, 3] (z = 1) of pixel positions offset by offsets [S, 2];
-    with dist (k1, k2, p1, p2) the pixels are those of the distorted image."""
+    with dist (k1, k2, p1, p2) the pixels are those of the distorted image. Cached: do not modify."""
+    key = (np.asarray(K, np.float64).tobytes(), width, height, np.asarray(offsets, np.float64).tobytes(), dist)
+    if key not in _DIRECTIONS:
+        if len(_DIRECTIONS) > 4:
+            _DIRECTIONS.clear()
+        _DIRECTIONS[key] = _camera_directions(K, width, height, offsets, dist)
+    return _DIRECTIONS[key]
+
+
+def _camera_directions(K, width, height, offsets, dist):
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
     x = (u[None] + offsets[:, 0, None, None] - K[0, 2]) / K[0, 0]
     y = (v[None] + offsets[:, 1, None, None] - K[1, 2]) / K[1, 1]
@@ -155,10 +167,13 @@ def camera_directions(K: np.ndarray, width: int, height: int, offsets: np.ndarra
     return np.stack([x, y, np.ones_like(x)], axis=-1).astype(np.float32)
 
 
+_EDGE = np.linspace(0.0, 1.0, 33)
+
+
 def _lens_rect(corners, K, pose, width, rows, dist, bounds):
     """Slice (v0, v1, u0, u1) of the row band rows = (r0, r1) that may see a primitive with these corners,
-    for a distorted camera: the normalised bounding box (clipped to the image's, `bounds`) is drawn through
-    the lens along its boundary."""
+    for a distorted camera: the normalised bounding box, clipped to the band's rays' (`bounds`: x0, x1, y0, y1),
+    is drawn through the lens along its boundary."""
     r0, r1 = rows
     if corners is None:
         return 0, r1 - r0, 0, width
@@ -170,7 +185,7 @@ def _lens_rect(corners, K, pose, width, rows, dist, bounds):
     y0, y1 = max(y.min(), bounds[2]), min(y.max(), bounds[3])
     if x0 >= x1 or y0 >= y1:
         return 0, 0, 0, 0
-    s = np.linspace(0.0, 1.0, 33)
+    s = _EDGE
     bx = np.concatenate([x0 + (x1 - x0) * s, np.full_like(s, x1), x1 - (x1 - x0) * s, np.full_like(s, x0)])
     by = np.concatenate([np.full_like(s, y0), y0 + (y1 - y0) * s, np.full_like(s, y1), y1 - (y1 - y0) * s])
     if dist is not None:
@@ -194,7 +209,6 @@ def render_exposure(scene: Scene, i: int, fx) -> View:
         deltas[1:] = fx.blur * ((np.arange(n_col) + 0.5) / n_col - 0.5)
     dist = tuple(fx.distortion) if any(fx.distortion) else None
     cam = camera_directions(scene.K, W, H, offsets, dist)
-    bounds = (cam[..., 0].min() - 1e-3, cam[..., 0].max() + 1e-3, cam[..., 1].min() - 1e-3, cam[..., 1].max() + 1e-3)
     n_bands = min(fx.rs_bands, H) if fx.rolling_shutter > 0 else 1
     edges = np.linspace(0, H, n_bands + 1).round().astype(int)
 
@@ -207,6 +221,9 @@ def render_exposure(scene: Scene, i: int, fx) -> View:
         if r1 <= r0:
             continue
         tau = fx.rolling_shutter * (0.5 * (r0 + r1) / H - 0.5)  # frames; the middle row is read at the frame's instant
+        band = cam[:, r0:r1]
+        bounds = (band[..., 0].min() - 1e-3, band[..., 0].max() + 1e-3, band[..., 1].min() - 1e-3,
+                  band[..., 1].max() + 1e-3)
         for delta in np.unique(deltas):
             group = np.nonzero(deltas == delta)[0]
             f = i + tau + delta
