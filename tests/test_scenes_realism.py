@@ -11,10 +11,12 @@ import pytest
 from dlrecon.config import Config
 from dlrecon.io.frames import FrameSet, write_frameset
 from dlrecon.io.sources import open_source
-from dlrecon.scenes import LEVELS, CameraEffects, build_scene, effects_for, render_view, write_scene
+from dlrecon.scenes import (LEVELS, CameraEffects, build_scene, effects_for, points_inside_dynamic, render_view,
+                            write_scene)
+from dlrecon.scenes.dynamic import dynamic_records
 from dlrecon.scenes.layout import ROOM_HI, ROOM_LO, intrinsics
 from dlrecon.scenes.realism import distort_normalized, distort_pixels, undistort_normalized
-from dlrecon.scenes.render import sensor_noise, to_uint8
+from dlrecon.scenes.render import SUB_OFFSETS, _render_rays, camera_directions, sensor_noise, to_uint8
 from dlrecon.scenes.writer import camera_images
 
 LEVEL2 = LEVELS[2]
@@ -149,6 +151,16 @@ def test_ingest_undistorts_frames_depth_and_labels(tmp_path):
     fs = FrameSet(tmp_path / "ing")
     k = fs.intrinsics
     np.testing.assert_allclose(k.K, scene.K)  # barrel distortion: the pinhole frames keep the calibration's K
+    # known 3D points (ground-truth depth of the lens-free camera) land, through the generator's lens, where
+    # ingest's undistortion samples the source for the pixel the ingested intrinsics project them to
+    gt = render_view(scene, 1)
+    v, u = np.mgrid[0:H:5, 0:W:5].astype(float)
+    d = gt.depth[::5, ::5].astype(float)
+    X = np.stack([(u - k.cx) / k.fx * d, (v - k.cy) / k.fy * d, d], -1).reshape(-1, 3)  # camera frame, metres
+    p = np.stack([k.fx * X[:, 0] / X[:, 2] + k.cx, k.fy * X[:, 1] / X[:, 2] + k.cy], 1)
+    q = distort_pixels(p, scene.K, LEVEL2.distortion)
+    sampled = np.stack([src.undistortion.map_x[::5, ::5].ravel(), src.undistortion.map_y[::5, ::5].ravel()], 1)
+    assert np.abs(sampled - q).max() < 0.01
     pinhole = render_view(scene, 1)  # the same camera without a lens: what the undistorted frame must be
     raw = render_view(scene, 1, effects=fx)
 
@@ -167,9 +179,7 @@ def test_ingest_undistorts_frames_depth_and_labels(tmp_path):
     lab = fs.label(1)
     assert (lab == pinhole.labels).mean() > 0.97
     depth = fs.depth(1)
-    # a ground-truth 3D point (from the pinhole depth) reprojects, through the ingested intrinsics and the
-    # ground-truth pose, onto the pixel whose undistorted depth gives the same point
-    v, u = np.mgrid[0:H, 0:W]
+    # the undistorted depth is the lens-free camera's (nearest neighbour: within a pixel's ray of it)
     same = lab == pinhole.labels
     rel = np.abs(depth - pinhole.depth)[same] / pinhole.depth[same]
     assert np.median(rel) < 2e-3 and np.mean(rel < 0.01) > 0.95
@@ -212,6 +222,41 @@ def test_second_world_labels_agree_with_depth():
     jump = np.abs(np.diff(view.depth, axis=1)) > 0.15 * np.minimum(view.depth[:, 1:], view.depth[:, :-1])
     change = np.diff(view.labels.astype(int), axis=1) != 0
     assert jump.sum() > 10 and (jump & change).sum() / jump.sum() > 0.8
+    movers = [o.obj_id for o in scene.objects.values() if o.motion != "static"]
+    data = dynamic_records(scene)  # the cart's wheels are cylinders in dynamic_poses.json
+    for i in (3, 12, 25):
+        vi = render_view(scene, i)
+        di = vi.depth.astype(float).reshape(-1)
+        ci = np.stack([(u.ravel() - K[0, 2]) / K[0, 0] * di, (v.ravel() - K[1, 2]) / K[1, 1] * di, di], -1)
+        pi = ci @ scene.camera(i)[:3, :3].T + scene.camera(i)[:3, 3]
+        on = np.isin(vi.labels.reshape(-1), movers)
+        if on.sum() > 20:
+            assert points_inside_dynamic(pi[on], data, frame=i, margin=0.01).mean() > 0.99
+    assert any(p["shape"] == "cylinder" for o in data["objects"].values() for p in o["frames"][0]["parts"])
     # the textures are not the room's: a world with its own look
     room_scene = build_scene("moved_box", 96, 72, frames=30, fps=15.0, seed=7)
     assert np.abs(render_view(room_scene, 12).rgb - view.rgb).mean() > 0.05
+
+
+def test_rolling_shutter_and_blur_sample_the_right_instants():
+    """Each row band is the camera at its readout instant; a blurred frame is the mean over its exposure."""
+    scene = build_scene("static", 64, 48, frames=20, fps=15.0, seed=4)
+    i = 9
+    rs = render_view(scene, i, effects=effects_for(0, rolling_shutter=0.6, rs_bands=4))
+    for b, (r0, r1) in enumerate(((0, 12), (36, 48))):
+        tau = 0.6 * ((r0 + r1) / 2 / 48 - 0.5)
+        at = render_view(scene, i, pose=scene.camera_at(i + tau))
+        np.testing.assert_allclose(rs.depth[r0:r1], at.depth[r0:r1], rtol=1e-4)
+        assert np.abs(rs.depth[r0:r1] - render_view(scene, i).depth[r0:r1]).max() > 1e-3  # not the global shutter
+    fx = effects_for(0, blur=0.8, blur_samples=4)
+    blurred = render_view(scene, i, effects=fx)
+    # colour ray k: sub-pixel offset k % 4, instant (k + 1/2) / n - 1/2 of the exposure; the frame is their mean
+    expected = np.zeros_like(blurred.rgb)
+    for k in range(4):
+        pose = scene.camera_at(i + 0.8 * ((k + 0.5) / 4 - 0.5))
+        cam = camera_directions(scene.K, 64, 48, SUB_OFFSETS[1 + k:2 + k].astype(np.float64))
+        col = _render_rays(scene, [], pose[:3, 3], cam @ pose[:3, :3].T.astype(np.float32), pose)[0]
+        expected += col[0] / 4
+    np.testing.assert_allclose(blurred.rgb, expected, atol=1e-5)
+    assert np.abs(blurred.rgb - render_view(scene, i).rgb).mean() > 0.01
+    np.testing.assert_allclose(blurred.depth, render_view(scene, i).depth, rtol=1e-4)  # depth: mid-exposure
