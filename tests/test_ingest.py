@@ -157,3 +157,24 @@ def test_selection_that_keeps_nothing(tmp_path):
     src = write_video(tmp_path / "v.mp4", 4)
     with pytest.raises(DlreconError, match="keeps no frame"):
         ingest(src, tmp_path / "out", "ingest.start=10")
+
+
+def test_calibration_distortion_is_undone_or_refused(tmp_path):
+    src = write_tum_folder(tmp_path / "scene", n=2)
+    calib = json.loads((src / "calibration.json").read_text())
+    (src / "calibration.json").write_text(json.dumps({**calib, "k1": "strong"}))
+    with pytest.raises(DlreconError, match="distortion"):
+        open_source(src)
+    (src / "calibration.json").write_text(json.dumps({**calib, "k1": float("nan")}))
+    with pytest.raises(DlreconError, match="finite"):
+        open_source(src)
+    # pincushion: the calibration's K would leave undistorted pixels outside the source, so the pinhole
+    # camera is OpenCV's optimal one, and every remapped pixel reads inside the image
+    (src / "calibration.json").write_text(json.dumps({**calib, "k1": 0.2, "p1": 0.001}))
+    fs = ingest(src, tmp_path / "out")
+    u = open_source(src).undistortion
+    assert u is not None and u.map_x.min() >= -0.5 and u.map_x.max() <= 63.5 and u.map_y.max() <= 47.5
+    assert fs.intrinsics.fx > 60.0  # zoomed in: no invalid border
+    assert fs.depth(1)[10:-10, 10:-10] == pytest.approx(1.1, rel=1e-6)  # depth remapped by nearest neighbour
+    (src / "calibration.json").write_text(json.dumps({**calib, "k1": 0.0}))  # all zero: nothing to undo
+    assert open_source(src).undistortion is None and ingest(src, tmp_path / "out2").intrinsics.fx == 60.0
