@@ -92,7 +92,7 @@ def build_hall(preset: str, width: int, height: int, frames: int, fps: float, se
     plinth((1.6, 1.95), (0.35, 0.3, 0.375), 0.1, lambda h: tx.photo_noise(rng, 0.8, 0.8, h))
     plinth((-2.6, -1.6), (0.3, 0.3, 0.45), 0.4, lambda h: tx.checker(rng, 0.8, 0.8, h, cell_m=0.1))
     plinth((3.3, 0.4), (0.25, 0.6, 0.3), 0.0, lambda h: tx.plain(rng, 1.3, 1.3, h, val=0.6))
-    for xy, half, yaw in (((2.4, -2.7, 0.25), (0.25, 0.25, 0.25), 0.3), ((-3.4, 0.5, 0.3), (0.3, 0.35, 0.3), -0.2),
+    for xy, half, yaw in (((2.4, -2.7, 0.25), (0.25, 0.25, 0.25), 0.3), ((-3.5, 0.3, 0.3), (0.3, 0.35, 0.3), -0.2),
                           ((0.9, 3.0, 0.2), (0.2, 0.2, 0.2), 0.7)):
         oid = add("box", "static")
         static.append(Box(np.array(xy), rot_z(yaw), np.array(half), oid,
@@ -110,7 +110,7 @@ def build_hall(preset: str, width: int, height: int, frames: int, fps: float, se
         box.texture = tx.photo_noise(rng, 0.8, 0.8, hue_of(oid))
         movers.append(box)
         oid = add("cart", "moving")
-        movers.append(Cart(oid, LoopPath((-2.0, 0.95), (0.7, 0.55), speed=0.6, phase=float(rng.uniform(0, 2 * np.pi)),
+        movers.append(Cart(oid, LoopPath((-2.1, 0.95), (0.65, 0.55), speed=0.6, phase=float(rng.uniform(0, 2 * np.pi)),
                                          direction=-1.0), rng, hue_of(oid)))
     return Scene(preset, width, height, frames, fps, seed, intrinsics(width, height, fov_deg), static, movers, objects,
                  light=HALL_LIGHT.copy(), path=path, path_seed=seed, light_rgb=HALL_LIGHT_RGB.copy(), world="hall")
