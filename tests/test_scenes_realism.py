@@ -260,3 +260,18 @@ def test_rolling_shutter_and_blur_sample_the_right_instants():
     np.testing.assert_allclose(blurred.rgb, expected, atol=1e-5)
     assert np.abs(blurred.rgb - render_view(scene, i).rgb).mean() > 0.01
     np.testing.assert_allclose(blurred.depth, render_view(scene, i).depth, rtol=1e-4)  # depth: mid-exposure
+
+
+def test_make_scene_cli_refuses_bad_effects(tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("make_scene", Path(__file__).parents[1] / "tools" / "make_scene.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    for bad in (["--fov", "200"], ["--realism", "2", "--vignetting", "1.5"], ["--blur", "2"], ["--h264-crf", "99"]):
+        assert tool.main([str(tmp_path / "out"), "--frames", "1", "--width", "16", "--height", "12", *bad]) == 2, bad
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1, err
+    with pytest.raises(SystemExit):
+        tool.main([str(tmp_path / "out"), "--distortion", "0.1,0.2"])
