@@ -61,7 +61,7 @@ class PrecomputeConfig:
     graph_k: float = param(400.0, min=1.0)       # graph segmenter: scale of the initial regions (larger: bigger)
     graph_merge: float = param(20.0, min=0.0)    # graph segmenter: boundary cost under which neighbours merge
     graph_min_area: float = param(0.002, min=0.0, max=1.0)  # graph segmenter: smallest region, share of the image
-    motion: str = param("auto", choices=("auto", "rigid", "homography", "off"))  # graph segmenter's motion cue: rigid needs depth (flow to the next frame); homography: flow to motion_gap frames ahead against the camera's planar motions (monocular); auto = rigid with depth, else homography
+    motion: str = param("auto", choices=("auto", "rigid", "homography", "off"))  # graph segmenter's motion cue: rigid needs depth (flow to the next frame); homography: flow to motion_gap frames ahead against the camera's planar motions (monocular); auto = rigid with depth, else off (homography, held out: ids held in 0.20-0.25 of a mover's frames against 0.29-0.88 without it; docs/BENCH_PRECOMPUTE.md)
     # --- not in the paper: the monocular motion cue, the background and the person channel
     motion_gap: int = param(2, min=1)            # homography cue: frames between the two of the flow (the mover's signal grows with it)
     max_share: float = param(0.3, min=0.0, max=1.0)  # a still region larger than this share of the image is background (id 0), never an object

@@ -3,7 +3,7 @@ against generator ground truth; then the same with ground-truth depth (a diagnos
 embedding and association at the scene's resolution (640x480 for the timing target).
 
     python tools/bench_precompute.py SCENE [SCENE ...] [--frames 60] [--embedder histogram mobilenet]
-        [--onnx-model MODEL.onnx] [--onnx-shaped] [--stage] [--person] [--baseline] [--table]
+        [--onnx-model MODEL.onnx] [--onnx-shaped] [--stage] [--person] [--homography] [--table]
 
 Per moving or moved object (objects.json motion != static), over the frames where it is visible (at least 0.1 %
 of the image):
@@ -14,8 +14,8 @@ of the image):
 - "static leak": the mean over frames of the share of the static scene's pixels that the ids holding the mover
   (its best-matching id, and any id whose pixels are mostly the mover's) hold, and the share of frames where
   that exceeds 5 % (the target: a label that holds a mover holds no more than 5 % of the static scene).
-Variants: "mono" = the stage's default without depth (homography motion cue; --person adds the mediapipe
-person channel); --baseline adds the monocular path without a motion cue (the old default); "GT depth" = the default with the scene's depth (rigid cue), a diagnostic. The world is scene.json's
+Variants: "mono" = the stage's default without depth (no motion cue; --person adds the mediapipe person
+channel); --homography adds the monocular path with the homography motion cue (precompute.motion=homography); "GT depth" = the default with the scene's depth (rigid cue), a diagnostic. The world is scene.json's
 `world` (else "room"). --table prints markdown rows per world, variant and class, averaged over objects.
 """
 
@@ -164,7 +164,7 @@ def main() -> int:
     ap.add_argument("--embedder", nargs="+", default=["histogram"], choices=("histogram", "mobilenet"),
                     help="appearance embedders to run each variant with (precompute.embedder)")
     ap.add_argument("--no-depth-diagnostic", action="store_true", help="skip the ground-truth-depth variant")
-    ap.add_argument("--baseline", action="store_true", help="also the monocular path without a motion cue (motion=off)")
+    ap.add_argument("--homography", action="store_true", help="also the monocular path with the homography motion cue")
     ap.add_argument("--person", action="store_true", help="precompute.person=auto (the mediapipe channel, when it imports)")
     ap.add_argument("--table", action="store_true", help="print markdown rows per world, variant and class")
     ap.add_argument("--onnx-model", type=Path, help="also time precompute.segmenter=onnx on this YOLOv8-seg model")
@@ -184,8 +184,8 @@ def main() -> int:
         onnx_models.append(("onnx, yolov8n-seg shapes", shaped_yolo_model(Path(tempfile.mkdtemp()) / "shaped.onnx")))
     # (depth given to the segmenter): the monocular default first, ground-truth depth as a diagnostic
     variants = {"mono": (False, "auto")} if args.no_depth_diagnostic else {"mono": (False, "auto"), "GT depth": (True, "auto")}
-    if args.baseline:
-        variants["mono, motion off (the old default)"] = (False, "off")
+    if args.homography:
+        variants["mono, homography cue"] = (False, "homography")
     rows: list[dict] = []
     for root in args.scenes:
         frames = list(load(root, args.frames))

@@ -51,8 +51,8 @@ def make_segmenter(cfg: PrecomputeConfig, frames: FrameSet, threads: int = 1, de
     params = GraphParams(k=cfg.graph_k, merge_threshold=cfg.graph_merge, min_area=cfg.graph_min_area,
                          max_share=cfg.max_share)
     motion = cfg.motion
-    if motion == "auto":  # the rigid cue needs depth; without it, the camera's planar motions
-        motion = "rigid" if depth_kind != "none" else "homography"
+    if motion == "auto":  # the rigid cue needs depth; the homography cue, measured, cost more ids than it gave
+        motion = "rigid" if depth_kind != "none" else "off"  # (docs/BENCH_PRECOMPUTE.md, issue 21)
     if motion == "rigid" and depth_kind == "none":
         raise DlreconError("precompute.motion=rigid needs depth: set precompute.depth (or precompute.motion=homography)")
     next_frame = None
