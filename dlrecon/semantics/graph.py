@@ -6,6 +6,8 @@
    separate objects whose colours match their background.
 2. A region adjacency graph merges neighbours whose shared boundary is weak (small colour and depth jumps across
    it, and similar region means), so the result is a handful of object-sized regions, not superpixel confetti.
+   Geometry comes before colour: two regions whose boundary has a mean log-depth jump over `depth_edge` never
+   merge, however alike their colours (a box lifted off a table of its colour).
 3. Regions under `min_area` of the image join the neighbour they share the weakest boundary with.
 4. With a motion cue, a region whose pixels move against the camera's motion is kept apart from the still
    regions around it (a walker is not merged into the floor), and adjacent moving regions at a continuous depth
@@ -17,8 +19,10 @@
      fitted one after another by RANSAC (a room is walls, floor and furniture faces: each plane's parallax is
      one homography), a pixel's residual being its distance to the best of them. The threshold is relative to
      the frame's median residual (the parallax no plane explains), so a translating camera does not make the
-     whole scene move. The residual also enters the graph segmentation as a feature, so that a walker in front
-     of a wall of its own colour is cut from it; adjacent moving regions with alike mean flows are one object.
+     whole scene move. The residual also enters the graph segmentation as a feature and every region is cut
+     along the moving pixels, so that a walker in front of a wall of its own colour is cut from it; adjacent
+     moving regions with alike mean flows are one object. (Opt-in, `precompute.motion=homography`: measured on
+     the generator it cost more ids than it gave; docs/BENCH_PRECOMPUTE.md.)
 5. A region (not seen moving) that covers more than `max_share` of the image is background: label -1, id 0
    downstream, never an object the tracker could call dynamic.
 
@@ -311,15 +315,6 @@ def planar_residual(flow: np.ndarray, planes: int = 4, threshold: float = 1.0, s
         r = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
         best = r if best is None else np.minimum(best, r)
     return best
-
-
-def motion_mask(flow: np.ndarray, threshold: float, planes: int = 4, relative: float = 0.0) -> np.ndarray:
-    """bool [h, w]: pixels whose flow [h, w, 2] departs from the camera's planar motion (`planar_residual`) by more
-    than `threshold` px, or `relative` times the frame's median residual when that is larger."""
-    res = planar_residual(flow, planes)
-    if res is None:
-        return np.zeros(flow.shape[:2], bool)
-    return res > max(threshold, relative * float(np.median(res)))
 
 
 def rigid_motion_residual(flow: np.ndarray, depth: np.ndarray, K: np.ndarray,
