@@ -326,3 +326,23 @@ def apply_overrides(config: Config, overrides: list[str]) -> Config:
             value = None
         set_value(config, key.strip(), value)
     return config
+
+
+# Named sets of overrides (`--preset NAME`), applied before --set. The paper-* presets are the rows of the
+# paper's ablation (Table 5), run by tools/bench_ablation.py: without pixel-level probability P_k reaches
+# neither the BA's weights nor the map's loss; without object-level probability no object is pruned.
+PRESETS: dict[str, list[str]] = {
+    "paper-full": [],
+    "paper-no-pixel": ["track.use_probability=false", "map.use_pixel_probability=false"],
+    "paper-no-object": ["map.use_pruning=false"],
+    "paper-no-refine": ["refine.enabled=false"],
+}
+
+
+def preset_overrides(name: str | None) -> list[str]:
+    """The `section.key=value` overrides of a named preset (none for None)."""
+    if name is None:
+        return []
+    if name not in PRESETS:
+        raise DlreconError(f"unknown preset '{name}' (choose from {', '.join(PRESETS)})")
+    return list(PRESETS[name])

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Optional
 
 from dlrecon import __version__
-from dlrecon.config import EXPORT_FORMATS, Config, apply_overrides
+from dlrecon.config import EXPORT_FORMATS, PRESETS, Config, apply_overrides, preset_overrides
 from dlrecon.errors import DlreconError
 from dlrecon.progress import set_quiet
 from pipelines.runner import RunFolder, status_table
@@ -34,6 +34,7 @@ def _config_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, help="YAML file with config sections (see dlrecon/config.py)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one config value; repeatable")
+    p.add_argument("--preset", metavar="NAME", help=f"a named set of overrides, applied before --set ({', '.join(PRESETS)})")
 
 
 def build_parser() -> Parser:
@@ -139,7 +140,7 @@ def _ingest_overrides(args: argparse.Namespace) -> list[str]:
 
 def _prepare(folder: RunFolder, args: argparse.Namespace, extra: list[str]) -> Config:
     config = folder.load_config(args.config)
-    apply_overrides(config, list(extra) + list(args.overrides))
+    apply_overrides(config, preset_overrides(getattr(args, "preset", None)) + list(extra) + list(args.overrides))
     return config
 
 

@@ -1,0 +1,198 @@
+"""The paper's Table 5 on the default path: each level of the dynamic probability against its own absence.
+
+    python tools/bench_ablation.py [SCENE ...] [--presets moved_box,crowd,walk] [--seeds 21] [--frames 100]
+        [--width 320 --height 240] [--real DIR ...] [--rows full,no-pixel,no-object,no-refine]
+        [--work /tmp/bench_ablation] [--generate-arg=--realism=2 ...] [--json out.json]
+
+Every row is `dlrecon process` on monocular input, as a user runs it: the scene's RGB frames and its
+calibration, nothing else (a generated scene is handed over as a copy without depth, labels, clean plates
+or objects), default settings but for the row's switches. `dlrecon eval RUN --gt SCENE` then scores the run
+against the scene's ground truth: ATE after a Sim(3) alignment, PSNR / SSIM of the map against the input
+frames, clean-plate PSNR over all pixels and over the pixels a moving object covers, plus the share of the
+exported static map's Gaussians (`export/map.ply`, mapped into the ground-truth frame by the trajectory's
+Sim(3) alignment) whose centres lie inside a moving or moved object's volume at any time, and wall time per
+input frame over all stages.
+
+Rows (the paper's Table 5; the presets in `dlrecon/config.py` PRESETS carry the same switches):
+- `full`: the method;
+- `no-pixel`: without pixel-level probability: P_k reaches neither the bundle adjustment's weights
+  (`track.use_probability=false`) nor the map's loss (`map.use_pixel_probability=false`);
+- `no-object`: without object-level probability: no pruning of objects from the map (`map.use_pruning=false`);
+- `no-refine`: without semantic refinement (`refine.enabled=false`).
+Real sequences (`--real`, any TUM-layout folder with groundtruth.txt, e.g. KITTI frames) give ATE only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from dlrecon.config import PRESETS  # noqa: E402
+from dlrecon.eval.report import MAX_DIFF_S, load_ground_truth  # noqa: E402
+from dlrecon.eval.trajectory import umeyama  # noqa: E402
+from dlrecon.io.tum import associate  # noqa: E402
+from dlrecon.scenes import points_inside_dynamic  # noqa: E402
+
+import machine_speed  # noqa: E402  (tools/, beside this script)
+
+ROWS = ("full", "no-pixel", "no-object", "no-refine")
+# what a user's monocular input holds of a generated scene: frames, their list and the lens
+MONOCULAR_FILES = ("rgb", "rgb.txt", "calibration.json")
+
+
+def monocular_copy(scene: Path, out: Path) -> Path:
+    """A folder with only the scene's frames and calibration (links), so no stage can see its ground truth."""
+    if out.exists():
+        return out
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for name in MONOCULAR_FILES:
+        if (scene / name).exists():
+            os.symlink((scene / name).resolve(), tmp / name)
+    tmp.rename(out)
+    return out
+
+
+def generate(preset: str, seed: int, frames: int, width: int, height: int, extra: list[str], cache: Path) -> Path:
+    tag = "_".join([preset, f"s{seed}", f"{width}x{height}", f"f{frames}"] + [e.strip("-").replace("=", "") for e in extra])
+    out = cache / tag
+    if not (out / "groundtruth.txt").is_file():
+        shutil.rmtree(out, ignore_errors=True)
+        cmd = [sys.executable, str(REPO / "tools" / "make_scene.py"), str(out), "--preset", preset, "--frames", str(frames),
+               "--width", str(width), "--height", str(height), "--seed", str(seed), *extra]
+        subprocess.run(cmd, check=True, cwd=REPO, stdout=subprocess.DEVNULL)
+    return out
+
+
+def cli(*args: str, timeout: float = 3600) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-m", "pipelines.cli", "-q", *args], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def inside_share(run: Path, scene: Path, alignment: str) -> float:
+    """Share of the exported static map's Gaussians inside a moving or moved object (ground-truth frame)."""
+    ply = run / "export" / "map.ply"
+    if not ply.is_file() or not (scene / "dynamic_poses.json").is_file():
+        return math.nan
+    from plyfile import PlyData
+
+    v = PlyData.read(str(ply))["vertex"]
+    means = np.stack([v["x"], v["y"], v["z"]], 1).astype(float)
+    if not len(means):
+        return 0.0
+    up = run / "export" / "map_frame.json"  # an export in another up-axis says how to undo it
+    if up.is_file():
+        to_world = np.asarray(json.loads(up.read_text()).get("export_to_world", np.eye(4)), float)
+        means = means @ to_world[:3, :3].T + to_world[:3, 3]
+    gt = load_ground_truth(run, scene)
+    est = np.load(run / "track" / "poses.npz")
+    ig, ie = associate(gt[0], np.asarray(est["timestamps"], float), MAX_DIFF_S)
+    R, t, s = umeyama(np.asarray(est["poses"], float)[ie][:, :3, 3], gt[1][ig][:, :3, 3], alignment == "sim3")
+    return float(points_inside_dynamic(s * means @ R.T + t, scene).mean())
+
+
+def run_row(name: str, source: Path, gt: Path, work: Path, synthetic: bool) -> dict:
+    run = work / name
+    shutil.rmtree(run, ignore_errors=True)
+    t0 = time.perf_counter()
+    proc = cli("process", str(source), "-o", str(run), "--preset", f"paper-{name}" if name != "full" else "paper-full")
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        return {"row": name, "error": (proc.stderr.strip().splitlines() or ["?"])[-1]}
+    ev = cli("eval", str(run), "--gt", str(gt))
+    result = json.loads((run / "eval.json").read_text()) if ev.returncode == 0 and (run / "eval.json").is_file() else {}
+    frames = json.loads((run / "ingest" / "frames.json").read_text())
+    count = len(frames.get("frames", frames.get("timestamps", []))) or 1
+    row = {"row": name, "wall_s": wall, "ms_per_frame": 1000 * wall / count, "frames": count,
+           "ate_cm": 100 * result["ate_rmse_m"] if "ate_rmse_m" in result else math.nan,
+           "alignment": result.get("alignment", "-")}
+    for key in ("psnr_db", "ssim", "clean_psnr_db", "clean_psnr_moving_db"):
+        row[key] = result.get(key, math.nan)
+    row["inside_pct"] = 100 * inside_share(run, gt, result.get("alignment", "sim3")) if synthetic else math.nan
+    summary = json.loads((run / "map" / "manifest.json").read_text()).get("summary", {})
+    row["removed"] = summary.get("dynamic_objects", "-")
+    return row
+
+
+def fmt(v, spec: str) -> str:
+    return "-" if isinstance(v, float) and math.isnan(v) else format(v, spec)
+
+
+def table(scene: str, rows: list[dict]) -> str:
+    head = "| scene | row | ATE cm | PSNR dB | SSIM | clean PSNR dB | clean PSNR movers dB | inside % | ms/frame |"
+    lines = [head, "|" + "---|" * 9]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {scene} | {r['row']} | error: {r['error']} |||||||")
+            continue
+        lines.append(f"| {scene} | {r['row']} | {fmt(r['ate_cm'], '.2f')} | {fmt(r['psnr_db'], '.2f')} | "
+                     f"{fmt(r['ssim'], '.3f')} | {fmt(r['clean_psnr_db'], '.2f')} | {fmt(r['clean_psnr_moving_db'], '.2f')} | "
+                     f"{fmt(r['inside_pct'], '.2f')} | {r['ms_per_frame']:.0f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("scenes", nargs="*", type=Path, help="generated scene folders (ground truth inside)")
+    ap.add_argument("--presets", default="", help="generate scenes of these presets (comma-separated)")
+    ap.add_argument("--seeds", default="21", help="seeds of the generated scenes (held out from tuning)")
+    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--generate-arg", action="append", default=[], metavar="ARG",
+                    help="extra make_scene.py argument for generated scenes, e.g. --generate-arg=--realism=2")
+    ap.add_argument("--real", action="append", default=[], type=Path, metavar="DIR", help="real TUM-layout sequence (ATE only)")
+    ap.add_argument("--rows", default=",".join(ROWS))
+    ap.add_argument("--work", type=Path, default=Path("/tmp/bench_ablation"))
+    ap.add_argument("--json", type=Path, help="write every row here")
+    args = ap.parse_args(argv)
+    rows = [r for r in args.rows.split(",") if r]
+    bad = [r for r in rows if r not in ROWS]
+    if bad:
+        ap.error(f"unknown rows {bad} (choose from {ROWS})")
+    for r in rows:
+        assert f"paper-{r}" in PRESETS, f"config has no preset paper-{r}"
+
+    scenes: list[tuple[str, Path, Path, bool]] = []  # name, input, ground truth, synthetic
+    for s in args.scenes:
+        scenes.append((s.name, monocular_copy(s, args.work / "inputs" / s.name), s, True))
+    for preset in [p for p in args.presets.split(",") if p]:
+        for seed in [int(x) for x in args.seeds.split(",") if x]:
+            s = generate(preset, seed, args.frames, args.width, args.height, args.generate_arg, args.work / "scenes")
+            scenes.append((s.name, monocular_copy(s, args.work / "inputs" / s.name), s, True))
+    for real in args.real:
+        scenes.append((real.name, real, real, False))
+    if not scenes:
+        ap.error("no scenes: give scene folders, --presets or --real")
+
+    print(machine_speed.line("before"), flush=True)
+    everything = {}
+    for name, source, gt, synthetic in scenes:
+        out = []
+        for r in rows:
+            out.append(run_row(r, source, gt, args.work / "runs" / name, synthetic))
+            print(json.dumps({"scene": name, **out[-1]}), flush=True)
+        everything[name] = out
+        print(table(name, out), flush=True)
+    print(machine_speed.line("after"), flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(everything, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
