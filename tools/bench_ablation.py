@@ -53,15 +53,18 @@ MONOCULAR_FILES = ("rgb", "rgb.txt", "calibration.json")
 
 
 def monocular_copy(scene: Path, out: Path) -> Path:
-    """A folder with only the scene's frames and calibration (links), so no stage can see its ground truth."""
+    """A folder with only the scene's frames and calibration (copies), so no stage can see its ground truth."""
     if out.exists():
         return out
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     for name in MONOCULAR_FILES:
-        if (scene / name).exists():
-            os.symlink((scene / name).resolve(), tmp / name)
+        src = scene / name
+        if src.is_dir():
+            shutil.copytree(src, tmp / name)
+        elif src.is_file():
+            shutil.copy2(src, tmp / name)
     tmp.rename(out)
     return out
 
