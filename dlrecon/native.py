@@ -23,6 +23,7 @@ import platform
 import shutil
 import subprocess
 import sys
+import time
 import warnings
 from abc import ABC, abstractmethod
 from pathlib import Path
@@ -127,8 +128,10 @@ class Extension(_Built):
                 self._module = _import_built(name, built)
             else:
                 build_dir.mkdir(parents=True, exist_ok=True)
-                log.warning("dlrecon: compiling the C++ %s into %s (once, about a minute)", self.what, build_dir)
+                log.warning("compiling the C++ %s into %s (once, about a minute)", self.what, build_dir)
                 from torch.utils.cpp_extension import load
+
+                start = time.perf_counter()
 
                 self._module = load(
                     name=name,
@@ -138,6 +141,7 @@ class Extension(_Built):
                     build_directory=str(build_dir),
                     verbose=False,
                 )
+                log.warning("compiled the C++ %s in %.0f s", self.what, time.perf_counter() - start)
         except Exception as exc:  # no compiler, broken toolchain, ...
             self._failed = f"the C++ {self.what} could not be built or loaded: {exc}"
             raise RuntimeError(self._failed) from exc

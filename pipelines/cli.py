@@ -11,7 +11,7 @@ from typing import Optional
 from dlrecon import __version__
 from dlrecon.config import EXPORT_FORMATS, Config, apply_overrides
 from dlrecon.errors import DlreconError
-from dlrecon.progress import set_quiet
+from dlrecon.progress import setup_logging
 from pipelines.runner import RunFolder, status_table
 from pipelines.stages import STAGES
 
@@ -314,9 +314,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     quiet, verbose = getattr(args, "quiet", False), getattr(args, "verbose", False)
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO,
-                        format="dlrecon: %(message)s", stream=sys.stderr)
-    set_quiet(quiet)
+    setup_logging(logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO, quiet)
     try:
         return COMMANDS[args.command](args)
     except DlreconError as exc:

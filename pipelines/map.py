@@ -8,6 +8,7 @@ import os
 
 import torch
 
+from dlrecon.gaussians.backend import cpp_available
 from dlrecon.io.frames import FrameSet
 from dlrecon.mapping.artifacts import write_map_artifacts
 from dlrecon.mapping.keyframes import load_inputs
@@ -26,6 +27,7 @@ def run(ctx: StageContext) -> dict:
     mi = inputs.map_intrinsics
     log.info("map: %d keyframes at %dx%d (mapping resolution), depth from %s%s", len(inputs.keyframes), mi.width,
              mi.height, inputs.depth_source, "" if inputs.metric else " (poses up to scale)")
+    cpp_available()  # build the C++ rasterizer (once, with its own message) before the progress bar starts
     result = Mapper(inputs, cfg).run(progress)
     frames = FrameSet(ctx.inputs["ingest"])
     summary = write_map_artifacts(ctx.out, result, inputs, frames)

@@ -19,6 +19,7 @@ from dlrecon.io.exr import read_exr_channel, write_exr
 from dlrecon.io.frames import FrameSet, frame_name
 from dlrecon.io.tum import write_trajectory
 from dlrecon.progress import progress
+from dlrecon.tracking.ba import EXTENSION as BA_KERNELS
 from dlrecon.tracking.preview import probability_png, trajectory_png
 from dlrecon.tracking.tracker import Tracker, TrackInputs
 from pipelines.runner import MANIFEST, Stage, StageContext
@@ -59,6 +60,7 @@ def run(ctx: StageContext) -> dict:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the window BA's small kernels run faster on one thread than on two
     try:
+        BA_KERNELS.available()  # build the C++ kernels (once, with its own message) before the progress bar starts
         result = Tracker(cfg, inputs, progress).run()
     finally:
         torch.set_num_threads(threads)
