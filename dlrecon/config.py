@@ -179,6 +179,11 @@ class ExportConfig:
     colmap_min_opacity: float = param(0.5, min=0.0, max=1.0)
     copy_images: bool = True                            # copy the frames into colmap/images/ (for trainers)
     report_thumbnails: int = param(6, min=0)            # keyframes rendered for the report (0: no renders)
+    # ours (docs/EXPORTS.md, "Frames"): the up axis of the PLY / OBJ files; GLB is always glTF's +Y up
+    up: str = param("y", choices=("y", "z", "opencv"))
+    level_floor: bool = True                            # ours: level on the floor under the cameras (up y / z, GLB)
+    time_offset: Optional[float] = None                 # ours: seconds added to the TUM stamps (export --gt sets it)
+    viewer_points: int = param(60000, min=0)            # ours: map points in report.html's 3D view (0: no view)
 
 
 @dataclass

@@ -83,6 +83,11 @@ def build_parser() -> Parser:
     _common(p)
     p.add_argument("run_dir", type=Path, metavar="RUN")
     p.add_argument("--format", dest="formats", metavar="LIST", help=f"comma-separated, from {formats} (default: all)")
+    p.add_argument("--up", choices=("y", "z", "opencv"), help="up axis of the PLY / OBJ files: y (default; glTF, "
+                   "MeshLab, splat viewers), z (Blender) or opencv (the run's frame, y down); GLB is always +Y up "
+                   "(export.up, saved in the run's config)")
+    p.add_argument("--gt", type=Path, help="ground-truth folder (groundtruth.txt): stamp the TUM files in its clock "
+                   "(sets export.time_offset; a video's frames start at 0 s)")
     _config_options(p)
 
     p = sub.add_parser("edit", help="a new map version without (or with only) some objects, in RUN/edits/NAME")
@@ -123,7 +128,8 @@ def _write_run_report(folder: RunFolder) -> None:
         return
     from pipelines.report import write_report
 
-    path = write_report(folder.path, folder.path / "report.html", folder.path / "export")
+    path = write_report(folder.path, folder.path / "report.html", folder.path / "export",
+                        viewer_points=folder.load_config().export.viewer_points)
     log.info("report: %s", path)
 
 
@@ -267,11 +273,38 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _gt_time_offset(folder: RunFolder, gt_dir: Path) -> float:
+    """Seconds that put the run's frame stamps into the clock of the ground truth in `gt_dir` (as `eval --gt`)."""
+    import json
+
+    from dlrecon.io.tum import read_trajectory
+
+    gt_file = gt_dir / "groundtruth.txt"
+    if not gt_file.is_file():
+        raise DlreconError(f"--gt: {gt_dir} has no groundtruth.txt")
+    meta = folder.path / "ingest" / "frames.json"
+    if not meta.is_file():
+        raise DlreconError(f"--gt: run {folder.path} has no ingest/frames.json yet")
+    frames = json.loads(meta.read_text())
+    if frames.get("source_kind") != "video":
+        return 0.0  # frames of a dataset folder carry its own stamps already
+    gt_stamps = read_trajectory(gt_file)[0]
+    first = float(frames["timestamps"][0]) if frames.get("timestamps") else 0.0
+    return float(gt_stamps[0]) - first if len(gt_stamps) else 0.0
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     formats = _formats(args.formats)
     folder = RunFolder(args.run_dir, STAGES)
     folder.require()
-    config = _prepare(folder, args, [f"export.formats=[{','.join(formats)}]"] if formats else [])
+    extra = [f"export.formats=[{','.join(formats)}]"] if formats else []
+    if args.up:
+        extra.append(f"export.up={args.up}")
+    if args.gt is not None:
+        offset = _gt_time_offset(folder, args.gt)
+        log.info("export: TUM stamps in the ground truth's clock (frame stamps + %.6f s)", offset)
+        extra.append(f"export.time_offset={offset!r}")
+    config = _prepare(folder, args, extra)
     with folder.lock():
         folder.save_config(config)
         folder.run_stage(_export_stage(folder), config)

@@ -23,6 +23,7 @@ import numpy as np
 
 from dlrecon.config import ExportConfig
 from dlrecon.errors import DlreconError
+from dlrecon.export.frame import DESCRIPTION, ExportFrame, transform_gaussians
 from dlrecon.export.objects import iter_objects, object_class, object_stem
 from dlrecon.export.palette import label_colors, label_image
 from dlrecon.export.ply import write_gaussian_ply
@@ -55,6 +56,7 @@ class RunInputs:
     prob_dir: Optional[Path]   # track/prob (P_k EXRs)
     post_dir: Optional[Path]   # map/prob_post (P_post EXRs)
     dynamic_objects: list = field(default_factory=list)
+    source_kind: str = ""      # ingest frames.json "source_kind" (video, images, tum, ...)
 
 
 def newest_map(inputs: dict[str, Path]) -> Path:
@@ -90,8 +92,11 @@ def load_inputs(inputs: dict[str, Path], map_file: Optional[Path] = None) -> Run
     dyn_file = inputs["map"] / "dynamic_objects.json"
     dynamic = json.loads(dyn_file.read_text()) if dyn_file.is_file() else []
     prob_dir, post_dir = inputs["track"] / "prob", inputs["map"] / "prob_post"
+    meta_file = inputs["ingest"] / "frames.json"
+    source_kind = json.loads(meta_file.read_text()).get("source_kind", "") if meta_file.is_file() else ""
     return RunInputs(frames, frames.intrinsics, gmap, map_file, poses, stamps, keyframes, objects,
-                     prob_dir if prob_dir.is_dir() else None, post_dir if post_dir.is_dir() else None, dynamic)
+                     prob_dir if prob_dir.is_dir() else None, post_dir if post_dir.is_dir() else None, dynamic,
+                     source_kind)
 
 
 def _plane(folder: Optional[Path], index: int, shape: tuple[int, int]) -> Optional[np.ndarray]:
@@ -145,16 +150,24 @@ class Timer:
         self.seconds[part] += time.perf_counter() - start
 
 
-def _export_plys(inp: RunInputs, out: Path, formats: list[str], timer: Timer) -> dict:
+def frame_comments(up: str) -> list[str]:
+    """Header lines that name a file's frame (PLY `comment`, OBJ `#`), pointing at frame.json."""
+    return [f"dlrecon up {up}: {DESCRIPTION[up]}", "dlrecon frame: file_from_world and the floor in frame.json"]
+
+
+def _export_plys(inp: RunInputs, out: Path, formats: list[str], frame: ExportFrame, up: str, timer: Timer) -> dict:
     info = {}
+    gmap = transform_gaussians(frame.file_from_world(up), inp.gmap)
+    notes = frame_comments(up)
     if "ply" in formats:
         t = time.perf_counter()
-        write_gaussian_ply(out / "map.ply", inp.gmap)
-        write_gaussian_ply(out / "map_3dgs.ply", inp.gmap, extras=False)
+        write_gaussian_ply(out / "map.ply", gmap, comments=notes)
+        # the COLMAP model's frame, so that map_3dgs.ply and colmap/ open together (SIBR, trainers)
+        write_gaussian_ply(out / "map_3dgs.ply", inp.gmap, extras=False, comments=frame_comments("opencv"))
         timer.add("ply", t)
     if "semantic-ply" in formats:
         t = time.perf_counter()
-        write_gaussian_ply(out / "map_semantic.ply", inp.gmap, colors=label_colors(inp.gmap.label))
+        write_gaussian_ply(out / "map_semantic.ply", gmap, colors=label_colors(gmap.label), comments=notes)
         timer.add("semantic-ply", t)
     if "objects" in formats:
         t = time.perf_counter()
@@ -163,7 +176,7 @@ def _export_plys(inp: RunInputs, out: Path, formats: list[str], timer: Timer) ->
         for label, mask in iter_objects(inp.gmap):
             cls = object_class(inp.objects, label)
             name = f"{object_stem(label, cls)}.ply"
-            write_gaussian_ply(out / "objects" / name, inp.gmap.subset(mask))
+            write_gaussian_ply(out / "objects" / name, gmap.subset(mask), comments=notes)
             table.append({"id": label, "class": cls, "gaussians": int(mask.sum()), "file": name})
         (out / "objects" / "objects.json").write_text(json.dumps(table, indent=1))
         info["objects"] = len(table)
@@ -171,7 +184,8 @@ def _export_plys(inp: RunInputs, out: Path, formats: list[str], timer: Timer) ->
     return info
 
 
-def _export_views(inp: RunInputs, out: Path, cfg: ExportConfig, formats: list[str], timer: Timer) -> dict:
+def _export_views(inp: RunInputs, out: Path, cfg: ExportConfig, formats: list[str], frame: ExportFrame,
+                  timer: Timer) -> dict:
     """Render the map at the keyframes; feed the TSDF volumes, the EXR files and the preview pictures."""
     from dlrecon.export.views import render_views
 
@@ -212,7 +226,7 @@ def _export_views(inp: RunInputs, out: Path, cfg: ExportConfig, formats: list[st
         if want_exr:
             t = time.perf_counter()
             write_keyframe_exr(out / "exr" / frame_name(k, "exr"), _plane(inp.prob_dir, k, shape),
-                               _plane(inp.post_dir, k, shape), view.depth, view.alpha)
+                               _plane(inp.post_dir, k, shape), view.depth, view.alpha, view.color)
             timer.add("exr", t)
         if k in thumbs:
             t = time.perf_counter()
@@ -222,23 +236,29 @@ def _export_views(inp: RunInputs, out: Path, cfg: ExportConfig, formats: list[st
             timer.add("renders", t)
         t = time.perf_counter()
     if want_mesh:
-        from dlrecon.export.mesh import write_mesh
+        from dlrecon.export.mesh import clean_mesh, write_mesh
 
         t = time.perf_counter()
+        # PLY / OBJ in the chosen frame, GLB always in glTF's (+Y up)
+        transforms = {"ply": frame.file_from_world(cfg.up), "obj": frame.file_from_world(cfg.up),
+                      "glb": frame.file_from_world("y")}
+        notes = {"ply": frame_comments(cfg.up), "obj": frame_comments(cfg.up), "glb": frame_comments("y")}
         mesh_dir = out / "mesh"
         mesh_dir.mkdir()
         if fusion is None:
             log.warning("export: the map covers no pixel of any keyframe; the mesh is empty")
         scene = fusion.mesh() if fusion is not None else None
         if scene is not None and len(scene.faces):
-            write_mesh(scene, mesh_dir, "mesh")
+            info["mesh_cleaning"] = clean_mesh(scene)
+            write_mesh(scene, mesh_dir, "mesh", transforms=transforms, comments=notes)
             info["mesh_triangles"] = int(len(scene.faces))
         meshes = []
         for o, f in object_fusion.items():
             m = f.mesh()
             if len(m.faces):
                 stem = object_stem(o, object_class(inp.objects, o))
-                write_mesh(m, mesh_dir / "objects", stem)
+                clean_mesh(m)
+                write_mesh(m, mesh_dir / "objects", stem, transforms=transforms, comments=notes)
                 meshes.append({"id": o, "class": object_class(inp.objects, o), "triangles": int(len(m.faces)),
                                "files": [f"objects/{stem}.{ext}" for ext in ("ply", "obj", "glb")]})
         (mesh_dir / "objects.json").write_text(json.dumps(meshes, indent=1))
@@ -260,6 +280,26 @@ def _export_colmap(inp: RunInputs, out: Path, cfg: ExportConfig, timer: Timer) -
     return {"colmap_images": len(frames), "colmap_points": int(len(points))}
 
 
+def export_frame(inp: RunInputs, cfg: ExportConfig) -> ExportFrame:
+    """The files' frame: levelled on the floor found among the map's opaque centres under the cameras."""
+    if not cfg.level_floor:
+        return ExportFrame.identity()
+    opaque = inp.gmap.opacity >= 0.5
+    return ExportFrame.estimate(inp.gmap.means[opaque], inp.poses)
+
+
+def tum_stamps(inp: RunInputs, cfg: ExportConfig) -> tuple[np.ndarray, str]:
+    """The TUM files' timestamps (the frames' plus export.time_offset) and a header line saying whose clock."""
+    if cfg.time_offset is not None:
+        return (inp.timestamps + cfg.time_offset,
+                f"clock: the ground truth's (frame stamps + {cfg.time_offset:.6f} s, export.time_offset); "
+                "world: the first camera's OpenCV axes")
+    if inp.source_kind == "video":
+        return (inp.timestamps, "clock: the video's, from 0 s; against a ground truth in its own clock give evo "
+                "--t_offset (its first stamp), or export with --gt; world: the first camera's OpenCV axes")
+    return inp.timestamps, "clock: the input's own stamps; world: the first camera's OpenCV axes"
+
+
 def export_run(inp: RunInputs, out: Path, cfg: ExportConfig, formats: Optional[Iterable[str]] = None) -> dict:
     """Write the chosen formats (default: cfg.formats) of `inp` into the folder `out`; returns a summary."""
     formats = list(cfg.formats if formats is None else formats)
@@ -267,15 +307,24 @@ def export_run(inp: RunInputs, out: Path, cfg: ExportConfig, formats: Optional[I
     out.mkdir(parents=True, exist_ok=True)
     timer = Timer()
     summary: dict = {"formats": formats, "map": str(inp.map_file), "gaussians": len(inp.gmap)}
-    summary.update(_export_plys(inp, out, formats, timer))
-    summary.update(_export_views(inp, out, cfg, formats, timer))
+    t = time.perf_counter()
+    frame = export_frame(inp, cfg)
+    ups = {"map.ply, map_semantic.ply, objects/, mesh/*.ply, mesh/*.obj": cfg.up, "mesh/*.glb": "y",
+           "map_3dgs.ply, colmap/, trajectory*.tum": "opencv"}
+    (out / "frame.json").write_text(json.dumps(frame.to_json(ups), indent=1))
+    summary["frame"] = {"up": cfg.up, "levelled_by": frame.up_source}
+    timer.add("frame", t)
+    summary.update(_export_plys(inp, out, formats, frame, cfg.up, timer))
+    summary.update(_export_views(inp, out, cfg, formats, frame, timer))
     if "colmap" in formats:
         summary.update(_export_colmap(inp, out, cfg, timer))
     if "tum" in formats:
         t = time.perf_counter()
-        write_trajectory(out / "trajectory.tum", inp.timestamps, inp.poses)
+        stamps, note = tum_stamps(inp, cfg)
+        write_trajectory(out / "trajectory.tum", stamps, inp.poses, header=note)
         kf = inp.keyframes
-        write_trajectory(out / "trajectory_keyframes.tum", inp.timestamps[kf], inp.poses[kf])
+        write_trajectory(out / "trajectory_keyframes.tum", stamps[kf], inp.poses[kf], header=note)
+        summary["tum_time_offset_s"] = float(stamps[0] - inp.timestamps[0]) if len(stamps) else 0.0
         timer.add("tum", t)
     summary["timings_s"] = {k: round(v, 3) for k, v in timer.seconds.items()}
     return summary
@@ -289,7 +338,8 @@ def run(ctx: StageContext) -> dict:
     summary = export_run(inp, ctx.out, cfg)
     log.info("export: %s from %d Gaussians into %s (%s)", ", ".join(summary["formats"]), summary["gaussians"],
              ctx.run_dir / "export", ", ".join(f"{k} {v:.1f} s" for k, v in summary["timings_s"].items()))
-    write_report(ctx.run_dir, ctx.out / "report.html", export_dir=ctx.out, export_summary=summary)
+    write_report(ctx.run_dir, ctx.out / "report.html", export_dir=ctx.out, export_summary=summary,
+                 viewer_points=cfg.viewer_points)
     return summary
 
 

@@ -116,6 +116,34 @@ def _ground_truth_section(rep: HtmlReport, run_dir: Path) -> bool:
     return True
 
 
+def _viewer_section(rep: HtmlReport, run_dir: Path, export_dir: Path, max_points: int) -> None:
+    """The interactive 3D view (dlrecon.export.viewer): the newest map, the removed objects, the camera path."""
+    from dlrecon.export.frame import ExportFrame
+    from dlrecon.export.viewer import removed_names, viewer_html, viewer_scene
+    from dlrecon.io.gaussians import read_gaussians
+
+    map_file = next((f for f in (run_dir / "refine" / "gaussians.npz", run_dir / "map" / "gaussians.npz")
+                     if f.is_file()), None)
+    poses_file = run_dir / "track" / "poses.npz"
+    if map_file is None or not poses_file.is_file() or max_points <= 0:
+        return
+    gmap = read_gaussians(map_file)
+    poses = np.load(poses_file)["poses"]
+    removed_file = run_dir / "map" / "removed_gaussians.npz"
+    removed = read_gaussians(removed_file) if removed_file.is_file() else None
+    dyn_file = run_dir / "map" / "dynamic_objects.json"
+    names = removed_names(json.loads(dyn_file.read_text())) if dyn_file.is_file() else {}
+    try:  # the GLB's frame, as the export stage wrote it
+        m = np.asarray(json.loads((export_dir / "frame.json").read_text())["files"]["mesh/*.glb"]["file_from_world"])
+    except (OSError, KeyError, ValueError):
+        m = ExportFrame.estimate(gmap.means[gmap.opacity >= 0.5], poses).file_from_world("y")
+    rep.heading("3D view")
+    rep.raw(viewer_html(viewer_scene(gmap, poses, m, removed, names, max_points)))
+    if removed is None:
+        rep.paragraph("no removed objects to show (none were removed, or the map stage predates "
+                      "map/removed_gaussians.npz)", note=True)
+
+
 def _thumb_frames(run_dir: Path, export_dir: Path, count: int) -> list[int]:
     renders = sorted((export_dir / "renders").glob("color_*.png"))
     if renders:
@@ -178,7 +206,7 @@ def _export_links(report_path: Path, export_dir: Path) -> list[tuple[str, str]]:
 
 
 def write_report(run_dir: Path, path: Path, export_dir: Optional[Path] = None,
-                 export_summary: Optional[dict] = None, thumbnails: int = 6) -> Path:
+                 export_summary: Optional[dict] = None, thumbnails: int = 6, viewer_points: int = 60000) -> Path:
     """Write the report of `run_dir` to `path`; `export_dir` is the export folder it links to (RUN/export)."""
     run_dir, path = Path(run_dir), Path(path)
     export_dir = Path(export_dir) if export_dir is not None else run_dir / "export"
@@ -194,6 +222,8 @@ def write_report(run_dir: Path, path: Path, export_dir: Optional[Path] = None,
         pass
     rep = HtmlReport(f"dlrecon run {run_dir.resolve().name}")
     rep.paragraph(f"input: {source}   dlrecon {__version__}", note=True)
+
+    _viewer_section(rep, run_dir, export_dir, viewer_points)
 
     rep.heading("Stages")
     rep.table(["stage", "status", "wall time (s)", "peak memory (MB)", "finished"], _stage_rows(run_dir, export_summary))

@@ -82,17 +82,125 @@ class TSDFFusion:
         return trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=rgba, process=False)
 
 
-def write_mesh(mesh: trimesh.Trimesh, folder: Path, stem: str, formats: tuple[str, ...] = MESH_FORMATS) -> list[Path]:
-    """Write `mesh` as folder/stem.{ply,obj,glb}; returns the paths written."""
+def _split_nonmanifold_vertices(mesh: trimesh.Trimesh) -> int:
+    """Give each fan of faces around a vertex its own copy of that vertex (in place); returns the copies made.
+
+    A vertex is manifold when the faces around it form one fan (each next to the other across an
+    edge through the vertex). Marching cubes leaves vertices where two sheets touch at a point;
+    DCC tools (Blender's, MeshLab's checks) flag those.
+    """
+    o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
+    bad = np.asarray(o3.get_non_manifold_vertices(), np.int64)
+    if len(bad) == 0:
+        return 0
+    faces = mesh.faces.copy()
+    vertices = [mesh.vertices]
+    colors = [mesh.visual.vertex_colors] if mesh.visual.kind == "vertex" else None
+    next_index = len(mesh.vertices)
+    incident = {int(v): [] for v in bad}
+    for f, tri in enumerate(faces):
+        for v in tri:
+            if int(v) in incident:
+                incident[int(v)].append(f)
+    added = 0
+    for v, fs in incident.items():
+        parent = {f: f for f in fs}
+
+        def root(f: int) -> int:
+            while parent[f] != f:
+                parent[f] = parent[parent[f]]
+                f = parent[f]
+            return f
+        by_edge: dict[int, int] = {}
+        for f in fs:  # two faces around v are in one fan when they share the edge (v, w)
+            for w in faces[f]:
+                if w == v:
+                    continue
+                if int(w) in by_edge:
+                    parent[root(f)] = root(by_edge[int(w)])
+                else:
+                    by_edge[int(w)] = f
+        fans: dict[int, list[int]] = {}
+        for f in fs:
+            fans.setdefault(root(f), []).append(f)
+        for fan in list(fans.values())[1:]:
+            for f in fan:
+                faces[f][faces[f] == v] = next_index
+            vertices.append(mesh.vertices[v:v + 1])
+            if colors is not None:
+                colors.append(colors[0][v:v + 1])
+            next_index += 1
+            added += 1
+    visual = {"vertex_colors": np.concatenate(colors)} if colors is not None else {}
+    cleaned = trimesh.Trimesh(np.concatenate(vertices), faces, process=False, **visual)
+    mesh.vertices, mesh.faces = cleaned.vertices, cleaned.faces
+    if colors is not None:
+        mesh.visual = cleaned.visual
+    return added
+
+
+def clean_mesh(mesh: trimesh.Trimesh) -> dict:
+    """Clean a fused mesh in place for DCC tools; returns what changed.
+
+    Duplicate vertices are merged (same position), degenerate faces (zero area or a repeated
+    vertex) and duplicate faces removed, unreferenced vertices dropped, vertices where several fans
+    of faces meet split (vertex-manifold), and area-weighted vertex normals computed.
+    """
+    before_v, before_f = len(mesh.vertices), len(mesh.faces)
+    if before_f == 0:
+        return {"vertices": before_v, "faces": 0}
+    mesh.merge_vertices(merge_tex=True, merge_norm=True)
+    mesh.update_faces(mesh.nondegenerate_faces(height=1e-12))
+    mesh.update_faces(mesh.unique_faces())
+    mesh.remove_unreferenced_vertices()
+    split = _split_nonmanifold_vertices(mesh)
+    _ = mesh.vertex_normals  # computed now (the TSDF's winding: normals point to free space), written by every format
+    return {"vertices_before": before_v, "faces_before": before_f, "vertices": len(mesh.vertices),
+            "faces": len(mesh.faces), "split_vertices": split}
+
+
+def _ply_with_comments(data: bytes, comments: list[str]) -> bytes:
+    """A PLY file's bytes with `comment` lines inserted after its `format` line."""
+    head, sep, rest = data.partition(b"\n")  # "ply"
+    fmt, sep2, rest = rest.partition(b"\n")
+    lines = b"".join(f"comment {c}\n".encode("ascii", "replace") for c in comments)
+    return head + sep + fmt + sep2 + lines + rest
+
+
+def write_mesh(mesh: trimesh.Trimesh, folder: Path, stem: str, formats: tuple[str, ...] = MESH_FORMATS,
+               transforms: Optional[dict[str, np.ndarray]] = None,
+               comments: Optional[dict[str, list[str]]] = None) -> list[Path]:
+    """Write `mesh` as folder/stem.{ply,obj,glb}; returns the paths written.
+
+    transforms: per format a 4x4 applied to the mesh first (ExportFrame.file_from_world);
+    comments: per format header lines (PLY `comment`, OBJ `#`; GLB records its frame in asset.extras).
+    Vertex normals are written in every format.
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    transforms, comments = transforms or {}, comments or {}
     paths = []
     for fmt in formats:
         path = folder / f"{stem}.{fmt}"
+        m = mesh
+        if fmt in transforms and not np.allclose(transforms[fmt], np.eye(4)):
+            m = mesh.copy()
+            m.apply_transform(transforms[fmt])
+        notes = comments.get(fmt, [])
         if fmt == "obj":
             # vertex colours go on the `v` lines; no material file
-            path.write_text(trimesh.exchange.obj.export_obj(mesh, include_color=True, include_texture=False))
+            text = trimesh.exchange.obj.export_obj(m, include_normals=True, include_color=True, include_texture=False,
+                                                   header=None)
+            path.write_text("".join(f"# {c}\n" for c in notes) + text)
+        elif fmt == "ply":
+            data = trimesh.exchange.ply.export_ply(m, encoding="binary", vertex_normal=True)
+            path.write_bytes(_ply_with_comments(data, notes) if notes else data)
+        elif fmt == "glb":
+            scene = trimesh.Scene(m)
+            if notes:
+                scene.metadata["dlrecon"] = " ".join(notes)
+            path.write_bytes(trimesh.exchange.gltf.export_glb(scene, include_normals=True))
         else:
-            mesh.export(path, file_type=fmt)
+            m.export(path, file_type=fmt)
         paths.append(path)
     return paths

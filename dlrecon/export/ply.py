@@ -13,7 +13,7 @@ records (the SIBR viewer) need the file without them.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 from plyfile import PlyData, PlyElement
@@ -63,10 +63,12 @@ def gaussian_vertices(gmap: GaussianArrays, colors: Optional[np.ndarray] = None,
 
 
 def write_gaussian_ply(path: Path, gmap: GaussianArrays, colors: Optional[np.ndarray] = None,
-                       extras: bool = True) -> None:
-    """Write a 3DGS PLY of `gmap` (binary little-endian); see the module docstring for the layout."""
+                       extras: bool = True, comments: Sequence[str] = ()) -> None:
+    """Write a 3DGS PLY of `gmap` (binary little-endian); see the module docstring for the layout.
+
+    `comments` go into the header as `comment` lines (the file's frame: which axis is up)."""
     element = PlyElement.describe(gaussian_vertices(gmap, colors, extras), "vertex")
-    PlyData([element], text=False, byte_order="<").write(str(path))
+    PlyData([element], text=False, byte_order="<", comments=list(comments)).write(str(path))
 
 
 def read_gaussian_ply(path: Path) -> GaussianArrays:

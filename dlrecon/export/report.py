@@ -85,6 +85,10 @@ class HtmlReport:
                        f"<figcaption>{html.escape(cap)}</figcaption></figure>" for cap, img in items)
         self.parts.append(f'<div class="row">{figs}</div>')
 
+    def raw(self, markup: str) -> None:
+        """A block of HTML as is (the caller escapes what needs escaping)."""
+        self.parts.append(markup)
+
     def links(self, items: Sequence[tuple[str, str]]) -> None:
         """A list of (text, relative href) links."""
         lis = "".join(f'<li><a href="{html.escape(href)}">{html.escape(text)}</a></li>' for text, href in items)

@@ -35,6 +35,25 @@ def _heat(p: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(cv2.applyColorMap(_u8(p), cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
 
 
+PREVIEW_TITLES = ("input frame", "map render", "rendered probability P^", "fused probability P_post",
+                  "rendered labels")
+
+
+def _titles(width: int, titles: tuple[str, ...]) -> np.ndarray:
+    """A white band [24, width, 3] with one centred title per equal-width column."""
+    band = np.full((24, width, 3), 255, np.uint8)
+    col = width // len(titles)
+    for i, text in enumerate(titles):
+        scale = 0.45
+        (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        while tw > col - 4 and scale > 0.25:
+            scale -= 0.05
+            (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        cv2.putText(band, text, (i * col + max(2, (col - tw) // 2), 16), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+    return band
+
+
 def render_working(mapper: Mapper, kf) -> dict[str, np.ndarray]:
     """The final map at a keyframe, at the working resolution: colour, probability, labels."""
     out = mapper.render(kf, intr=mapper.inputs.intrinsics, extras=True, labels=True)
@@ -51,6 +70,10 @@ def write_map_artifacts(out: Path, result: MapResult, inputs: MapInputs, frames:
     (out / "dynamic_objects.json").write_text(json.dumps([
         {"id": r.id, "class": r.cls, "confirmed_keyframe": r.confirmed_keyframe, "confirmed_frame": r.confirmed_frame,
          "gaussians_removed": r.gaussians_removed} for r in result.removals], indent=1))
+    removed = [r.gaussians for r in result.removals if r.gaussians is not None]
+    if removed:  # the dynamic objects' Gaussians as they were when removed (export shows them in the report)
+        np.savez_compressed(out / "removed_gaussians.npz", **{k: np.concatenate([g[k] for g in removed])
+                                                              for k in removed[0]})
     (out / "prob_post").mkdir()
     for f, post in result.prob_post.items():
         write_exr(out / "prob_post" / frame_name(f, "exr"), {"P": post})
@@ -67,7 +90,7 @@ def write_map_artifacts(out: Path, result: MapResult, inputs: MapInputs, frames:
                 rows.append(np.concatenate([frames.rgb(kf.frame), _u8(r["color"]), _heat(r["prob"]),
                                             _heat(result.prob_post[kf.frame]), label_colors(r["label"])], axis=1))
     if rows:
-        _png(out / "preview.png", np.concatenate(rows, axis=0))  # input | render | P^ | P_post | rendered labels
+        _png(out / "preview.png", np.concatenate([_titles(rows[0].shape[1], PREVIEW_TITLES)] + rows, axis=0))
     (out / "losses.json").write_text(json.dumps(result.losses))
     (out / "object_probability.json").write_text(json.dumps(result.object_probs))
     fig, ax = plt.subplots(figsize=(8, 3))

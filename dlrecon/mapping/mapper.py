@@ -50,6 +50,7 @@ class Removal:
     confirmed_keyframe: int  # keyframe ordinal
     confirmed_frame: int
     gaussians_removed: int
+    gaussians: dict | None = None  # the removed Gaussians (GaussianMap.arrays() layout), for the report's 3D view
 
 
 @dataclass
@@ -219,9 +220,11 @@ class Mapper:
             return
         confirmed = self.dynamic.update(kf.ordinal, p_o)
         for o in confirmed:
-            removed = self.gmap.remove(self.gmap.attrs["label"] == o)
+            mask = self.gmap.attrs["label"] == o
+            snapshot = {k: v[mask.numpy()] for k, v in self.gmap.arrays().items()}
+            removed = self.gmap.remove(mask)
             cls = self.inputs.classes.get(o, "unknown")
-            self.result.removals.append(Removal(o, cls, kf.ordinal, kf.frame, removed))
+            self.result.removals.append(Removal(o, cls, kf.ordinal, kf.frame, removed, snapshot))
             log.info("map: object %d (%s) confirmed dynamic at keyframe %d (frame %d); %d Gaussians removed",
                      o, cls, kf.ordinal, kf.frame, removed)
         if confirmed and self.cfg.reseed_after_removal:
