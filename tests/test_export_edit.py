@@ -69,8 +69,12 @@ def test_cli_remove_class_writes_a_new_version_beside_the_original(run, monkeypa
     for k, v in world.gmap.arrays().items():
         np.testing.assert_array_equal(getattr(edited, k), v[keep])
     assert _sha(original) == before
-    back = read_gaussian_ply(out / "export" / "map.ply")
+    back = read_gaussian_ply(out / "export" / "map_3dgs.ply")  # the run's frame (map.ply: levelled, +Y up)
     np.testing.assert_array_equal(back.means, world.gmap.means[keep])
+    frame = json.loads((out / "export" / "frame.json").read_text())
+    m = np.linalg.inv(next(v["file_from_world"] for k, v in frame["files"].items() if k.startswith("map.ply")))
+    up = read_gaussian_ply(out / "export" / "map.ply").means
+    np.testing.assert_allclose(up @ m[:3, :3].T + m[:3, 3], world.gmap.means[keep], atol=1e-5)
     assert not (out / "export" / "objects" / "0007_chair.ply").exists()
     assert (out / "export" / "objects" / "0003_table.ply").exists()
     record = json.loads((out / "edit.json").read_text())

@@ -16,6 +16,16 @@ from export_world import BOXES, box_distance, make_run, make_world, surface_dist
 from pipelines import cli
 
 
+def to_world(folder, group: str, points: np.ndarray) -> np.ndarray:
+    """Points of an export file back in the run's frame, with the file_from_world that frame.json records."""
+    frame = json.loads((folder.path / "export" / "frame.json").read_text())
+    m = np.linalg.inv(np.asarray(frame["files"][group]["file_from_world"]))
+    return np.asarray(points, np.float64) @ m[:3, :3].T + m[:3, 3]
+
+
+PLY_GROUP, GLB_GROUP = "map.ply, map_semantic.ply, objects/, mesh/*.ply, mesh/*.obj", "mesh/*.glb"
+
+
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("export")
@@ -43,15 +53,19 @@ def test_ply_equals_the_map(exported):
     world, folder, _, _ = exported
     back = read_gaussian_ply(folder.path / "export" / "map.ply")
     g = world.gmap
-    np.testing.assert_array_equal(back.means, g.means)
+    # map.ply is in the levelled +Y-up frame (export.up=y): the box room's floor (y = +1.25, y down) at y = 0
+    assert b"comment dlrecon up y" in (folder.path / "export" / "map.ply").read_bytes()[:1000]
+    assert np.percentile(back.means[g.label == 2][:, 1], [1, 99]) == pytest.approx([0.0, 0.0], abs=2e-3)
+    assert back.means[:, 1].max() == pytest.approx(2.5, abs=0.05)  # the ceiling, 2.5 above
+    np.testing.assert_allclose(to_world(folder, PLY_GROUP, back.means), g.means, atol=1e-5)
     np.testing.assert_array_equal(back.log_scales, g.log_scales)
-    np.testing.assert_array_equal(back.quats, g.quats)
     np.testing.assert_array_equal(back.opacity_logits, g.opacity_logits)
     np.testing.assert_allclose(back.colors, g.colors, atol=1e-6)
     np.testing.assert_array_equal(back.prob, g.prob)
     np.testing.assert_array_equal(back.label, g.label)
-    strict = read_gaussian_ply(folder.path / "export" / "map_3dgs.ply")
+    strict = read_gaussian_ply(folder.path / "export" / "map_3dgs.ply")  # the COLMAP model's (run's) frame
     np.testing.assert_array_equal(strict.means, g.means)
+    np.testing.assert_array_equal(strict.quats, g.quats)
 
 
 def test_object_plys_partition_the_labelled_gaussians(exported):
@@ -62,13 +76,14 @@ def test_object_plys_partition_the_labelled_gaussians(exported):
     for o in table:
         part = read_gaussian_ply(out / o["file"])
         assert (part.label == o["id"]).all() and len(part) == (world.gmap.label == o["id"]).sum() == o["gaussians"]
-        np.testing.assert_array_equal(part.means, world.gmap.means[world.gmap.label == o["id"]])
+        np.testing.assert_allclose(to_world(folder, PLY_GROUP, part.means), world.gmap.means[world.gmap.label == o["id"]],
+                                   atol=1e-5)
 
 
 def test_mesh_lies_on_the_true_surfaces(exported):
     _, folder, _, manifest = exported
     mesh = trimesh.load(folder.path / "export" / "mesh" / "mesh.ply")
-    d = surface_distance(np.asarray(mesh.vertices))
+    d = surface_distance(to_world(folder, PLY_GROUP, mesh.vertices))
     assert len(d) > 5000
     assert np.median(d) < 0.01 and np.percentile(d, 95) < 0.03, np.percentile(d, [50, 95, 99])
     # the other two formats hold the same surface
@@ -86,7 +101,7 @@ def test_object_meshes_from_label_renders(exported):
     for oid in BOXES:
         assert oid in table
         m = trimesh.load(mesh_dir / table[oid]["files"][0])
-        d = box_distance(np.asarray(m.vertices), oid)
+        d = box_distance(to_world(folder, PLY_GROUP, m.vertices), oid)
         assert np.median(d) < 0.01 and np.percentile(d, 90) < 0.03, (oid, np.percentile(d, [50, 90]))
 
 
@@ -96,7 +111,7 @@ def test_keyframe_exrs_hold_p_ppost_and_depth(exported):
     assert sorted(p.stem for p in exr_dir.glob("*.exr")) == [f"{k:06d}" for k in world.keyframes]
     for k in world.keyframes:
         ch = read_exr(exr_dir / f"{k:06d}.exr")
-        assert set(ch) == {"P", "P_post", "Z", "A"}
+        assert set(ch) == {"RGB", "P", "P_post", "Z", "opacity"}  # read_exr groups R, G, B into one [H, W, 3]
         np.testing.assert_array_equal(ch["P"], read_exr(folder.path / "track" / "prob" / f"{k:06d}.exr")["P"])
         np.testing.assert_array_equal(ch["P_post"], read_exr(folder.path / "map" / "prob_post" / f"{k:06d}.exr")["P"])
         # rendered depth, back-projected, lies on the room
@@ -135,7 +150,8 @@ def _check_self_contained(html: str) -> None:
     assert "<img" in html
     srcs = re.findall(r'src="([^"]*)"', html)
     assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
-    assert "http://" not in html and "https://" not in html and "<link" not in html and "<script" not in html
+    assert "http://" not in html and "https://" not in html and "<link" not in html
+    assert not re.search(r"<script[^>]*\bsrc=", html)  # the 3D view's scripts are inline
 
 
 def test_stage_report_is_self_contained_with_relative_links(exported):

@@ -39,7 +39,7 @@ DESCRIPTION = {
 }
 
 FLOOR_MAX_TILT_DEG = 30.0   # ours: a floor candidate's normal within this angle of the cameras' up
-FLOOR_MIN_SHARE = 0.05      # ours: inliers needed, share of the points below the cameras
+FLOOR_MIN_SHARE = 0.15      # ours: inliers needed, share of the points below the cameras (sample: 0.42)
 FLOOR_MIN_POINTS = 50
 FLOOR_TOLERANCE = 0.01      # ours: inlier distance, share of the points' median distance to the cameras
 RANSAC_ITERS = 400

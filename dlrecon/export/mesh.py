@@ -139,24 +139,54 @@ def _split_nonmanifold_vertices(mesh: trimesh.Trimesh) -> int:
     return added
 
 
+FRAGMENT_MARGIN = 0.25  # ours: a piece whose centre lies this share of the main piece's extent outside it is dropped
+
+
+def _drop_far_fragments(mesh: trimesh.Trimesh) -> int:
+    """Remove connected pieces whose centre lies outside the largest piece's box grown by FRAGMENT_MARGIN (in place).
+
+    TSDF fusion of rendered depth leaves a few floaters far from the scene (stray Gaussians seen at the edge of a
+    view); viewers frame a mesh by its bounding box, so one of them shrinks the scene to a speck.
+    Returns the faces removed."""
+    pieces = trimesh.graph.connected_components(mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), min_len=1)
+    if len(pieces) < 2:
+        return 0
+    main = max(pieces, key=len)
+    v = mesh.vertices[np.unique(mesh.faces[main])]
+    lo, hi = v.min(0), v.max(0)
+    margin = FRAGMENT_MARGIN * (hi - lo)
+    keep = np.zeros(len(mesh.faces), bool)
+    for piece in pieces:
+        centre = mesh.triangles_center[piece].mean(0)
+        keep[piece] = bool(((centre >= lo - margin) & (centre <= hi + margin)).all())
+    removed = int((~keep).sum())
+    if removed:
+        mesh.update_faces(keep)
+        mesh.remove_unreferenced_vertices()
+    return removed
+
+
 def clean_mesh(mesh: trimesh.Trimesh) -> dict:
     """Clean a fused mesh in place for DCC tools; returns what changed.
 
     Duplicate vertices are merged (same position), degenerate faces (zero area or a repeated
-    vertex) and duplicate faces removed, unreferenced vertices dropped, vertices where several fans
+    vertex) and duplicate faces removed, unreferenced vertices dropped, pieces far outside the
+    scene dropped (`_drop_far_fragments`), vertices where several fans
     of faces meet split (vertex-manifold), and area-weighted vertex normals computed.
     """
     before_v, before_f = len(mesh.vertices), len(mesh.faces)
     if before_f == 0:
         return {"vertices": before_v, "faces": 0}
     mesh.merge_vertices(merge_tex=True, merge_norm=True)
-    mesh.update_faces(mesh.nondegenerate_faces(height=1e-12))
+    # zero-area faces, also those that the files' float32 coordinates would make so (1e-4 of a typical edge)
+    mesh.update_faces(mesh.nondegenerate_faces(height=1e-4 * float(np.median(mesh.edges_unique_length))))
     mesh.update_faces(mesh.unique_faces())
     mesh.remove_unreferenced_vertices()
+    floaters = _drop_far_fragments(mesh)
     split = _split_nonmanifold_vertices(mesh)
     _ = mesh.vertex_normals  # computed now (the TSDF's winding: normals point to free space), written by every format
     return {"vertices_before": before_v, "faces_before": before_f, "vertices": len(mesh.vertices),
-            "faces": len(mesh.faces), "split_vertices": split}
+            "faces": len(mesh.faces), "split_vertices": split, "far_fragment_faces": floaters}
 
 
 def _ply_with_comments(data: bytes, comments: list[str]) -> bytes:
