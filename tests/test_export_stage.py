@@ -11,7 +11,7 @@ from dlrecon.config import Config
 from dlrecon.export.colmap import read_colmap
 from dlrecon.export.ply import read_gaussian_ply
 from dlrecon.io.exr import read_exr
-from dlrecon.io.tum import read_trajectory
+from dlrecon.io.tum import read_trajectory, write_trajectory
 from export_world import BOXES, box_distance, make_run, make_world, surface_distance
 from pipelines import cli
 
@@ -168,6 +168,27 @@ def test_stage_report_is_self_contained_with_relative_links(exported):
         assert not href.startswith("/") and (path.parent / href).exists(), href
 
 
+def test_independent_readers_open_every_export(exported, tmp_path):
+    """tools/check_exports.py: plyfile, trimesh, Open3D, pygltflib (+Y up), pycolmap, OpenEXR and evo_ape against
+    a ground truth in the export's clock, with no offset given to evo."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("check_exports", Path(__file__).parents[1] / "tools" / "check_exports.py")
+    check_exports = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check_exports)
+    world, folder, _, _ = exported
+    gt = tmp_path / "gt"
+    gt.mkdir()
+    write_trajectory(gt / "groundtruth.txt", 1.0 + np.arange(len(world.poses)) / 10, world.poses)
+    checks = check_exports.check_run(folder.path, gt)
+    names = {name for _, name, _ in checks}
+    assert {"plyfile map.ply", "plyfile map.ply upright (+Y up)", "open3d mesh.ply clean", "pygltflib mesh.glb +Y up",
+            "pycolmap model", "OpenEXR channels", "evo_ape tum GT trajectory.tum -as"} <= names, names
+    failed = [(name, detail) for ok, name, detail in checks if not ok]
+    assert not failed, failed
+
+
 def test_cli_export_report_and_formats(exported, monkeypatch, capsys):
     _, folder, stages, _ = exported
     monkeypatch.setattr(cli, "STAGES", stages)
@@ -194,3 +215,4 @@ def test_cli_export_report_and_formats(exported, monkeypatch, capsys):
 
 def manifest_rendered(folder) -> int:
     return json.loads((folder.path / "export" / "manifest.json").read_text())["summary"]["rendered_views"]
+

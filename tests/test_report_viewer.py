@@ -18,7 +18,8 @@ from dlrecon.export.viewer import viewer_html, viewer_scene
 from dlrecon.io.gaussians import GaussianArrays
 
 CHROMIUM = os.environ.get("DLRECON_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no chromium on PATH (tools/install_system_deps.sh installs it)")
+pytestmark = [pytest.mark.skipif(CHROMIUM is None, reason="no chromium on PATH (tools/install_system_deps.sh installs it)"),
+              pytest.mark.slow]  # 4 browser starts per renderer, 1-3 s each on a quiet 2-core machine
 FLAGS = ["--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader",
          "--enable-unsafe-swiftshader", "--hide-scrollbars", "--window-size=800,700", "--virtual-time-budget=6000"]
 

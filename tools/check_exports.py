@@ -44,9 +44,10 @@ def _extent(points: np.ndarray) -> float:
 
 
 def _floor_is_at_zero(heights: np.ndarray, extent: float) -> tuple[bool, str]:
-    """The densest thin layer of the lowest 20 % of points lies at height 0 and few points lie under it."""
-    low = heights[heights <= np.percentile(heights, 20)]
-    hist, edges = np.histogram(low, bins=50)
+    """The densest layer (1 % of the extent thick) among the lowest 20 % of points lies at height 0, and few
+    points lie under it."""
+    lo, hi = np.percentile(heights, [1, 20])
+    hist, edges = np.histogram(heights, bins=np.arange(lo, hi + 0.01 * extent, 0.01 * extent))
     peak = 0.5 * (edges[hist.argmax()] + edges[hist.argmax() + 1])
     below = float((heights < -0.05 * extent).mean())
     return abs(peak) < 0.03 * extent and below < 0.05, f"floor layer at {peak:+.3f} (extent {extent:.2f}), {below:.1%} below"
