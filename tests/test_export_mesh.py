@@ -105,3 +105,31 @@ def test_write_mesh_formats_round_trip(tmp_path):
         assert abs(back.volume - 6.0) < 1e-6, p
         np.testing.assert_array_equal(back.visual.vertex_colors[0, :3], [200, 10, 30])
     assert not list(tmp_path.glob("*.mtl"))
+
+
+def test_clean_mesh_splits_a_bowtie_drops_degenerate_faces_and_floaters(tmp_path):
+    import open3d as o3d
+
+    from dlrecon.export.mesh import clean_mesh
+
+    # two triangles that touch only at vertex 0 (not vertex-manifold), a duplicate of vertex 1 (5),
+    # a zero-area face (0, 1, 6 on one line), and a small triangle far away (a floater)
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [-1, 0, 0.2], [0, -1, 0.2], [1, 0, 0], [2, 0, 0],
+                  [50, 50, 50], [50.1, 50, 50], [50, 50.1, 50]], float)
+    f = np.array([[0, 1, 2], [0, 3, 4], [0, 5, 2], [0, 1, 6], [7, 8, 9]])
+    mesh = trimesh.Trimesh(v, f, vertex_colors=np.tile([10, 20, 30, 255], (len(v), 1)), process=False)
+    info = clean_mesh(mesh)
+    assert len(mesh.faces) == 2 and info["far_fragment_faces"] == 1 and info["split_vertices"] == 1
+    assert len(mesh.vertices) == 6  # 0 twice, 1, 2, 3, 4 (5 merged into 1, 6 and the floater gone)
+    o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
+    assert o3.is_vertex_manifold() and o3.is_edge_manifold()
+    np.testing.assert_allclose(np.linalg.norm(mesh.vertex_normals, axis=1), 1.0)
+    np.testing.assert_array_equal(mesh.visual.vertex_colors[:, :3], np.tile([10, 20, 30], (6, 1)))
+    up = np.diag([1.0, -1.0, -1.0, 1.0])
+    paths = write_mesh(mesh, tmp_path, "m", transforms={"glb": up}, comments={"ply": ["dlrecon up opencv"],
+                                                                              "obj": ["dlrecon up opencv"]})
+    assert b"comment dlrecon up opencv" in paths[0].read_bytes()[:500]
+    assert paths[1].read_text().startswith("# dlrecon up opencv")
+    glb = trimesh.load(paths[2], force="mesh", process=False)
+    np.testing.assert_allclose(np.sort(glb.vertices[:, 1]), np.sort(-mesh.vertices[:, 1]), atol=1e-6)
+    assert "vn " in paths[1].read_text() and b"property float nx" in paths[0].read_bytes()[:500]

@@ -89,19 +89,19 @@ def _split_nonmanifold_vertices(mesh: trimesh.Trimesh) -> int:
     edge through the vertex). Marching cubes leaves vertices where two sheets touch at a point;
     DCC tools (Blender's, MeshLab's checks) flag those.
     """
-    o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
+    o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices, np.float64).view(np.ndarray)),
+                                   o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32).view(np.ndarray)))
     bad = np.asarray(o3.get_non_manifold_vertices(), np.int64)
     if len(bad) == 0:
         return 0
-    faces = mesh.faces.copy()
+    faces = np.array(mesh.faces, dtype=np.int64)  # a plain array: indexing a TrackedArray row by row is slow
     vertices = [mesh.vertices]
     colors = [mesh.visual.vertex_colors] if mesh.visual.kind == "vertex" else None
     next_index = len(mesh.vertices)
     incident = {int(v): [] for v in bad}
-    for f, tri in enumerate(faces):
-        for v in tri:
-            if int(v) in incident:
-                incident[int(v)].append(f)
+    rows, cols = np.nonzero(np.isin(faces, bad))
+    for f, c in zip(rows.tolist(), cols.tolist()):
+        incident[int(faces[f, c])].append(f)
     added = 0
     for v, fs in incident.items():
         parent = {f: f for f in fs}
@@ -148,17 +148,21 @@ def _drop_far_fragments(mesh: trimesh.Trimesh) -> int:
     TSDF fusion of rendered depth leaves a few floaters far from the scene (stray Gaussians seen at the edge of a
     view); viewers frame a mesh by its bounding box, so one of them shrinks the scene to a speck.
     Returns the faces removed."""
-    pieces = trimesh.graph.connected_components(mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), min_len=1)
-    if len(pieces) < 2:
+    # pieces joined by a vertex count as one (a vertex-connected component)
+    vertex_piece = trimesh.graph.connected_component_labels(mesh.edges, node_count=len(mesh.vertices))
+    face_piece = vertex_piece[mesh.faces[:, 0]]
+    counts = np.bincount(face_piece)
+    if (counts > 0).sum() < 2:
         return 0
-    main = max(pieces, key=len)
+    main = face_piece == counts.argmax()
     v = mesh.vertices[np.unique(mesh.faces[main])]
     lo, hi = v.min(0), v.max(0)
-    margin = FRAGMENT_MARGIN * (hi - lo)
-    keep = np.zeros(len(mesh.faces), bool)
-    for piece in pieces:
-        centre = mesh.triangles_center[piece].mean(0)
-        keep[piece] = bool(((centre >= lo - margin) & (centre <= hi + margin)).all())
+    margin = FRAGMENT_MARGIN * float((hi - lo).max())
+    centres = np.zeros((len(counts), 3))
+    np.add.at(centres, face_piece, mesh.triangles_center)
+    centres /= np.maximum(counts, 1)[:, None]
+    inside = ((centres >= lo - margin) & (centres <= hi + margin)).all(1)
+    keep = inside[face_piece]
     removed = int((~keep).sum())
     if removed:
         mesh.update_faces(keep)
