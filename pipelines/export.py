@@ -4,7 +4,8 @@ Reads the newest map (refine/ when that stage ran, else map/), the poses and P_k
 of track, P_post of map, the frames and intrinsics of ingest and the object table
 of precompute. Writes into the export folder (see docs/EXPORTS.md):
 `map.ply`, `map_3dgs.ply`, `map_semantic.ply`, `objects/`, `mesh/`, `exr/`,
-`colmap/`, `trajectory.tum`, `renders/` and `report.html`.
+`colmap/`, `trajectory.tum`, `renders/`, `frame.json` (the files' up axis and floor levelling,
+dlrecon.export.frame) and `report.html` (with its 3D view, dlrecon.export.viewer).
 `export_run` is shared with `dlrecon edit`, which exports an edited map.
 """
 

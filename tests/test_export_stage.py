@@ -210,6 +210,12 @@ def test_cli_export_report_and_formats(exported, monkeypatch, capsys):
     assert (folder.path / "export" / "renders").is_dir()
     assert cli.main(["-q", "export", str(folder.path), "--format", "ply", "--set", "export.report_thumbnails=0"]) == 0
     assert not (folder.path / "export" / "renders").exists()
+    # --up z: +Z up, the floor (label 2) at z = 0; saved in the run's config
+    assert cli.main(["-q", "export", str(folder.path), "--format", "ply", "--up", "z"]) == 0
+    assert b"comment dlrecon up z" in (out / "map.ply").read_bytes()[:1000]
+    back = read_gaussian_ply(out / "map.ply")
+    assert np.abs(back.means[back.label == 2][:, 2]).max() < 2e-3 and back.means[:, 2].max() == pytest.approx(2.5, abs=0.05)
+    assert folder.load_config().export.up == "z"
     assert manifest_rendered(folder) == 0
 
 
