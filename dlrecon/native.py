@@ -128,7 +128,7 @@ class Extension(_Built):
                 self._module = _import_built(name, built)
             else:
                 build_dir.mkdir(parents=True, exist_ok=True)
-                log.warning("compiling the C++ %s into %s (once, about a minute)", self.what, build_dir)
+                log.warning("compiling the C++ %s into %s (once; about a minute on an idle machine)", self.what, build_dir)
                 from torch.utils.cpp_extension import load
 
                 start = time.perf_counter()
