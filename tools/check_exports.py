@@ -172,10 +172,12 @@ def check_exrs(export: Path) -> list[Check]:
              + (f"; wrong: {bad[:3]}" if bad else ""))]
 
 
-def evo_ape_rmse(gt: Path, est: Path) -> float:
-    """`evo_ape tum GT EST -as`, run as the command line the docs print; its RMSE (metres)."""
+def evo_ape_rmse(gt: Path, est: Path, t_offset: float | None = None) -> float:
+    """`evo_ape tum GT EST -as [--t_offset T]`, run as the command line the docs print; its RMSE (metres)."""
     exe = Path(sys.executable).with_name("evo_ape")
     cmd = [str(exe) if exe.is_file() else "evo_ape", "tum", str(gt), str(est), "-as"]
+    if t_offset is not None:
+        cmd += ["--t_offset", repr(t_offset)]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={"MPLBACKEND": "Agg", **_env()})
     m = re.search(r"rmse\s+([0-9.eE+-]+)", done.stdout)
     if m is None:
@@ -200,10 +202,16 @@ def check_trajectory(run: Path, export: Path, gt_dir: Path | None) -> list[Check
     stamps = read_trajectory(tum)[0]
     frames = np.load(run / "track" / "poses.npz")["timestamps"]
     offset = float(stamps[0] - frames[0])  # what the export added; dlrecon eval is given the same
-    ours = evaluate_run(run, gt_dir, time_offset=offset)["ate_rmse_m"]
-    theirs = evo_ape_rmse(gt_file, tum)
+    meta = run / "ingest" / "frames.json"
+    video = meta.is_file() and json.loads(meta.read_text()).get("source_kind") == "video"
+    t_offset = None
+    if video and offset == 0.0:  # stamps from 0 s: the docs' command adds --t_offset (the ground truth's first stamp)
+        t_offset = float(read_trajectory(gt_file)[0][0] - stamps[0])
+    ours = evaluate_run(run, gt_dir, time_offset=offset + (t_offset or 0.0))["ate_rmse_m"]
+    theirs = evo_ape_rmse(gt_file, tum, t_offset)
+    how = f"--t_offset {t_offset:.6f}" if t_offset is not None else f"stamps in its clock ({offset:+.6f} s), no --t_offset"
     return [(abs(ours - theirs) < 2e-4, "evo_ape tum GT trajectory.tum -as",
-             f"evo {theirs * 100:.3f} cm, dlrecon eval {ours * 100:.3f} cm (stamps offset {offset:+.6f} s, no --t_offset)")]
+             f"evo {theirs * 100:.3f} cm, dlrecon eval {ours * 100:.3f} cm ({how})")]
 
 
 def chromium() -> str | None:
