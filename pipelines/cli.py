@@ -49,6 +49,9 @@ def build_parser() -> Parser:
     p.add_argument("-o", "--output", type=Path, required=True, help="run folder")
     _config_options(p)
     p.add_argument("--force", action="store_true", help="re-run every stage even if it is up to date")
+    p.add_argument("--force-into", action="store_true",
+                   help="allow -o to be a folder that is not empty and not a dlrecon run (nothing in it is deleted; "
+                        "entries named like the run's own are refused)")
     p.add_argument("--until", choices=[s.name for s in STAGES], help="stop after this stage")
     p.add_argument("--feedback", type=int, default=0, metavar="N",
                    help="after the chain, N times: re-run track on the map's P_post (track.use_feedback=true), "
@@ -152,7 +155,7 @@ def cmd_process(args: argparse.Namespace) -> int:
         raise DlreconError("--feedback needs the track and map stages")
     if args.feedback < 0:
         raise DlreconError("--feedback expects a number of rounds >= 0")
-    folder.create()
+    folder.create(force_into=args.force_into)
     with folder.lock():
         folder.set_source(args.input)
         folder.save_config(config)

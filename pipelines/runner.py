@@ -4,8 +4,13 @@
 the config section(s) it used and their hash, the ids of its input manifests (or
 the fingerprint of the source video/folder for ingest), every file with size and
 checksum, wall time, peak memory and status. A stage writes into
-`RUN/.tmp-STAGE-PID/` and is renamed into place only when complete, so a killed
+`RUN/.dlrecon-tmp-STAGE-PID/` and is renamed into place only when complete, so a killed
 run never leaves an artifact that a resume would trust.
+
+Only what this program made is ever removed: a folder that is not empty and has no
+`run.json` is refused (unless `--force-into`), temporary folders carry the
+`.dlrecon-` prefix and are recorded in `run.json` before they are created, and a
+stage folder is replaced only when it holds a dlrecon manifest of that stage.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import resource
 import shutil
 import threading
@@ -33,6 +39,11 @@ from dlrecon.errors import DlreconError
 log = logging.getLogger("dlrecon")
 
 MANIFEST = "manifest.json"
+RUN_JSON = "run.json"
+SCRATCH_PREFIX = ".dlrecon-"   # every temporary entry this program makes in a run folder starts with this
+# what else dlrecon writes at the top of a run folder (besides one folder per stage)
+RUN_ENTRIES = (RUN_JSON, "config.yaml", "report.html", "eval.json", "eval_trajectory.png", "edits")
+_SCRATCH_RE = re.compile(r"^\.dlrecon-(tmp|old)-[A-Za-z0-9_]+-\d+$")
 
 
 @dataclass
@@ -137,13 +148,27 @@ class RunFolder:
         self.by_name = {s.name: s for s in stages}
 
     # ----- creation, config, lock
-    def create(self) -> None:
+    def create(self, force_into: bool = False) -> None:
+        """Make (or reuse) the run folder. A folder that is not empty and not a dlrecon run is refused."""
         if self.path.exists() and not self.path.is_dir():
             raise DlreconError(f"output folder {self.path} is a file")
+        if self.path.is_dir() and not (self.path / RUN_JSON).exists():
+            try:
+                entries = sorted(p.name for p in self.path.iterdir())
+            except OSError as exc:
+                raise DlreconError(f"cannot read output folder {self.path}: {exc.strerror or exc}") from None
+            if entries and not force_into:
+                raise DlreconError(f"output folder {self.path} is not empty and is not a dlrecon run (no {RUN_JSON}): "
+                                   f"choose a new or empty folder, or pass --force-into to add a run to it")
+            clash = [n for n in entries if n in self.by_name or n in RUN_ENTRIES]
+            if clash:
+                raise DlreconError(f"output folder {self.path} already holds '{clash[0]}', which dlrecon "
+                                   f"would write: move it away or choose another folder")
         try:
             self.path.mkdir(parents=True, exist_ok=True)
-            probe = self.path / ".write-test"
-            probe.write_text("")
+            probe = self.path / f"{SCRATCH_PREFIX}write-test-{os.getpid()}"
+            fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            os.close(fd)
             probe.unlink()
         except OSError as exc:
             raise DlreconError(f"cannot write output folder {self.path}: {exc.strerror or exc}") from None
@@ -169,22 +194,42 @@ class RunFolder:
         config.save(tmp)
         tmp.replace(self.path / "config.yaml")
 
-    def source(self) -> Optional[Path]:
-        f = self.path / "run.json"
+    def _info(self) -> dict:
+        f = self.path / RUN_JSON
         if not f.exists():
-            return None
-        return Path(json.loads(f.read_text())["source"])
+            return {}
+        try:
+            info = json.loads(f.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+            raise DlreconError(f"{f} is damaged (not JSON): restore it or start a new run folder") from None
+        return info if isinstance(info, dict) else {}
+
+    def _write_info(self, info: dict) -> None:
+        tmp = self.path / f"{SCRATCH_PREFIX}run.json.tmp"
+        tmp.write_text(json.dumps(info, indent=1))
+        tmp.replace(self.path / RUN_JSON)
+
+    def source(self) -> Optional[Path]:
+        info = self._info()
+        return Path(info["source"]) if "source" in info else None
 
     def set_source(self, source: Path) -> None:
-        info = {"source": str(Path(source).resolve()), "dlrecon_version": __version__}
-        tmp = self.path / ".run.json.tmp"
-        tmp.write_text(json.dumps(info, indent=1))
-        tmp.replace(self.path / "run.json")
+        info = self._info()
+        info.update({"source": str(Path(source).resolve()), "dlrecon_version": __version__})
+        info.setdefault("scratch", [])
+        self._write_info(info)
+
+    def _scratch(self, name: str, add: bool) -> None:
+        """Record (or forget) a temporary entry in run.json: cleanup removes only recorded, prefixed entries."""
+        info = self._info()
+        names = [n for n in info.get("scratch", []) if n != name]
+        info["scratch"] = names + [name] if add else names
+        self._write_info(info)
 
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
         """Hold the run folder's write lock; a second writer fails at once with a clear message."""
-        lock_path = self.path / ".lock"
+        lock_path = self.path / f"{SCRATCH_PREFIX}lock"
         fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             try:
@@ -202,11 +247,19 @@ class RunFolder:
             os.close(fd)
 
     def _clean_leftovers(self) -> None:
-        """Remove temporary folders of runs that were killed (we hold the lock, so they are dead)."""
-        for p in self.path.glob(".tmp-*"):
-            shutil.rmtree(p, ignore_errors=True)
-        for p in self.path.glob(".old-*"):
-            shutil.rmtree(p, ignore_errors=True)
+        """Remove temporary folders of killed runs (we hold the lock, so they are dead).
+
+        Only entries that run.json records and that carry this program's prefix are touched."""
+        info = self._info()
+        recorded = info.get("scratch", [])
+        if not recorded:
+            return
+        for name in recorded:
+            p = self.path / name
+            if _SCRATCH_RE.match(name) and p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+        info["scratch"] = [n for n in recorded if (self.path / n).exists()]
+        self._write_info(info)
 
     # ----- manifests and state
     def manifest(self, name: str) -> Optional[dict]:
@@ -269,8 +322,10 @@ class RunFolder:
         source = self.source()
         if not stage.inputs and (source is None or not source.exists()):
             raise DlreconError(f"the input of run {self.path} is gone: {source}")
-        tmp = self.path / f".tmp-{stage.name}-{os.getpid()}"
-        shutil.rmtree(tmp, ignore_errors=True)
+        tmp = self.path / f"{SCRATCH_PREFIX}tmp-{stage.name}-{os.getpid()}"
+        self._scratch(tmp.name, True)
+        if tmp.exists():
+            shutil.rmtree(tmp)
         tmp.mkdir()
         ctx = StageContext(self.path, tmp, config, {n: self.path / n for n in stage.inputs}, source)
         start = time.perf_counter()
@@ -279,6 +334,7 @@ class RunFolder:
                 summary = stage.run(ctx) or {}
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
+            self._scratch(tmp.name, False)
             raise
         wall = time.perf_counter() - start
         manifest = {
@@ -299,11 +355,21 @@ class RunFolder:
         manifest["id"] = hashlib.sha256(ident.encode() + os.urandom(8)).hexdigest()[:16]
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1))
         final = self.path / stage.name
-        old = self.path / f".old-{stage.name}-{os.getpid()}"
+        old = self.path / f"{SCRATCH_PREFIX}old-{stage.name}-{os.getpid()}"
         if final.exists():
+            prev = self.manifest(stage.name)
+            if not final.is_dir() or final.is_symlink() or prev is None or prev.get("stage") != stage.name:
+                shutil.rmtree(tmp, ignore_errors=True)
+                self._scratch(tmp.name, False)
+                raise DlreconError(f"{final} is not a dlrecon artifact of stage {stage.name} (no manifest): "
+                                   f"move it away, then run again")
+            self._scratch(old.name, True)
             final.rename(old)
         tmp.rename(final)
-        shutil.rmtree(old, ignore_errors=True)
+        self._scratch(tmp.name, False)
+        if old.exists():
+            shutil.rmtree(old, ignore_errors=True)
+            self._scratch(old.name, False)
         log.info("%s: done in %.1f s (peak %.0f MB)", stage.name, wall, manifest["peak_rss_mb"])
         return manifest
 

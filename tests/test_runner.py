@@ -116,7 +116,7 @@ def test_a_failing_stage_leaves_nothing_trusted(tmp_path, video):
     with folder.lock(), pytest.raises(RuntimeError):
         folder.run_stage(folder.stages[0], Config())
     assert not (tmp_path / "run" / "ingest").exists()
-    assert not list((tmp_path / "run").glob(".tmp-*"))
+    assert not list((tmp_path / "run").glob(".dlrecon-tmp-*"))
     assert folder.states(Config())[0].state == "missing"
 
 
@@ -129,7 +129,7 @@ def test_killed_stage_leaves_no_trusted_artifact_and_rerun_matches(tmp_path, cli
     deadline = time.time() + 60
     killed = False
     while time.time() < deadline and proc.poll() is None:
-        tmps = list(run.glob(".tmp-ingest-*/frames/*.png")) if run.exists() else []
+        tmps = list(run.glob(".dlrecon-tmp-ingest-*/frames/*.png")) if run.exists() else []
         if len(tmps) >= 5:
             proc.send_signal(signal.SIGKILL)
             killed = True
@@ -141,7 +141,7 @@ def test_killed_stage_leaves_no_trusted_artifact_and_rerun_matches(tmp_path, cli
     assert "missing" in cli("status", run, check=0).stdout
 
     cli("process", video, "-o", run, "--until", "ingest", check=0)
-    assert not list(run.glob(".tmp-*"))
+    assert not list(run.glob(".dlrecon-tmp-*"))
     clean = tmp_path / "clean"
     cli("process", video, "-o", clean, "--until", "ingest", check=0)
     files = lambda r: {k: v["sha256"] for k, v in json.loads((r / "ingest" / "manifest.json").read_text())["files"].items()}
@@ -197,4 +197,4 @@ def test_user_errors_are_one_line_and_leave_nothing_trusted(tmp_path, video, cli
     args = [a.format(tmp=tmp_path, video=video) for a in args]
     _one_line_error(cli(*args), fragment)
     assert not (tmp_path / "run" / "ingest" / "manifest.json").exists()
-    assert not list(tmp_path.glob("run/.tmp-*"))
+    assert not list(tmp_path.glob("run/.dlrecon-tmp-*"))
