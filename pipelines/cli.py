@@ -158,7 +158,8 @@ def cmd_process(args: argparse.Namespace) -> int:
     folder.create(force_into=args.force_into)
     with folder.lock():
         folder.set_source(args.input)
-        folder.save_config(config)
+        if not (folder.path / "config.yaml").exists():
+            folder.save_config(Config())  # the defaults; each stage's sections are saved once it has succeeded
         for stage in STAGES:
             st = folder.state(stage.name, config)
             if st.state == "done" and not args.force:
@@ -167,6 +168,7 @@ def cmd_process(args: argparse.Namespace) -> int:
                 if st.state == "stale":
                     log.info("%s: stale (%s), re-running", stage.name, st.reason)
                 folder.run_stage(stage, config)
+            folder.save_config(config, stage.sections)
             if stage.name == args.until:
                 break
         if args.feedback:
@@ -183,12 +185,12 @@ def _feedback_rounds(folder: RunFolder, config: Config, rounds: int) -> None:
     map, and every stage after map."""
     names = [s.name for s in folder.stages]
     apply_overrides(config, ["track.use_feedback=true"])
-    folder.save_config(config)
     later = folder.stages[names.index("track"):]
     for r in range(rounds):
         log.info("feedback round %d of %d", r + 1, rounds)
         for stage in later:
             folder.run_stage(stage, config)
+            folder.save_config(config, stage.sections)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -197,8 +199,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     config = _prepare(folder, args, [])
     stage = folder.by_name[args.stage]
     with folder.lock():
-        folder.save_config(config)
         folder.run_stage(stage, config)
+        folder.save_config(config, stage.sections)
         if stage.name == "export":
             _write_run_report(folder)
     later = [s.name for s in STAGES[STAGES.index(stage) + 1:] if folder.manifest(s.name)]
@@ -276,8 +278,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     folder.require()
     config = _prepare(folder, args, [f"export.formats=[{','.join(formats)}]"] if formats else [])
     with folder.lock():
-        folder.save_config(config)
-        folder.run_stage(_export_stage(folder), config)
+        stage = _export_stage(folder)
+        folder.run_stage(stage, config)
+        folder.save_config(config, stage.sections)
         _write_run_report(folder)
     return 0
 

@@ -16,9 +16,11 @@ stage folder is replaced only when it holds a dlrecon manifest of that stage.
 from __future__ import annotations
 
 import contextlib
+import copy
 import datetime as dt
 import errno
 import fcntl
+import fnmatch
 import hashlib
 import json
 import logging
@@ -64,6 +66,7 @@ class Stage:
     sections: tuple[str, ...]          # config sections its result depends on
     run: Callable[[StageContext], Optional[dict]]  # returns a summary stored in the manifest
     summary: str = ""
+    outputs: tuple[str, ...] = ()      # glob patterns (relative to its folder) that a complete artifact always has
 
 
 @dataclass
@@ -83,25 +86,74 @@ def file_checksum(path: Path) -> str:
 
 
 def list_files(folder: Path) -> dict[str, dict]:
-    """Every file under folder (but the manifest) with size and sha256."""
+    """Every file under folder (but the manifest) with size, mtime (ns) and sha256."""
     files = {}
     for p in sorted(folder.rglob("*")):
         if p.is_file() and p.name != MANIFEST:
-            files[p.relative_to(folder).as_posix()] = {"size": p.stat().st_size, "sha256": file_checksum(p)}
+            st = p.stat()
+            files[p.relative_to(folder).as_posix()] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                                                       "sha256": file_checksum(p)}
     return files
 
 
-def source_fingerprint(path: Path) -> dict:
-    """Identify the input without reading it whole: path, and size and mtime of every file."""
+def file_problem(folder: Path, files: dict, outputs: tuple[str, ...] = ()) -> str:
+    """Why the files a manifest lists are not what is on disk ('' when they are).
+
+    Size and mtime are compared first; when either differs from the manifest (or the manifest has no mtime),
+    the file's sha256 decides, so a same-size edit is caught and a mere touch is not a change."""
+    if not isinstance(files, dict) or not files:
+        return "manifest lists no files"
+    for pattern in outputs:
+        if not any(fnmatch.fnmatchcase(name, pattern) for name in files):
+            return f"manifest lacks the stage's output {pattern}"
+    for name, info in files.items():
+        p = folder / name
+        try:
+            st = p.stat()
+        except OSError:
+            return f"file {name} missing"
+        if not p.is_file() or not isinstance(info, dict) or st.st_size != info.get("size"):
+            return f"file {name} changed"
+        if st.st_mtime_ns != info.get("mtime_ns") and file_checksum(p) != info.get("sha256"):
+            return f"file {name} changed"
+    return ""
+
+
+def content_id(stage: str, config_hash: str, files: dict) -> str:
+    """A manifest's id from what the artifact is: equal stage, config and file contents give an equal id.
+
+    The inputs are left out on purpose: what later stages read is the files, so an input that changed
+    (a touched video) but gave byte-identical files keeps every later stage valid."""
+    blob = json.dumps({"stage": stage, "config_hash": config_hash,
+                       "files": {name: info["sha256"] for name, info in files.items()}}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def source_fingerprint(path: Path, exclude: Optional[Path] = None) -> dict:
+    """Identify the input without reading it whole: path, and size and mtime of every file.
+
+    `exclude` (the run folder, when it lies inside the input folder) and everything under it is left out."""
     path = Path(path).resolve()
     if path.is_file():
         st = path.stat()
         return {"path": str(path), "size": st.st_size, "mtime": st.st_mtime_ns}
+    skip = Path(exclude).resolve() if exclude is not None else None
     h = hashlib.sha256()
-    for p in sorted(path.rglob("*")):
-        if p.is_file():
+    entries = []
+    for root, dirs, names in os.walk(path):
+        rootp = Path(root)
+        dirs[:] = sorted(d for d in dirs if skip is None or (rootp / d).resolve() != skip)
+        for n in names:
+            p = rootp / n
+            if skip is not None and p.resolve() == skip:
+                continue
+            entries.append(p)
+    for p in sorted(entries, key=lambda q: q.relative_to(path).as_posix()):
+        try:
             st = p.stat()
-            h.update(f"{p.relative_to(path)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+        except OSError:
+            continue  # a dangling link
+        h.update(f"{p.relative_to(path).as_posix()}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
     return {"path": str(path), "tree": h.hexdigest()[:16]}
 
 
@@ -189,8 +241,17 @@ class RunFolder:
             load_yaml(config_file, config)
         return config
 
-    def save_config(self, config: Config) -> None:
-        tmp = self.path / ".config.yaml.tmp"
+    def save_config(self, config: Config, sections: Optional[tuple[str, ...]] = None) -> None:
+        """Write the run's config.yaml; with `sections`, only those sections change (the rest stay as saved).
+
+        The runner saves a stage's sections once that stage has succeeded, so the options of a failed
+        command are not carried over to the next one."""
+        if sections is not None:
+            saved = self.load_config()
+            for name in sections:
+                setattr(saved, name, copy.deepcopy(getattr(config, name)))
+            config = saved
+        tmp = self.path / f"{SCRATCH_PREFIX}config.yaml.tmp"
         config.save(tmp)
         tmp.replace(self.path / "config.yaml")
 
@@ -275,7 +336,8 @@ class RunFolder:
         """What the stage's manifest must record about its inputs to be current."""
         if not stage.inputs:
             source = self.source()
-            return {"source": source_fingerprint(source) if source is not None and source.exists() else None}
+            return {"source": source_fingerprint(source, exclude=self.path) if source is not None and source.exists()
+                    else None}
         return {name: (self.manifest(name) or {}).get("id") for name in stage.inputs}
 
     def states(self, config: Config) -> list[StageState]:
@@ -286,12 +348,7 @@ class RunFolder:
             if m is None or m.get("status") != "complete":
                 out[stage.name] = StageState(stage.name, "missing", "not run", None)
                 continue
-            reason = ""
-            for f, info in m.get("files", {}).items():
-                p = self.path / stage.name / f
-                if not p.is_file() or p.stat().st_size != info["size"]:
-                    reason = f"file {f} changed or missing"
-                    break
+            reason = file_problem(self.path / stage.name, m.get("files"), stage.outputs)
             if not reason and m.get("config_hash") != self.config_hash(stage, config):
                 reason = "config changed"
             if not reason:
@@ -337,13 +394,19 @@ class RunFolder:
             self._scratch(tmp.name, False)
             raise
         wall = time.perf_counter() - start
+        files = list_files(tmp)
+        problem = file_problem(tmp, files, stage.outputs)
+        if problem:
+            shutil.rmtree(tmp, ignore_errors=True)
+            self._scratch(tmp.name, False)
+            raise DlreconError(f"stage {stage.name} wrote an incomplete artifact ({problem})")
         manifest = {
             "stage": stage.name,
             "dlrecon_version": __version__,
             "config": {s: config.to_dict()[s] for s in stage.sections},
             "config_hash": self.config_hash(stage, config),
             "inputs": self.expected_inputs(stage),
-            "files": list_files(tmp),
+            "files": files,
             "summary": summary,
             "wall_time_s": round(wall, 3),
             "peak_rss_mb": round(mem.peak / 2**20, 1),
@@ -351,8 +414,7 @@ class RunFolder:
             "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
             "status": "complete",
         }
-        ident = json.dumps({k: manifest[k] for k in ("stage", "config_hash", "inputs", "files", "created")}, sort_keys=True)
-        manifest["id"] = hashlib.sha256(ident.encode() + os.urandom(8)).hexdigest()[:16]
+        manifest["id"] = content_id(stage.name, manifest["config_hash"], manifest["files"])
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1))
         final = self.path / stage.name
         old = self.path / f"{SCRATCH_PREFIX}old-{stage.name}-{os.getpid()}"

@@ -5,11 +5,14 @@ docs/RELIABILITY.md lists every case here with what it gets."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
 
-from conftest import write_video
+import yaml
+
+from conftest import write_tum_folder, write_video
 
 
 def one_line_error(proc, fragment: str) -> str:
@@ -62,3 +65,65 @@ def test_1_a_folder_that_is_not_a_run_is_refused_and_nothing_of_the_users_is_los
     one_line_error(cli("process", tiny, "-o", u, "--until", "precompute"), "is not a dlrecon artifact")
     assert (u / "precompute" / "notes.txt").read_text() == "n"
     assert not list(u.glob(".dlrecon-tmp-precompute-*"))
+
+
+def test_2_a_run_folder_inside_its_input_folder_resumes(tmp_path, cli):
+    scene = write_tum_folder(tmp_path / "scene", n=4)
+    cli("process", scene, "-o", scene / "run", "--until", "ingest", check=0)
+    again = cli("process", scene, "-o", scene / "run", "--until", "ingest", check=0)
+    assert "ingest: up to date, skipped" in again.stderr
+    assert cli("status", scene / "run", check=0).stdout.splitlines()[2].split()[:2] == ["ingest", "done"]
+    (scene / "rgb.txt").write_text((scene / "rgb.txt").read_text() + "# a note\n")  # the input itself still counts
+    assert "stale (input changed)" in cli("process", scene, "-o", scene / "run", "--until", "ingest", check=0).stderr
+
+
+def _manifest(run: Path, stage: str) -> dict:
+    return json.loads((run / stage / "manifest.json").read_text())
+
+
+def test_7_a_changed_artifact_is_not_trusted(tmp_path, tiny, cli):
+    run = tmp_path / "run"
+    cli("process", tiny, "-o", run, "--until", "ingest", check=0)
+    f = run / "ingest" / "intrinsics.json"
+    good = f.read_bytes()
+    os.utime(f)  # a touch alone is no change: the hash decides
+    assert cli("status", run, check=0).stdout.splitlines()[2].split()[:2] == ["ingest", "done"]
+    bad = good.replace(b"1", b"2", 1) if b"1" in good else good.replace(b"0", b"9", 1)
+    assert len(bad) == len(good) and bad != good
+    f.write_bytes(bad)  # same size, other content
+    st = cli("status", run, check=0).stdout
+    assert "stale" in st.splitlines()[2] and "file intrinsics.json changed" in st
+    out = cli("process", tiny, "-o", run, "--until", "ingest", check=0)
+    assert "re-running" in out.stderr and f.read_bytes() == good
+
+    m = _manifest(run, "ingest")  # a manifest that lists nothing (or not the stage's outputs) is not complete
+    m["files"] = {}
+    (run / "ingest" / "manifest.json").write_text(json.dumps(m))
+    assert "manifest lists no files" in cli("status", run, check=0).stdout
+    m["files"] = {"frames.json": {"size": 1, "mtime_ns": 0, "sha256": "0"}}
+    (run / "ingest" / "manifest.json").write_text(json.dumps(m))
+    assert "manifest lacks the stage's output intrinsics.json" in cli("status", run, check=0).stdout
+    cli("process", tiny, "-o", run, "--until", "ingest", check=0)
+    assert set(_manifest(run, "ingest")["files"]) >= {"frames.json", "intrinsics.json"}
+
+
+def test_9_options_of_a_failed_command_do_not_stick(tmp_path, tiny, cli):
+    run = tmp_path / "run"
+    one_line_error(cli("process", tiny, "-o", run, "--start", "500"), "keeps no frame")
+    assert yaml.safe_load((run / "config.yaml").read_text())["ingest"]["start"] == 0
+    cli("process", tiny, "-o", run, "--until", "ingest", check=0)
+    assert _manifest(run, "ingest")["summary"]["frames"] == 6
+    cli("process", tiny, "-o", run, "--until", "ingest", "--stride", "2", check=0)  # a command that succeeded sticks
+    assert yaml.safe_load((run / "config.yaml").read_text())["ingest"]["stride"] == 2
+
+
+def test_11_touching_the_input_keeps_later_stages_valid(tmp_path, cli):
+    video = write_video(tmp_path / "clip.mp4", 4, 64, 48)
+    run = tmp_path / "run"
+    cli("process", video, "-o", run, "--until", "precompute", check=0)
+    ids = {s: _manifest(run, s)["id"] for s in ("ingest", "precompute")}
+    os.utime(video, ns=(1, 10**18))
+    out = cli("process", video, "-o", run, "--until", "precompute", check=0)
+    assert "ingest: stale (input changed)" in out.stderr
+    assert "precompute: up to date, skipped" in out.stderr
+    assert {s: _manifest(run, s)["id"] for s in ("ingest", "precompute")} == ids

@@ -46,8 +46,8 @@ def test_process_writes_a_complete_manifest_and_resumes(tmp_path, video, cli):
     status = cli("status", run, check=0).stdout  # a changed ingest makes every later stage stale
     assert [line.split()[1] for line in status.splitlines()[2:8]] == ["done"] + ["stale"] * 5, status
 
-    rerun = cli("run", "ingest", run, check=0)
-    assert json.loads((run / "ingest" / "manifest.json").read_text())["id"] != m2["id"]
+    rerun = cli("run", "ingest", run, check=0)  # identical output: the id comes from content, so it stays
+    assert json.loads((run / "ingest" / "manifest.json").read_text())["id"] == m2["id"]
     assert "done" in rerun.stderr
 
 
@@ -99,8 +99,12 @@ def test_staleness_follows_config_sections_and_the_chain(tmp_path, video):
     only_map = apply_overrides(Config(), ["map.gamma=0.9"])
     assert [s.state for s in folder.states(only_map)] == ["done", "done", "stale"]
 
-    with folder.lock():  # re-running one stage makes the later ones stale
+    with folder.lock():  # re-running a stage with the same output keeps the later ones valid (content ids)
         folder.run_stage(folder.by_name["ingest"], config)
+    assert [s.state for s in folder.states(config)] == ["done"] * 3
+
+    with folder.lock():  # ... and a different output makes them stale
+        folder.run_stage(folder.by_name["ingest"], apply_overrides(Config(), ["map.gamma=0.9"]))
     states = folder.states(config)
     assert [s.state for s in states] == ["done", "stale", "stale"]
     assert states[1].reason == "input changed"
