@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -19,6 +21,24 @@ from typing import Any, Optional
 import yaml
 
 from dlrecon.errors import DlreconError
+
+
+class _Loader(yaml.SafeLoader):
+    """YAML as a user means it (the 1.2 core schema's scalars): only true/false are booleans (yes, no, on,
+    off stay strings) and 2e-4 is a number (YAML 1.1 wants 2.0e-4)."""
+
+
+_Loader.yaml_implicit_resolvers = {k: [r for r in v if r[0] != "tag:yaml.org,2002:bool"]
+                                   for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_Loader.add_implicit_resolver("tag:yaml.org,2002:bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"),
+                              list("tTfF"))
+_Loader.add_implicit_resolver("tag:yaml.org,2002:float",
+                              re.compile(r"^[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)[eE][-+]?[0-9]+$"),
+                              list("-+0123456789."))
+
+
+def _yaml(text: str) -> Any:
+    return yaml.load(text, Loader=_Loader)
 
 
 def param(default: Any, *, min: float | None = None, max: float | None = None,
@@ -239,11 +259,13 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if tp is int:
         if isinstance(value, int) and not isinstance(value, bool):
             return value
-        if isinstance(value, float) and value.is_integer():
+        if isinstance(value, float) and math.isfinite(value) and value.is_integer():
             return int(value)
         raise DlreconError(f"config {where}: expected an integer, got {value!r}")
     if tp is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise DlreconError(f"config {where}: expected a finite number, got {value!r}")
             return float(value)
         raise DlreconError(f"config {where}: expected a number, got {value!r}")
     if tp is str:
@@ -303,26 +325,75 @@ def load_yaml(path: Path, config: Config | None = None) -> Config:
     config = config if config is not None else Config()
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = _yaml(path.read_text())
     except FileNotFoundError:
         raise DlreconError(f"config file not found: {path}") from None
+    except UnicodeDecodeError:
+        raise DlreconError(f"config file {path} is not a text (YAML) file") from None
+    except OSError as exc:
+        raise DlreconError(f"cannot read config file {path}: {exc.strerror or exc}") from None
     except yaml.YAMLError as exc:
         raise DlreconError(f"config file {path} is not valid YAML: {str(exc).splitlines()[0]}") from None
     apply_dict(config, data, str(path))
     return config
 
 
+def _field_type(config: Config, dotted: str) -> Any:
+    """The annotation of `section.key` (None when the key is unknown: set_value then names the problem)."""
+    if "." not in dotted:
+        return None
+    name, key = dotted.split(".", 1)
+    if name not in section_names():
+        return None
+    return typing.get_type_hints(type(config.section(name))).get(key)
+
+
+def parse_value(raw: str, tp: Any) -> Any:
+    """A command-line string -> a value of the field's type (not YAML's guess: 'off' stays a string,
+    '2e-4' is a number, 'yes' is not a bool). set_value checks the result."""
+    text = raw.strip()
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if type(None) in args and text.lower() in ("none", "null", "~"):
+            return None
+        return parse_value(raw, next(a for a in args if a is not type(None)))
+    if origin is list:
+        (item,) = typing.get_args(tp)
+        if text.startswith("[") and text.endswith("]"):
+            text = text[1:-1]
+        return [parse_value(v, item) for v in text.split(",") if v.strip()]
+    if tp is bool:
+        low = text.lower()
+        return True if low == "true" else False if low == "false" else text
+    if tp is int:
+        try:
+            return int(text)
+        except ValueError:
+            try:
+                return float(text)  # '1e3' -> 1000.0, which _coerce accepts as an integer; '1.5' it refuses
+            except ValueError:
+                return text
+    if tp is float:
+        try:
+            return float(text)
+        except ValueError:
+            return text
+    if tp is str:
+        return text
+    try:
+        return _yaml(text) if text else ""
+    except yaml.YAMLError:
+        return text
+
+
 def apply_overrides(config: Config, overrides: list[str]) -> Config:
-    """Apply `section.key=value` strings; values are parsed as YAML scalars ("1.5", "true", "[1, 2]")."""
+    """Apply `section.key=value` strings, each value parsed by the type of its field ("1.5", "true", "[1, 2]")."""
     for item in overrides:
         if "=" not in item:
             raise DlreconError(f"--set expects section.key=value, got '{item}'")
         key, raw = item.split("=", 1)
-        try:
-            value = yaml.safe_load(raw) if raw.strip() else ""
-        except yaml.YAMLError:
-            value = raw
-        if isinstance(value, str) and value.lower() in ("none", "null"):
-            value = None
+        tp = _field_type(config, key.strip())
+        value = parse_value(raw, tp) if tp is not None else raw
         set_value(config, key.strip(), value)
     return config

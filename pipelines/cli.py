@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import sys
 from pathlib import Path
@@ -252,9 +253,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     result = evaluate_run(folder.path, args.gt, time_offset=offset)
     if not result:
         raise DlreconError(f"nothing to evaluate in {folder.path}: no ground truth, or no track/map results yet")
-    tmp = folder.path / ".eval.json.tmp"
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(folder.path / "eval.json")
+    tmp = folder.path / ".dlrecon-eval.json.tmp"
+    try:
+        tmp.write_text(json.dumps(result, indent=1))
+        tmp.replace(folder.path / "eval.json")
+    finally:
+        if tmp.exists():
+            tmp.unlink()
     rows = [("ATE RMSE", "ate_rmse_m", "m"), ("ATE S.D.", "ate_std_m", "m"), ("ATE max", "ate_max_m", "m"),
             ("alignment", "alignment", ""), ("PSNR", "psnr_db", "dB"), ("SSIM", "ssim", ""),
             ("clean-plate PSNR", "clean_psnr_db", "dB"), ("clean-plate PSNR, moving px", "clean_psnr_moving_db", "dB")]
@@ -331,6 +336,16 @@ def main(argv: Optional[list[str]] = None) -> int:
     except KeyboardInterrupt:
         print("dlrecon: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:
+        if exc.errno not in _DISK_ERRORS:
+            raise
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"dlrecon: error: cannot write{where}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+
+
+# the disk's faults, not dlrecon's: full, over quota, read-only, not permitted, I/O error
+_DISK_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO, errno.EFBIG}
 
 
 if __name__ == "__main__":

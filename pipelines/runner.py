@@ -291,7 +291,11 @@ class RunFolder:
     def lock(self) -> Iterator[None]:
         """Hold the run folder's write lock; a second writer fails at once with a clear message."""
         lock_path = self.path / f"{SCRATCH_PREFIX}lock"
-        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise DlreconError(f"cannot write run folder {self.path}: {exc.strerror or exc}"
+                               f"{' (read-only)' if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM) else ''}") from None
         try:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -1,3 +1,5 @@
+import re
+
 import pytest
 
 from dlrecon.config import Config, apply_overrides, load_yaml
@@ -56,3 +58,34 @@ def test_yaml_errors(tmp_path):
         load_yaml(tmp_path / "unknown.yaml")
     with pytest.raises(DlreconError, match="not found"):
         load_yaml(tmp_path / "missing.yaml")
+
+
+@pytest.mark.parametrize("item, message", [
+    ("ingest.fov_deg=nan", "expected a finite number"),
+    ("ingest.fov_deg=inf", "expected a finite number"),
+    ("ingest.fov_deg=.nan", "expected a number"),
+    ("map.densify_grad=-inf", "expected a finite number"),
+    ("ingest.intrinsics=500,nan,320,240", "ingest.intrinsics[1]: expected a finite number"),
+    ("ingest.stride=inf", "expected an integer"),
+    ("track.use_depth=yes", "expected true or false"),
+    ("track.use_depth=on", "expected true or false"),
+])
+def test_non_finite_numbers_and_yaml11_booleans_are_refused(item, message):
+    with pytest.raises(DlreconError, match=re.escape(message)):
+        apply_overrides(Config(), [item])
+
+
+def test_values_are_parsed_by_the_type_of_their_field(tmp_path):
+    c = apply_overrides(Config(), ["precompute.motion=off", "map.densify_grad=2e-4", "track.use_depth=False",
+                                   "ingest.max_frames=1e2", "precompute.segmenter_model=null", "ingest.fps=30"])
+    assert c.precompute.motion == "off" and c.map.densify_grad == 2e-4 and c.track.use_depth is False
+    assert c.ingest.max_frames == 100 and c.precompute.segmenter_model is None and c.ingest.fps == 30.0
+    (tmp_path / "c.yaml").write_text("precompute: {motion: off}\nmap: {densify_grad: 2e-4}\n")
+    back = load_yaml(tmp_path / "c.yaml")
+    assert back.precompute.motion == "off" and back.map.densify_grad == 2e-4
+    (tmp_path / "nan.yaml").write_text("ingest: {fov_deg: .nan}\n")
+    with pytest.raises(DlreconError, match="expected a finite number"):
+        load_yaml(tmp_path / "nan.yaml")
+    (tmp_path / "bin.yaml").write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\xff\xfe")
+    with pytest.raises(DlreconError, match="not a text"):
+        load_yaml(tmp_path / "bin.yaml")

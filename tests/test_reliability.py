@@ -4,15 +4,20 @@ docs/RELIABILITY.md lists every case here with what it gets."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
+import numpy as np
 import yaml
 
-from conftest import write_tum_folder, write_video
+from conftest import REPO, run_cli, write_tum_folder, write_video
 
 
 def one_line_error(proc, fragment: str) -> str:
@@ -27,6 +32,35 @@ def one_line_error(proc, fragment: str) -> str:
 @pytest.fixture
 def tiny(tmp_path) -> Path:
     return write_video(tmp_path / "one.mp4", 6, 160, 120)
+
+
+FAST = ["--set", "export.formats=ply,tum"]  # the chain's exports without the mesh, to keep the runs short
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory) -> Path:
+    """A whole chain on a 6-frame 64x48 RGB-D scene with ground truth (metric track)."""
+    root = tmp_path_factory.mktemp("full")
+    scene = write_tum_folder(root / "scene", n=6)
+    run_cli("-q", "process", scene, "-o", root / "run", *FAST, check=0, timeout=600)
+    return root / "run"
+
+
+def snapshot(folder: Path) -> dict:
+    """Every file under folder with its sha256 (what must not change; the lock file holds the last pid)."""
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file() and p.name != ".dlrecon-lock"}
+
+
+def cli_with_faults(under: Path, errno_name: str, *args, ops: str = "all", tmp: Path) -> subprocess.CompletedProcess:
+    """dlrecon ARGS where every write under `under` fails with errno (tests/write_faults.py as sitecustomize)."""
+    hook = tmp / "hook"
+    hook.mkdir(exist_ok=True)
+    shutil.copyfile(REPO / "tests" / "write_faults.py", hook / "sitecustomize.py")
+    env = dict(os.environ, PYTHONPATH=f"{hook}:{REPO}", PYTHONUNBUFFERED="1", DLRECON_FAIL_UNDER=str(under),
+               DLRECON_FAIL_ERRNO=errno_name, DLRECON_FAIL_OPS=ops)
+    return subprocess.run([sys.executable, "-m", "pipelines.cli", *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=300, cwd=REPO)
 
 
 def test_1_a_folder_that_is_not_a_run_is_refused_and_nothing_of_the_users_is_lost(tmp_path, tiny, cli):
@@ -127,3 +161,49 @@ def test_11_touching_the_input_keeps_later_stages_valid(tmp_path, cli):
     assert "ingest: stale (input changed)" in out.stderr
     assert "precompute: up to date, skipped" in out.stderr
     assert {s: _manifest(run, s)["id"] for s in ("ingest", "precompute")} == ids
+
+
+def test_4_non_finite_numbers_are_refused_where_they_are_read(tmp_path, tiny, cli):
+    run = tmp_path / "run"
+    one_line_error(cli("process", tiny, "-o", run, "--set", "ingest.fov_deg=nan"), "expected a finite number")
+    one_line_error(cli("process", tiny, "-o", run, "--intrinsics", "inf,100,80,60"), "expected a finite number")
+    assert not run.exists()  # refused before anything was written
+    scene = write_tum_folder(tmp_path / "scene", n=3)
+    calib = json.loads((scene / "calibration.json").read_text())
+    (scene / "calibration.json").write_text(json.dumps(dict(calib, fx=float("nan"))))  # JSON's NaN
+    one_line_error(cli("process", scene, "-o", run, "--until", "ingest"), "fx is nan, expected a finite number")
+    assert not (run / "ingest").exists()
+
+
+def test_5_set_values_are_parsed_by_their_fields_type(tmp_path, tiny, cli):
+    run = tmp_path / "run"
+    one_line_error(cli("process", tiny, "-o", run, "--set", "track.use_depth=yes"), "expected true or false, got 'yes'")
+    cli("process", tiny, "-o", run, "--until", "ingest", "--set", "precompute.motion=off",
+        "--set", "map.densify_grad=2e-4", "--set", "ingest.fov_deg=9e1", check=0)
+    m = _manifest(run, "ingest")
+    assert m["config"]["ingest"]["fov_deg"] == 90.0
+    assert abs(m["summary"]["intrinsics"]["fx"] - 80.0) < 1e-6  # 160 px wide at 90 degrees: fx = 80
+
+
+def test_8_eval_aligns_by_the_tracks_own_metric_flag(tmp_path, full_run, cli):
+    run = tmp_path / "run"
+    shutil.copytree(full_run, run)
+    assert '"se3"' in (cli("eval", run, check=0) and (run / "eval.json").read_text())  # metric depth: SE(3)
+    cli("-q", "run", "track", run, "--set", "track.use_depth=false", check=0)
+    assert "metric" in np.load(run / "track" / "poses.npz") and not bool(np.load(run / "track" / "poses.npz")["metric"])
+    out = cli("eval", run, check=0)
+    assert json.loads((run / "eval.json").read_text())["alignment"] == "sim3", out.stdout
+
+
+def test_10_read_only_run_folder_full_disk_and_binary_config_are_one_line_errors(tmp_path, full_run, cli):
+    before = snapshot(full_run)
+    for args in (["run", "export", full_run], ["export", full_run], ["report", full_run],
+                 ["edit", full_run, "--remove-label", "1"], ["eval", full_run]):
+        one_line_error(cli_with_faults(full_run, "EROFS", *args, tmp=tmp_path), "Read-only file system")
+    assert snapshot(full_run) == before
+    full = cli_with_faults(full_run / ".dlrecon-tmp-export-", "ENOSPC", "export", full_run, ops="files", tmp=tmp_path)
+    one_line_error(full, "No space left on device")
+    assert snapshot(full_run) == before  # the old export is still there, nothing half-written stays
+    (tmp_path / "bin.yaml").write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe\x00")
+    one_line_error(cli("run", "track", full_run, "--config", tmp_path / "bin.yaml"), "is not a text (YAML) file")
+    assert snapshot(full_run) == before

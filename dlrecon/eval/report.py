@@ -78,7 +78,7 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
     labels/, objects.json) used instead of RUN/ingest; renders: {frame index: RGB [H, W, 3]} instead
     of RUN/map/renders/NNNNNN.png; time_offset: seconds added to the estimate's timestamps before
     association (a video's frames are stamped from 0, its ground truth may not be). Keys (each only when computable): ate_rmse_m, ate_mean_m,
-    ate_median_m, ate_std_m, ate_max_m, ate_pairs, alignment ("se3" with metric depth, else "sim3"),
+    ate_median_m, ate_std_m, ate_max_m, ate_pairs, alignment ("se3" when poses.npz says metric, else "sim3"),
     sim3_scale, psnr_db, ssim, clean_psnr_db, clean_psnr_moving_db, rendered_frames."""
     run_dir = Path(run_dir)
     out: dict = {}
@@ -87,9 +87,10 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
     est_file = run_dir / "track" / "poses.npz"
     if gt is not None and est_file.is_file():
         est = np.load(est_file)
-        metric = (ingest / "depth").is_dir() and any((ingest / "depth").glob("*.npy"))
-        if not metric and "metric" in est:
+        if "metric" in est:  # the track's own word: depth in ingest does not make poses metric (track.use_depth)
             metric = bool(est["metric"])
+        else:  # poses.npz of older runs
+            metric = (ingest / "depth").is_dir() and any((ingest / "depth").glob("*.npy"))
         mode = "se3" if metric else "sim3"
         ig, ie = associate(gt[0], np.asarray(est["timestamps"], float) + time_offset, MAX_DIFF_S)
         if len(ig) >= 3:

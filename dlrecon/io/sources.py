@@ -194,6 +194,8 @@ def _read_list(folder: Path, name: str) -> list[tuple[float, Path]]:
             raise DlreconError(f"{folder / name}: path '{rel}' points outside the dataset folder")
         if not target.is_file():
             raise DlreconError(f"{folder / name}: file '{rel}' does not exist")
+        if not np.isfinite(stamp):
+            raise DlreconError(f"{folder / name}: timestamp {stamp} of '{rel}' is not a finite number")
         entries.append((stamp, target))
     if not entries:
         raise DlreconError(f"{folder / name} lists no files")
@@ -212,10 +214,15 @@ class TumSource(Source):
         if calib.exists():
             try:
                 self.calibration = json.loads(calib.read_text())
-                for key in ("fx", "fy", "cx", "cy"):
-                    float(self.calibration[key])
-            except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+                values = {k: float(self.calibration[k]) for k in ("fx", "fy", "cx", "cy")}
+                values.update({k: float(self.calibration[k]) for k in ("width", "height", "depth_factor")
+                               if k in self.calibration})
+            except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError, AttributeError):
                 raise DlreconError(f"{calib} must be JSON with fx, fy, cx, cy (and width, height, depth_factor)") from None
+            for key, v in values.items():  # NaN and inf parse as JSON numbers; no camera has them
+                if not np.isfinite(v) or (key not in ("cx", "cy") and v <= 0):
+                    raise DlreconError(f"{calib}: {key} is {self.calibration[key]!r}, expected a finite number"
+                                       f"{'' if key in ('cx', 'cy') else ' > 0'}")
             self.depth_factor = float(self.calibration.get("depth_factor", depth_factor))
         self.depth_of: dict[int, Path] = {}
         if (path / "depth.txt").exists():
