@@ -129,6 +129,13 @@ class TrackConfig:
     min_weight_share: float = param(0.1, min=0.0, max=1.0)  # a keyframe whose (1 - P)^power weight sums under this share of its cells keeps its lowest-P cells of that share at full weight
     prob_dilation: float = param(8.0, min=0.0)   # the BA weight's P is grown (max filter) by this radius in tracking pixels: flow smears a mover's motion onto its surroundings
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # flow confidence a pixel needs to vote for its object's p_o (0: all vote, as in the paper)
+    # --- not in the paper (issue 19): input that cannot give a camera path stops track with a one-line reason
+    # (dlrecon/tracking/degenerate.py; docs/RELIABILITY.md). Measured at 160 px: the test clips have 0.4-1 % edge
+    # pixels and 3-4 px flow, generated scenes 74 % and 11 px, KITTI 53 % and 61 px; black frames 0 %, a repeated
+    # frame 0.00 px
+    min_frames: int = param(2, min=2)            # frames the track stage needs
+    min_texture: float = param(0.001, min=0.0, max=1.0)  # share of pixels with an edge (gradient >= 4 grey levels / px)
+    min_motion_px: float = param(0.25, min=0.0)  # largest median flow from the first frame (px at 160 px) below which the camera is static
 
 
 @dataclass

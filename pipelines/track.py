@@ -19,6 +19,7 @@ from dlrecon.io.exr import read_exr_channel, write_exr
 from dlrecon.io.frames import FrameSet, frame_name
 from dlrecon.io.tum import write_trajectory
 from dlrecon.progress import progress
+from dlrecon.tracking.degenerate import check_trackable
 from dlrecon.tracking.preview import probability_png, trajectory_png
 from dlrecon.tracking.tracker import Tracker, TrackInputs
 from pipelines.runner import MANIFEST, Stage, StageContext
@@ -48,6 +49,7 @@ def _reader(folder: Optional[Path], sub: str, ext: str, load):
 def run(ctx: StageContext) -> dict:
     cfg = ctx.config.track
     frames = FrameSet(ctx.inputs["ingest"])
+    check_trackable(frames.count, frames.rgb, cfg.min_frames, cfg.min_texture, cfg.min_motion_px)  # issue 19
     pre = ctx.inputs.get("precompute", ctx.run_dir / "precompute")
     pre = pre if _complete(pre) else None
     labels = _reader(pre, "labels", "png", lambda p: cv2.imread(str(p), cv2.IMREAD_UNCHANGED))

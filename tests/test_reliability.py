@@ -207,3 +207,63 @@ def test_10_read_only_run_folder_full_disk_and_binary_config_are_one_line_errors
     (tmp_path / "bin.yaml").write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe\x00")
     one_line_error(cli("run", "track", full_run, "--config", tmp_path / "bin.yaml"), "is not a text (YAML) file")
     assert snapshot(full_run) == before
+
+
+def _video_of(path: Path, frames: list) -> Path:
+    import cv2
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 15.0, (w, h))
+    for f in frames:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    writer.release()
+    return path
+
+
+@pytest.mark.parametrize("kind, fragment", [
+    ("black", "the frames have no texture to track"),
+    ("static", "the camera does not move"),
+    ("one_frame", "too few frames (1;"),
+])
+def test_3_degenerate_input_stops_at_track_with_the_reason(tmp_path, cli, kind, fragment):
+    from conftest import textured_frame
+    frames = {"black": [np.zeros((120, 160, 3), np.uint8)] * 8,
+              "static": [textured_frame(3, 160, 120)] * 8,
+              "one_frame": [textured_frame(3, 160, 120)]}[kind]
+    video = _video_of(tmp_path / f"{kind}.mp4", frames)
+    run = tmp_path / "run"
+    one_line_error(cli("-q", "process", video, "-o", run), fragment)
+    assert _manifest(run, "precompute")["status"] == "complete"
+    assert not (run / "track").exists() and not (run / "map").exists() and not (run / "export").exists()
+    assert not list(run.glob(".dlrecon-tmp-*"))
+
+
+def test_6_invalid_depth_is_no_measurement_and_all_zero_depth_is_no_depth(tmp_path, cli):
+    import cv2
+    # NaN, inf and negative depth (a float TIFF) reach the run as 0 = no measurement
+    scene = write_tum_folder(tmp_path / "nan", n=3)
+    lines = (scene / "depth.txt").read_text().splitlines()
+    out = [lines[0]]
+    for line in lines[1:]:
+        stamp, rel = line.split()
+        d = cv2.imread(str(scene / rel), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000
+        d[0, :4] = [np.nan, np.inf, -np.inf, -1.0]
+        cv2.imwrite(str(scene / rel.replace(".png", ".tiff")), d)
+        out.append(f"{stamp} {rel.replace('.png', '.tiff')}")
+    (scene / "depth.txt").write_text("\n".join(out) + "\n")
+    (scene / "calibration.json").write_text(json.dumps(dict(json.loads((scene / "calibration.json").read_text()),
+                                                            depth_factor=1)))
+    cli("process", scene, "-o", tmp_path / "run_nan", "--until", "ingest", check=0)
+    d = np.load(tmp_path / "run_nan" / "ingest" / "depth" / "000000.npy")
+    assert np.isfinite(d).all() and (d[0, :4] == 0).all() and d[0, 4] > 0 and d[1, 1] > 0
+
+    # all-zero depth: treated as absent with a warning; the track is not metric; the chain completes
+    scene = write_tum_folder(tmp_path / "zero", n=6)
+    for p in (scene / "depth").glob("*.png"):
+        cv2.imwrite(str(p), np.zeros((48, 64), np.uint16))
+    run = tmp_path / "run_zero"
+    res = cli("-q", "process", scene, "-o", run, *FAST, check=0, timeout=600)
+    assert "depth is treated as absent" in res.stderr and "Traceback" not in res.stderr
+    assert _manifest(run, "precompute")["summary"]["depth"] == "none"
+    assert _manifest(run, "track")["summary"]["metric"] is False
+    assert not bool(np.load(run / "track" / "poses.npz")["metric"])
+    assert _manifest(run, "export")["status"] == "complete"

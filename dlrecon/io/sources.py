@@ -277,6 +277,7 @@ class TumSource(Source):
                 if raw.ndim != 2 or raw.shape != (self.height, self.width):
                     raise DlreconError(f"depth image {self.depth_of[i]} must be single-channel {self.width}x{self.height}")
                 depth = raw.astype(np.float32) / self.depth_factor
+                depth[~(np.isfinite(depth) & (depth > 0))] = 0.0  # NaN, inf, negative: no measurement (as 0)
             elif self.depth_of:
                 depth = np.zeros((self.height, self.width), np.float32)  # this frame has no depth: all missing
             stem = rgb_path.stem
