@@ -9,7 +9,10 @@ import json
 import os
 import shutil
 import subprocess
+import random
+import signal
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -267,3 +270,58 @@ def test_6_invalid_depth_is_no_measurement_and_all_zero_depth_is_no_depth(tmp_pa
     assert _manifest(run, "track")["summary"]["metric"] is False
     assert not bool(np.load(run / "track" / "poses.npz")["metric"])
     assert _manifest(run, "export")["status"] == "complete"
+
+
+def _artifacts(run: Path) -> dict:
+    """stage/file -> sha256 of every file the stages' manifests list, checked against the files themselves
+    (but export/report.html: it records each stage's wall time and date)."""
+    out = {}
+    for m in sorted(run.glob("*/manifest.json")):
+        for name, info in json.loads(m.read_text())["files"].items():
+            if f"{m.parent.name}/{name}" == "export/report.html":
+                continue
+            sha = hashlib.sha256((m.parent / name).read_bytes()).hexdigest()
+            assert sha == info["sha256"], f"{m.parent.name}/{name} differs from its manifest"
+            out[f"{m.parent.name}/{name}"] = sha
+    return out
+
+
+def _kill_when(proc: subprocess.Popen, run: Path, stage: str, files: int, timeout: float = 600) -> bool:
+    """SIGKILL proc's process group once stage's temporary folder holds `files` files (or, for a stage too quick
+    to catch, once it is complete); False if proc ended first."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        tmps = list(run.glob(f".dlrecon-tmp-{stage}-*")) if run.exists() else []
+        if (tmps and sum(1 for p in tmps[0].rglob("*") if p.is_file()) >= files) or \
+                (run / stage / "manifest.json").exists():
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            return True
+        time.sleep(0.005)
+    proc.wait()
+    return False
+
+
+@pytest.mark.slow
+def test_chaos_kill_9_at_random_points_then_resume_matches_an_uninterrupted_run(tmp_path, full_run):
+    """kill -9 inside four of the six stages (seeded: which stages, after how many written files), resuming
+    each time; the finished run's artifacts are byte-identical to an uninterrupted run's."""
+    rng = random.Random(19)
+    scene, run = full_run.parent / "scene", tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    cmd = [sys.executable, "-m", "pipelines.cli", "-q", "process", str(scene), "-o", str(run), *FAST]
+    stages = ["ingest", "precompute", "track", "map", "refine", "export"]
+    points = sorted(rng.sample(range(len(stages)), 4))
+    kills = []
+    for i in points:
+        n = rng.randint(0, 4)
+        proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                start_new_session=True)  # its own group: the precompute workers die with it
+        if _kill_when(proc, run, stages[i], n):
+            kills.append((stages[i], n))
+    assert len(kills) >= 2, f"the runs ended before they could be killed: {kills}"
+    done = run_cli("-q", "process", scene, "-o", run, *FAST, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert _artifacts(run) == _artifacts(full_run), kills
+    assert not list(run.glob(".dlrecon-tmp-*")) and not list(run.glob(".dlrecon-old-*"))
+    assert json.loads((run / "run.json").read_text())["scratch"] == []
