@@ -294,8 +294,7 @@ class RunFolder:
         try:
             fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as exc:
-            raise DlreconError(f"cannot write run folder {self.path}: {exc.strerror or exc}"
-                               f"{' (read-only)' if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM) else ''}") from None
+            raise DlreconError(f"cannot write run folder {self.path}: {exc.strerror or exc}") from None
         try:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
