@@ -331,9 +331,10 @@ class RunFolder:
         if not f.exists():
             return None
         try:
-            return json.loads(f.read_text())
-        except json.JSONDecodeError:
+            m = json.loads(f.read_text())
+        except (ValueError, OSError):  # not JSON, not UTF-8, unreadable: not a manifest to trust
             return None
+        return m if isinstance(m, dict) else None
 
     def expected_inputs(self, stage: Stage) -> dict:
         """What the stage's manifest must record about its inputs to be current."""
@@ -372,6 +373,16 @@ class RunFolder:
         return hashlib.sha256("".join(config.section_hash(s) for s in stage.sections).encode()).hexdigest()[:16]
 
     # ----- running
+    def _check_replaceable(self, stage: Stage) -> None:
+        """RUN/<stage> may be replaced only when it is this program's artifact of that stage."""
+        final = self.path / stage.name
+        if not final.exists() and not final.is_symlink():
+            return
+        prev = self.manifest(stage.name) if final.is_dir() and not final.is_symlink() else None
+        if prev is None or prev.get("stage") != stage.name:
+            raise DlreconError(f"{final} is not a dlrecon artifact of stage {stage.name} (no manifest): "
+                               f"move it away, then run again")
+
     def run_stage(self, stage: Stage, config: Config) -> dict:
         """Run one stage into a temporary folder, write its manifest, rename it into place."""
         for name in stage.inputs:
@@ -382,6 +393,7 @@ class RunFolder:
         source = self.source()
         if not stage.inputs and (source is None or not source.exists()):
             raise DlreconError(f"the input of run {self.path} is gone: {source}")
+        self._check_replaceable(stage)
         tmp = self.path / f"{SCRATCH_PREFIX}tmp-{stage.name}-{os.getpid()}"
         self._scratch(tmp.name, True)
         if tmp.exists():
@@ -422,12 +434,7 @@ class RunFolder:
         final = self.path / stage.name
         old = self.path / f"{SCRATCH_PREFIX}old-{stage.name}-{os.getpid()}"
         if final.exists():
-            prev = self.manifest(stage.name)
-            if not final.is_dir() or final.is_symlink() or prev is None or prev.get("stage") != stage.name:
-                shutil.rmtree(tmp, ignore_errors=True)
-                self._scratch(tmp.name, False)
-                raise DlreconError(f"{final} is not a dlrecon artifact of stage {stage.name} (no manifest): "
-                                   f"move it away, then run again")
+            self._check_replaceable(stage)
             self._scratch(old.name, True)
             final.rename(old)
         tmp.rename(final)
