@@ -325,3 +325,25 @@ def test_chaos_kill_9_at_random_points_then_resume_matches_an_uninterrupted_run(
     assert _artifacts(run) == _artifacts(full_run), kills
     assert not list(run.glob(".dlrecon-tmp-*")) and not list(run.glob(".dlrecon-old-*"))
     assert json.loads((run / "run.json").read_text())["scratch"] == []
+
+
+def test_6_sparse_holes_are_no_measurement_in_the_depth_prior():
+    """1 of 9 depth pixels missing on a grid: the provider keeps them as 0 (no fill, no average) and the BA's
+    per-cell inverse depth is the mean over valid pixels only, so the prior is exactly the hole-free one.
+    (The issue's 4.85 -> 92 cm came from the track stage's instability at 160x120, docs/RELIABILITY.md.)"""
+    from dlrecon.depth.providers import usable_depth
+    from dlrecon.tracking.grid import Grid
+    yy, xx = np.mgrid[0:48, 0:64]
+    depth = (1.0 + 0.01 * xx + 0.02 * yy).astype(np.float32)
+    holes = depth.copy()
+    holes[1::3, 1::3] = 0.0
+    holes[0, 0] = np.nan
+    got = usable_depth(holes)
+    assert got is not None and (got[1::3, 1::3] == 0).all() and got[0, 0] == 0 and np.isfinite(got).all()
+    grid = Grid(64, 48, 8)
+    valid = got > 0
+    inv, frac = grid.pool_valid(np.where(valid, 1.0 / np.where(valid, got, 1.0), 0.0), valid)
+    full, _ = grid.pool_valid(1.0 / depth, np.ones_like(valid))
+    assert frac.min() > 0.8
+    np.testing.assert_allclose(inv, full, rtol=2e-3)  # the cell means differ only by which pixels are averaged
+    assert usable_depth(np.zeros((48, 64), np.float32)) is None
