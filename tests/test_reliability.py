@@ -154,6 +154,7 @@ def test_9_options_of_a_failed_command_do_not_stick(tmp_path, tiny, cli):
     assert yaml.safe_load((run / "config.yaml").read_text())["ingest"]["stride"] == 2
 
 
+@pytest.mark.slow
 def test_11_touching_the_input_keeps_later_stages_valid(tmp_path, cli):
     video = write_video(tmp_path / "clip.mp4", 4, 64, 48)
     run = tmp_path / "run"
@@ -188,6 +189,7 @@ def test_5_set_values_are_parsed_by_their_fields_type(tmp_path, tiny, cli):
     assert abs(m["summary"]["intrinsics"]["fx"] - 80.0) < 1e-6  # 160 px wide at 90 degrees: fx = 80
 
 
+@pytest.mark.slow
 def test_8_eval_aligns_by_the_tracks_own_metric_flag(tmp_path, full_run, cli):
     run = tmp_path / "run"
     shutil.copytree(full_run, run)
@@ -198,6 +200,7 @@ def test_8_eval_aligns_by_the_tracks_own_metric_flag(tmp_path, full_run, cli):
     assert json.loads((run / "eval.json").read_text())["alignment"] == "sim3", out.stdout
 
 
+@pytest.mark.slow
 def test_10_read_only_run_folder_full_disk_and_binary_config_are_one_line_errors(tmp_path, full_run, cli):
     before = snapshot(full_run)
     for args in (["run", "export", full_run], ["export", full_run], ["report", full_run],
@@ -222,6 +225,7 @@ def _video_of(path: Path, frames: list) -> Path:
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind, fragment", [
     ("black", "the frames have no texture to track"),
     ("static", "the camera does not move"),
@@ -240,6 +244,7 @@ def test_3_degenerate_input_stops_at_track_with_the_reason(tmp_path, cli, kind, 
     assert not list(run.glob(".dlrecon-tmp-*"))
 
 
+@pytest.mark.slow
 def test_6_invalid_depth_is_no_measurement_and_all_zero_depth_is_no_depth(tmp_path, cli):
     import cv2
     # NaN, inf and negative depth (a float TIFF) reach the run as 0 = no measurement
