@@ -161,7 +161,9 @@ def test_evaluate_run(tmp_path):
     assert {"psnr_db", "ssim", "ate_std_m"} <= set(res)
     (run / "ingest/depth").mkdir()
     np.save(run / "ingest/depth/000000.npy", np.ones((24, 32), np.float32))
-    res2 = evaluate_run(run)  # metric depth: rigid alignment; no renders: no image metrics
+    assert evaluate_run(run)["alignment"] == "sim3"  # depth in ingest, but the track says up to scale
+    np.savez(run / "track/poses.npz", poses=est, timestamps=stamps, keyframes=np.arange(0, 30, 5), metric=True)
+    res2 = evaluate_run(run)  # metric track: rigid alignment; no renders: no image metrics
     assert res2["alignment"] == "se3" and res2["ate_rmse_m"] > 0.1 and "psnr_db" not in res2
 
 
