@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import sys
 from pathlib import Path
@@ -50,6 +51,9 @@ def build_parser() -> Parser:
     p.add_argument("-o", "--output", type=Path, required=True, help="run folder")
     _config_options(p)
     p.add_argument("--force", action="store_true", help="re-run every stage even if it is up to date")
+    p.add_argument("--force-into", action="store_true",
+                   help="allow -o to be a folder that is not empty and not a dlrecon run (nothing in it is deleted; "
+                        "entries named like the run's own are refused)")
     p.add_argument("--until", choices=[s.name for s in STAGES], help="stop after this stage")
     p.add_argument("--feedback", type=int, default=0, metavar="N",
                    help="after the chain, N times: re-run track on the map's P_post (track.use_feedback=true), "
@@ -159,10 +163,11 @@ def cmd_process(args: argparse.Namespace) -> int:
         raise DlreconError("--feedback needs the track and map stages")
     if args.feedback < 0:
         raise DlreconError("--feedback expects a number of rounds >= 0")
-    folder.create()
+    folder.create(force_into=args.force_into)
     with folder.lock():
         folder.set_source(args.input)
-        folder.save_config(config)
+        if not (folder.path / "config.yaml").exists():
+            folder.save_config(Config())  # the defaults; each stage's sections are saved once it has succeeded
         for stage in STAGES:
             st = folder.state(stage.name, config)
             if st.state == "done" and not args.force:
@@ -171,6 +176,7 @@ def cmd_process(args: argparse.Namespace) -> int:
                 if st.state == "stale":
                     log.info("%s: stale (%s), re-running", stage.name, st.reason)
                 folder.run_stage(stage, config)
+            folder.save_config(config, stage.sections)
             if stage.name == args.until:
                 break
         if args.feedback:
@@ -187,12 +193,12 @@ def _feedback_rounds(folder: RunFolder, config: Config, rounds: int) -> None:
     map, and every stage after map."""
     names = [s.name for s in folder.stages]
     apply_overrides(config, ["track.use_feedback=true"])
-    folder.save_config(config)
     later = folder.stages[names.index("track"):]
     for r in range(rounds):
         log.info("feedback round %d of %d", r + 1, rounds)
         for stage in later:
             folder.run_stage(stage, config)
+            folder.save_config(config, stage.sections)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -201,8 +207,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     config = _prepare(folder, args, [])
     stage = folder.by_name[args.stage]
     with folder.lock():
-        folder.save_config(config)
         folder.run_stage(stage, config)
+        folder.save_config(config, stage.sections)
         if stage.name == "export":
             _write_run_report(folder)
     later = [s.name for s in STAGES[STAGES.index(stage) + 1:] if folder.manifest(s.name)]
@@ -254,9 +260,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     result = evaluate_run(folder.path, args.gt, time_offset=offset)
     if not result:
         raise DlreconError(f"nothing to evaluate in {folder.path}: no ground truth, or no track/map results yet")
-    tmp = folder.path / ".eval.json.tmp"
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(folder.path / "eval.json")
+    tmp = folder.path / ".dlrecon-eval.json.tmp"
+    try:
+        tmp.write_text(json.dumps(result, indent=1))
+        tmp.replace(folder.path / "eval.json")
+    finally:
+        if tmp.exists():
+            tmp.unlink()
     rows = [("ATE RMSE", "ate_rmse_m", "m"), ("ATE S.D.", "ate_std_m", "m"), ("ATE max", "ate_max_m", "m"),
             ("alignment", "alignment", ""), ("PSNR", "psnr_db", "dB"), ("SSIM", "ssim", ""),
             ("clean-plate PSNR", "clean_psnr_db", "dB"), ("clean-plate PSNR, moving px", "clean_psnr_moving_db", "dB")]
@@ -307,8 +317,9 @@ def cmd_export(args: argparse.Namespace) -> int:
         extra.append(f"export.time_offset={offset!r}")
     config = _prepare(folder, args, extra)
     with folder.lock():
-        folder.save_config(config)
-        folder.run_stage(_export_stage(folder), config)
+        stage = _export_stage(folder)
+        folder.run_stage(stage, config)
+        folder.save_config(config, stage.sections)
         _write_run_report(folder)
     return 0
 
@@ -357,6 +368,16 @@ def main(argv: Optional[list[str]] = None) -> int:
     except KeyboardInterrupt:
         print("dlrecon: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:
+        if exc.errno not in _DISK_ERRORS:
+            raise
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"dlrecon: error: cannot write{where}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+
+
+# the disk's faults, not dlrecon's: full, over quota, read-only, not permitted, I/O error
+_DISK_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO, errno.EFBIG}
 
 
 if __name__ == "__main__":

@@ -4,20 +4,28 @@
 the config section(s) it used and their hash, the ids of its input manifests (or
 the fingerprint of the source video/folder for ingest), every file with size and
 checksum, wall time, peak memory and status. A stage writes into
-`RUN/.tmp-STAGE-PID/` and is renamed into place only when complete, so a killed
+`RUN/.dlrecon-tmp-STAGE-PID/` and is renamed into place only when complete, so a killed
 run never leaves an artifact that a resume would trust.
+
+Only what this program made is ever removed: a folder that is not empty and has no
+`run.json` is refused (unless `--force-into`), temporary folders carry the
+`.dlrecon-` prefix and are recorded in `run.json` before they are created, and a
+stage folder is replaced only when it holds a dlrecon manifest of that stage.
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import datetime as dt
 import errno
 import fcntl
+import fnmatch
 import hashlib
 import json
 import logging
 import os
+import re
 import resource
 import shutil
 import threading
@@ -33,6 +41,11 @@ from dlrecon.errors import DlreconError
 log = logging.getLogger("dlrecon")
 
 MANIFEST = "manifest.json"
+RUN_JSON = "run.json"
+SCRATCH_PREFIX = ".dlrecon-"   # every temporary entry this program makes in a run folder starts with this
+# what else dlrecon writes at the top of a run folder (besides one folder per stage)
+RUN_ENTRIES = (RUN_JSON, "config.yaml", "report.html", "eval.json", "eval_trajectory.png", "edits")
+_SCRATCH_RE = re.compile(r"^\.dlrecon-(tmp|old)-[A-Za-z0-9_]+-\d+$")
 
 
 @dataclass
@@ -53,6 +66,7 @@ class Stage:
     sections: tuple[str, ...]          # config sections its result depends on
     run: Callable[[StageContext], Optional[dict]]  # returns a summary stored in the manifest
     summary: str = ""
+    outputs: tuple[str, ...] = ()      # glob patterns (relative to its folder) that a complete artifact always has
 
 
 @dataclass
@@ -72,25 +86,74 @@ def file_checksum(path: Path) -> str:
 
 
 def list_files(folder: Path) -> dict[str, dict]:
-    """Every file under folder (but the manifest) with size and sha256."""
+    """Every file under folder (but the manifest) with size, mtime (ns) and sha256."""
     files = {}
     for p in sorted(folder.rglob("*")):
         if p.is_file() and p.name != MANIFEST:
-            files[p.relative_to(folder).as_posix()] = {"size": p.stat().st_size, "sha256": file_checksum(p)}
+            st = p.stat()
+            files[p.relative_to(folder).as_posix()] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                                                       "sha256": file_checksum(p)}
     return files
 
 
-def source_fingerprint(path: Path) -> dict:
-    """Identify the input without reading it whole: path, and size and mtime of every file."""
+def file_problem(folder: Path, files: dict, outputs: tuple[str, ...] = ()) -> str:
+    """Why the files a manifest lists are not what is on disk ('' when they are).
+
+    Size and mtime are compared first; when either differs from the manifest (or the manifest has no mtime),
+    the file's sha256 decides, so a same-size edit is caught and a mere touch is not a change."""
+    if not isinstance(files, dict) or not files:
+        return "manifest lists no files"
+    for pattern in outputs:
+        if not any(fnmatch.fnmatchcase(name, pattern) for name in files):
+            return f"manifest lacks the stage's output {pattern}"
+    for name, info in files.items():
+        p = folder / name
+        try:
+            st = p.stat()
+        except OSError:
+            return f"file {name} missing"
+        if not p.is_file() or not isinstance(info, dict) or st.st_size != info.get("size"):
+            return f"file {name} changed"
+        if st.st_mtime_ns != info.get("mtime_ns") and file_checksum(p) != info.get("sha256"):
+            return f"file {name} changed"
+    return ""
+
+
+def content_id(stage: str, config_hash: str, files: dict) -> str:
+    """A manifest's id from what the artifact is: equal stage, config and file contents give an equal id.
+
+    The inputs are left out on purpose: what later stages read is the files, so an input that changed
+    (a touched video) but gave byte-identical files keeps every later stage valid."""
+    blob = json.dumps({"stage": stage, "config_hash": config_hash,
+                       "files": {name: info["sha256"] for name, info in files.items()}}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def source_fingerprint(path: Path, exclude: Optional[Path] = None) -> dict:
+    """Identify the input without reading it whole: path, and size and mtime of every file.
+
+    `exclude` (the run folder, when it lies inside the input folder) and everything under it is left out."""
     path = Path(path).resolve()
     if path.is_file():
         st = path.stat()
         return {"path": str(path), "size": st.st_size, "mtime": st.st_mtime_ns}
+    skip = Path(exclude).resolve() if exclude is not None else None
     h = hashlib.sha256()
-    for p in sorted(path.rglob("*")):
-        if p.is_file():
+    entries = []
+    for root, dirs, names in os.walk(path):
+        rootp = Path(root)
+        dirs[:] = sorted(d for d in dirs if skip is None or (rootp / d).resolve() != skip)
+        for n in names:
+            p = rootp / n
+            if skip is not None and p.resolve() == skip:
+                continue
+            entries.append(p)
+    for p in sorted(entries, key=lambda q: q.relative_to(path).as_posix()):
+        try:
             st = p.stat()
-            h.update(f"{p.relative_to(path)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+        except OSError:
+            continue  # a dangling link
+        h.update(f"{p.relative_to(path).as_posix()}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
     return {"path": str(path), "tree": h.hexdigest()[:16]}
 
 
@@ -137,13 +200,27 @@ class RunFolder:
         self.by_name = {s.name: s for s in stages}
 
     # ----- creation, config, lock
-    def create(self) -> None:
+    def create(self, force_into: bool = False) -> None:
+        """Make (or reuse) the run folder. A folder that is not empty and not a dlrecon run is refused."""
         if self.path.exists() and not self.path.is_dir():
             raise DlreconError(f"output folder {self.path} is a file")
+        if self.path.is_dir() and not (self.path / RUN_JSON).exists():
+            try:
+                entries = sorted(p.name for p in self.path.iterdir())
+            except OSError as exc:
+                raise DlreconError(f"cannot read output folder {self.path}: {exc.strerror or exc}") from None
+            if entries and not force_into:
+                raise DlreconError(f"output folder {self.path} is not empty and is not a dlrecon run (no {RUN_JSON}): "
+                                   f"choose a new or empty folder, or pass --force-into to add a run to it")
+            clash = [n for n in entries if n in self.by_name or n in RUN_ENTRIES]
+            if clash:
+                raise DlreconError(f"output folder {self.path} already holds '{clash[0]}', which dlrecon "
+                                   f"would write: move it away or choose another folder")
         try:
             self.path.mkdir(parents=True, exist_ok=True)
-            probe = self.path / ".write-test"
-            probe.write_text("")
+            probe = self.path / f"{SCRATCH_PREFIX}write-test-{os.getpid()}"
+            fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            os.close(fd)
             probe.unlink()
         except OSError as exc:
             raise DlreconError(f"cannot write output folder {self.path}: {exc.strerror or exc}") from None
@@ -164,28 +241,60 @@ class RunFolder:
             load_yaml(config_file, config)
         return config
 
-    def save_config(self, config: Config) -> None:
-        tmp = self.path / ".config.yaml.tmp"
+    def save_config(self, config: Config, sections: Optional[tuple[str, ...]] = None) -> None:
+        """Write the run's config.yaml; with `sections`, only those sections change (the rest stay as saved).
+
+        The runner saves a stage's sections once that stage has succeeded, so the options of a failed
+        command are not carried over to the next one."""
+        if sections is not None:
+            saved = self.load_config()
+            for name in sections:
+                setattr(saved, name, copy.deepcopy(getattr(config, name)))
+            config = saved
+        tmp = self.path / f"{SCRATCH_PREFIX}config.yaml.tmp"
         config.save(tmp)
         tmp.replace(self.path / "config.yaml")
 
-    def source(self) -> Optional[Path]:
-        f = self.path / "run.json"
+    def _info(self) -> dict:
+        f = self.path / RUN_JSON
         if not f.exists():
-            return None
-        return Path(json.loads(f.read_text())["source"])
+            return {}
+        try:
+            info = json.loads(f.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+            raise DlreconError(f"{f} is damaged (not JSON): restore it or start a new run folder") from None
+        return info if isinstance(info, dict) else {}
+
+    def _write_info(self, info: dict) -> None:
+        tmp = self.path / f"{SCRATCH_PREFIX}run.json.tmp"
+        tmp.write_text(json.dumps(info, indent=1))
+        tmp.replace(self.path / RUN_JSON)
+
+    def source(self) -> Optional[Path]:
+        info = self._info()
+        return Path(info["source"]) if "source" in info else None
 
     def set_source(self, source: Path) -> None:
-        info = {"source": str(Path(source).resolve()), "dlrecon_version": __version__}
-        tmp = self.path / ".run.json.tmp"
-        tmp.write_text(json.dumps(info, indent=1))
-        tmp.replace(self.path / "run.json")
+        info = self._info()
+        info.update({"source": str(Path(source).resolve()), "dlrecon_version": __version__})
+        info.setdefault("scratch", [])
+        self._write_info(info)
+
+    def _scratch(self, name: str, add: bool) -> None:
+        """Record (or forget) a temporary entry in run.json: cleanup removes only recorded, prefixed entries."""
+        info = self._info()
+        names = [n for n in info.get("scratch", []) if n != name]
+        info["scratch"] = names + [name] if add else names
+        self._write_info(info)
 
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
         """Hold the run folder's write lock; a second writer fails at once with a clear message."""
-        lock_path = self.path / ".lock"
-        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        lock_path = self.path / f"{SCRATCH_PREFIX}lock"
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise DlreconError(f"cannot write run folder {self.path}: {exc.strerror or exc}") from None
         try:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -202,11 +311,19 @@ class RunFolder:
             os.close(fd)
 
     def _clean_leftovers(self) -> None:
-        """Remove temporary folders of runs that were killed (we hold the lock, so they are dead)."""
-        for p in self.path.glob(".tmp-*"):
-            shutil.rmtree(p, ignore_errors=True)
-        for p in self.path.glob(".old-*"):
-            shutil.rmtree(p, ignore_errors=True)
+        """Remove temporary folders of killed runs (we hold the lock, so they are dead).
+
+        Only entries that run.json records and that carry this program's prefix are touched."""
+        info = self._info()
+        recorded = info.get("scratch", [])
+        if not recorded:
+            return
+        for name in recorded:
+            p = self.path / name
+            if _SCRATCH_RE.match(name) and p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+        info["scratch"] = [n for n in recorded if (self.path / n).exists()]
+        self._write_info(info)
 
     # ----- manifests and state
     def manifest(self, name: str) -> Optional[dict]:
@@ -214,15 +331,17 @@ class RunFolder:
         if not f.exists():
             return None
         try:
-            return json.loads(f.read_text())
-        except json.JSONDecodeError:
+            m = json.loads(f.read_text())
+        except (ValueError, OSError):  # not JSON, not UTF-8, unreadable: not a manifest to trust
             return None
+        return m if isinstance(m, dict) else None
 
     def expected_inputs(self, stage: Stage) -> dict:
         """What the stage's manifest must record about its inputs to be current."""
         if not stage.inputs:
             source = self.source()
-            return {"source": source_fingerprint(source) if source is not None and source.exists() else None}
+            return {"source": source_fingerprint(source, exclude=self.path) if source is not None and source.exists()
+                    else None}
         return {name: (self.manifest(name) or {}).get("id") for name in stage.inputs}
 
     def states(self, config: Config) -> list[StageState]:
@@ -233,12 +352,7 @@ class RunFolder:
             if m is None or m.get("status") != "complete":
                 out[stage.name] = StageState(stage.name, "missing", "not run", None)
                 continue
-            reason = ""
-            for f, info in m.get("files", {}).items():
-                p = self.path / stage.name / f
-                if not p.is_file() or p.stat().st_size != info["size"]:
-                    reason = f"file {f} changed or missing"
-                    break
+            reason = file_problem(self.path / stage.name, m.get("files"), stage.outputs)
             if not reason and m.get("config_hash") != self.config_hash(stage, config):
                 reason = "config changed"
             if not reason:
@@ -259,6 +373,16 @@ class RunFolder:
         return hashlib.sha256("".join(config.section_hash(s) for s in stage.sections).encode()).hexdigest()[:16]
 
     # ----- running
+    def _check_replaceable(self, stage: Stage) -> None:
+        """RUN/<stage> may be replaced only when it is this program's artifact of that stage."""
+        final = self.path / stage.name
+        if not final.exists() and not final.is_symlink():
+            return
+        prev = self.manifest(stage.name) if final.is_dir() and not final.is_symlink() else None
+        if prev is None or prev.get("stage") != stage.name:
+            raise DlreconError(f"{final} is not a dlrecon artifact of stage {stage.name} (no manifest): "
+                               f"move it away, then run again")
+
     def run_stage(self, stage: Stage, config: Config) -> dict:
         """Run one stage into a temporary folder, write its manifest, rename it into place."""
         for name in stage.inputs:
@@ -269,8 +393,11 @@ class RunFolder:
         source = self.source()
         if not stage.inputs and (source is None or not source.exists()):
             raise DlreconError(f"the input of run {self.path} is gone: {source}")
-        tmp = self.path / f".tmp-{stage.name}-{os.getpid()}"
-        shutil.rmtree(tmp, ignore_errors=True)
+        self._check_replaceable(stage)
+        tmp = self.path / f"{SCRATCH_PREFIX}tmp-{stage.name}-{os.getpid()}"
+        self._scratch(tmp.name, True)
+        if tmp.exists():
+            shutil.rmtree(tmp)
         tmp.mkdir()
         ctx = StageContext(self.path, tmp, config, {n: self.path / n for n in stage.inputs}, source)
         start = time.perf_counter()
@@ -279,15 +406,22 @@ class RunFolder:
                 summary = stage.run(ctx) or {}
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
+            self._scratch(tmp.name, False)
             raise
         wall = time.perf_counter() - start
+        files = list_files(tmp)
+        problem = file_problem(tmp, files, stage.outputs)
+        if problem:
+            shutil.rmtree(tmp, ignore_errors=True)
+            self._scratch(tmp.name, False)
+            raise DlreconError(f"stage {stage.name} wrote an incomplete artifact ({problem})")
         manifest = {
             "stage": stage.name,
             "dlrecon_version": __version__,
             "config": {s: config.to_dict()[s] for s in stage.sections},
             "config_hash": self.config_hash(stage, config),
             "inputs": self.expected_inputs(stage),
-            "files": list_files(tmp),
+            "files": files,
             "summary": summary,
             "wall_time_s": round(wall, 3),
             "peak_rss_mb": round(mem.peak / 2**20, 1),
@@ -295,15 +429,19 @@ class RunFolder:
             "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
             "status": "complete",
         }
-        ident = json.dumps({k: manifest[k] for k in ("stage", "config_hash", "inputs", "files", "created")}, sort_keys=True)
-        manifest["id"] = hashlib.sha256(ident.encode() + os.urandom(8)).hexdigest()[:16]
+        manifest["id"] = content_id(stage.name, manifest["config_hash"], manifest["files"])
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1))
         final = self.path / stage.name
-        old = self.path / f".old-{stage.name}-{os.getpid()}"
+        old = self.path / f"{SCRATCH_PREFIX}old-{stage.name}-{os.getpid()}"
         if final.exists():
+            self._check_replaceable(stage)
+            self._scratch(old.name, True)
             final.rename(old)
         tmp.rename(final)
-        shutil.rmtree(old, ignore_errors=True)
+        self._scratch(tmp.name, False)
+        if old.exists():
+            shutil.rmtree(old, ignore_errors=True)
+            self._scratch(old.name, False)
         log.info("%s: done in %.1f s (peak %.0f MB)", stage.name, wall, manifest["peak_rss_mb"])
         return manifest
 

@@ -46,8 +46,8 @@ def test_process_writes_a_complete_manifest_and_resumes(tmp_path, video, cli):
     status = cli("status", run, check=0).stdout  # a changed ingest makes every later stage stale
     assert [line.split()[1] for line in status.splitlines()[2:8]] == ["done"] + ["stale"] * 5, status
 
-    rerun = cli("run", "ingest", run, check=0)
-    assert json.loads((run / "ingest" / "manifest.json").read_text())["id"] != m2["id"]
+    rerun = cli("run", "ingest", run, check=0)  # identical output: the id comes from content, so it stays
+    assert json.loads((run / "ingest" / "manifest.json").read_text())["id"] == m2["id"]
     assert "done" in rerun.stderr
 
 
@@ -99,8 +99,12 @@ def test_staleness_follows_config_sections_and_the_chain(tmp_path, video):
     only_map = apply_overrides(Config(), ["map.gamma=0.9"])
     assert [s.state for s in folder.states(only_map)] == ["done", "done", "stale"]
 
-    with folder.lock():  # re-running one stage makes the later ones stale
+    with folder.lock():  # re-running a stage with the same output keeps the later ones valid (content ids)
         folder.run_stage(folder.by_name["ingest"], config)
+    assert [s.state for s in folder.states(config)] == ["done"] * 3
+
+    with folder.lock():  # ... and a different output makes them stale
+        folder.run_stage(folder.by_name["ingest"], apply_overrides(Config(), ["map.gamma=0.9"]))
     states = folder.states(config)
     assert [s.state for s in states] == ["done", "stale", "stale"]
     assert states[1].reason == "input changed"
@@ -116,7 +120,7 @@ def test_a_failing_stage_leaves_nothing_trusted(tmp_path, video):
     with folder.lock(), pytest.raises(RuntimeError):
         folder.run_stage(folder.stages[0], Config())
     assert not (tmp_path / "run" / "ingest").exists()
-    assert not list((tmp_path / "run").glob(".tmp-*"))
+    assert not list((tmp_path / "run").glob(".dlrecon-tmp-*"))
     assert folder.states(Config())[0].state == "missing"
 
 
@@ -129,7 +133,7 @@ def test_killed_stage_leaves_no_trusted_artifact_and_rerun_matches(tmp_path, cli
     deadline = time.time() + 60
     killed = False
     while time.time() < deadline and proc.poll() is None:
-        tmps = list(run.glob(".tmp-ingest-*/frames/*.png")) if run.exists() else []
+        tmps = list(run.glob(".dlrecon-tmp-ingest-*/frames/*.png")) if run.exists() else []
         if len(tmps) >= 5:
             proc.send_signal(signal.SIGKILL)
             killed = True
@@ -141,7 +145,7 @@ def test_killed_stage_leaves_no_trusted_artifact_and_rerun_matches(tmp_path, cli
     assert "missing" in cli("status", run, check=0).stdout
 
     cli("process", video, "-o", run, "--until", "ingest", check=0)
-    assert not list(run.glob(".tmp-*"))
+    assert not list(run.glob(".dlrecon-tmp-*"))
     clean = tmp_path / "clean"
     cli("process", video, "-o", clean, "--until", "ingest", check=0)
     files = lambda r: {k: v["sha256"] for k, v in json.loads((r / "ingest" / "manifest.json").read_text())["files"].items()}
@@ -197,4 +201,4 @@ def test_user_errors_are_one_line_and_leave_nothing_trusted(tmp_path, video, cli
     args = [a.format(tmp=tmp_path, video=video) for a in args]
     _one_line_error(cli(*args), fragment)
     assert not (tmp_path / "run" / "ingest" / "manifest.json").exists()
-    assert not list(tmp_path.glob("run/.tmp-*"))
+    assert not list(tmp_path.glob("run/.dlrecon-tmp-*"))
