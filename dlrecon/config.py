@@ -73,7 +73,11 @@ class TrackConfig:
     sigma: float = param(1.5, min=1e-6)          # sigma: Sampson error scale in pixels for the chi-square CDF (1.5: tuned on crowd seeds 1-6, 1.0 let still pixels reach P 0.9 and the scale collapse on seed 6)
     use_feedback: bool = False                   # BA weight from RUN/map/prob_post (the map's P_post) where present (dlrecon process --feedback)
     use_depth: bool = True                       # use precompute's metric depth D~ as a prior when present
-    long_side: int = param(320, min=32)          # tracking resolution: longest side in pixels (flow, BA grid)
+    # tracking resolution (flow, BA grid), ours: by pixel count, so any aspect ratio keeps the same detail (a long-side
+    # rule left a 1241x376 KITTI frame 320x97: 57.7 cm ATE on kitti_seq2; long side 640 gave 22.2). 76800 = 320x240,
+    # what every generator figure was tuned at; never upscaled
+    pixels: int = param(76800, min=1024)         # tracking resolution: about this many pixels, aspect kept
+    long_side: int = param(0, min=0)             # > 0: the longest side in pixels instead (the old rule; overrides `pixels`)
     flow_preset: str = param("medium", choices=("ultrafast", "fast", "medium", "fine"))  # DIS preset of every frame's flow to the last keyframe
     flow_blur: float = param(1.0, min=0.0)       # Gaussian blur (sigma, tracking pixels) of the grey images before flow (0: none); 1.0 tuned on crowd 1-6 / moved_box 1-3: ATE 0.36-0.71 cm from 0.47-1.11 (noise in the gradients shortens and scatters DIS flow)
     edge_flow_preset: str = param("fine", choices=("ultrafast", "fast", "medium", "fine"))  # DIS preset of the BA's keyframe-to-keyframe flows

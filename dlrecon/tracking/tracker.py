@@ -101,6 +101,16 @@ def longest_baseline_gauge(poses: torch.Tensor) -> ScaleGauge:
     return ScaleGauge(far, float(norms[far - 1]))
 
 
+def tracking_size(width: int, height: int, cfg: TrackConfig) -> tuple[int, int]:
+    """(width, height) of the tracking resolution: about `cfg.pixels` pixels with the aspect kept (a wide
+    frame keeps as many rows as it needs, a 1241x376 frame becomes 503x152, not 320x97), or the long side
+    at `cfg.long_side` when that is set; never upscaled."""
+    if cfg.long_side > 0:
+        return working_size(width, height, cfg.long_side)
+    scale = min(1.0, float(np.sqrt(cfg.pixels / (width * height))))
+    return max(1, round(width * scale)), max(1, round(height * scale))
+
+
 def guarded_weight(prob: np.ndarray, power: float, min_share: float) -> np.ndarray:
     """BA weight (1 - P)^power of a keyframe's grid cells, prob [G] in [0, 1]. When that leaves less than
     `min_share` of the cells' total weight (P calls nearly all of the view dynamic: a bad start or a crowd
@@ -119,7 +129,7 @@ class Tracker:
         self.cfg, self.inputs, self.progress = cfg, inputs, progress
         intr = inputs.intrinsics
         self.W, self.H = intr.width, intr.height
-        self.tw, self.th = working_size(self.W, self.H, cfg.long_side)
+        self.tw, self.th = tracking_size(self.W, self.H, cfg)
         ti = intr.scaled(self.tw, self.th)
         self.K = ti.K
         self.camera = Camera(ti.fx, ti.fy, ti.cx, ti.cy)
