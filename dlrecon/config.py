@@ -112,6 +112,7 @@ class TrackConfig:
     weight_power: float = param(4.0, min=0.0)    # BA weight (1 - P)^power (1: the paper's 1 - P); higher silences half-trusted movers (p_o 0.8 keeps 0.2 of its weight at 1, 0.002 at 4)
     min_weight_share: float = param(0.1, min=0.0, max=1.0)  # a keyframe whose (1 - P)^power weight sums under this share of its cells keeps its lowest-P cells of that share at full weight
     prob_dilation: float = param(8.0, min=0.0)   # the BA weight's P is grown (max filter) by this radius in tracking pixels: flow smears a mover's motion onto its surroundings
+    seed_below: float = param(0.5, min=0.0, max=1.0)  # ours: a keyframe pair whose DIS flow passes its forward-backward check on less of the image is flowed again from ORB matches' homography (dlrecon/flow/seeded.py)
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # flow confidence a pixel needs to vote for its object's p_o (0: all vote, as in the paper)
 
 

@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from dlrecon.config import TrackConfig
+from dlrecon.flow.seeded import seeded_pair
 from dlrecon.flow.dis import FlowPool, forward_backward_confidence, photometric_confidence, to_gray
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
@@ -161,6 +162,8 @@ class Tracker:
         self.result_objects: dict[int, dict[int, float]] = {}
         self.feedback_used: list[int] = []
         self.log: list[dict] = []
+        self.seed_log: list[dict] = []               # keyframe pairs whose plain flow failed: was the seeded one used
+        self.restarts: list[int] = []                # keyframes whose pose came from the two-view start
 
     # ----- per-frame inputs at the tracking resolution
     def _gray(self, frame: int) -> np.ndarray:
@@ -333,7 +336,26 @@ class Tracker:
         self.pending = []
         f = fwd.result() if fwd is not None else f
         b = bwd.result()
-        return f, forward_backward_confidence(f, b, tau), b, forward_backward_confidence(b, f, tau)
+        cf, cb = forward_backward_confidence(f, b, tau), forward_backward_confidence(b, f, tau)
+        if confident_fraction(cf) < self.cfg.seed_below:
+            f, cf, b, cb = self._seeded(frame, self.kf_gray[last], gray, (f, cf, b, cb))
+        return f, cf, b, cb
+
+    def _seeded(self, frame: int, ref: np.ndarray, gray: np.ndarray, plain: tuple) -> tuple:
+        """The keyframe pair's flows again, seeded by ORB matches (`dlrecon.flow.seeded`), when DIS alone failed
+        its forward-backward check over much of the image (large motion, blur); kept when more of the image
+        then passes it. `plain` and the result: (forward, its confidence, backward, its confidence)."""
+        tau = self.cfg.fb_tau
+        pair = seeded_pair(lambda a, b: self.pool.flow(self.cfg.edge_flow_preset, a, b), ref, gray)
+        if pair is None:
+            self.seed_log.append({"frame": frame, "seeded": False, "plain": confident_fraction(plain[1])})
+            return plain
+        f, b = pair
+        cf, cb = forward_backward_confidence(f, b, tau), forward_backward_confidence(b, f, tau)
+        better = confident_fraction(cf) > confident_fraction(plain[1])
+        self.seed_log.append({"frame": frame, "seeded": better, "plain": confident_fraction(plain[1]),
+                              "seed": confident_fraction(cf)})
+        return (f, cf, b, cb) if better else plain
 
     def _static_share(self, k: int) -> np.ndarray | float:
         """1 - P_k of keyframe k at the tracking resolution [th, tw] (1 before k has a P_k, or without the
@@ -520,6 +542,16 @@ class Tracker:
             f0, f1, f2 = self.kf_frames[k - 2], self.kf_frames[k - 1], self.kf_frames[k]
             step = se3.log(self.poses[k - 1] @ se3.inverse(self.poses[k - 2]))   # camera k-2 -> k-1, per gap
             starts.append(se3.exp(step * ((f2 - f1) / max(f1 - f0, 1))) @ self.poses[k - 1])
+            # the two-view geometry of the flow k-1 -> k (essential matrix), the translation as long as the
+            # constant-velocity one: a start that does not assume the motion went on as before (a sudden
+            # turn, a large step), so a failing pair is re-initialised rather than absorbed by the BA
+            fwd = self.graph.edges[(k - 1, k)]
+            rel = relative_pose_from_flow(self.grid.coords, fwd.target, self.K, fwd.confidence, threshold=1.0, seed=k)
+            if rel is not None:
+                T = np.eye(4)
+                length = float((self.poses[k - 1] @ se3.inverse(self.poses[k - 2]))[:3, 3].norm())
+                T[:3, :3], T[:3, 3] = rel[0], rel[1] * length * ((f2 - f1) / max(f1 - f0, 1))
+                starts.append(torch.from_numpy(T) @ self.poses[k - 1])
         return starts
 
     def _track_pose(self, k: int, weight_of: dict[int, np.ndarray]) -> torch.Tensor:
@@ -537,14 +569,16 @@ class Tracker:
         targets = torch.from_numpy(np.stack([e.target for e in edges]))
         weights = torch.from_numpy(np.stack([e.confidence * weight_of[j] for j, e in zip(src, edges)]))
         problem = MotionProblem(poses, disps, self.rays, self.camera, targets, weights)
-        best, best_cost = None, float("inf")
-        for start in self._pose_starts(k):
+        best, best_cost, which = None, float("inf"), 0
+        for n, start in enumerate(self._pose_starts(k)):
             T, _ = problem.fit(start, iters=5, width=self.cfg.init_width)
             # compared under the wide loss: under the narrow one every pixel off by a step's parallax counts
             # about the same, so the longer baselines could not outvote a collapsed translation
             cost = problem.cost(T, self.cfg.init_width)[0]
             if cost < best_cost:
-                best, best_cost = T, cost
+                best, best_cost, which = T, cost, n
+        if which == 2:
+            self.restarts.append(self.kf_frames[k])
         T, _ = problem.fit(best, iters=10, width=self.cfg.cauchy_width)
         return T
 
