@@ -113,6 +113,11 @@ class TrackConfig:
     min_weight_share: float = param(0.1, min=0.0, max=1.0)  # a keyframe whose (1 - P)^power weight sums under this share of its cells keeps its lowest-P cells of that share at full weight
     prob_dilation: float = param(8.0, min=0.0)   # the BA weight's P is grown (max filter) by this radius in tracking pixels: flow smears a mover's motion onto its surroundings
     seed_below: float = param(0.5, min=0.0, max=1.0)  # ours: a keyframe pair whose DIS flow passes its forward-backward check on less of the image is flowed again from ORB matches' homography (dlrecon/flow/seeded.py)
+    estimate_focal: bool = True                  # ours: when ingest only guessed the intrinsics (field of view), estimate the focal length from the first frames
+    # ... and track with it: off, the estimate is only reported. On two 40 deg scenes it moved the 65 deg guess
+    # (251 px for 440) to 365 and 532-551 px: closer, but 17-25% off, not the 3% asked for (see docs/BENCH_TRACK.md)
+    use_focal_estimate: bool = False
+    focal_pairs: int = param(9, min=2)           # frame pairs whose fundamental matrices the focal estimate uses
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # flow confidence a pixel needs to vote for its object's p_o (0: all vote, as in the paper)
 
 

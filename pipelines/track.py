@@ -83,7 +83,16 @@ def run(ctx: StageContext) -> dict:
                "depth_prior": result.metric, "use_probability": cfg.use_probability,
                "feedback_used": len(result.feedback_used), "feedback_frames": result.feedback_used,
                "fill_fallbacks": result.fill_fallbacks,
-               "global_rmse_px": final[-1]["rmse"] if final else None}
+               "global_rmse_px": final[-1]["rmse"] if final else None,
+               "tracking_size": [result.size[0], result.size[1]] if result.size else None,
+               "focal": result.focal, "seeded_pairs": sum(s["seeded"] for s in result.seeded),
+               "failed_pairs": len(result.seeded), "two_view_restarts": len(result.restarts)}
+    if "estimate" in result.focal:
+        log.info("track: focal length %.1f px estimated from the first frames (ingest guessed %.1f from the field of "
+                 "view; %s; tracking pixels)", result.focal["estimate"], result.focal["guess"],
+                 "used" if cfg.use_focal_estimate else "not used: track.use_focal_estimate=false")
+    if result.intrinsics is not None and result.intrinsics.source == "track-estimate":
+        (out / "intrinsics.json").write_text(json.dumps(result.intrinsics.to_dict(), indent=1))
     log.info("track: %d frames, %d keyframes, %d edges, %s%s", frames.count, len(result.keyframes), len(result.edges),
              "metric" if result.metric else "up to scale",
              f", P_post used for {len(result.feedback_used)} keyframes" if result.feedback_used else "")

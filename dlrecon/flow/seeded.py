@@ -16,7 +16,7 @@ from typing import Callable, Optional
 import cv2
 import numpy as np
 
-from dlrecon.flow.dis import _pixel_grid
+from dlrecon.flow.dis import _pixel_grid, forward_backward_confidence
 
 MIN_MATCHES = 30
 
@@ -85,3 +85,28 @@ def seeded_pair(flow: Callable[[np.ndarray, np.ndarray], np.ndarray], gray1: np.
     if H is None:
         return None
     return seeded_flow(flow, gray1, gray2, H), seeded_flow(flow, gray2, gray1, np.linalg.inv(H))
+
+
+def pair_with_fallback(flow: Callable[[np.ndarray, np.ndarray], np.ndarray], gray1: np.ndarray, gray2: np.ndarray,
+                       tau: float, below: float, plain: Optional[tuple[np.ndarray, np.ndarray]] = None) -> dict:
+    """Forward and backward flows between two grey images with their forward-backward confidences; when the
+    plain flows (given, or computed with `flow`) pass the check (confidence > 0.5) on less than `below` of
+    the image, the ORB-seeded pair is made and kept if more of the image passes with it.
+    Returns {"forward", "forward_conf", "backward", "backward_conf", "plain_share", "seed_share" (None when
+    not tried or no seed), "seeded" (bool: the seeded pair is the one returned)}."""
+    f, b = plain if plain is not None else (flow(gray1, gray2), flow(gray2, gray1))
+    cf, cb = forward_backward_confidence(f, b, tau), forward_backward_confidence(b, f, tau)
+    share = float((cf > 0.5).mean())
+    out = {"forward": f, "forward_conf": cf, "backward": b, "backward_conf": cb, "plain_share": share,
+           "seed_share": None, "seeded": False}
+    if share >= below:
+        return out
+    pair = seeded_pair(flow, gray1, gray2)
+    if pair is None:
+        return out
+    sf, sb = pair
+    scf, scb = forward_backward_confidence(sf, sb, tau), forward_backward_confidence(sb, sf, tau)
+    out["seed_share"] = float((scf > 0.5).mean())
+    if out["seed_share"] > share:
+        out.update(forward=sf, forward_conf=scf, backward=sb, backward_conf=scb, seeded=True)
+    return out

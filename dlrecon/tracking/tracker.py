@@ -40,10 +40,11 @@ import numpy as np
 import torch
 
 from dlrecon.config import TrackConfig
-from dlrecon.flow.seeded import seeded_pair
-from dlrecon.flow.dis import FlowPool, forward_backward_confidence, photometric_confidence, to_gray
+from dlrecon.flow.seeded import pair_with_fallback
+from dlrecon.flow.dis import DisFlow, FlowPool, forward_backward_confidence, photometric_confidence, to_gray
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
+from dlrecon.geometry.focal import focal_from_fundamentals
 from dlrecon.geometry.epipolar import (dense_sampson, fundamental_from_flow, relative_pose_from_flow,
                                        triangulate_inverse_depth)
 from dlrecon.io.frames import working_size
@@ -57,6 +58,7 @@ from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flo
 
 FLOW_AHEAD = 4           # frames whose flow to a new keyframe is started while its BA runs
 URGENT, NEEDED, READ_AHEAD = 0, 1, 2   # worker queue priorities: what the main thread waits for next first
+FOCAL_F_THRESHOLD = 0.5  # MAGSAC inlier distance (tracking pixels) of the focal estimate's F: 1.0 left 365 px for 440 on a 40 deg scene, 0.5 436
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
 
 
@@ -85,6 +87,11 @@ class TrackResult:
     metric: bool
     feedback_used: list[int] = field(default_factory=list)   # keyframe frames whose BA weight was P_post
     fill_fallbacks: int = 0                     # non-keyframes whose pose was interpolated
+    intrinsics: Optional[Intrinsics] = None     # what tracking used, at the ingest resolution (the estimate, if any)
+    focal: dict = field(default_factory=dict)   # focal length: source, guess / estimate (tracking pixels)
+    seeded: list[dict] = field(default_factory=list)   # keyframe pairs whose plain flow failed (see `_seeded`)
+    restarts: list[int] = field(default_factory=list)  # keyframes whose pose came from the two-view start
+    size: Optional[tuple[int, int]] = None      # tracking resolution (width, height)
 
 
 def _identity(it: Iterable, total: int, desc: str) -> Iterable:
@@ -104,7 +111,7 @@ def longest_baseline_gauge(poses: torch.Tensor) -> ScaleGauge:
 
 def tracking_size(width: int, height: int, cfg: TrackConfig) -> tuple[int, int]:
     """(width, height) of the tracking resolution: about `cfg.pixels` pixels with the aspect kept (a wide
-    frame keeps as many rows as it needs, a 1241x376 frame becomes 503x152, not 320x97), or the long side
+    frame keeps as many rows as it needs, a 1241x376 frame becomes 503x153, not 320x97), or the long side
     at `cfg.long_side` when that is set; never upscaled."""
     if cfg.long_side > 0:
         return working_size(width, height, cfg.long_side)
@@ -132,6 +139,14 @@ class Tracker:
         self.W, self.H = intr.width, intr.height
         self.tw, self.th = tracking_size(self.W, self.H, cfg)
         ti = intr.scaled(self.tw, self.th)
+        self.focal: dict = {"source": intr.source}
+        self.intrinsics = intr
+        if intr.source == "fov-guess" and cfg.estimate_focal:
+            f = self._estimate_focal(ti)
+            if f is not None and cfg.use_focal_estimate:
+                ti = Intrinsics(f, f, ti.cx, ti.cy, ti.width, ti.height, "track-estimate")
+                s = intr.width / self.tw
+                self.intrinsics = Intrinsics(f * s, f * s, intr.cx, intr.cy, intr.width, intr.height, "track-estimate")
         self.K = ti.K
         self.camera = Camera(ti.fx, ti.fy, ti.cx, ti.cy)
         self.grid = Grid(self.tw, self.th, cfg.grid_factor)
@@ -164,6 +179,38 @@ class Tracker:
         self.log: list[dict] = []
         self.seed_log: list[dict] = []               # keyframe pairs whose plain flow failed: was the seeded one used
         self.restarts: list[int] = []                # keyframes whose pose came from the two-view start
+
+    def _estimate_focal(self, ti: Intrinsics) -> Optional[float]:
+        """The focal length (tracking pixels) from the first frames (`dlrecon.geometry.focal`), when ingest only
+        guessed it from a field of view: fundamental matrices of up to `focal_pairs` pairs of frames spaced so
+        that the median flow reaches `keyframe_flow` x 2, then the one-dimensional essential-matrix search.
+        None (keep the guess) with fewer than two usable pairs. Records guess and estimate in `self.focal`."""
+        dis = DisFlow(self.cfg.edge_flow_preset)
+        n = self.inputs.count
+        g0 = self._gray(0)
+        gap = min(15, n - 1)
+        for t in range(1, min(16, n)):
+            f = dis(g0, self._gray(t))
+            if np.median(np.linalg.norm(f, axis=-1)) > 2 * self.cfg.keyframe_flow:
+                gap = t
+                break
+        Fs, weights = [], []
+        for j in range(self.cfg.focal_pairs):
+            a, b = j * gap, (j + 1) * gap
+            if b >= n or gap < 1:
+                break
+            ga, gb = self._gray(a), self._gray(b)
+            f, _back, conf = dis.pair(ga, gb, self.cfg.fb_tau)
+            F = fundamental_from_flow(f, conf, self.cfg.fundamental_samples, FOCAL_F_THRESHOLD, seed=a)
+            if F is not None:
+                Fs.append(F)
+                weights.append(float((conf > 0.5).mean()))
+        self.focal.update(guess=ti.fx, pairs=len(Fs), gap=gap)
+        if len(Fs) < 2:
+            return None
+        f, cost = focal_from_fundamentals(Fs, ti.cx, ti.cy, ti.fx, weights)
+        self.focal.update(estimate=f, cost=cost)
+        return f
 
     # ----- per-frame inputs at the tracking resolution
     def _gray(self, frame: int) -> np.ndarray:
@@ -336,26 +383,12 @@ class Tracker:
         self.pending = []
         f = fwd.result() if fwd is not None else f
         b = bwd.result()
-        cf, cb = forward_backward_confidence(f, b, tau), forward_backward_confidence(b, f, tau)
-        if confident_fraction(cf) < self.cfg.seed_below:
-            f, cf, b, cb = self._seeded(frame, self.kf_gray[last], gray, (f, cf, b, cb))
-        return f, cf, b, cb
-
-    def _seeded(self, frame: int, ref: np.ndarray, gray: np.ndarray, plain: tuple) -> tuple:
-        """The keyframe pair's flows again, seeded by ORB matches (`dlrecon.flow.seeded`), when DIS alone failed
-        its forward-backward check over much of the image (large motion, blur); kept when more of the image
-        then passes it. `plain` and the result: (forward, its confidence, backward, its confidence)."""
-        tau = self.cfg.fb_tau
-        pair = seeded_pair(lambda a, b: self.pool.flow(self.cfg.edge_flow_preset, a, b), ref, gray)
-        if pair is None:
-            self.seed_log.append({"frame": frame, "seeded": False, "plain": confident_fraction(plain[1])})
-            return plain
-        f, b = pair
-        cf, cb = forward_backward_confidence(f, b, tau), forward_backward_confidence(b, f, tau)
-        better = confident_fraction(cf) > confident_fraction(plain[1])
-        self.seed_log.append({"frame": frame, "seeded": better, "plain": confident_fraction(plain[1]),
-                              "seed": confident_fraction(cf)})
-        return (f, cf, b, cb) if better else plain
+        res = pair_with_fallback(lambda a, c: self.pool.flow(self.cfg.edge_flow_preset, a, c), self.kf_gray[last], gray,
+                                 tau, self.cfg.seed_below, (f, b))
+        if res["seed_share"] is not None:
+            self.seed_log.append({"frame": frame, "seeded": res["seeded"], "plain": res["plain_share"],
+                                  "seed": res["seed_share"]})
+        return res["forward"], res["forward_conf"], res["backward"], res["backward_conf"]
 
     def _static_share(self, k: int) -> np.ndarray | float:
         """1 - P_k of keyframe k at the tracking resolution [th, tw] (1 before k has a P_k, or without the
@@ -678,4 +711,5 @@ class Tracker:
         for f in self.kf_frames:  # a lone keyframe has no P_k: call it static
             self.result_prob.setdefault(f, np.zeros((self.H, self.W), np.float32))
         return TrackResult(poses, list(self.kf_frames), self.graph.pairs(), self.result_prob, self.result_objects,
-                           depth, self.log, self.metric, self.feedback_used, fallbacks)
+                           depth, self.log, self.metric, self.feedback_used, fallbacks, self.intrinsics, self.focal,
+                           self.seed_log, self.restarts, (self.tw, self.th))
