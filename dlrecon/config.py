@@ -71,6 +71,7 @@ class PrecomputeConfig:
 class TrackConfig:
     use_probability: bool = True                 # ablation switch: weight BA residuals by (1 - P)
     sigma: float = param(1.5, min=1e-6)          # sigma: Sampson error scale in pixels for the chi-square CDF (1.5: tuned on crowd seeds 1-6, 1.0 let still pixels reach P 0.9 and the scale collapse on seed 6)
+    sigma_mad: float = param(2.0, min=0.0)       # ours: a keyframe's sigma is at least this x the robust (MAD) standard deviation of its Sampson errors (0: the fixed sigma only)
     use_feedback: bool = False                   # BA weight from RUN/map/prob_post (the map's P_post) where present (dlrecon process --feedback)
     use_depth: bool = True                       # use precompute's metric depth D~ as a prior when present
     # tracking resolution (flow, BA grid), ours: by pixel count, so any aspect ratio keeps the same detail (a long-side

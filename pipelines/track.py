@@ -85,7 +85,7 @@ def run(ctx: StageContext) -> dict:
                "fill_fallbacks": result.fill_fallbacks,
                "global_rmse_px": final[-1]["rmse"] if final else None,
                "tracking_size": [result.size[0], result.size[1]] if result.size else None,
-               "focal": result.focal, "seeded_pairs": sum(s["seeded"] for s in result.seeded),
+               "focal": result.focal, "sigma_median_px": float(np.median(result.sigmas)) if result.sigmas else None, "seeded_pairs": sum(s["seeded"] for s in result.seeded),
                "failed_pairs": len(result.seeded), "two_view_restarts": len(result.restarts)}
     if "estimate" in result.focal:
         log.info("track: focal length %.1f px estimated from the first frames (ingest guessed %.1f from the field of "

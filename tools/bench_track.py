@@ -1,37 +1,46 @@
-"""Benchmark the track stage: ATE and time per frame of (a) dlrecon with the (1 - P) weighting, (a0) the same
-with the paper's P alone (Sampson error only, every pixel voting for its object: track.reprojection_cue=false,
-track.vote_confidence=0, the stage before issue 6's follow-up), (b) without the weighting
-(track.use_probability=false) and (c) pycolmap's incremental SfM on the same frames and intrinsics.
+"""Benchmark the track stage: Sim(3) ATE and time per frame, every tracker on the same frames in one run.
 
-    python tools/bench_track.py [--presets moved_box,crowd] [--sample] [--frames 100] [--seeds 11,12]
-        [--cache DIR] [--colmap-frames 50] [--colmap-seconds 300] [--depth] [--no-colmap] [--no-paper]
+    python tools/bench_track.py [--presets moved_box,crowd,walk] [--seeds 11,12] [--frames 100] [--realism 0,2]
+        [--real DIR ...] [--sample] [--cache DIR] [--colmap-frames 50] [--colmap-seconds 300] [--no-colmap]
+        [--no-oracle] [--paper] [--depth]
 
-Scenes come from the generator (rendered into --cache once) and the bundled sample. Labels are the
-dataset's (what precompute's `dataset` segmenter passes on), so P_k is aggregated per true object.
-Monocular ATE is after a Sim(3) alignment, with --depth (metric prior from the dataset's depth) after SE(3).
-pycolmap runs on at most --colmap-frames frames (evenly strided) under a --colmap-seconds cap: its ATE is
-over the frames it registered, and its time is per frame it was given.
+Headline columns run the default monocular path, with nothing from the ground truth reaching tracking:
+  (a) dlrecon          `dlrecon process --until precompute` (segmenter graph, no labels from the data set),
+                       then the track stage's Tracker with default settings and no depth prior
+  (b) unweighted       the same with track.use_probability=false (the ablation)
+  (c) pycolmap SfM     pycolmap's incremental SfM on at most --colmap-frames of the same frames (evenly
+                       strided), same intrinsics; its ATE is over the frames it registered
+Diagnostics (labelled "oracle"): (d) the data set's own labels instead of the graph segmenter (generator
+scenes only), (a0) --paper: the paper's P alone (Sampson only, every pixel voting), --depth: the data set's
+depth as metric prior (SE(3) ATE).
+
+Scenes: generator presets x seeds x --realism levels (rendered into --cache once; tune on seeds 1-6, report
+on 11-14), the bundled sample with --sample, and any TUM-layout folder with groundtruth.txt with --real
+(e.g. kitti_seq2). Time is per input frame (wall / process CPU); machine_speed lines are printed around.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dlrecon.config import Config, IngestConfig  # noqa: E402
+from dlrecon.config import Config  # noqa: E402
 from dlrecon.eval.trajectory import ate  # noqa: E402
-from dlrecon.io.frames import FrameSet, write_frameset  # noqa: E402
-from dlrecon.io.sources import open_source  # noqa: E402
+from dlrecon.io.frames import FrameSet  # noqa: E402
 from dlrecon.scenes import write_scene  # noqa: E402
+from dlrecon.scenes.realism import effects_for  # noqa: E402
 from dlrecon.tracking.tracker import Tracker, TrackInputs  # noqa: E402
 
 import machine_speed  # noqa: E402  (tools/, beside this script)
@@ -39,22 +48,29 @@ import machine_speed  # noqa: E402  (tools/, beside this script)
 REPO = Path(__file__).resolve().parents[1]
 
 
-def ingest(scene: Path, out: Path) -> FrameSet:
-    if not (out / "frames.json").exists():
-        shutil.rmtree(out, ignore_errors=True)
-        out.mkdir(parents=True)
-        cfg = IngestConfig(long_side=320)
-        write_frameset(out, open_source(scene, cfg.depth_factor, cfg.max_time_diff, cfg.fps), cfg)
-    return FrameSet(out)
+def prepare(scene: Path, run: Path) -> Path:
+    """`dlrecon process SCENE -o RUN --until precompute` once (the default ingest and segmenter); returns RUN."""
+    if not (run / "precompute" / "manifest.json").exists():
+        shutil.rmtree(run, ignore_errors=True)
+        run.parent.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ, PYTHONPATH=str(REPO))
+        subprocess.run([sys.executable, "-m", "pipelines.cli", "-q", "process", str(scene), "-o", str(run),
+                        "--until", "precompute"], check=True, env=env, cwd=REPO)
+    return run
 
 
-def run_dlrecon(fs: FrameSet, use_probability: bool, depth: bool, paper: bool = False) -> dict:
+def graph_labels(run: Path, count: int) -> list:
+    folder = run / "precompute" / "labels"
+    return [cv2.imread(str(folder / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED) if (folder / f"{i:06d}.png").is_file()
+            else None for i in range(count)]
+
+
+def run_dlrecon(fs: FrameSet, labels: list, use_probability: bool, depth: bool, paper: bool = False) -> dict:
     cfg = Config().track
     cfg.use_probability = use_probability
     if paper:
         cfg.reprojection_cue, cfg.vote_confidence = False, 0.0
     imgs = [fs.rgb(i) for i in range(fs.count)]
-    labels = [fs.label(i) for i in range(fs.count)]
     depths = [fs.depth(i) for i in range(fs.count)] if depth else None
     inputs = TrackInputs(fs.count, fs.timestamps, fs.intrinsics, lambda i: imgs[i], lambda i: labels[i],
                          (lambda i: depths[i]) if depths else (lambda i: None))
@@ -64,21 +80,26 @@ def run_dlrecon(fs: FrameSet, use_probability: bool, depth: bool, paper: bool = 
     cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
     gt, valid = fs.ground_truth()
     err = ate(gt[valid], res.cam_to_world[valid], "se3" if res.metric else "sim3")
+    truth = [fs.label(i) for i in range(fs.count)]
     objects = fs.objects() or {}
     moving = [int(k) for k, v in objects.items() if v.get("motion") == "moving"]
     p_mov, p_sta = [], []
     for f in res.keyframes:
-        lab, P = labels[f], res.prob[f]
+        lab, P = truth[f], res.prob[f]
         if lab is None:
             continue
         m = np.isin(lab, moving)
         if m.any():
             p_mov.append(float(P[m].mean()))
-        p_sta.append(float(P[~m & (lab > 0)].mean()))
+        if (~m & (lab > 0)).any():
+            p_sta.append(float(P[~m & (lab > 0)].mean()))
     posed = int(np.isfinite(res.cam_to_world).all((1, 2)).sum())
     return {"ate": err["rmse"], "posed": posed, "frames": fs.count, "ms_cpu": 1000 * cpu / fs.count,
+            "size": "x".join(map(str, res.size)), "seeded": sum(x["seeded"] for x in res.seeded),
+            "restarts": len(res.restarts),
             "ms_wall": 1000 * wall / fs.count, "keyframes": len(res.keyframes),
-            "p_moving": float(np.mean(p_mov)) if p_mov else float("nan"), "p_static": float(np.mean(p_sta))}
+            "p_moving": float(np.mean(p_mov)) if p_mov else float("nan"),
+            "p_static": float(np.mean(p_sta)) if p_sta else float("nan")}
 
 
 def run_colmap(fs: FrameSet, max_frames: int, seconds: float) -> dict:
@@ -124,7 +145,7 @@ def run_colmap(fs: FrameSet, max_frames: int, seconds: float) -> dict:
                 ref.append(gt[i])
         err = ate(np.array(ref), np.array(est), "sim3")["rmse"] if len(est) >= 3 else float("nan")
         return {"ate": err, "posed": len(est), "frames": len(chosen), "ms_cpu": 1000 * cpu / len(chosen),
-                "ms_wall": 1000 * wall / len(chosen), "keyframes": len(chosen),
+                "ms_wall": 1000 * wall / len(chosen), "keyframes": len(chosen), "size": "", "seeded": 0, "restarts": 0,
                 "p_moving": float("nan"), "p_static": float("nan")}
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -134,48 +155,65 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", default="moved_box,crowd")
     ap.add_argument("--sample", action="store_true", help="also the bundled sample_data/room_moved_box")
+    ap.add_argument("--real", type=Path, action="append", default=[], metavar="DIR",
+                    help="a TUM-layout folder with groundtruth.txt (repeatable)")
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--seeds", default="11", help="comma-separated generator seeds (tune on others)")
+    ap.add_argument("--realism", default="0", help="comma-separated generator realism levels (0, 1, 2)")
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "dlrecon_bench_track")
     ap.add_argument("--colmap-frames", type=int, default=50)
     ap.add_argument("--colmap-seconds", type=float, default=300)
     ap.add_argument("--no-colmap", action="store_true")
-    ap.add_argument("--no-paper", action="store_true", help="skip (a0), the paper's P alone")
+    ap.add_argument("--no-oracle", action="store_true", help="skip (d), the data set's labels")
+    ap.add_argument("--paper", action="store_true", help="also (a0), the paper's P alone (oracle labels)")
     ap.add_argument("--depth", action="store_true", help="also (a) and (b) with the dataset depth as metric prior")
     args = ap.parse_args(argv)
 
     scenes = []
-    for seed in [int(x) for x in args.seeds.split(",") if x]:
-        for preset in [p for p in args.presets.split(",") if p]:
-            folder = args.cache / f"{preset}_s{seed}_{args.frames}"
-            if not (folder / "rgb.txt").exists():
-                shutil.rmtree(folder, ignore_errors=True)
-                write_scene(folder, preset, 320, 240, args.frames, 15.0, seed)
-            scenes.append((f"{preset} s{seed}", folder))
+    for level in [int(x) for x in args.realism.split(",") if x]:
+        for seed in [int(x) for x in args.seeds.split(",") if x]:
+            for preset in [p for p in args.presets.split(",") if p]:
+                tag = f"{preset}_s{seed}_{args.frames}" + (f"_r{level}" if level else "")
+                folder = args.cache / tag
+                if not (folder / "rgb.txt").exists():
+                    shutil.rmtree(folder, ignore_errors=True)
+                    write_scene(folder, preset, 320, 240, args.frames, 15.0, seed, video=False,
+                                effects=effects_for(level) if level else None)
+                scenes.append((f"{preset} s{seed}" + (f" r{level}" if level else ""), folder, True))
     if args.sample:
-        scenes.append(("sample", REPO / "sample_data" / "room_moved_box"))
+        scenes.append(("sample", REPO / "sample_data" / "room_moved_box", True))
+    for real in args.real:
+        if not (real / "groundtruth.txt").is_file():
+            ap.error(f"--real {real}: no groundtruth.txt there")
+        scenes.append((real.name, real, False))
 
     print(machine_speed.line("before"), flush=True)
     rows = []
-    for name, folder in scenes:
-        fs = ingest(folder, args.cache / "ingest" / name.replace(" ", "_"))
+    for name, folder, generated in scenes:
+        run = prepare(folder, args.cache / "runs" / name.replace(" ", "_"))
+        fs = FrameSet(run / "ingest")
+        labels = graph_labels(run, fs.count)
         gt = fs.ground_truth()[0]
         path = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
-        methods = [("(a) dlrecon (1-P)", lambda: run_dlrecon(fs, True, False))]
-        if not args.no_paper:
-            methods.append(("(a0) paper P only", lambda: run_dlrecon(fs, True, False, paper=True)))
-        methods.append(("(b) dlrecon no P", lambda: run_dlrecon(fs, False, False)))
-        if args.depth:
-            methods += [("(a) + depth prior", lambda: run_dlrecon(fs, True, True)),
-                        ("(b) + depth prior", lambda: run_dlrecon(fs, False, True))]
+        methods = [("(a) dlrecon", lambda: run_dlrecon(fs, labels, True, False)),
+                   ("(b) unweighted", lambda: run_dlrecon(fs, labels, False, False))]
         if not args.no_colmap:
             methods.append(("(c) pycolmap SfM", lambda: run_colmap(fs, args.colmap_frames, args.colmap_seconds)))
+        if generated and not args.no_oracle and fs.label(0) is not None:
+            truth = [fs.label(i) for i in range(fs.count)]
+            methods.append(("(d) oracle labels", lambda: run_dlrecon(fs, truth, True, False)))
+            if args.paper:
+                methods.append(("(a0) oracle, paper P", lambda: run_dlrecon(fs, truth, True, False, paper=True)))
+        if args.depth:
+            methods += [("(a) + depth prior", lambda: run_dlrecon(fs, labels, True, True)),
+                        ("(b) + depth prior", lambda: run_dlrecon(fs, labels, False, True))]
         for label, fn in methods:
             r = fn()
             rows.append((name, path, label, r))
-            print(f"{name:14s} {label:20s} ATE {100 * r['ate']:7.2f} cm  posed {r['posed']:3d}/{r['frames']:3d}  "
-                  f"{r['ms_cpu']:6.0f} ms/frame CPU {r['ms_wall']:6.0f} wall  kf {r['keyframes']:3d}  "
-                  f"P mov {r['p_moving']:.2f} static {r['p_static']:.2f}", flush=True)
+            print(f"{name:16s} {label:22s} ATE {100 * r['ate']:7.2f} cm  posed {r['posed']:3d}/{r['frames']:3d}  "
+                  f"{r['ms_cpu']:6.0f} ms/frame CPU {r['ms_wall']:6.0f} wall  kf {r['keyframes']:3d}  {r['size']:>7s}  "
+                  f"seeded {r['seeded']} restarts {r['restarts']}  P mov {r['p_moving']:.2f} static {r['p_static']:.2f}",
+                  flush=True)
 
     print("\n| scene | path m | method | ATE cm | posed | ms/frame (CPU) | ms/frame (wall) | mean P moving / static |")
     print("|---|---|---|---|---|---|---|---|")

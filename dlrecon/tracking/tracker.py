@@ -92,6 +92,7 @@ class TrackResult:
     seeded: list[dict] = field(default_factory=list)   # keyframe pairs whose plain flow failed (see `_seeded`)
     restarts: list[int] = field(default_factory=list)  # keyframes whose pose came from the two-view start
     size: Optional[tuple[int, int]] = None      # tracking resolution (width, height)
+    sigmas: list[float] = field(default_factory=list)  # per keyframe: the chi-square scale used (ingest pixels)
 
 
 def _identity(it: Iterable, total: int, desc: str) -> Iterable:
@@ -172,6 +173,7 @@ class Tracker:
         self.priors: list[Optional[tuple[np.ndarray, np.ndarray]]] = []  # (1/D~ [P], mask [P]) per keyframe
         self.links: dict[int, list[tuple[int, np.ndarray, np.ndarray]]] = {}  # frame -> [(keyframe, targets, conf)]
         self.pending: list[tuple[int, np.ndarray]] = []  # (frame, grey image) since the last keyframe
+        self.sigmas: dict[int, float] = {}            # keyframe ordinal -> chi-square scale of its errors (`_noise_sigma`)
         self.sampson: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # keyframe ordinal -> (Sampson error, confidence) [th, tw]
         self.result_prob: dict[int, np.ndarray] = {}
         self.result_objects: dict[int, dict[int, float]] = {}
@@ -423,15 +425,29 @@ class Tracker:
 
     def _set_sampson(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
         self.sampson[k] = (err, conf)
+        self.sigmas[k] = self._noise_sigma(err, conf)
         self._set_probability(k, err, conf)
         with self._lock:   # the read-ahead's guesses waited for this P_k
             if self._ahead_key is not None and self._ahead_key[0] == k:
                 self._guess(*self._ahead_key)
 
+    def _noise_sigma(self, err: np.ndarray, conf: np.ndarray) -> float:
+        """The chi-square scale of keyframe k's errors: `sigma`, or `sigma_mad` x the robust standard deviation of
+        its Sampson errors over confidently matched pixels (1.4826 x their median) where that is larger. F is fit
+        to the dominant motion, so the median pixel is static: its error is the flow's noise, which on real
+        frames is several times a render's, and a fixed sigma tuned on renders called noise motion (a segment
+        over most of a real frame got p_o near 1 and all of its BA weight went, starving the BA)."""
+        if self.cfg.sigma_mad <= 0:
+            return self.cfg.sigma
+        ok = conf > 0.5
+        if ok.sum() < 100:
+            return self.cfg.sigma
+        return max(self.cfg.sigma, self.cfg.sigma_mad * 1.4826 * float(np.median(err[ok])))
+
     def _set_probability(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
         """P_k from a per-pixel error [th, tw] (ingest pixels) and the flow confidence [th, tw]."""
         frame = self.kf_frames[k]
-        p_tilde = chi2_probability(err, self.cfg.sigma)
+        p_tilde = chi2_probability(err, self.sigmas.get(k, self.cfg.sigma))
         p_full = cv2.resize(p_tilde, (self.W, self.H), interpolation=cv2.INTER_LINEAR)
         labels = self._labels_of(frame)
         conf_full = None
@@ -578,8 +594,9 @@ class Tracker:
             # the two-view geometry of the flow k-1 -> k (essential matrix), the translation as long as the
             # constant-velocity one: a start that does not assume the motion went on as before (a sudden
             # turn, a large step), so a failing pair is re-initialised rather than absorbed by the BA
-            fwd = self.graph.edges[(k - 1, k)]
-            rel = relative_pose_from_flow(self.grid.coords, fwd.target, self.K, fwd.confidence, threshold=1.0, seed=k)
+            fwd = self.graph.edges.get((k - 1, k))
+            rel = None if fwd is None else relative_pose_from_flow(self.grid.coords, fwd.target, self.K, fwd.confidence,
+                                                                   threshold=1.0, seed=k)
             if rel is not None:
                 T = np.eye(4)
                 length = float((self.poses[k - 1] @ se3.inverse(self.poses[k - 2]))[:3, 3].norm())
@@ -712,4 +729,5 @@ class Tracker:
             self.result_prob.setdefault(f, np.zeros((self.H, self.W), np.float32))
         return TrackResult(poses, list(self.kf_frames), self.graph.pairs(), self.result_prob, self.result_objects,
                            depth, self.log, self.metric, self.feedback_used, fallbacks, self.intrinsics, self.focal,
-                           self.seed_log, self.restarts, (self.tw, self.th))
+                           self.seed_log, self.restarts, (self.tw, self.th),
+                           [self.sigmas.get(k, self.cfg.sigma) for k in range(len(self.kf_frames))])
