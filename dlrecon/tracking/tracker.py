@@ -15,6 +15,14 @@ BA weight of a pixel is flow confidence x (1 - P)^`weight_power`, with P grown b
 its stillest `min_weight_share` of cells (`guarded_weight`). At the end: proximity edges between close keyframes,
 a global BA, and motion-only BA for every non-keyframe against the keyframes before and after it.
 
+Real video (issue 20): the tracking resolution keeps about `pixels` pixels whatever the aspect ratio
+(`tracking_size`); a keyframe pair whose DIS flow fails its forward-backward check over much of the image is
+flowed again from ORB matches (`dlrecon.flow.seeded`); a new keyframe's pose also starts from the two-view
+geometry of its flow to the previous keyframe, so a sudden turn or a large step is re-initialised rather than
+absorbed; the chi-square sigma is at least `sigma_mad` x each keyframe's robust Sampson-error spread; with
+`use_probability` off, P reaches nothing (BA weights, keyframe choice, the read-ahead's guesses, the filler);
+and without given intrinsics the focal length is estimated from the first frames (`_estimate_focal`).
+
 Threads: DIS flows run on `flow_threads` workers (OpenCV releases the GIL). Once a frame is a keyframe,
 the flows from it to the next frames start at once, and when those say which frame will likely be the
 next keyframe, that frame's edge and pending flows start too, all while the keyframe's BA runs on the main
