@@ -119,6 +119,7 @@ class TrackConfig:
     # (251 px for 440) to 365 and 532-551 px: closer, but 17-25% off, not the 3% asked for (see docs/BENCH_TRACK.md)
     use_focal_estimate: bool = False
     focal_pairs: int = param(9, min=2)           # frame pairs whose fundamental matrices the focal estimate uses
+    prob_opening: float = param(0.0, min=0.0)    # ours: before that growth, a grey opening of this radius (tracking pixels) removes P speckle narrower than an object (0: none)
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # flow confidence a pixel needs to vote for its object's p_o (0: all vote, as in the paper)
 
 

@@ -513,11 +513,18 @@ class Tracker:
     def _dilated(self, prob: np.ndarray) -> np.ndarray:
         """P [H, W] grown by `prob_dilation` tracking pixels (a max filter) for the BA weight: flow is smooth
         across a moving object's outline, so the still pixels next to a walker carry part of its motion."""
+        prob = prob.astype(np.float32)
+        ro = int(round(self.cfg.prob_opening * self.W / self.tw))
+        if ro > 0:
+            # first a grey opening: P speckle narrower than the kernel (per-pixel Sampson noise of real flow, with
+            # no labels to aggregate it) is not an object's outline and must not be grown into a blanket
+            # (kitti_seq2 without labels: 40.2 cm weighted, 17.7 unweighted)
+            prob = cv2.morphologyEx(prob, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ro + 1, 2 * ro + 1)))
         r = int(round(self.cfg.prob_dilation * self.W / self.tw))
         if r <= 0:
             return prob
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        return cv2.dilate(prob.astype(np.float32), kernel)
+        return cv2.dilate(prob, kernel)
 
     def _pool_full(self, field_full: np.ndarray) -> np.ndarray:
         """An ingest-resolution map [H, W] pooled onto the BA grid [P]."""
