@@ -95,9 +95,14 @@ class PrecomputeConfig:
 class TrackConfig:
     use_probability: bool = True                 # ablation switch: weight BA residuals by (1 - P)
     sigma: float = param(1.5, min=1e-6)          # sigma: Sampson error scale in pixels for the chi-square CDF (1.5: tuned on crowd seeds 1-6, 1.0 let still pixels reach P 0.9 and the scale collapse on seed 6)
+    sigma_mad: float = param(2.0, min=0.0)       # ours: a keyframe's sigma is at least this x the robust (MAD) standard deviation of its Sampson errors (0: the fixed sigma only)
     use_feedback: bool = False                   # BA weight from RUN/map/prob_post (the map's P_post) where present (dlrecon process --feedback)
     use_depth: bool = True                       # use precompute's metric depth D~ as a prior when present
-    long_side: int = param(320, min=32)          # tracking resolution: longest side in pixels (flow, BA grid)
+    # tracking resolution (flow, BA grid), ours: by pixel count, so any aspect ratio keeps the same detail (a long-side
+    # rule left a 1241x376 KITTI frame 320x97: 57.7 cm ATE on kitti_seq2; long side 640 gave 22.2). 76800 = 320x240,
+    # what every generator figure was tuned at; never upscaled
+    pixels: int = param(76800, min=1024)         # tracking resolution: about this many pixels, aspect kept
+    long_side: int = param(0, min=0)             # > 0: the longest side in pixels instead (the old rule; overrides `pixels`)
     flow_preset: str = param("medium", choices=("ultrafast", "fast", "medium", "fine"))  # DIS preset of every frame's flow to the last keyframe
     flow_blur: float = param(1.0, min=0.0)       # Gaussian blur (sigma, tracking pixels) of the grey images before flow (0: none); 1.0 tuned on crowd 1-6 / moved_box 1-3: ATE 0.36-0.71 cm from 0.47-1.11 (noise in the gradients shortens and scatters DIS flow)
     edge_flow_preset: str = param("fine", choices=("ultrafast", "fast", "medium", "fine"))  # DIS preset of the BA's keyframe-to-keyframe flows
@@ -132,6 +137,13 @@ class TrackConfig:
     weight_power: float = param(4.0, min=0.0)    # BA weight (1 - P)^power (1: the paper's 1 - P); higher silences half-trusted movers (p_o 0.8 keeps 0.2 of its weight at 1, 0.002 at 4)
     min_weight_share: float = param(0.1, min=0.0, max=1.0)  # a keyframe whose (1 - P)^power weight sums under this share of its cells keeps its lowest-P cells of that share at full weight
     prob_dilation: float = param(8.0, min=0.0)   # the BA weight's P is grown (max filter) by this radius in tracking pixels: flow smears a mover's motion onto its surroundings
+    seed_below: float = param(0.5, min=0.0, max=1.0)  # ours: a keyframe pair whose DIS flow passes its forward-backward check on less of the image is flowed again from ORB matches' homography (dlrecon/flow/seeded.py)
+    estimate_focal: bool = True                  # ours: when ingest only guessed the intrinsics (field of view), estimate the focal length from the first frames
+    # ... and track with it: off, the estimate is only reported. On two 40 deg scenes it moved the 65 deg guess
+    # (251 px for 440) to 365 and 532-551 px: closer, but 17-25% off, not the 3% asked for (see docs/BENCH_TRACK.md)
+    use_focal_estimate: bool = False
+    focal_pairs: int = param(9, min=2)           # frame pairs whose fundamental matrices the focal estimate uses
+    prob_opening: float = param(0.0, min=0.0)    # ours: before that growth, a grey opening of this radius (tracking pixels) removes P speckle narrower than an object (0: none)
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # flow confidence a pixel needs to vote for its object's p_o (0: all vote, as in the paper)
     # --- not in the paper (issue 19): input that cannot give a camera path stops track with a one-line reason
     # (dlrecon/tracking/degenerate.py; docs/RELIABILITY.md). Measured at 160 px: the test clips have 0.4-1 % edge

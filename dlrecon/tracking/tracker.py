@@ -15,6 +15,14 @@ BA weight of a pixel is flow confidence x (1 - P)^`weight_power`, with P grown b
 its stillest `min_weight_share` of cells (`guarded_weight`). At the end: proximity edges between close keyframes,
 a global BA, and motion-only BA for every non-keyframe against the keyframes before and after it.
 
+Real video (issue 20): the tracking resolution keeps about `pixels` pixels whatever the aspect ratio
+(`tracking_size`); a keyframe pair whose DIS flow fails its forward-backward check over much of the image is
+flowed again from ORB matches (`dlrecon.flow.seeded`); a new keyframe's pose also starts from the two-view
+geometry of its flow to the previous keyframe, so a sudden turn or a large step is re-initialised rather than
+absorbed; the chi-square sigma is at least `sigma_mad` x each keyframe's robust Sampson-error spread; with
+`use_probability` off, P reaches nothing (BA weights, keyframe choice, the read-ahead's guesses, the filler);
+and without given intrinsics the focal length is estimated from the first frames (`_estimate_focal`).
+
 Threads: DIS flows run on `flow_threads` workers (OpenCV releases the GIL). Once a frame is a keyframe,
 the flows from it to the next frames start at once, and when those say which frame will likely be the
 next keyframe, that frame's edge and pending flows start too, all while the keyframe's BA runs on the main
@@ -40,9 +48,11 @@ import numpy as np
 import torch
 
 from dlrecon.config import TrackConfig
-from dlrecon.flow.dis import FlowPool, forward_backward_confidence, photometric_confidence, to_gray
+from dlrecon.flow.seeded import pair_with_fallback
+from dlrecon.flow.dis import DisFlow, FlowPool, forward_backward_confidence, photometric_confidence, to_gray
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
+from dlrecon.geometry.focal import focal_from_fundamentals
 from dlrecon.geometry.epipolar import (dense_sampson, fundamental_from_flow, relative_pose_from_flow,
                                        triangulate_inverse_depth)
 from dlrecon.io.frames import working_size
@@ -56,6 +66,7 @@ from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flo
 
 FLOW_AHEAD = 4           # frames whose flow to a new keyframe is started while its BA runs
 URGENT, NEEDED, READ_AHEAD = 0, 1, 2   # worker queue priorities: what the main thread waits for next first
+FOCAL_F_THRESHOLD = 0.5  # MAGSAC inlier distance (tracking pixels) of the focal estimate's F: 1.0 left 365 px for 440 on a 40 deg scene, 0.5 436
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
 
 
@@ -84,6 +95,12 @@ class TrackResult:
     metric: bool
     feedback_used: list[int] = field(default_factory=list)   # keyframe frames whose BA weight was P_post
     fill_fallbacks: int = 0                     # non-keyframes whose pose was interpolated
+    intrinsics: Optional[Intrinsics] = None     # what tracking used, at the ingest resolution (the estimate, if any)
+    focal: dict = field(default_factory=dict)   # focal length: source, guess / estimate (tracking pixels)
+    seeded: list[dict] = field(default_factory=list)   # keyframe pairs whose plain flow failed (see `_seeded`)
+    restarts: list[int] = field(default_factory=list)  # keyframes whose pose came from the two-view start
+    size: Optional[tuple[int, int]] = None      # tracking resolution (width, height)
+    sigmas: list[float] = field(default_factory=list)  # per keyframe: the chi-square scale used (ingest pixels)
 
 
 def _identity(it: Iterable, total: int, desc: str) -> Iterable:
@@ -99,6 +116,16 @@ def longest_baseline_gauge(poses: torch.Tensor) -> ScaleGauge:
     norms = poses[1:, :3, 3].norm(dim=-1)
     far = int(norms.argmax()) + 1
     return ScaleGauge(far, float(norms[far - 1]))
+
+
+def tracking_size(width: int, height: int, cfg: TrackConfig) -> tuple[int, int]:
+    """(width, height) of the tracking resolution: about `cfg.pixels` pixels with the aspect kept (a wide
+    frame keeps as many rows as it needs, a 1241x376 frame becomes 503x153, not 320x97), or the long side
+    at `cfg.long_side` when that is set; never upscaled."""
+    if cfg.long_side > 0:
+        return working_size(width, height, cfg.long_side)
+    scale = min(1.0, float(np.sqrt(cfg.pixels / (width * height))))
+    return max(1, round(width * scale)), max(1, round(height * scale))
 
 
 def guarded_weight(prob: np.ndarray, power: float, min_share: float) -> np.ndarray:
@@ -119,8 +146,16 @@ class Tracker:
         self.cfg, self.inputs, self.progress = cfg, inputs, progress
         intr = inputs.intrinsics
         self.W, self.H = intr.width, intr.height
-        self.tw, self.th = working_size(self.W, self.H, cfg.long_side)
+        self.tw, self.th = tracking_size(self.W, self.H, cfg)
         ti = intr.scaled(self.tw, self.th)
+        self.focal: dict = {"source": intr.source}
+        self.intrinsics = intr
+        if intr.source == "fov-guess" and cfg.estimate_focal:
+            f = self._estimate_focal(ti)
+            if f is not None and cfg.use_focal_estimate:
+                ti = Intrinsics(f, f, ti.cx, ti.cy, ti.width, ti.height, "track-estimate")
+                s = intr.width / self.tw
+                self.intrinsics = Intrinsics(f * s, f * s, intr.cx, intr.cy, intr.width, intr.height, "track-estimate")
         self.K = ti.K
         self.camera = Camera(ti.fx, ti.fy, ti.cx, ti.cy)
         self.grid = Grid(self.tw, self.th, cfg.grid_factor)
@@ -146,11 +181,46 @@ class Tracker:
         self.priors: list[Optional[tuple[np.ndarray, np.ndarray]]] = []  # (1/D~ [P], mask [P]) per keyframe
         self.links: dict[int, list[tuple[int, np.ndarray, np.ndarray]]] = {}  # frame -> [(keyframe, targets, conf)]
         self.pending: list[tuple[int, np.ndarray]] = []  # (frame, grey image) since the last keyframe
+        self.sigmas: dict[int, float] = {}            # keyframe ordinal -> chi-square scale of its errors (`_noise_sigma`)
         self.sampson: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # keyframe ordinal -> (Sampson error, confidence) [th, tw]
         self.result_prob: dict[int, np.ndarray] = {}
         self.result_objects: dict[int, dict[int, float]] = {}
         self.feedback_used: list[int] = []
         self.log: list[dict] = []
+        self.seed_log: list[dict] = []               # keyframe pairs whose plain flow failed: was the seeded one used
+        self.restarts: list[int] = []                # keyframes whose pose came from the two-view start
+
+    def _estimate_focal(self, ti: Intrinsics) -> Optional[float]:
+        """The focal length (tracking pixels) from the first frames (`dlrecon.geometry.focal`), when ingest only
+        guessed it from a field of view: fundamental matrices of up to `focal_pairs` pairs of frames spaced so
+        that the median flow reaches `keyframe_flow` x 2, then the one-dimensional essential-matrix search.
+        None (keep the guess) with fewer than two usable pairs. Records guess and estimate in `self.focal`."""
+        dis = DisFlow(self.cfg.edge_flow_preset)
+        n = self.inputs.count
+        g0 = self._gray(0)
+        gap = min(15, n - 1)
+        for t in range(1, min(16, n)):
+            f = dis(g0, self._gray(t))
+            if np.median(np.linalg.norm(f, axis=-1)) > 2 * self.cfg.keyframe_flow:
+                gap = t
+                break
+        Fs, weights = [], []
+        for j in range(self.cfg.focal_pairs):
+            a, b = j * gap, (j + 1) * gap
+            if b >= n or gap < 1:
+                break
+            ga, gb = self._gray(a), self._gray(b)
+            f, _back, conf = dis.pair(ga, gb, self.cfg.fb_tau)
+            F = fundamental_from_flow(f, conf, self.cfg.fundamental_samples, FOCAL_F_THRESHOLD, seed=a)
+            if F is not None:
+                Fs.append(F)
+                weights.append(float((conf > 0.5).mean()))
+        self.focal.update(guess=ti.fx, pairs=len(Fs), gap=gap)
+        if len(Fs) < 2:
+            return None
+        f, cost = focal_from_fundamentals(Fs, ti.cx, ti.cy, ti.fx, weights)
+        self.focal.update(estimate=f, cost=cost)
+        return f
 
     # ----- per-frame inputs at the tracking resolution
     def _gray(self, frame: int) -> np.ndarray:
@@ -323,7 +393,12 @@ class Tracker:
         self.pending = []
         f = fwd.result() if fwd is not None else f
         b = bwd.result()
-        return f, forward_backward_confidence(f, b, tau), b, forward_backward_confidence(b, f, tau)
+        res = pair_with_fallback(lambda a, c: self.pool.flow(self.cfg.edge_flow_preset, a, c), self.kf_gray[last], gray,
+                                 tau, self.cfg.seed_below, (f, b))
+        if res["seed_share"] is not None:
+            self.seed_log.append({"frame": frame, "seeded": res["seeded"], "plain": res["plain_share"],
+                                  "seed": res["seed_share"]})
+        return res["forward"], res["forward_conf"], res["backward"], res["backward_conf"]
 
     def _static_share(self, k: int) -> np.ndarray | float:
         """1 - P_k of keyframe k at the tracking resolution [th, tw] (1 before k has a P_k, or without the
@@ -358,15 +433,29 @@ class Tracker:
 
     def _set_sampson(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
         self.sampson[k] = (err, conf)
+        self.sigmas[k] = self._noise_sigma(err, conf)
         self._set_probability(k, err, conf)
         with self._lock:   # the read-ahead's guesses waited for this P_k
             if self._ahead_key is not None and self._ahead_key[0] == k:
                 self._guess(*self._ahead_key)
 
+    def _noise_sigma(self, err: np.ndarray, conf: np.ndarray) -> float:
+        """The chi-square scale of keyframe k's errors: `sigma`, or `sigma_mad` x the robust standard deviation of
+        its Sampson errors over confidently matched pixels (1.4826 x their median) where that is larger. F is fit
+        to the dominant motion, so the median pixel is static: its error is the flow's noise, which on real
+        frames is several times a render's, and a fixed sigma tuned on renders called noise motion (a segment
+        over most of a real frame got p_o near 1 and all of its BA weight went, starving the BA)."""
+        if self.cfg.sigma_mad <= 0:
+            return self.cfg.sigma
+        ok = conf > 0.5
+        if ok.sum() < 100:
+            return self.cfg.sigma
+        return max(self.cfg.sigma, self.cfg.sigma_mad * 1.4826 * float(np.median(err[ok])))
+
     def _set_probability(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
         """P_k from a per-pixel error [th, tw] (ingest pixels) and the flow confidence [th, tw]."""
         frame = self.kf_frames[k]
-        p_tilde = chi2_probability(err, self.cfg.sigma)
+        p_tilde = chi2_probability(err, self.sigmas.get(k, self.cfg.sigma))
         p_full = cv2.resize(p_tilde, (self.W, self.H), interpolation=cv2.INTER_LINEAR)
         labels = self._labels_of(frame)
         conf_full = None
@@ -424,11 +513,18 @@ class Tracker:
     def _dilated(self, prob: np.ndarray) -> np.ndarray:
         """P [H, W] grown by `prob_dilation` tracking pixels (a max filter) for the BA weight: flow is smooth
         across a moving object's outline, so the still pixels next to a walker carry part of its motion."""
+        prob = prob.astype(np.float32)
+        ro = int(round(self.cfg.prob_opening * self.W / self.tw))
+        if ro > 0:
+            # first a grey opening: P speckle narrower than the kernel (per-pixel Sampson noise of real flow, with
+            # no labels to aggregate it) is not an object's outline and must not be grown into a blanket
+            # (kitti_seq2 without labels: 40.2 cm weighted, 17.7 unweighted)
+            prob = cv2.morphologyEx(prob, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ro + 1, 2 * ro + 1)))
         r = int(round(self.cfg.prob_dilation * self.W / self.tw))
         if r <= 0:
             return prob
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        return cv2.dilate(prob.astype(np.float32), kernel)
+        return cv2.dilate(prob, kernel)
 
     def _pool_full(self, field_full: np.ndarray) -> np.ndarray:
         """An ingest-resolution map [H, W] pooled onto the BA grid [P]."""
@@ -510,6 +606,17 @@ class Tracker:
             f0, f1, f2 = self.kf_frames[k - 2], self.kf_frames[k - 1], self.kf_frames[k]
             step = se3.log(self.poses[k - 1] @ se3.inverse(self.poses[k - 2]))   # camera k-2 -> k-1, per gap
             starts.append(se3.exp(step * ((f2 - f1) / max(f1 - f0, 1))) @ self.poses[k - 1])
+            # the two-view geometry of the flow k-1 -> k (essential matrix), the translation as long as the
+            # constant-velocity one: a start that does not assume the motion went on as before (a sudden
+            # turn, a large step), so a failing pair is re-initialised rather than absorbed by the BA
+            fwd = self.graph.edges.get((k - 1, k))
+            rel = None if fwd is None else relative_pose_from_flow(self.grid.coords, fwd.target, self.K, fwd.confidence,
+                                                                   threshold=1.0, seed=k)
+            if rel is not None:
+                T = np.eye(4)
+                length = float((self.poses[k - 1] @ se3.inverse(self.poses[k - 2]))[:3, 3].norm())
+                T[:3, :3], T[:3, 3] = rel[0], rel[1] * length * ((f2 - f1) / max(f1 - f0, 1))
+                starts.append(torch.from_numpy(T) @ self.poses[k - 1])
         return starts
 
     def _track_pose(self, k: int, weight_of: dict[int, np.ndarray]) -> torch.Tensor:
@@ -527,14 +634,16 @@ class Tracker:
         targets = torch.from_numpy(np.stack([e.target for e in edges]))
         weights = torch.from_numpy(np.stack([e.confidence * weight_of[j] for j, e in zip(src, edges)]))
         problem = MotionProblem(poses, disps, self.rays, self.camera, targets, weights)
-        best, best_cost = None, float("inf")
-        for start in self._pose_starts(k):
+        best, best_cost, which = None, float("inf"), 0
+        for n, start in enumerate(self._pose_starts(k)):
             T, _ = problem.fit(start, iters=5, width=self.cfg.init_width)
             # compared under the wide loss: under the narrow one every pixel off by a step's parallax counts
             # about the same, so the longer baselines could not outvote a collapsed translation
             cost = problem.cost(T, self.cfg.init_width)[0]
             if cost < best_cost:
-                best, best_cost = T, cost
+                best, best_cost, which = T, cost, n
+        if which == 2:
+            self.restarts.append(self.kf_frames[k])
         T, _ = problem.fit(best, iters=10, width=self.cfg.cauchy_width)
         return T
 
@@ -634,4 +743,6 @@ class Tracker:
         for f in self.kf_frames:  # a lone keyframe has no P_k: call it static
             self.result_prob.setdefault(f, np.zeros((self.H, self.W), np.float32))
         return TrackResult(poses, list(self.kf_frames), self.graph.pairs(), self.result_prob, self.result_objects,
-                           depth, self.log, self.metric, self.feedback_used, fallbacks)
+                           depth, self.log, self.metric, self.feedback_used, fallbacks, self.intrinsics, self.focal,
+                           self.seed_log, self.restarts, (self.tw, self.th),
+                           [self.sigmas.get(k, self.cfg.sigma) for k in range(len(self.kf_frames))])
