@@ -5,6 +5,7 @@ then sequential association into ids stable over time; writes the `precompute/` 
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import importlib.machinery
 import json
 import logging
@@ -15,7 +16,7 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Optional
+from typing import Callable, Iterable, Iterator, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -36,6 +37,21 @@ from dlrecon.semantics.preview import preview_strip
 log = logging.getLogger("dlrecon")
 
 Progress = Callable[[Iterable, int, str], Iterable]
+# Runs the per-frame work elsewhere (a cluster's tasks): given FrameWorker's arguments and the frame indices,
+# yields `run_frames` results (FrameResult, or an error tuple) in index order. See `frame_executor`.
+FrameExecutor = Callable[[tuple, Sequence[int]], Iterable]
+_executor: contextvars.ContextVar[Optional[FrameExecutor]] = contextvars.ContextVar("frame_executor", default=None)
+
+
+@contextlib.contextmanager
+def frame_executor(executor: Optional[FrameExecutor]) -> Iterator[None]:
+    """Inside, `segment_frames` hands its frames to `executor` instead of its own process pool (the
+    association stays here, in frame order, so the artifact is the same bit for bit)."""
+    token = _executor.set(executor)
+    try:
+        yield
+    finally:
+        _executor.reset(token)
 
 
 def make_segmenter(cfg: PrecomputeConfig, frames: FrameSet, threads: int = 1, depth_kind: str = "none",
@@ -121,11 +137,13 @@ class FrameWorker:
 
 
 _worker: Optional[FrameWorker] = None
+_worker_args: Optional[tuple] = None
 
 
 def _init_worker(*args) -> None:
-    global _worker
+    global _worker, _worker_args
     _worker = FrameWorker(*args)
+    _worker_args = args
 
 
 def _run_one(index: int):
@@ -135,6 +153,14 @@ def _run_one(index: int):
         return ("error", index, str(exc))
     except Exception as exc:  # reported with the frame index, never dropped
         return ("error", index, f"{type(exc).__name__}: {exc} ({traceback.format_exc(limit=-1).strip().splitlines()[-2].strip()})")
+
+
+def run_frames(args: tuple, indices: Sequence[int]) -> list:
+    """What a FrameExecutor's task runs: `_run_one` over consecutive `indices`, with a FrameWorker built
+    from `args` once per process."""
+    if _worker is None or _worker_args != args:
+        _init_worker(*args)
+    return [_run_one(i) for i in indices]
 
 
 def auto_workers(requested: int, count: int, per_worker_mb: float) -> int:
@@ -165,6 +191,11 @@ def segment_frames(ingest: Path, cfg: PrecomputeConfig, depth_kind: str, depth_d
             raise DlreconError(f"precompute: frame {r[1]} failed: {r[2]}")
         return r
 
+    executor = _executor.get()
+    if executor is not None:
+        for r in progress(executor(args, indices), frames.count, "precompute"):
+            yield check(r)
+        return
     if workers <= 1:
         _init_worker(*args)
         for i in progress(indices, frames.count, "precompute"):
