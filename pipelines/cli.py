@@ -97,6 +97,9 @@ def build_parser() -> Parser:
     p = sub.add_parser("report", help="(re)write RUN/report.html")
     _common(p)
     p.add_argument("run_dir", type=Path, metavar="RUN")
+
+    from pipelines.batch import add_parser as add_batch_parser
+    add_batch_parser(sub, _common, _config_options)
     return parser
 
 
@@ -306,8 +309,13 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_batch(args: argparse.Namespace) -> int:
+    from pipelines.batch import cmd_batch as run_batch
+    return run_batch(args)
+
+
 COMMANDS = {"process": cmd_process, "run": cmd_run, "status": cmd_status, "export": cmd_export, "edit": cmd_edit,
-            "report": cmd_report, "eval": cmd_eval}
+            "report": cmd_report, "eval": cmd_eval, "batch": cmd_batch}
 
 
 def main(argv: Optional[list[str]] = None) -> int:
