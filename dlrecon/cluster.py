@@ -210,6 +210,7 @@ def ray_frame_executor(chunk: int = 4, window: int = 0, retries: int = 3):
             while nxt < len(runs) and nxt < k + limit:  # keep a bounded window of runs in flight
                 refs.append(task.remote(args_ref, runs[nxt]))
                 nxt += 1
+                execute.tasks += 1
             try:
                 results = ray.get(refs[k])
             except ray.exceptions.RayTaskError as exc:
@@ -219,4 +220,5 @@ def ray_frame_executor(chunk: int = 4, window: int = 0, retries: int = 3):
             refs[k] = None  # drop the reference: the frames' arrays leave the object store
             yield from results
 
+    execute.tasks = 0  # tasks submitted so far (a caller's record that the frames went to the cluster)
     return execute

@@ -46,28 +46,28 @@ def _is_source_folder(path: Path) -> bool:
 def collect_inputs(items: list[Path]) -> list[Path]:
     """Expand the command line's inputs, in order, without duplicates: a video file or a source folder is one
     input; a text file (.txt/.lst) lists inputs one per line ('#' comments; relative to the list's folder);
-    any other folder stands for the videos and source folders inside it (one level)."""
+    any other folder stands for the videos and source folders inside it (one level). A path that does not
+    exist stays an input (it fails alone)."""
     out: list[Path] = []
 
     def add(p: Path, where: str) -> None:
-        if not p.exists():
-            raise DlreconError(f"input not found: {p}{where}")
-        if p.is_file() and p.suffix.lower() in LIST_EXTENSIONS:
+        if not p.exists():  # kept: it fails as one input ("input not found"), the others go on
+            log.warning("input not found: %s%s", p, where)
+        elif p.is_file() and p.suffix.lower() in LIST_EXTENSIONS:
             for n, line in enumerate(p.read_text().splitlines(), 1):
                 line = line.split("#", 1)[0].strip()
                 if line:
                     q = Path(line).expanduser()
                     add(q if q.is_absolute() else p.parent / q, f" (listed in {p}, line {n})")
             return
-        if p.is_dir() and not _is_source_folder(p):
+        elif p.is_dir() and not _is_source_folder(p):
             kids = sorted(k for k in p.iterdir() if not k.name.startswith(".") and
                           ((k.is_file() and k.suffix.lower() in VIDEO_EXTENSIONS) or
                            (k.is_dir() and _is_source_folder(k))))
-            if not kids:
-                raise DlreconError(f"folder {p} holds no images, no rgb.txt and no videos or input folders")
             for k in kids:
                 add(k, where)
-            return
+            if kids:
+                return  # else it stays an input and fails alone ("holds no images")
         r = p.resolve()
         if r not in seen:
             seen.add(r)
@@ -85,7 +85,7 @@ def run_names(inputs: list[Path]) -> list[str]:
     """One folder name per input: the file's stem or the folder's name; repeats get -2, -3, ..."""
     names, used = [], set()
     for p in inputs:
-        base = (p.stem if p.is_file() else p.name) or "run"
+        base = (p.name if p.is_dir() else p.stem) or "run"
         name, k = base, 2
         while name in used:
             name, k = f"{base}-{k}", k + 1
@@ -181,8 +181,10 @@ def process_input(job: dict) -> dict:
             from dlrecon.cluster import ray_frame_executor
             from dlrecon.semantics.batch import frame_executor
 
-            with frame_executor(ray_frame_executor()):
+            executor = ray_frame_executor()
+            with frame_executor(executor):
                 cli.COMMANDS["process"](args)
+            res["frame_tasks"] = executor.tasks
         else:
             cli.COMMANDS["process"](args)
         after = _manifest_ids(run)
