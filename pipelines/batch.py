@@ -9,6 +9,7 @@ OUT/batch.html; per-attempt notes go to OUT/.batch/ (never into a run folder).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import html
 import io
@@ -207,6 +208,39 @@ def process_input(job: dict) -> dict:
 
 
 # ----- the batch
+def _ingest_overrides(args: argparse.Namespace) -> list[str]:
+    """--long-side etc. as config overrides, as `dlrecon process` applies them."""
+    out = []
+    for opt in ("intrinsics", "long_side", "stride", "start", "end", "max_frames"):
+        value = getattr(args, opt, None)
+        if value is not None:
+            out.append(f"ingest.{opt}=[{value}]" if opt == "intrinsics" else f"ingest.{opt}={value}")
+    return out
+
+
+def is_complete(run: Path, source: Path, args: argparse.Namespace) -> bool:
+    """Whether `dlrecon process` would find every stage (up to --until) of this run folder up to date for this
+    input and config: then the batch skips it without starting a worker."""
+    from dlrecon.config import apply_overrides
+    from pipelines.runner import RunFolder
+    from pipelines.stages import STAGES
+
+    if args.force or args.feedback or not (run / "run.json").is_file():
+        return False
+    folder = RunFolder(run, STAGES)
+    try:
+        if folder.source() != source:
+            return False
+        config = folder.load_config(args.config)
+        apply_overrides(config, _ingest_overrides(args) + list(args.overrides))
+        states = folder.states(config)
+    except (DlreconError, OSError, ValueError, KeyError):
+        return False  # whatever it is, the worker's `dlrecon process` meets it and says so
+    names = [s.name for s in states]
+    upto = names.index(args.until) + 1 if args.until in names else len(names)
+    return all(s.state == "done" for s in states[:upto])
+
+
 def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
@@ -288,28 +322,36 @@ def cmd_batch(args: argparse.Namespace) -> int:
         old.unlink(missing_ok=True)
     probe.write_text("")
     argv = _forwarded(args)
-    jobs = []
-    for name, src in zip(names, inputs):
+    jobs, job_of, results = [], [], [None] * len(inputs)
+    for i, (name, src) in enumerate(zip(names, inputs)):
+        if is_complete(out / name, src, args):
+            results[i] = {"name": name, "status": "skipped", "seconds": 0.0, "input": str(src), "run": name,
+                          **_facts(out / name)}
+            continue
         job = {"name": name, "input": str(src), "run": str(out / name), "argv": argv, "config_text": config_text,
                "copy_back": args.copy_back, "frame_tasks": args.frame_tasks, "probe": str(probe)}
         if args.copy_back and (out / name).is_dir():
             job["bundle"] = _pack(out / name)  # resume there from what is here
         jobs.append(job)
+        job_of.append(i)
 
     resources = Resources(cpus=args.cpus_per_task, gpus=args.gpus_per_task, memory_mb=args.memory_per_task)
     if args.engine == "ray":
         engine = RayEngine(args.address, args.workers or 0, resources, retries=args.retries)
     else:
         engine = LocalEngine(args.workers or max(1, (os.cpu_count() or 1) // args.cpus_per_task), resources)
-    results: list[Optional[dict]] = [None] * len(jobs)
     start = time.perf_counter()
-    with engine:
-        workers = engine.capacity()
+    skipped = len(inputs) - len(jobs)
+    if skipped:
+        log.info("batch: %d of %d inputs complete, skipped", skipped, len(inputs))
+    with engine if jobs else contextlib.nullcontext(engine):
+        workers = engine.capacity() if jobs else 0
         log.info("batch: %d inputs on %s, %d at once", len(jobs), engine.name, workers)
-        bar = progress(engine.map(process_input, jobs), len(jobs), "batch")
+        bar = progress(engine.map(process_input, jobs) if jobs else iter(()), len(jobs), "batch")
         if hasattr(bar, "unit"):
             bar.unit = "input"
-        for i, res, error in bar:
+        for j, res, error in bar:
+            i = job_of[j]
             res = dict(res) if res is not None else {"name": names[i], "status": "failed", "error": error}
             bundle = res.pop("bundle", None)
             if bundle is not None:

@@ -19,8 +19,13 @@ from pathlib import Path
 
 import pytest
 
+from pipelines.runner import file_checksum
+
 from dlrecon.scenes import write_scene
+from dlrecon.config import PrecomputeConfig
+from dlrecon.semantics.batch import frame_executor, run_precompute
 from pipelines.batch import collect_inputs, run_names
+from pipelines.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 STAGES = ("ingest", "precompute", "track", "map", "refine", "export")
@@ -111,9 +116,8 @@ def scenes(tmp_path_factory):
         inputs.append(p)
     broken = root / "scenes" / "broken.mp4"
     broken.write_bytes(os.urandom(4096))
-    for p in inputs:
-        r = cli("process", str(p), "-o", str(root / "ref" / p.name), "-q", *FAST)
-        assert r.returncode == 0, r.stderr
+    for p in inputs:  # in this process: one torch import for the three
+        assert main(["process", str(p), "-o", str(root / "ref" / p.name), "-q", *FAST]) == 0
     return root, inputs, broken
 
 
@@ -185,25 +189,39 @@ def test_killed_worker_is_retried_and_the_run_is_the_same(scenes, ray_batch):
 
 @needs_ray
 def test_second_batch_skips_complete_inputs(scenes, ray_batch):
-    """Resume, here through the local engine: complete runs are skipped, the broken input fails again."""
+    """Resume, here through the local engine: complete runs are skipped (no worker started for them), the
+    broken input fails again."""
     root, inputs, broken = scenes
     out, _, _ = ray_batch
     before = {p.name: manifest_files(out / p.name) for p in inputs}
     r = cli("batch", *map(str, inputs), str(broken), "-o", str(out), "--engine", "local", "--workers", "2", *FAST)
     assert r.returncode == 1 and "0 done, 3 skipped, 1 failed" in r.stdout, r.stdout + r.stderr
     assert {p.name: manifest_files(out / p.name) for p in inputs} == before
+    rows = {x["name"]: x for x in json.loads((out / "batch.json").read_text())["inputs"]}
+    assert rows["s1"]["status"] == "skipped" and rows["s1"]["ate_rmse_m"] >= 0 and "pid" not in rows["s1"]
 
 
 @needs_ray
-def test_precompute_frames_as_ray_tasks_are_bit_identical(scenes):
-    root, inputs, _ = scenes
-    out = root / "frames"
-    r = cli("batch", str(inputs[1]), "-o", str(out), "--engine", "ray", "--workers", "2", "--frame-tasks",
-            "--until", "precompute", *FAST)
-    assert r.returncode == 0, r.stdout + r.stderr
-    row = json.loads((out / "batch.json").read_text())["inputs"][0]
-    assert row["status"] == "done" and row["frame_tasks"] >= 2  # 10 frames in runs of 4
-    for stage in ("ingest", "precompute"):
-        a = json.loads((out / "s2" / stage / "manifest.json").read_text())["files"]
-        b = json.loads((root / "ref" / "s2" / stage / "manifest.json").read_text())["files"]
-        assert a == b, stage
+def test_precompute_frames_as_ray_tasks_are_bit_identical(scenes, tmp_path):
+    """The precompute stage's frames on a local 2-CPU Ray cluster, in runs of 3: the same files, bit for bit,
+    as the local stage's pool (the reference run, precompute.workers=0: two processes here)."""
+    import ray
+
+    from dlrecon.cluster import ray_frame_executor
+
+    root, _, _ = scenes
+    ref = root / "ref" / "s2"
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": str(REPO)}})
+    try:
+        executor = ray_frame_executor(chunk=3)
+        with frame_executor(executor):
+            summary = run_precompute(ref / "ingest", tmp_path / "pre", PrecomputeConfig())
+    finally:
+        ray.shutdown()
+    assert executor.tasks == 4 and summary["frames"] == 10
+    want = json.loads((ref / "precompute" / "manifest.json").read_text())["files"]
+    got = {f.relative_to(tmp_path / "pre").as_posix(): f for f in (tmp_path / "pre").rglob("*") if f.is_file()}
+    assert sorted(got) == sorted(want)
+    for name, f in got.items():
+        assert file_checksum(f) == want[name]["sha256"], name
