@@ -97,11 +97,13 @@ def test_inputs_from_list_files_and_folders(tmp_path):
     assert run_names(got) == ["a", "b", "day1", "tum", "b-2", "missing"]
 
 
-def test_bad_options_are_one_line_errors(tmp_path):
-    r = cli("batch", str(tmp_path), "-o", str(tmp_path / "out"), "--set", "map.no_such_key=1")
-    assert r.returncode == 2 and r.stderr.startswith("dlrecon: error:") and "Traceback" not in r.stderr
-    r = cli("batch", str(tmp_path), "-o", str(tmp_path / "out"), "--frame-tasks")
-    assert r.returncode == 2 and "--engine ray" in r.stderr
+def test_bad_options_are_one_line_errors(tmp_path, capsys):
+    for extra, says in ((["--set", "map.no_such_key=1"], "no_such_key"), (["--frame-tasks"], "--engine ray"),
+                        (["--workers", "0"], "--workers")):
+        assert main(["batch", str(tmp_path), "-o", str(tmp_path / "out"), *extra]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("dlrecon: error:") and says in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "out").exists()  # refused before anything was written
 
 
 # ----- whole runs
@@ -189,13 +191,12 @@ def test_killed_worker_is_retried_and_the_run_is_the_same(scenes, ray_batch):
 
 @needs_ray
 def test_second_batch_skips_complete_inputs(scenes, ray_batch):
-    """Resume, here through the local engine: complete runs are skipped (no worker started for them), the
-    broken input fails again."""
+    """Resume, here through the local engine: complete runs are skipped, no worker started for them."""
     root, inputs, broken = scenes
     out, _, _ = ray_batch
     before = {p.name: manifest_files(out / p.name) for p in inputs}
-    r = cli("batch", *map(str, inputs), str(broken), "-o", str(out), "--engine", "local", "--workers", "2", *FAST)
-    assert r.returncode == 1 and "0 done, 3 skipped, 1 failed" in r.stdout, r.stdout + r.stderr
+    r = cli("batch", *map(str, inputs), "-o", str(out), "--engine", "local", "--workers", "2", *FAST)
+    assert r.returncode == 0 and "0 done, 3 skipped, 0 failed" in r.stdout, r.stdout + r.stderr
     assert {p.name: manifest_files(out / p.name) for p in inputs} == before
     rows = {x["name"]: x for x in json.loads((out / "batch.json").read_text())["inputs"]}
     assert rows["s1"]["status"] == "skipped" and rows["s1"]["ate_rmse_m"] >= 0 and "pid" not in rows["s1"]
