@@ -226,3 +226,32 @@ def test_precompute_frames_as_ray_tasks_are_bit_identical(scenes, tmp_path):
     assert sorted(got) == sorted(want)
     for name, f in got.items():
         assert file_checksum(f) == want[name]["sha256"], name
+
+
+@needs_ray
+def test_copy_back_makes_runs_on_the_node_and_resumes_from_what_came_back(scenes, tmp_path):
+    """--copy-back (nodes that do not see OUT): the run is made in a node-local folder and copied into
+    OUT; a second batch sends the incomplete run along and resumes it (ingest is not run again)."""
+    import ray
+
+    root, inputs, _ = scenes
+    out = tmp_path / "out"
+    ref = root / "ref" / "s1"
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": str(REPO)}})
+    try:
+        args = ["batch", str(inputs[0]), "-o", str(out), "--engine", "ray", "--copy-back", "-q", *FAST]
+        assert main([*args, "--until", "ingest"]) == 0
+        first = json.loads((out / "s1" / "ingest" / "manifest.json").read_text())
+        assert main([*args, "--until", "precompute"]) == 0
+    finally:
+        ray.shutdown()
+    row = json.loads((out / "batch.json").read_text())["inputs"][0]
+    assert row["status"] == "done" and row["host"]
+    assert json.loads((out / "s1" / "ingest" / "manifest.json").read_text())["id"] == first["id"]
+    for stage in ("ingest", "precompute"):
+        a = json.loads((out / "s1" / stage / "manifest.json").read_text())["files"]
+        b = json.loads((ref / stage / "manifest.json").read_text())["files"]
+        assert a == b, stage
+    assert sorted(p.name for p in out.iterdir()) == [".batch", "batch.html", "batch.json", "s1"]
+    assert not (out / "s1" / ".lock").exists()  # the node's lock file stays on the node
