@@ -16,6 +16,7 @@ import contextlib
 import logging
 import multiprocessing as mp
 import os
+import sys
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Optional, Sequence
 
@@ -87,7 +88,8 @@ class LocalEngine:
         """Run `fn(job)` for every job; yield outcomes as jobs finish (a job's exception is its error line)."""
         ctx = mp.get_context("spawn")
         with _environ(self.resources.thread_env()):
-            with cf.ProcessPoolExecutor(self.workers, mp_context=ctx, max_tasks_per_child=1) as pool:
+            fresh = {"max_tasks_per_child": 1} if sys.version_info >= (3, 11) else {}  # 3.10: workers are reused
+            with cf.ProcessPoolExecutor(self.workers, mp_context=ctx, **fresh) as pool:
                 futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
                 for fut in cf.as_completed(futures):
                     try:

@@ -3,7 +3,8 @@
 Each input runs through `dlrecon process` itself (pipelines.cli), in a fresh worker process, so its run folder
 is what that command writes: the runner's lock, atomic stage writes and resume are the ones a retry meets.
 A failing input is recorded with its one-line error; the others go on. The batch writes OUT/batch.json and
-OUT/batch.html; per-attempt notes go to OUT/.batch/ (never into a run folder).
+OUT/batch.html; while it runs, its notes (a probe file, one line per task attempt) lie in OUT/.batch/ID/,
+never in a run folder.
 """
 
 from __future__ import annotations
@@ -163,7 +164,7 @@ def process_input(job: dict) -> dict:
             _unpack(job["bundle"], run)
     elif not probe.exists():
         res.update(status="failed", seconds=0.0,
-                   error=f"the batch's output folder {probe.parent.parent} is not visible on node {res['host']}: put "
+                   error=f"the batch's output folder {probe.parents[2]} is not visible on node {res['host']}: put "
                          f"it on a filesystem every node mounts at the same path, or pass --copy-back")
         return res
     else:
@@ -247,8 +248,8 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def _attempts(out: Path, name: str) -> Optional[int]:
-    f = out / BATCH_DIR / f"attempts-{name}.log"
+def _attempts(notes: Path, name: str) -> Optional[int]:
+    f = notes / f"attempts-{name}.log"
     return len(f.read_text().splitlines()) if f.is_file() else None
 
 
@@ -314,12 +315,11 @@ def cmd_batch(args: argparse.Namespace) -> int:
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise DlreconError(f"output folder {out} is a file")
-    (out / BATCH_DIR).mkdir(parents=True, exist_ok=True)
+    notes = out / BATCH_DIR / uuid.uuid4().hex[:12]  # this batch's own: another batch into OUT has its own
+    notes.mkdir(parents=True)
     out = out.resolve()
-    token = uuid.uuid4().hex[:12]
-    probe = out / BATCH_DIR / f"probe-{token}"
-    for old in (out / BATCH_DIR).glob("*"):  # notes of an earlier batch into this folder
-        old.unlink(missing_ok=True)
+    notes = notes.resolve()
+    probe = notes / "probe"
     probe.write_text("")
     argv = _forwarded(args)
     jobs, job_of, results = [], [], [None] * len(inputs)
@@ -363,13 +363,13 @@ def cmd_batch(args: argparse.Namespace) -> int:
                     (out / names[i]).rename(old)
                 incoming.rename(out / names[i])
                 shutil.rmtree(old, ignore_errors=True)
-            res.update(input=str(inputs[i]), run=names[i], attempts=_attempts(out, names[i]) or res.get("attempts"))
+            res.update(input=str(inputs[i]), run=names[i], attempts=_attempts(notes, names[i]) or res.get("attempts"))
             results[i] = res
             if res["status"] == "failed":
                 log.warning("%s: failed: %s", names[i], res.get("error"))
             else:
                 log.info("%s: %s in %.1f s", names[i], res["status"], res.get("seconds") or 0.0)
-    probe.unlink(missing_ok=True)
+    shutil.rmtree(notes, ignore_errors=True)
     rows = [r for r in results if r is not None]
     counts = {k: sum(r["status"] == k for r in rows) for k in ("done", "skipped", "failed")}
     summary = {"engine": engine.name, "address": args.address, "workers": workers,
