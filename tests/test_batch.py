@@ -152,6 +152,7 @@ def ray_batch(scenes):
 
 
 @needs_ray
+@pytest.mark.slow
 def test_ray_batch_runs_equal_dlrecon_process(scenes, ray_batch):
     root, inputs, _ = scenes
     out, r, _ = ray_batch
@@ -167,6 +168,7 @@ def test_ray_batch_runs_equal_dlrecon_process(scenes, ray_batch):
 
 
 @needs_ray
+@pytest.mark.slow
 def test_broken_input_gives_its_error_line_and_the_rest_finish(ray_batch):
     out, r, _ = ray_batch
     assert r.returncode == 1, r.stderr
@@ -179,6 +181,7 @@ def test_broken_input_gives_its_error_line_and_the_rest_finish(ray_batch):
 
 
 @needs_ray
+@pytest.mark.slow
 def test_killed_worker_is_retried_and_the_run_is_the_same(scenes, ray_batch):
     root, _, _ = scenes
     out, r, killed = ray_batch
@@ -190,6 +193,7 @@ def test_killed_worker_is_retried_and_the_run_is_the_same(scenes, ray_batch):
 
 
 @needs_ray
+@pytest.mark.slow
 def test_second_batch_skips_complete_inputs(scenes, ray_batch):
     """Resume, here through the local engine: complete runs are skipped, no worker started for them."""
     root, inputs, broken = scenes
@@ -203,6 +207,7 @@ def test_second_batch_skips_complete_inputs(scenes, ray_batch):
 
 
 @needs_ray
+@pytest.mark.slow
 def test_precompute_frames_as_ray_tasks_are_bit_identical(scenes, tmp_path):
     """The precompute stage's frames on a local 2-CPU Ray cluster, in runs of 3: the same files, bit for bit,
     as the local stage's pool (the reference run, precompute.workers=0: two processes here)."""
@@ -229,6 +234,7 @@ def test_precompute_frames_as_ray_tasks_are_bit_identical(scenes, tmp_path):
 
 
 @needs_ray
+@pytest.mark.slow
 def test_copy_back_makes_runs_on_the_node_and_resumes_from_what_came_back(scenes, tmp_path):
     """--copy-back (nodes that do not see OUT): the run is made in a node-local folder and copied into
     OUT; a second batch sends the incomplete run along and resumes it (ingest is not run again)."""
