@@ -75,7 +75,7 @@ def main(argv=None) -> int:
             shutil.rmtree(p, ignore_errors=True)
             write_scene(p, ("moved_box", "walk")[k % 2], args.width, args.height, args.frames, 15.0, 41 + k, workers=1)
         scenes.append(p)
-    times, runs = {}, {}
+    times, runs, inside = {}, {}, {}
     for mode in args.modes.split(","):
         out = args.out / mode
         shutil.rmtree(out, ignore_errors=True)
@@ -89,18 +89,24 @@ def main(argv=None) -> int:
             t = dlrecon("batch", *map(str, scenes), "-o", str(out), "--engine", engine, "--workers", workers,
                         "--cpus-per-task", "1", *ONE_CORE)
             runs[mode] = {p.name: files(out / p.name) for p in scenes}
+            b = json.loads((out / "batch.json").read_text())
+            inside[mode] = (b["wall_s"], sum(r["seconds"] for r in b["inputs"]))
         times[mode] = t
         print(f"{mode:<8} {t:7.1f} s  (load at start {load:.1f})", flush=True)
     print(speed_line("after"), f"load {os.getloadavg()[0]:.1f}", flush=True)
 
     print(f"\n{args.scenes} scenes {args.width}x{args.height}, {args.frames} frames each")
-    print(f"{'mode':<10}{'wall s':>9}{'s/scene':>9}{'vs 1 worker':>13}{'vs local':>10}")
+    # engine wall: the batch's own clock (engine start to the last result); task s: the sum of the inputs'
+    # `dlrecon process` times inside their workers (what neither engine can make faster)
+    print(f"{'mode':<10}{'wall s':>9}{'s/scene':>9}{'vs 1 worker':>13}{'vs local':>10}{'engine wall':>13}{'task s':>9}")
     for mode, t in times.items():
         engine, _, workers = mode.partition("-")
         one = times.get(f"{engine}-1") if workers == "2" else None
         local = times.get(f"local-{workers}") if engine == "ray" else None
+        ew, ts = inside.get(mode, (None, None))
         print(f"{mode:<10}{t:>9.1f}{t / args.scenes:>9.1f}{(f'{one / t:.2f}x' if one else '-'):>13}"
-              f"{(f'{100 * (t / local - 1):+.0f}%' if local else '-'):>10}")
+              f"{(f'{100 * (t / local - 1):+.0f}%' if local else '-'):>10}"
+              f"{(f'{ew:.1f}' if ew else '-'):>13}{(f'{ts:.1f}' if ts else '-'):>9}")
     if len(runs) > 1:
         first = next(iter(runs.values()))
         same = all(r == first for r in runs.values())
