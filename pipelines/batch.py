@@ -98,11 +98,15 @@ def run_names(inputs: list[Path]) -> list[str]:
 
 # ----- one input, in a worker process
 def _manifest_ids(run: Path) -> dict:
+    """Per stage, what changes when the stage runs again: its manifest's id, creation time and file time
+    (an id alone may be a content hash, equal after a re-run that gave the same files)."""
     ids = {}
     for name in STAGE_NAMES:
+        f = run / name / "manifest.json"
         try:
-            ids[name] = json.loads((run / name / "manifest.json").read_text()).get("id")
-        except (OSError, ValueError):
+            m = json.loads(f.read_text())
+            ids[name] = (m.get("id"), m.get("created"), f.stat().st_mtime_ns)
+        except (OSError, ValueError, AttributeError):
             ids[name] = None
     return ids
 

@@ -134,7 +134,8 @@ def ray_batch(scenes):
     def kill_mid_map():
         deadline = time.time() + 600
         while time.time() < deadline and not killed:
-            for tmp in (out / "s2").glob(".tmp-map-*") if (out / "s2").is_dir() else []:
+            # the runner's temporary stage folder: .tmp-map-PID (or .dlrecon-tmp-map-PID)
+            for tmp in (out / "s2").glob(".*tmp-map-*") if (out / "s2").is_dir() else []:
                 pid = int(tmp.name.rsplit("-", 1)[1])
                 try:
                     os.kill(pid, signal.SIGKILL)
@@ -188,7 +189,7 @@ def test_killed_worker_is_retried_and_the_run_is_the_same(scenes, ray_batch):
     assert killed, "the watcher never saw s2's map stage running"
     row = next(x for x in json.loads((out / "batch.json").read_text())["inputs"] if x["name"] == "s2")
     assert row["status"] == "done" and row["attempts"] == 2 and row["pid"] != killed[0]
-    assert not list((out / "s2").glob(".tmp-*"))  # the retry cleaned the killed attempt's half-written stage
+    assert not list((out / "s2").glob(".*tmp-*"))  # the retry cleaned the killed attempt's half-written stage
     assert_same_run(out / "s2", root / "ref" / "s2")
 
 
