@@ -11,7 +11,6 @@ import shutil
 import numpy as np
 import torch
 
-from dlrecon.gaussians.model import ATTRS, PARAMS
 from dlrecon.mapping.keyframes import load_inputs
 from dlrecon.mapping.mapper import Mapper
 from dlrecon.semantics.refine import refine_map
@@ -31,10 +30,11 @@ def run(ctx: StageContext) -> dict:
     torch.set_num_threads(mcfg.threads or os.cpu_count() or 1)
     inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], mcfg.resolution_scale,
                          mcfg.depth_source)
-    mapper = Mapper(inputs, mcfg)
-    data = np.load(map_dir / "gaussians.npz")
-    mapper.gmap.add(**{k: torch.from_numpy(np.asarray(data[k])) for k in list(PARAMS) + list(ATTRS)})
-    dynamic = {int(r["id"]) for r in json.loads((map_dir / "dynamic_objects.json").read_text())}
+    removed = json.loads((map_dir / "dynamic_objects.json").read_text())
+    dynamic = {int(r["id"]) for r in removed}
+    # the removed objects keep their loss mask, as in the map stage: refine must not repaint where they stood
+    mapper = Mapper.from_map(inputs, mcfg, np.load(map_dir / "gaussians.npz"),
+                             {int(r["id"]): int(r["confirmed_keyframe"]) for r in removed})
     result = refine_map(mapper, dynamic, cfg.tau_match, cfg.merge_keyframes, cfg.tau_grad, cfg.iterations)
     mapper.gmap.save(ctx.out / "gaussians.npz")
     (ctx.out / "merges.json").write_text(json.dumps(result.merges, indent=1))

@@ -1,5 +1,11 @@
 """Evaluate a run folder against its ground truth (layout in docs/ARTIFACTS.md) and plot trajectories.
 
+The images scored are the map the user gets: the exported static map (refine/gaussians.npz, else
+map/gaussians.npz) rendered at every frame's tracked pose (dlrecon/eval/renders.py), not map/renders.
+A ground-truth folder's clean plates and labels are found by the names its rgb.txt gives the frames
+(clean/<stem>.png|jpg, labels/<stem>.png; a run frame pairs with the rgb.txt line of its timestamp),
+else by frame index (NNNNNN); when clean/ exists but no plate matches, the result says so.
+
 Clean-plate metrics. `clean_psnr_db`: PSNR of the map's render against the clean plate (the
 view without moving objects) over all pixels. `clean_psnr_moving_db`: the same over the pixels
 where a moving or moved object is at that frame -- its label-map ids (objects.json motion !=
@@ -12,6 +18,7 @@ the input frames and are means over the rendered frames.
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import cv2
@@ -20,9 +27,13 @@ import numpy as np
 from dlrecon.errors import DlreconError
 from dlrecon.eval.image import difference_mask, moving_mask, psnr, psnr_from_mse, ssim
 from dlrecon.eval.trajectory import align, associate, ate
-from dlrecon.io.tum import read_trajectory
+from dlrecon.eval.renders import exported_map, render_run
+from dlrecon.io.tum import read_file_list, read_trajectory
+
+log = logging.getLogger("dlrecon")
 
 MAX_DIFF_S = 0.02  # association window, seconds (TUM's default)
+IMAGE_EXTS = ("png", "jpg", "jpeg")
 
 
 def _read_rgb(path: Path) -> np.ndarray | None:
@@ -30,12 +41,29 @@ def _read_rgb(path: Path) -> np.ndarray | None:
     return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def _find_image(folder: Path, index: int) -> Path | None:
-    for ext in ("png", "jpg", "jpeg"):
-        p = folder / f"{index:06d}.{ext}"
+def _find_image(folder: Path, index: int | str) -> Path | None:
+    """folder/<stem>.png|jpg|jpeg; an int index is the stem NNNNNN."""
+    stem = f"{index:06d}" if isinstance(index, int) else index
+    for ext in IMAGE_EXTS:
+        p = folder / f"{stem}.{ext}"
         if p.is_file():
             return p
     return None
+
+
+def ground_truth_stems(run_dir: Path, gt_dir: Path | None, time_offset: float = 0.0) -> dict[int, str]:
+    """{run frame index: the stem its ground-truth images carry}: with a ground-truth folder that has
+    rgb.txt, the stem of the rgb.txt name whose timestamp pairs with the frame's (plus time_offset);
+    otherwise (RUN/ingest, which names by index) NNNNNN."""
+    meta_file = Path(run_dir) / "ingest" / "frames.json"
+    meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
+    stamps = np.asarray(meta.get("timestamps", []), float)
+    by_index = {i: f"{i:06d}" for i in range(len(stamps))}
+    if gt_dir is None or not (Path(gt_dir) / "rgb.txt").is_file():
+        return by_index
+    listed = read_file_list(Path(gt_dir) / "rgb.txt")
+    ia, ib = associate(stamps + time_offset, np.array([t for t, _ in listed]), MAX_DIFF_S)
+    return {int(i): Path(listed[j][1]).stem for i, j in zip(ia, ib)}
 
 
 def load_ground_truth(run_dir: Path, gt_dir: Path | None):
@@ -54,15 +82,14 @@ def load_ground_truth(run_dir: Path, gt_dir: Path | None):
 
 
 def _load_renders(run_dir: Path, renders: dict | None) -> dict:
-    if renders is not None:
-        return dict(renders)
-    folder = run_dir / "map" / "renders"
-    out = {}
-    if folder.is_dir():
-        for p in sorted(folder.glob("*.png")):
-            if p.stem.isdigit():
-                out[int(p.stem)] = _read_rgb(p)
-    return out
+    return dict(renders) if renders is not None else render_run(run_dir)
+
+
+def _fit(img: np.ndarray | None, shape: tuple, interp: int) -> np.ndarray | None:
+    """A ground-truth image at the render's size [H, W] (a source-resolution folder against a smaller run)."""
+    if img is None or img.shape[:2] == tuple(shape[:2]):
+        return img
+    return cv2.resize(img, (shape[1], shape[0]), interpolation=interp)
 
 
 def _dynamic_ids(objects_json: Path) -> set[int] | None:
@@ -76,10 +103,11 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
                  time_offset: float = 0.0) -> dict:
     """Metrics for a run folder. gt_dir: a TUM-style ground-truth folder (groundtruth.txt, clean/,
     labels/, objects.json) used instead of RUN/ingest; renders: {frame index: RGB [H, W, 3]} instead
-    of RUN/map/renders/NNNNNN.png; time_offset: seconds added to the estimate's timestamps before
+    of the exported map rendered at every frame (`render_run`); time_offset: seconds added to the estimate's timestamps before
     association (a video's frames are stamped from 0, its ground truth may not be). Keys (each only when computable): ate_rmse_m, ate_mean_m,
     ate_median_m, ate_std_m, ate_max_m, ate_pairs, alignment ("se3" with metric depth, else "sim3"),
-    sim3_scale, psnr_db, ssim, clean_psnr_db, clean_psnr_moving_db, rendered_frames."""
+    sim3_scale, psnr_db, ssim, clean_psnr_db, clean_psnr_moving_db, rendered_frames, map (the file scored),
+    clean_plates_note (clean/ exists but no plate matched a rendered frame)."""
     run_dir = Path(run_dir)
     out: dict = {}
     ingest = run_dir / "ingest"
@@ -100,7 +128,10 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
                 out["sim3_scale"] = res["scale"]
 
     frames = _load_renders(run_dir, renders)
+    if renders is None and frames:
+        out["map"] = str(exported_map(run_dir).relative_to(run_dir))
     gt_root = Path(gt_dir) if gt_dir is not None else ingest
+    stems = ground_truth_stems(run_dir, gt_dir, time_offset) if gt_dir is not None else {}
     dyn_ids = _dynamic_ids(gt_root / "objects.json")
     psnrs, ssims, clean_psnrs = [], [], []
     moving_sq, moving_n = 0.0, 0
@@ -112,14 +143,18 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
         if frame is not None and frame.shape == render.shape:
             psnrs.append(psnr(render, frame))
             ssims.append(ssim(render, frame))
-        clean_path = _find_image(gt_root / "clean", index)
-        clean = _read_rgb(clean_path) if clean_path else None
+        stem = stems.get(index) if gt_dir is not None else f"{index:06d}"
+        if stem is None:
+            continue
+        clean_path = _find_image(gt_root / "clean", stem)
+        clean = _fit(_read_rgb(clean_path) if clean_path else None, render.shape, cv2.INTER_AREA)
         if clean is None or clean.shape != render.shape:
             continue
         clean_psnrs.append(psnr(render, clean))
-        label_path = gt_root / "labels" / f"{index:06d}.png"
+        label_path = gt_root / "labels" / f"{stem}.png"
         if dyn_ids is not None and label_path.is_file():
-            mask = moving_mask(cv2.imread(str(label_path), cv2.IMREAD_UNCHANGED), dyn_ids)
+            labels = _fit(cv2.imread(str(label_path), cv2.IMREAD_UNCHANGED), render.shape, cv2.INTER_NEAREST)
+            mask = moving_mask(labels, dyn_ids)
         elif frame is not None and frame.shape == clean.shape:
             mask = difference_mask(frame, clean)
         else:
@@ -133,6 +168,10 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
     if clean_psnrs:
         out["clean_psnr_db"] = float(np.mean(clean_psnrs))
         out["rendered_frames"] = len(clean_psnrs)
+    elif frames and (gt_root / "clean").is_dir():
+        out["clean_plates_note"] = (f"{gt_root / 'clean'} exists but none of its images matches a rendered frame "
+                                    "(looked up by the names in rgb.txt, else by frame index NNNNNN)")
+        log.warning("eval: %s", out["clean_plates_note"])
     if moving_n:
         out["clean_psnr_moving_db"] = psnr_from_mse(moving_sq / moving_n)
     return out

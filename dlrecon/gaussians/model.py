@@ -115,6 +115,14 @@ class GaussianMap:
             self._rebuild(torch.nonzero(~mask).squeeze(1), None)
         return count
 
+    def extract(self, mask: Tensor) -> dict[str, np.ndarray]:
+        """Remove the Gaussians where mask [N] bool is True and return them in the npz layout (`arrays`)."""
+        mask = self._mask(mask, "extract")
+        keep = mask.numpy()
+        rows = {k: v[keep] for k, v in self.arrays().items()}
+        self.remove(mask)
+        return rows
+
     def clone(self, mask: Tensor) -> int:
         """Duplicate the Gaussians where mask is True (the copies inherit the Adam moments)."""
         mask = self._mask(mask, "clone")

@@ -44,10 +44,13 @@ def render_working(mapper: Mapper, kf) -> dict[str, np.ndarray]:
 
 def write_map_artifacts(out: Path, result: MapResult, inputs: MapInputs, frames: FrameSet,
                         mapper: Mapper | None = None) -> dict:
-    """Write gaussians.npz, dynamic_objects.json, prob_post/, renders/, previews and loss curves; a summary."""
+    """Write gaussians.npz (the static map), gaussians_dynamic.npz (what left it as dynamic), dynamic_objects.json, prob_post/, renders/, previews and loss curves; a summary."""
     out = Path(out)
     mapper = mapper or result.mapper
     result.gmap.save(out / "gaussians.npz")
+    if result.dynamic:  # what left the static map as dynamic: confirmed objects and high-p_i Gaussians
+        np.savez_compressed(out / "gaussians_dynamic.npz", **{k: np.concatenate([d[k] for d in result.dynamic])
+                                                               for k in result.dynamic[0]})
     (out / "dynamic_objects.json").write_text(json.dumps([
         {"id": r.id, "class": r.cls, "confirmed_keyframe": r.confirmed_keyframe, "confirmed_frame": r.confirmed_frame,
          "gaussians_removed": r.gaussians_removed} for r in result.removals], indent=1))
@@ -84,6 +87,8 @@ def write_map_artifacts(out: Path, result: MapResult, inputs: MapInputs, frames:
         "keyframes": len(kfs),
         "dynamic_objects": [r.id for r in result.removals],
         "gaussians_removed": int(sum(r.gaussians_removed for r in result.removals)),
+        "gaussians_dynamic_split": int(result.stats.get("dynamic_split", 0)),
+        "floaters_removed": int(result.stats.get("floaters_removed", 0)),
         "seconds_per_keyframe": round(float(np.mean(spk)) if spk else 0.0, 3),
         "final_pass_s": round(result.final_seconds, 2),
         "map_resolution": [inputs.map_intrinsics.width, inputs.map_intrinsics.height],

@@ -12,6 +12,12 @@ Per keyframe k (poses stay as tracked):
    written P_post, pixels of objects already in the global dynamic set are 1 (the map removed them
    as dynamic, so it renders nothing dynamic there);
 4. object level: p_o from recency weights; confirmed objects lose all their Gaussians and seed no more.
+
+Then the static map is cleaned (`cleanup`): Gaussians whose p_i stays above static_max_prob and those
+fewer than min_views keyframes see leave it; the keyframes seed again where that left the map empty
+(pixels with P_k above static_max_prob excepted); a final pass over all keyframes; the clean-up again.
+What leaves the static map as dynamic (confirmed objects and high-p_i Gaussians) is kept in
+`MapResult.dynamic` (map/gaussians_dynamic.npz). Colours are projected onto [0, 1] after every step.
 """
 
 from __future__ import annotations
@@ -30,9 +36,10 @@ from dlrecon.config import MapConfig
 from dlrecon.gaussians import rasterize
 from dlrecon.gaussians.densify import DensifyRule, GradientStats, densify_and_prune
 from dlrecon.gaussians.losses import iso_loss, mapping_loss
-from dlrecon.gaussians.model import GaussianMap
+from dlrecon.gaussians.model import ATTRS, PARAMS, GaussianMap
 from dlrecon.probability.object_level import DynamicObjectSet, bayes_fuse, object_probabilities, power_scale
 
+from .cleanup import floaters
 from .keyframes import Keyframe, MapInputs, camera_for
 from .seeding import covisibility, sample_points, seed_gaussians, seed_mask
 
@@ -62,6 +69,7 @@ class MapResult:
     seconds_per_keyframe: list[float]
     final_seconds: float
     stats: dict = field(default_factory=dict)
+    dynamic: list[dict[str, np.ndarray]] = field(default_factory=list)  # Gaussians taken out as dynamic (npz layout)
     mapper: "Mapper | None" = None  # the mapper that made it (renders the final map)
 
 
@@ -85,6 +93,16 @@ class Mapper:
         self.points = [sample_points(kf, self.intr, COVIS_POINTS) for kf in inputs.keyframes]
         self.result = MapResult(self.gmap, {}, [], [], [], [], 0.0, mapper=self)
 
+    @classmethod
+    def from_map(cls, inputs: MapInputs, cfg: MapConfig, arrays: dict[str, np.ndarray],
+                 confirmed: dict[int, int] | None = None, seed: int = 0) -> "Mapper":
+        """A mapper that continues a saved map (npz layout, `GaussianMap.arrays`) with its global dynamic set
+        ({object id: keyframe of confirmation}): the removed objects keep their zero loss weight."""
+        m = cls(inputs, cfg, seed)
+        m.gmap.add(**{k: torch.from_numpy(np.asarray(arrays[k])) for k in list(PARAMS) + list(ATTRS)})
+        m.dynamic.confirmed = dict(confirmed or {})
+        return m
+
     # ----- rendering
     def render(self, kf: Keyframe, intr=None, extras: bool = False, labels: bool = False, grad: bool = False):
         g = self.gmap.params
@@ -95,13 +113,14 @@ class Mapper:
                              labels=self.gmap.attrs["label"] if labels else None)
 
     # ----- steps
-    def grow(self, kf: Keyframe) -> int:
+    def grow(self, kf: Keyframe, max_prob: float | None = None) -> int:
         alpha = depth = None
         if len(self.gmap):
             out = self.render(kf)
             alpha, depth = out.alpha, out.depth
         skip = set(self.dynamic.confirmed) if self.cfg.use_pruning else set()
-        mask = seed_mask(kf, alpha, depth, self.cfg.seed_stride, self.cfg.seed_alpha, self.cfg.seed_depth_ratio, skip)
+        mask = seed_mask(kf, alpha, depth, self.cfg.seed_stride, self.cfg.seed_alpha, self.cfg.seed_depth_ratio, skip,
+                         max_prob)
         new = seed_gaussians(kf, self.intr, mask, self.cfg.seed_stride, self.cfg.init_opacity)
         self.gmap.add(**new)
         return int(mask.sum())
@@ -161,6 +180,8 @@ class Mapper:
             reg.backward()
             total += float(reg.detach())
             self.gmap.optimizer.step()
+            with torch.no_grad():  # a bounded colour space: stored colours stay valid for every export
+                self.gmap.params["colors"].clamp_(0.0, 1.0)
             self.result.losses.append({"keyframe": tag, "iter": it, "loss": total})
             recent.append(total)
             if it % cfg.densify_every == 0 and it <= densify_until:
@@ -219,7 +240,9 @@ class Mapper:
             return
         confirmed = self.dynamic.update(kf.ordinal, p_o)
         for o in confirmed:
-            removed = self.gmap.remove(self.gmap.attrs["label"] == o)
+            rows = self.gmap.extract(self.gmap.attrs["label"] == o)
+            self.result.dynamic.append(rows)
+            removed = len(rows["means"])
             cls = self.inputs.classes.get(o, "unknown")
             self.result.removals.append(Removal(o, cls, kf.ordinal, kf.frame, removed))
             log.info("map: object %d (%s) confirmed dynamic at keyframe %d (frame %d); %d Gaussians removed",
@@ -229,6 +252,22 @@ class Mapper:
             # opaque there): the keyframes so far seed again where the map is now empty
             for earlier in self.inputs.keyframes[: kf.ordinal + 1]:
                 self.grow(earlier)
+
+    def clean(self) -> dict[str, int]:
+        """Take the high-p_i Gaussians out of the static map (into result.dynamic) and drop the floaters."""
+        cfg = self.cfg
+        out = {"dynamic": 0, "floaters": 0}
+        if not len(self.gmap):
+            return out
+        if cfg.use_pruning and cfg.static_max_prob < 1.0:
+            rows = self.gmap.extract(self.gmap.attrs["prob"] > cfg.static_max_prob)
+            out["dynamic"] = len(rows["means"])
+            if out["dynamic"]:
+                self.result.dynamic.append(rows)
+        if cfg.min_views and len(self.gmap):
+            out["floaters"] = self.gmap.remove(floaters(self.gmap.params["means"], self.inputs.keyframes, self.intr,
+                                                        cfg.min_views, cfg.far_factor))
+        return out
 
     # ----- the whole run
     def run(self, progress: Callable[[Iterable, int, str], Iterable] = lambda it, total, desc: it) -> MapResult:
@@ -242,13 +281,20 @@ class Mapper:
             self.prune_objects(kf)
             self.result.seconds_per_keyframe.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
+        cleaned = [self.clean()]
+        if sum(cleaned[0].values()):  # seed again where the clean-up left the map empty, never from moving pixels
+            for kf in kfs:
+                self.grow(kf, max_prob=cfg.static_max_prob if cfg.use_pruning else None)
         if cfg.final_iters and len(kfs):
             self.optimise(kfs, cfg.final_iters, cfg.final_iters, "final", densify_until=(2 * cfg.final_iters) // 3,
                           resample=True)
             if len(self.gmap):  # a last opacity prune; nothing is densified after it
                 self.gmap.remove(self.gmap.opacities < cfg.min_opacity)
+        cleaned.append(self.clean())
         self.result.final_seconds = time.perf_counter() - t0
-        self.result.stats = {"gaussians": len(self.gmap), "scene_scale": self.scene_scale}
+        self.result.stats = {"gaussians": len(self.gmap), "scene_scale": self.scene_scale,
+                             "dynamic_split": sum(c["dynamic"] for c in cleaned),
+                             "floaters_removed": sum(c["floaters"] for c in cleaned)}
         return self.result
 
 

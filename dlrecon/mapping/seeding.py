@@ -20,8 +20,9 @@ from .keyframes import Keyframe
 
 
 def seed_mask(kf: Keyframe, alpha: Tensor | None, depth_render: Tensor | None, stride: int, seed_alpha: float,
-              depth_ratio: float, skip_labels: set[int]) -> Tensor:
-    """[h, w] bool: the pixels that seed a Gaussian. alpha, depth_render: the map's render at kf ([h, w]) or None."""
+              depth_ratio: float, skip_labels: set[int], max_prob: float | None = None) -> Tensor:
+    """[h, w] bool: the pixels that seed a Gaussian. alpha, depth_render: the map's render at kf ([h, w]) or None;
+    max_prob: pixels whose P_k exceeds it seed nothing (None: every pixel may seed, as in the paper)."""
     h, w = kf.depth.shape
     grid = torch.zeros((h, w), dtype=torch.bool)
     grid[stride // 2::stride, stride // 2::stride] = True
@@ -30,6 +31,8 @@ def seed_mask(kf: Keyframe, alpha: Tensor | None, depth_render: Tensor | None, s
         surface = depth_render / alpha.clamp(min=1e-6)
         new = (alpha < seed_alpha) | (kf.depth < depth_ratio * surface)
         mask &= new
+    if max_prob is not None:
+        mask &= kf.prob <= max_prob
     if skip_labels:
         skip = torch.tensor(sorted(skip_labels), dtype=torch.int64)
         mask &= ~torch.isin(kf.label, skip)

@@ -1,0 +1,72 @@
+"""What the static map keeps: Gaussians the keyframes observed, and none a moving object left behind.
+
+- View support (no floaters): keyframe k sees a Gaussian when its centre projects into k's image in
+  front of the camera and no farther than `far_factor` x the depth k observed along that ray (the
+  largest depth within `grow_px` pixels, so a depth edge does not cut a surface off). A Gaussian that
+  fewer than `min_views` keyframes see was never confirmed by a second view, or lies beyond every
+  observed surface: a floater.
+- Dynamic split (no ghosts): Gaussians whose dynamic probability p_i stays above a threshold (objects
+  the map never confirmed as dynamic, or fragments of them) leave the static map for their own file.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dlrecon.geometry.camera import Intrinsics
+
+from .keyframes import Keyframe
+
+
+def view_support(means: Tensor, keyframes: list[Keyframe], intr: Intrinsics, far_factor: float,
+                 grow_px: int = 2) -> Tensor:
+    """[N] int32: how many keyframes see each centre of means [N, 3] (world). intr: the keyframes'
+    (mapping) intrinsics; keyframe depth 0 = no observation (such a ray counts up to the keyframe's far
+    plane, far_factor x its largest observed depth)."""
+    assert means.dim() == 2 and means.shape[1] == 3, f"means must be [N, 3], got {list(means.shape)}"
+    count = torch.zeros(means.shape[0], dtype=torch.int32)
+    pts = means.detach().double()
+    for kf in keyframes:
+        depth = kf.depth.double()
+        if not bool((depth > 0).any()):
+            continue
+        k = 2 * grow_px + 1
+        near_max = torch.nn.functional.max_pool2d(depth[None, None], k, 1, grow_px)[0, 0]
+        far = float(depth.max())
+        near_max = torch.where(near_max > 0, near_max, torch.full_like(near_max, far))
+        w2c = torch.from_numpy(np.linalg.inv(kf.c2w))
+        p = pts @ w2c[:3, :3].T + w2c[:3, 3]
+        z = p[:, 2]
+        ok = z > 1e-6
+        zs = torch.where(ok, z, torch.ones_like(z))
+        u = torch.floor(intr.fx * p[:, 0] / zs + intr.cx + 0.5)
+        v = torch.floor(intr.fy * p[:, 1] / zs + intr.cy + 0.5)
+        h, w = depth.shape
+        ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        idx = torch.nonzero(ok).squeeze(1)
+        d = near_max[v[idx].long(), u[idx].long()]
+        seen = z[idx] <= far_factor * d
+        count[idx[seen]] += 1
+    return count
+
+
+def floaters(means: Tensor, keyframes: list[Keyframe], intr: Intrinsics, min_views: int, far_factor: float) -> Tensor:
+    """[N] bool: the Gaussians fewer than min_views keyframes see (`view_support`)."""
+    return view_support(means, keyframes, intr, far_factor) < min_views
+
+
+def observed_bounds(keyframes: list[Keyframe], intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """(lo [3], hi [3]): the axis-aligned box of every keyframe's back-projected depth (world)."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for kf in keyframes:
+        d = kf.depth.numpy()
+        v, u = np.nonzero(d > 0)
+        if not len(v):
+            continue
+        z = d[v, u].astype(np.float64)
+        cam = np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], 1)
+        world = cam @ kf.c2w[:3, :3].T + kf.c2w[:3, 3]
+        lo, hi = np.minimum(lo, world.min(0)), np.maximum(hi, world.max(0))
+    return lo, hi
