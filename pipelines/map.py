@@ -22,7 +22,7 @@ def run(ctx: StageContext) -> dict:
     cfg = ctx.config.map
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
     inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], cfg.resolution_scale,
-                         cfg.depth_source)
+                         cfg.depth_source, cfg.far_quantile, cfg.far_factor)
     mi = inputs.map_intrinsics
     log.info("map: %d keyframes at %dx%d (mapping resolution), depth from %s%s", len(inputs.keyframes), mi.width,
              mi.height, inputs.depth_source, "" if inputs.metric else " (poses up to scale)")

@@ -29,7 +29,7 @@ def run(ctx: StageContext) -> dict:
         return {"enabled": False, "merges": 0}
     torch.set_num_threads(mcfg.threads or os.cpu_count() or 1)
     inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], mcfg.resolution_scale,
-                         mcfg.depth_source)
+                         mcfg.depth_source, mcfg.far_quantile, mcfg.far_factor)
     removed = json.loads((map_dir / "dynamic_objects.json").read_text())
     dynamic = {int(r["id"]) for r in removed}
     # the removed objects keep their loss mask, as in the map stage: refine must not repaint where they stood

@@ -1,9 +1,19 @@
 """Benchmark of the map stage on generated scenes: the full method against the no-pruning ablation.
 
-    python tools/bench_map.py [--presets moved_box,walk] [--seed 5] [--frames 100] [--width 320 --height 240]
-                              [--stride 4] [--work /tmp/bench_map] [--reference] [--set map.key=value ...]
+    python tools/bench_map.py [--path oracle|default] [--presets moved_box,walk] [--seed 5] [--frames 100]
+                              [--width 320 --height 240] [--stride 4] [--work /tmp/bench_map] [--reference]
+                              [--set map.key=value ...]
 
-The track input is the ground truth (poses, depth, labels, and P_k = 0.95 on objects that moved since
+--path default: the user's path. `dlrecon process` on the scene's video (monocular: no depth, no poses, no labels
+reach any stage; the stages ingest, precompute, track, map, refine with default settings), beside the same-seed
+`static` preset through the same path (the "static ref" row, always on). The map scored is the static export
+(refine/gaussians.npz, what `dlrecon export` writes), rendered at the keyframes' tracked poses. Extra columns:
+"p>.5": Gaussians with p_i > 0.5 in the static export; "beyond %": the share of its Gaussians that no keyframe
+has within 1.5x its farthest observed depth (its frustum, behind no far plane); "bbox x": the diagonal of the
+Gaussian centres' box over that of the observed scene (every keyframe's BA depth back-projected). "inside %"
+places the map in the ground truth's frame first (Sim(3) of the keyframe positions onto the true ones).
+
+--path oracle (the default, a diagnostic): the track input is the ground truth (poses, depth, labels, and P_k = 0.95 on objects that moved since
 the previous keyframe, else 0.05: dlrecon/scenes/oracle.py), so the figures measure mapping alone.
 Per preset and variant it prints: clean-plate PSNR over all pixels and over the pixels that moving
 objects cover at any time of the sequence (in each keyframe view), the share of the map's Gaussians whose
@@ -44,6 +54,13 @@ from pipelines import ingest  # noqa: E402
 from pipelines import map as map_stage  # noqa: E402
 from pipelines.runner import RunFolder, Stage  # noqa: E402
 
+from dlrecon.eval.renders import render_run  # noqa: E402
+from dlrecon.eval.trajectory import align  # noqa: E402
+from dlrecon.io.tum import read_trajectory  # noqa: E402
+from dlrecon.mapping.cleanup import observed_bounds  # noqa: E402
+from dlrecon.mapping.keyframes import load_inputs  # noqa: E402
+from pipelines.stages import STAGES  # noqa: E402
+
 import machine_speed  # noqa: E402  (tools/, beside this script)
 
 VARIANTS = {"full": [], "no-pruning": ["map.use_pruning=false"]}
@@ -61,11 +78,13 @@ def _part_points(part: dict, n: int = 600) -> np.ndarray:
     return (q * np.asarray(part["size"], float)) @ T[:3, :3].T + T[:3, 3]
 
 
-def ever_covered(scene: Path, frames: FrameSet, view: int, step: int = 2, motions=("moving", "moved")) -> np.ndarray:
+def ever_covered(scene: Path, frames: FrameSet, view: int, step: int = 2, motions=("moving", "moved"),
+                 pose: np.ndarray | None = None) -> np.ndarray:
     """[H, W] bool: pixels of keyframe `view` onto which the surface of an object whose motion is in `motions`
-    projects at any time (no occlusion test: a conservative superset), dilated by two pixels."""
+    projects at any time (no occlusion test: a conservative superset), dilated by two pixels. pose: the view's
+    true camera-to-world (default: the run's ingested ground truth)."""
     dyn = load_dynamic(scene)
-    pose = frames.ground_truth()[0][view]
+    pose = frames.ground_truth()[0][view] if pose is None else pose
     w2c = np.linalg.inv(pose)
     k = frames.intrinsics
     mask = np.zeros((frames.height, frames.width), np.uint8)
@@ -114,16 +133,65 @@ def run_variant(scene: Path, work: Path, stride: int, overrides: list[str], p_mo
     return manifest, cpu
 
 
+def run_default(video: Path, work: Path, overrides: list[str]) -> tuple[dict, float]:
+    """`dlrecon process` up to refine (export only rewrites refine's map as files); the map manifest and the map
+    stage's CPU seconds."""
+    stages = [s for s in STAGES if s.name != "export"]
+    folder = RunFolder(work, stages)
+    folder.create()
+    folder.set_source(video)
+    cfg = apply_overrides(Config(), overrides)
+    cpu, manifest = 0.0, None
+    with folder.lock():
+        for stage in stages:
+            if stage.name in ("map", "refine") or folder.state(stage.name, cfg).state != "done":
+                c0 = time.process_time()
+                m = folder.run_stage(stage, cfg)
+                if stage.name == "map":
+                    manifest, cpu = m, time.process_time() - c0
+    return manifest, cpu
+
+
+def export_checks(run: Path, scene: Path, far_factor: float = 1.5) -> dict:
+    """The static export against what the keyframes observed, and (aligned to the truth) the movers' volumes."""
+    g = np.load(run / "refine" / "gaussians.npz")
+    means = g["means"].astype(np.float64)
+    inputs = load_inputs(run / "ingest", run / "precompute", run / "track", 0.5)
+    intr = inputs.map_intrinsics
+    seen = np.zeros(len(means), bool)
+    for kf in inputs.keyframes:
+        w2c = np.linalg.inv(kf.c2w)
+        p = means @ w2c[:3, :3].T + w2c[:3, 3]
+        z = np.where(p[:, 2] > 1e-6, p[:, 2], np.nan)
+        u, v = intr.fx * p[:, 0] / z + intr.cx, intr.fy * p[:, 1] / z + intr.cy
+        with np.errstate(invalid="ignore"):
+            seen |= (u >= -0.5) & (u < intr.width - 0.5) & (v >= -0.5) & (v < intr.height - 0.5) & \
+                (z <= far_factor * float(kf.depth.max()))
+    lo, hi = observed_bounds(inputs.keyframes, intr)
+    diag = float(np.linalg.norm(np.ptp(means, axis=0))) if len(means) else 0.0
+    gt_stamps, gt_poses = read_trajectory(scene / "groundtruth.txt")
+    est = np.load(run / "track" / "poses.npz")
+    kfs = est["keyframes"]
+    _, sim = align(est["poses"][kfs], gt_poses[kfs], "sim3")
+    world = sim["scale"] * means @ sim["R"].T + sim["t"]
+    return {"high_p": int((g["prob"] > 0.5).sum()), "beyond_share": float((~seen).mean()) if len(means) else 0.0,
+            "bbox_ratio": diag / max(float(np.linalg.norm(hi - lo)), 1e-12),
+            "inside_share": float(points_inside_dynamic(world, scene).mean()) if len(means) else 0.0,
+            "colors_outside": float(((g["colors"] < 0) | (g["colors"] > 1)).any(1).mean()) if len(means) else 0.0}
+
+
 def evaluate(scene: Path, run: Path, manifest: dict, cpu_s: float, covered: dict[int, np.ndarray],
-             moved: dict[int, np.ndarray], truth: FrameSet | None = None) -> dict:
-    """Scores of the map in `run`; `truth`: the frames whose clean plates and labels score it (default: the run's own)."""
+             moved: dict[int, np.ndarray], truth: FrameSet | None = None, default_path: bool = False) -> dict:
+    """Scores of the map in `run`; `truth`: the frames whose clean plates and labels score it (default: the run's own).
+    default_path: score the static export rendered at the tracked poses (else map/renders)."""
     frames = FrameSet(run / "ingest")
     truth = truth or frames
     objects = truth.objects() or {}
     movers = [int(k) for k, v in objects.items() if v.get("motion") in ("moving", "moved")]
     all_p, mov_p, now_p, rest_p, moved_p, share = [], [], [], [], [], []
+    renders = render_run(run, sorted(covered)) if default_path else {}
     for f, mask in covered.items():
-        render = cv2.imread(str(run / "map" / "renders" / f"{f:06d}.png"))[:, :, ::-1]
+        render = renders[f] if default_path else cv2.imread(str(run / "map" / "renders" / f"{f:06d}.png"))[:, :, ::-1]
         clean = truth.clean(f)
         all_p.append(psnr(render, clean))
         share.append(mask.mean())
@@ -136,19 +204,19 @@ def evaluate(scene: Path, run: Path, manifest: dict, cpu_s: float, covered: dict
         now = np.isin(truth.label(f), movers)
         if now.any():
             now_p.append(psnr(render, clean, now))
-    g = np.load(run / "map" / "gaussians.npz")
-    inside = points_inside_dynamic(g["means"], scene)
+    g = np.load(run / ("refine" if default_path else "map") / "gaussians.npz")
+    extra = export_checks(run, scene) if default_path else \
+        {"inside_share": float(points_inside_dynamic(g["means"], scene).mean())}
     s = manifest["summary"]
-    return {
+    return {**extra,
         "psnr_clean": float(np.mean(all_p)),
         "psnr_clean_moving": float(np.mean(mov_p)) if mov_p else float("nan"),
         "psnr_clean_now": float(np.mean(now_p)) if now_p else float("nan"),
         "psnr_clean_rest": float(np.mean(rest_p)) if rest_p else float("nan"),
         "psnr_clean_moved": float(np.mean(moved_p)) if moved_p else float("nan"),
         "covered_share": float(np.mean(share)),
-        "inside_share": float(inside.mean()),
         "gaussians": int(len(g["means"])),
-        "model_mb": (run / "map" / "gaussians.npz").stat().st_size / 2**20,
+        "model_mb": (run / ("refine" if default_path else "map") / "gaussians.npz").stat().st_size / 2**20,
         "s_per_keyframe": manifest["wall_time_s"] / s["keyframes"],
         "ms_per_frame": 1000 * manifest["wall_time_s"] / frames.count,
         "cpu_ms_per_frame": 1000 * cpu_s / frames.count,
@@ -158,61 +226,91 @@ def evaluate(scene: Path, run: Path, manifest: dict, cpu_s: float, covered: dict
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--path", choices=("oracle", "default"), default="oracle",
+                    help="oracle: ground truth as the track input (diagnostic); default: `dlrecon process` on the video")
     ap.add_argument("--presets", default="moved_box,walk")
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
-    ap.add_argument("--stride", type=int, default=4, help="keyframe every n-th frame")
+    ap.add_argument("--stride", type=int, default=4, help="oracle path: keyframe every n-th frame")
     ap.add_argument("--p-moving", type=float, default=0.95, help="oracle P_k on moving objects (a less sure tracker: lower)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_map"))
-    ap.add_argument("--reference", action="store_true", help="also map the static preset of the same seed (the ceiling)")
+    ap.add_argument("--reference", action="store_true", help="also map the static preset of the same seed (the ceiling; "
+                                                             "always on with --path default)")
+    ap.add_argument("--ablation", action="store_true", help="--path default: also the no-pruning variant")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args(argv)
+    default = args.path == "default"
     print(machine_speed.line("before"), flush=True)
     rows, reference = [], []
+    size = f"{args.width}x{args.height}_{args.frames}_s{args.seed}"
+    tag = "default" if default else f"p{args.p_moving:g}"
+    variants = VARIANTS if not default or args.ablation else {"full": []}
+
+    def run_one(scene: Path, run: Path, extra: list[str]) -> tuple[dict, float]:
+        if default:
+            return run_default(scene / "video.mp4", run, extra + args.overrides)
+        return run_variant(scene, run, args.stride, extra + args.overrides, args.p_moving)
+
     for preset in args.presets.split(","):
-        scene = args.work / f"{preset}_{args.width}x{args.height}_{args.frames}_s{args.seed}" / "scene"
+        scene = args.work / f"{preset}_{size}" / "scene"
         if not scene.exists():
-            write_scene(scene, preset, args.width, args.height, args.frames, 15.0, args.seed, video=False)
-        covered = moved = frames = None
-        for name, extra in VARIANTS.items():
-            run = scene.parent / f"run_{name}_p{args.p_moving:g}"
+            write_scene(scene, preset, args.width, args.height, args.frames, 15.0, args.seed, video=default)
+        covered = moved = frames = truth = None
+        if default:  # the scene's ground truth (clean plates, labels, poses) as an ingest folder, for scoring only
+            truth_run = scene.parent / "truth"
+            if not (truth_run / "ingest" / "frames.json").is_file():
+                folder = RunFolder(truth_run, [ingest.STAGE])
+                folder.create()
+                folder.set_source(scene)
+                with folder.lock():
+                    folder.run_stage(ingest.STAGE, Config())
+            truth = FrameSet(truth_run / "ingest")
+        for name, extra in variants.items():
+            run = scene.parent / f"run_{name}_{tag}"
             t0 = time.perf_counter()
-            manifest, cpu = run_variant(scene, run, args.stride, extra + args.overrides, args.p_moving)
+            manifest, cpu = run_one(scene, run, extra)
             if covered is None:
-                frames = FrameSet(run / "ingest")
+                frames = truth or FrameSet(run / "ingest")
                 kfs = np.load(run / "track" / "poses.npz")["keyframes"].tolist()
                 covered = {f: ever_covered(scene, frames, f) for f in kfs}
                 moved = {f: ever_covered(scene, frames, f, motions=("moved",)) for f in kfs}
-            row = {"preset": preset, "variant": name, **evaluate(scene, run, manifest, cpu, covered, moved)}
+            row = {"preset": preset, "variant": name,
+                   **evaluate(scene, run, manifest, cpu, covered, moved, truth=truth, default_path=default)}
             row["wall_s"] = time.perf_counter() - t0
             rows.append(row)
             print(json.dumps(row), flush=True)
-        if args.reference:
-            ref = args.work / f"static_{args.width}x{args.height}_{args.frames}_s{args.seed}"
+        if args.reference or default:
+            ref = args.work / f"static_{size}"
             if not (ref / "scene").exists():
-                write_scene(ref / "scene", "static", args.width, args.height, args.frames, 15.0, args.seed, video=False)
-            run = ref / f"run_full_p{args.p_moving:g}"
+                write_scene(ref / "scene", "static", args.width, args.height, args.frames, 15.0, args.seed, video=default)
+            run = ref / f"run_full_{tag}"
             t0 = time.perf_counter()
             if not reference:  # one static map serves every preset of this seed
-                reference.extend(run_variant(ref / "scene", run, args.stride, args.overrides, args.p_moving))
+                reference.extend(run_one(ref / "scene", run, []))
             row = {"preset": preset, "variant": "static ref",
-                   **evaluate(scene, run, *reference, covered, moved, truth=frames)}
+                   **evaluate(ref / "scene" if default else scene, run, *reference, covered, moved, truth=frames,
+                              default_path=default)}
             row["wall_s"] = time.perf_counter() - t0
             rows.append(row)
             print(json.dumps(row), flush=True)
     print()
-    print(f"map stage, GT poses/depth/labels/P as track input, {args.width}x{args.height}, {args.frames} frames, "
-          f"keyframe every {args.stride}, seed {args.seed}, oracle P on movers {args.p_moving:g}")
+    if default:
+        print(f"default path (dlrecon process on the video, monocular, no ground truth to any stage), static export "
+              f"scored, {args.width}x{args.height}, {args.frames} frames, seed {args.seed}")
+    else:
+        print(f"map stage, GT poses/depth/labels/P as track input, {args.width}x{args.height}, {args.frames} frames, "
+              f"keyframe every {args.stride}, seed {args.seed}, oracle P on movers {args.p_moving:g}")
     print(f"{'preset':<10}{'variant':<12}{'PSNR clean':>11}{'PSNR moving':>12}{'PSNR now':>9}{'PSNR rest':>10}"
           f"{'PSNR moved':>11}{'cov %':>6}{'inside %':>9}{'Gaussians':>10}{'MB':>7}{'s/kf':>7}{'ms/frame':>9}"
-          f"{'cpu ms':>7}  removed")
+          f"{'cpu ms':>7}" + (f"{'p>.5':>6}{'beyond %':>9}{'bbox x':>7}" if default else "") + "  removed")
     for r in rows:
+        extra = f"{r['high_p']:>6d}{100 * r['beyond_share']:>9.2f}{r['bbox_ratio']:>7.2f}" if default else ""
         print(f"{r['preset']:<10}{r['variant']:<12}{r['psnr_clean']:>11.2f}{r['psnr_clean_moving']:>12.2f}"
               f"{r['psnr_clean_now']:>9.2f}{r['psnr_clean_rest']:>10.2f}{r['psnr_clean_moved']:>11.2f}"
               f"{100 * r['covered_share']:>6.0f}{100 * r['inside_share']:>9.2f}{r['gaussians']:>10d}{r['model_mb']:>7.2f}"
-              f"{r['s_per_keyframe']:>7.2f}{r['ms_per_frame']:>9.0f}{r['cpu_ms_per_frame']:>7.0f}  {r['removed']}")
+              f"{r['s_per_keyframe']:>7.2f}{r['ms_per_frame']:>9.0f}{r['cpu_ms_per_frame']:>7.0f}{extra}  {r['removed']}")
     print(machine_speed.line("after"))
     return 0
 

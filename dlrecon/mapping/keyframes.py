@@ -86,9 +86,17 @@ def choose_depth_source(wanted: str, frames: FrameSet, precompute_dir: Path, tra
     raise DlreconError("map: no depth available (no ingest/precompute depth and no track/depth)")
 
 
+def far_plane(depth: np.ndarray, quantile: float, factor: float) -> float:
+    """A keyframe's far plane: factor x the `quantile` of its valid depths (0 when it has none). BA depth has
+    rays whose inverse depth went to ~0 (depths of 1e6 in a room 20 deep); a quantile ignores them."""
+    valid = depth[depth > 0]
+    return float(factor * np.quantile(valid, quantile)) if valid.size else 0.0
+
+
 def load_inputs(ingest_dir: Path, precompute_dir: Path, track_dir: Path, scale: float,
-                depth_source: str = "auto") -> MapInputs:
-    """Read every keyframe, resized to `scale` x the working resolution."""
+                depth_source: str = "auto", far_quantile: float = 0.9, far_factor: float = 1.5) -> MapInputs:
+    """Read every keyframe, resized to `scale` x the working resolution; depths beyond the keyframe's
+    `far_plane(depth, far_quantile, far_factor)` are clamped to it (far_quantile 1: no clamp)."""
     frames = FrameSet(ingest_dir)
     try:
         poses_npz = np.load(track_dir / "poses.npz")
@@ -120,6 +128,8 @@ def load_inputs(ingest_dir: Path, precompute_dir: Path, track_dir: Path, scale: 
             interp = cv2.INTER_LINEAR if depth.shape[0] < h else cv2.INTER_NEAREST
             valid = cv2.resize((depth > 0).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
             depth = cv2.resize(depth, (w, h), interpolation=interp) * valid
+        if far_quantile < 1.0:
+            depth = np.minimum(depth, far_plane(depth, far_quantile, far_factor)).astype(np.float32)
         prob_path = track_dir / "prob" / frame_name(f, "exr")
         prob_full = read_exr_channel(prob_path, "P") if prob_path.exists() else np.zeros((frames.height, frames.width), np.float32)
         prob_full = np.clip(np.nan_to_num(prob_full), 0.0, 1.0).astype(np.float32)
