@@ -224,3 +224,67 @@ def test_eval_shifts_a_videos_timestamps_onto_the_ground_truth(tmp_path, cli):
     assert result["ate_pairs"] == 30 and result["ate_rmse_m"] < 1e-9  # frame i pairs with ground-truth pose i
     cli("eval", run, "--gt", gt_dir, "--offset", "0", check=0)
     assert json.loads((run / "eval.json").read_text())["ate_rmse_m"] > 0.01  # unshifted pairs are wrong
+
+
+def _wall_map(path, rgb):
+    """A flat wall of opaque Gaussians at z = 2 in front of the identity camera, one colour, npz layout."""
+    ys, xs = np.meshgrid(np.linspace(-1.2, 1.2, 25), np.linspace(-1.6, 1.6, 33), indexing="ij")
+    n = xs.size
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, means=np.stack([xs.ravel(), ys.ravel(), np.full(n, 2.0)], 1).astype(np.float32),
+             log_scales=np.full((n, 3), np.log(0.08), np.float32), quats=np.tile([1.0, 0, 0, 0], (n, 1)).astype(np.float32),
+             opacity_logits=np.full(n, 6.0, np.float32), colors=np.tile(rgb, (n, 1)).astype(np.float32),
+             prob=np.zeros(n, np.float32), label=np.zeros(n, np.int32), created_kf=np.zeros(n, np.int32))
+
+
+def _run_with_frames(tmp_path, n=3, stamps=None):
+    """A run folder with ingest (frames, intrinsics, timestamps) and track poses (identity), 32x24."""
+    run = tmp_path / "run"
+    (run / "ingest" / "frames").mkdir(parents=True)
+    (run / "track").mkdir()
+    stamps = np.arange(n) / 15.0 if stamps is None else np.asarray(stamps)
+    (run / "ingest" / "frames.json").write_text(json.dumps({"count": n, "width": 32, "height": 24,
+                                                            "timestamps": stamps.tolist(), "names": [""] * n}))
+    (run / "ingest" / "intrinsics.json").write_text(json.dumps({"fx": 20.0, "fy": 20.0, "cx": 15.5, "cy": 11.5,
+                                                                "width": 32, "height": 24}))
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 0, 3] = np.arange(n) * 1e-3  # a tiny sideways path (alignment needs distinct positions)
+    poses[:, 1, 3] = (np.arange(n) % 2) * 1e-3
+    np.savez(run / "track" / "poses.npz", poses=poses, timestamps=stamps, keyframes=np.arange(n), metric=False)
+    return run
+
+
+def test_eval_scores_the_exported_map_not_map_renders(tmp_path):
+    run = _run_with_frames(tmp_path)
+    green = np.zeros((24, 32, 3), np.uint8)
+    green[..., 1] = 200
+    for i in range(3):
+        _write_rgb(run / f"ingest/frames/{i:06d}.png", green)
+        _write_rgb(run / f"map/renders/{i:06d}.png", green)  # a perfect render that is not the user's map
+    _write_rgb(run / "ingest/clean/000000.png", green)
+    _wall_map(run / "map" / "gaussians.npz", [0.8, 0.0, 0.0])  # the map: red
+    _wall_map(run / "refine" / "gaussians.npz", [0.0, 200 / 255, 0.0])  # refined: green, what export writes
+    res = evaluate_run(run)
+    assert res["map"] == "refine/gaussians.npz" and res["psnr_db"] > 35 and res["rendered_frames"] == 1
+    (run / "refine" / "gaussians.npz").unlink()
+    res = evaluate_run(run)
+    assert res["map"] == "map/gaussians.npz" and res["psnr_db"] < 10
+
+
+def test_clean_plates_are_found_by_the_names_in_rgb_txt(tmp_path):
+    stamps = [1305031102.175304, 1305031102.211214, 1305031102.243211]
+    run = _run_with_frames(tmp_path, stamps=np.array(stamps) - stamps[0])  # a video: stamped from 0
+    grey = np.full((24, 32, 3), 120, np.uint8)
+    for i in range(3):
+        _write_rgb(run / f"ingest/frames/{i:06d}.png", grey)
+    _wall_map(run / "map" / "gaussians.npz", [120 / 255] * 3)
+    gt = tmp_path / "gt"
+    (gt / "clean").mkdir(parents=True)
+    (gt / "rgb.txt").write_text("# color images\n" + "".join(f"{t:.6f} rgb/{t:.6f}.png\n" for t in stamps))
+    write_trajectory(gt / "groundtruth.txt", np.array(stamps), np.load(run / "track" / "poses.npz")["poses"])
+    for t in stamps[:2]:
+        _write_rgb(gt / "clean" / f"{t:.6f}.png", grey)  # TUM layout: named by timestamp; the third is missing
+    res = evaluate_run(run, gt_dir=gt, time_offset=stamps[0])
+    assert res["rendered_frames"] == 2 and res["clean_psnr_db"] > 35 and "clean_plates_note" not in res
+    res = evaluate_run(run, gt_dir=gt, time_offset=0.0)  # unshifted: no frame pairs with an rgb.txt line
+    assert "clean_psnr_db" not in res and "exists but none" in res["clean_plates_note"]
