@@ -36,12 +36,13 @@ def run(ctx: StageContext) -> dict:
     mapper = Mapper.from_map(inputs, mcfg, np.load(map_dir / "gaussians.npz"),
                              {int(r["id"]): int(r["confirmed_keyframe"]) for r in removed})
     result = refine_map(mapper, dynamic, cfg.tau_match, cfg.merge_keyframes, cfg.tau_grad, cfg.iterations)
+    floaters = mapper.clean()["floaters"]  # refine's steps move centres: the static export's bounds still hold
     mapper.gmap.save(ctx.out / "gaussians.npz")
     (ctx.out / "merges.json").write_text(json.dumps(result.merges, indent=1))
-    log.info("refine: %d label merges, %d Gaussians split in fragmented dynamic regions, %d iterations",
-             len(result.merges), result.densified, result.iterations)
+    log.info("refine: %d label merges, %d Gaussians split in fragmented dynamic regions, %d iterations, "
+             "%d floaters removed", len(result.merges), result.densified, result.iterations, floaters)
     return {"enabled": True, "merges": len(result.merges), "densified": result.densified,
-            "gaussians": len(mapper.gmap)}
+            "gaussians": len(mapper.gmap), "floaters_removed": floaters}
 
 
 STAGE = Stage("refine", inputs=("ingest", "precompute", "track", "map"), sections=("map", "refine"), run=run,
