@@ -151,6 +151,7 @@ class MapConfig:
     static_max_prob: float = param(0.5, min=0.0, max=1.0)  # Gaussians with p_i above this leave the static map (map/gaussians_dynamic.npz)
     min_views: int = param(2, min=0)                   # a Gaussian fewer keyframes see is a floater and goes (0: keep all)
     far_factor: float = param(1.5, min=1.0)            # a keyframe sees a Gaussian up to this x the depth it observed along that ray
+    static_min_opacity: float = param(0.05, min=0.0, max=1.0)  # the static map's last clean-up drops fainter Gaussians: what views carved nearly transparent (a mover's wake); sample: inside a mover's volume 8.8% -> 2.7%, clean-plate PSNR +0.02 dB; moved_box s1 (tuning): 1.8% -> 0.06%, -0.26 dB
     far_quantile: float = param(0.9, min=0.0, max=1.0)  # depths beyond far_factor x this quantile of a keyframe's depths are clamped there (1: off)
     # torch + OpenMP threads; 0 = all cores (OMP_WAIT_POLICY=PASSIVE, dlrecon/__init__.py, keeps idle threads from
     # spinning). Quiet 2-core machine, bench_map moved_box seed 5: 1 thread 1026 ms per frame, 2 threads 786 ms;

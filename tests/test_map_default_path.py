@@ -63,4 +63,7 @@ def test_static_scene_default_path_psnr(tmp_path):
     assert res["clean_psnr_db"] >= PINNED_STATIC_DB, res
 
 
-PINNED_STATIC_DB = 20.0  # placeholder until measured
+# measured 15.4 dB (2026-12-17, 160x120, 30 frames, seed 3): the monocular tracker's Sim(3) ATE on so short and
+# small a clip is 0.88 m (0.32 m and 17.8 dB at 320x240), so this pins the chain against regressions, not the
+# ceiling (docs/BENCH_MAP.md, "The default path")
+PINNED_STATIC_DB = 14.0

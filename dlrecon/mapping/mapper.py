@@ -15,7 +15,8 @@ Per keyframe k (poses stay as tracked):
 
 Then the static map is cleaned (`cleanup`): Gaussians whose p_i stays above static_max_prob and those
 fewer than min_views keyframes see leave it; the keyframes seed again where that left the map empty
-(pixels with P_k above static_max_prob excepted); a final pass over all keyframes; the clean-up again.
+(pixels with P_k above static_max_prob excepted); a final pass over all keyframes; the clean-up again,
+and the Gaussians fainter than static_min_opacity go.
 What leaves the static map as dynamic (confirmed objects and high-p_i Gaussians) is kept in
 `MapResult.dynamic` (map/gaussians_dynamic.npz). Colours are projected onto [0, 1] after every step.
 """
@@ -291,10 +292,13 @@ class Mapper:
             if len(self.gmap):  # a last opacity prune; nothing is densified after it
                 self.gmap.remove(self.gmap.opacities < cfg.min_opacity)
         cleaned.append(self.clean())
+        if len(self.gmap) and cfg.static_min_opacity > 0:  # nothing optimises after this: only the faint ones go
+            cleaned[-1]["faint"] = self.gmap.remove(self.gmap.opacities < cfg.static_min_opacity)
         self.result.final_seconds = time.perf_counter() - t0
         self.result.stats = {"gaussians": len(self.gmap), "scene_scale": self.scene_scale,
                              "dynamic_split": sum(c["dynamic"] for c in cleaned),
-                             "floaters_removed": sum(c["floaters"] for c in cleaned)}
+                             "floaters_removed": sum(c["floaters"] for c in cleaned),
+                             "faint_removed": cleaned[-1].get("faint", 0)}
         return self.result
 
 
