@@ -149,7 +149,9 @@ class MapConfig:
     lr_colors: float = param(0.01, min=0.0)
     # what the static map keeps (ours): no ghosts, no floaters (dlrecon/mapping/cleanup.py)
     static_max_prob: float = param(0.5, min=0.0, max=1.0)  # Gaussians with p_i above this leave the static map (map/gaussians_dynamic.npz)
-    min_views: int = param(2, min=0)                   # a Gaussian fewer keyframes see is a floater and goes (0: keep all)
+    # a Gaussian fewer keyframes see (within far_factor x their observed depth) is a floater and goes (0: keep all);
+    # 2 (issue 22's number) also removed what only the first or last keyframe sees: oracle static test 28.2 -> 20.1 dB
+    min_views: int = param(1, min=0)
     far_factor: float = param(1.5, min=1.0)            # a keyframe sees a Gaussian up to this x the depth it observed along that ray
     static_min_opacity: float = param(0.05, min=0.0, max=1.0)  # the static map's last clean-up drops fainter Gaussians: what views carved nearly transparent (a mover's wake); sample: inside a mover's volume 8.8% -> 2.7%, clean-plate PSNR +0.02 dB; moved_box s1 (tuning): 1.8% -> 0.06%, -0.26 dB
     far_quantile: float = param(0.9, min=0.0, max=1.0)  # depths beyond far_factor x this quantile of a keyframe's depths are clamped there (1: off)
