@@ -56,7 +56,7 @@ def test_a_floater_behind_every_far_plane_is_removed():
 
     # through the mapper: the clean-up drops the floater, keeps the wall
     m = _wall_mapper(kfs, _cfg())
-    m.clean()  # the wall's columns that only keyframe 0 sees go too
+    m.clean()  # (with min_views 2 the wall's columns that only keyframe 0 sees would go too)
     n_wall = len(m.gmap)
     extra = seed_gaussians(kfs[0], INTR, seed_mask(kfs[0], None, None, 8, 0.5, 0.9, set()), 8, 0.5)
     extra["means"] = extra["means"] * 2.0  # the same rays at 4 m: behind the wall in every view
