@@ -9,7 +9,7 @@ calibration, nothing else (a generated scene is handed over as a copy without de
 or objects), default settings but for the row's switches. `dlrecon eval RUN --gt SCENE` then scores the run
 against the scene's ground truth: ATE after a Sim(3) alignment, PSNR / SSIM of the map against the input
 frames, clean-plate PSNR over all pixels and over the pixels a moving object covers, plus the share of the
-exported static map's Gaussians (`export/map.ply`, mapped into the ground-truth frame by the trajectory's
+exported static map's Gaussians (`export/map_3dgs.ply`, mapped into the ground-truth frame by the trajectory's
 Sim(3) alignment) whose centres lie inside a moving or moved object's volume at any time, and wall time per
 input frame over all stages.
 
@@ -88,7 +88,7 @@ def cli(*args: str, timeout: float = 3600) -> subprocess.CompletedProcess:
 
 def inside_share(run: Path, scene: Path, alignment: str) -> float:
     """Share of the exported static map's Gaussians inside a moving or moved object (ground-truth frame)."""
-    ply = run / "export" / "map.ply"
+    ply = run / "export" / "map_3dgs.ply"  # the static map in the run's own frame (map.ply is levelled, +Y up)
     if not ply.is_file() or not (scene / "dynamic_poses.json").is_file():
         return math.nan
     from plyfile import PlyData
@@ -97,10 +97,6 @@ def inside_share(run: Path, scene: Path, alignment: str) -> float:
     means = np.stack([v["x"], v["y"], v["z"]], 1).astype(float)
     if not len(means):
         return 0.0
-    up = run / "export" / "map_frame.json"  # an export in another up-axis says how to undo it
-    if up.is_file():
-        to_world = np.asarray(json.loads(up.read_text()).get("export_to_world", np.eye(4)), float)
-        means = means @ to_world[:3, :3].T + to_world[:3, 3]
     gt = load_ground_truth(run, scene)
     est = np.load(run / "track" / "poses.npz")
     ig, ie = associate(gt[0], np.asarray(est["timestamps"], float), MAX_DIFF_S)
