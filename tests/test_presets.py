@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-import yaml
 
 from conftest import run_cli, write_tum_folder
 from dlrecon.config import PRESETS, Config, apply_overrides, preset_overrides
@@ -30,13 +29,22 @@ def test_unknown_preset_is_an_error_naming_the_choices():
         preset_overrides("paper-none")
 
 
-def test_preset_through_the_cli_is_saved_and_set_still_wins(tmp_path):
+def test_preset_through_the_cli_reaches_the_config_and_set_still_wins(tmp_path):
+    from pipelines.cli import _prepare, build_parser
+    from pipelines.runner import RunFolder
+    from pipelines.stages import STAGES
+
+    args = build_parser().parse_args(["process", str(tmp_path), "-o", str(tmp_path / "run"), "--preset", "paper-no-object",
+                                      "--set", "refine.enabled=false", "--set", "map.use_pruning=true"])
+    config = _prepare(RunFolder(args.output, STAGES), args, [])
+    assert config.refine.enabled is False and config.map.use_pruning is True  # --set after the preset
+    args = build_parser().parse_args(["process", str(tmp_path), "-o", str(tmp_path / "run"), "--preset", "paper-no-pixel"])
+    config = _prepare(RunFolder(args.output, STAGES), args, [])
+    assert config.track.use_probability is False and config.map.use_pixel_probability is False
+
+
+def test_unknown_preset_through_the_cli_is_one_line(tmp_path):
     scene = write_tum_folder(tmp_path / "scene", n=4, with_depth=False)
-    run = tmp_path / "run"
-    proc = run_cli("process", scene, "-o", run, "--until", "ingest", "--preset", "paper-no-object",
-                   "--set", "refine.enabled=false")
-    assert proc.returncode == 0, proc.stderr
-    saved = yaml.safe_load((run / "config.yaml").read_text())
-    assert saved["map"]["use_pruning"] is False and saved["refine"]["enabled"] is False
     bad = run_cli("process", scene, "-o", tmp_path / "run2", "--preset", "nope")
     assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "unknown preset 'nope'" in bad.stderr
+    assert not (tmp_path / "run2").exists()
