@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from dlrecon.config import Config
+from dlrecon.eval.map_checks import seen_within_far_plane
 from dlrecon.eval.report import evaluate_run
 from dlrecon.mapping.keyframes import load_inputs
 from dlrecon.scenes import write_scene
@@ -42,15 +43,7 @@ def test_walker_leaves_no_ghost_in_the_static_export(walker_run):
     # no floaters: every centre lies within 1.5x the far plane of some keyframe that has it in view
     inputs = load_inputs(run / "ingest", run / "precompute", run / "track", 0.5)
     intr, means = inputs.map_intrinsics, static["means"].astype(np.float64)
-    seen = np.zeros(len(means), bool)
-    for kf in inputs.keyframes:
-        w2c = np.linalg.inv(kf.c2w)
-        p = means @ w2c[:3, :3].T + w2c[:3, 3]
-        z = np.where(p[:, 2] > 1e-6, p[:, 2], np.nan)
-        u, v = intr.fx * p[:, 0] / z + intr.cx, intr.fy * p[:, 1] / z + intr.cy
-        with np.errstate(invalid="ignore"):
-            seen |= (u >= -0.5) & (u < intr.width - 0.5) & (v >= -0.5) & (v < intr.height - 0.5) & \
-                (z <= 1.5 * float(kf.depth.max()))
+    seen = seen_within_far_plane(means, inputs.keyframes, intr, 1.5)
     assert seen.all(), (~seen).sum()
 
 

@@ -54,6 +54,7 @@ from pipelines import ingest  # noqa: E402
 from pipelines import map as map_stage  # noqa: E402
 from pipelines.runner import RunFolder, Stage  # noqa: E402
 
+from dlrecon.eval.map_checks import seen_within_far_plane  # noqa: E402
 from dlrecon.eval.renders import render_run  # noqa: E402
 from dlrecon.eval.trajectory import align  # noqa: E402
 from dlrecon.io.tum import read_trajectory  # noqa: E402
@@ -158,15 +159,7 @@ def export_checks(run: Path, scene: Path, far_factor: float = 1.5) -> dict:
     means = g["means"].astype(np.float64)
     inputs = load_inputs(run / "ingest", run / "precompute", run / "track", 0.5)
     intr = inputs.map_intrinsics
-    seen = np.zeros(len(means), bool)
-    for kf in inputs.keyframes:
-        w2c = np.linalg.inv(kf.c2w)
-        p = means @ w2c[:3, :3].T + w2c[:3, 3]
-        z = np.where(p[:, 2] > 1e-6, p[:, 2], np.nan)
-        u, v = intr.fx * p[:, 0] / z + intr.cx, intr.fy * p[:, 1] / z + intr.cy
-        with np.errstate(invalid="ignore"):
-            seen |= (u >= -0.5) & (u < intr.width - 0.5) & (v >= -0.5) & (v < intr.height - 0.5) & \
-                (z <= far_factor * float(kf.depth.max()))
+    seen = seen_within_far_plane(means, inputs.keyframes, intr, far_factor)
     lo, hi = observed_bounds(inputs.keyframes, intr)
     diag = float(np.linalg.norm(np.ptp(means, axis=0))) if len(means) else 0.0
     gt_stamps, gt_poses = read_trajectory(scene / "groundtruth.txt")
