@@ -49,18 +49,3 @@ def test_unknown_preset_through_the_cli_is_one_line(tmp_path):
     assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "unknown preset 'nope'" in bad.stderr
     assert not (tmp_path / "run2").exists()
 
-
-def test_a_closed_output_pipe_ends_quietly(tmp_path):
-    """`dlrecon status RUN | head -0`: the reader is gone before the first line; no traceback."""
-    import subprocess
-    import sys
-
-    from conftest import REPO
-
-    scene = write_tum_folder(tmp_path / "scene", n=4, with_depth=False)
-    assert run_cli("process", scene, "-o", tmp_path / "run", "--until", "ingest").returncode == 0
-    proc = subprocess.Popen([sys.executable, "-m", "pipelines.cli", "status", str(tmp_path / "run")], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    proc.stdout.close()  # before the child has imported anything, let alone printed
-    err = proc.stderr.read()
-    assert proc.wait(timeout=120) == 141 and "Traceback" not in err, err

@@ -352,3 +352,14 @@ def test_6_sparse_holes_are_no_measurement_in_the_depth_prior():
     assert frac.min() > 0.8
     np.testing.assert_allclose(inv, full, rtol=2e-3)  # the cell means differ only by which pixels are averaged
     assert usable_depth(np.zeros((48, 64), np.float32)) is None
+
+
+def test_a_closed_output_pipe_ends_quietly(tmp_path):
+    """`dlrecon status RUN | head -0`: the reader is gone before the first line; no traceback."""
+    scene = write_tum_folder(tmp_path / "scene", n=4, with_depth=False)
+    assert run_cli("process", scene, "-o", tmp_path / "run", "--until", "ingest").returncode == 0
+    proc = subprocess.Popen([sys.executable, "-m", "pipelines.cli", "status", str(tmp_path / "run")], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()  # before the child has imported anything, let alone printed
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 141 and "Traceback" not in err, err
