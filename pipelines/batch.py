@@ -29,6 +29,7 @@ from typing import Optional
 from dlrecon.cluster import LocalEngine, RayEngine, Resources
 from dlrecon.errors import DlreconError
 from dlrecon.io.sources import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
+from pipelines.runner import SCRATCH_PREFIX
 
 log = logging.getLogger("dlrecon")
 
@@ -137,7 +138,7 @@ def _pack(folder: Path) -> bytes:
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w:gz", compresslevel=1) as tar:
         for p in sorted(folder.iterdir()):
-            if p.name != ".lock":
+            if p.name not in (".lock", f"{SCRATCH_PREFIX}lock"):  # the lock file is the node's own
                 tar.add(p, arcname=p.name)
     return buf.getvalue()
 

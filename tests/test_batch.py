@@ -259,6 +259,7 @@ def test_copy_back_makes_runs_on_the_node_and_resumes_from_what_came_back(scenes
     for stage in ("ingest", "precompute"):
         a = json.loads((out / "s1" / stage / "manifest.json").read_text())["files"]
         b = json.loads((ref / stage / "manifest.json").read_text())["files"]
-        assert a == b, stage
+        # the same files with the same contents (the manifest also records each file's mtime, which differs)
+        assert {k: v["sha256"] for k, v in a.items()} == {k: v["sha256"] for k, v in b.items()}, stage
     assert sorted(p.name for p in out.iterdir()) == [".batch", "batch.html", "batch.json", "s1"]
-    assert not (out / "s1" / ".lock").exists()  # the node's lock file stays on the node
+    assert not (out / "s1" / ".lock").exists() and not (out / "s1" / ".dlrecon-lock").exists()  # the node's lock stays there
