@@ -84,7 +84,7 @@ class PrecomputeConfig:
     motion: str = param("auto", choices=("auto", "rigid", "homography", "off"))  # graph segmenter's motion cue: rigid needs depth (flow to the next frame); homography: flow to motion_gap frames ahead against the camera's planar motions (monocular); auto = rigid with depth, else off (homography, held out: ids held in 0.20-0.25 of a mover's frames against 0.29-0.88 without it; docs/BENCH_PRECOMPUTE.md)
     # --- not in the paper: the monocular motion cue, the background and the person channel
     motion_gap: int = param(2, min=1)            # homography cue: frames between the two of the flow (the mover's signal grows with it)
-    max_share: float = param(0.3, min=0.0, max=1.0)  # a still region larger than this share of the image is background (id 0), never an object
+    max_share: float = param(1.0, min=0.0, max=1.0)  # a still region larger than this share of the image is background (id 0), never an object (1.0: off; 0.3 gave kitti_seq2 39.3 cm against 11.4 cm off, the tracker then weighting that background per pixel; moved_box s21 0.21 against 0.25 cm: docs/BENCH_ABLATION.md)
     person: str = param("off", choices=("auto", "off"))  # graph segmenter: a "person" channel from mediapipe's bundled selfie model when it imports (auto); off by default: on the generator's walkers it fires in 70-76 % of frames and the flickering class cost the walker its id (walk s7 with depth: dominant id 1.00 -> 0.40)
     depth: str = param("auto", choices=("auto", "dataset", "onnx", "none"))
     depth_model: Optional[str] = None            # model file for depth=onnx (RGB [1,3,H,W] in [0,1] -> metres)
