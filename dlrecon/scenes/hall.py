@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from dlrecon.scenes import textures as tx
-from dlrecon.scenes.layout import (GOLDEN, CarriedBox, LoopPath, Scene, SceneObject, Walker, _walker_paths,
+from dlrecon.scenes.layout import (CarriedBox, LoopPath, ObjectTable, Scene, Walker, _walker_paths,
                                    intrinsics)
 from dlrecon.scenes.shapes import Box, Cylinder, RoomShell, rot_z
 
@@ -54,16 +54,8 @@ def build_hall(preset: str, width: int, height: int, frames: int, fps: float, se
                fov_deg: float | None) -> Scene:
     """The hall world for a preset (arguments as layout.build_scene, already checked)."""
     rng = np.random.default_rng([seed, 2024])
-    hue0 = float(rng.random())
-    objects: dict[int, SceneObject] = {}
-
-    def add(cls, motion):
-        oid = len(objects) + 1
-        objects[oid] = SceneObject(oid, cls, motion)
-        return oid
-
-    def hue_of(oid):
-        return (hue0 + oid * GOLDEN) % 1.0
+    table = ObjectTable(float(rng.random()))
+    objects, add, hue_of = table.objects, table.add, table.hue_of
 
     size = HALL_HI - HALL_LO
     # faces: x-lo, x-hi, y-lo, y-hi walls, floor, ceiling; each family once

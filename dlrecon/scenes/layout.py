@@ -322,6 +322,23 @@ def _walker_paths(preset: str, rng) -> list[LoopPath]:
     return []
 
 
+class ObjectTable:
+    """The instances of a scene in order of creation (ids 1, 2, ...), each with a base hue: golden-ratio
+    spacing from hue0 gives every object a distinct one."""
+
+    def __init__(self, hue0: float):
+        self.hue0 = hue0
+        self.objects: dict[int, SceneObject] = {}
+
+    def add(self, cls: str, motion: str) -> int:
+        oid = len(self.objects) + 1
+        self.objects[oid] = SceneObject(oid, cls, motion)
+        return oid
+
+    def hue_of(self, oid: int) -> float:
+        return (self.hue0 + oid * GOLDEN) % 1.0
+
+
 def build_scene(preset: str, width: int = 320, height: int = 240, frames: int = 100, fps: float = 15.0,
                 seed: int = 0, world: str = "room", path: str = "arc", fov_deg: float | None = None) -> Scene:
     """Build the world, its furniture and the preset's moving objects, seeded and deterministic.
@@ -341,16 +358,8 @@ def build_scene(preset: str, width: int = 320, height: int = 240, frames: int = 
         from dlrecon.scenes.hall import build_hall
         return build_hall(preset, width, height, frames, fps, seed, path, fov_deg)
     rng = np.random.default_rng(seed)
-    hue0 = float(rng.random())
-    objects: dict[int, SceneObject] = {}
-
-    def add(cls, motion):
-        oid = len(objects) + 1
-        objects[oid] = SceneObject(oid, cls, motion)
-        return oid
-
-    def hue_of(oid):  # golden-ratio hue spacing: every object gets a distinct base hue
-        return (hue0 + oid * GOLDEN) % 1.0
+    table = ObjectTable(float(rng.random()))
+    objects, add, hue_of = table.objects, table.add, table.hue_of
 
     size = ROOM_HI - ROOM_LO
     face_ids, face_tex = [], []
