@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from dlrecon.scenes import textures as tx
-from dlrecon.scenes.layout import (CarriedBox, LoopPath, ObjectTable, Scene, Walker, _walker_paths,
+from dlrecon.scenes.layout import (CarriedBox, LoopPath, ObjectTable, Scene, walkers,
                                    intrinsics)
 from dlrecon.scenes.shapes import Box, Cylinder, RoomShell, rot_z
 
@@ -90,11 +90,8 @@ def build_hall(preset: str, width: int, height: int, frames: int, fps: float, se
         static.append(Box(np.array(xy), rot_z(yaw), np.array(half), oid,
                           tx.stripes(rng, 0.8, 0.8, hue_of(oid), period_m=0.08, vertical=bool(oid % 2))))
 
-    movers: list = []
+    movers = walkers(preset, rng, table)
     duration = frames / fps
-    for loop in _walker_paths(preset, rng):
-        oid = add("person", "moving")
-        movers.append(Walker(oid, loop, rng, hue_of(oid), height=float(rng.uniform(0.93, 1.07))))
     if preset == "moved_box":
         oid = add("box", "moved")
         box = CarriedBox(oid, rng, hue_of(oid), start=(1.6, 1.9, 0.75 + 0.15), end=(-0.3, 2.1, 0.15),

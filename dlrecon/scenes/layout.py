@@ -339,6 +339,15 @@ class ObjectTable:
         return (self.hue0 + oid * GOLDEN) % 1.0
 
 
+def walkers(preset: str, rng: np.random.Generator, table: ObjectTable) -> list:
+    """The preset's walkers (class "person", moving), each on its loop, with ids from table."""
+    out = []
+    for loop in _walker_paths(preset, rng):
+        oid = table.add("person", "moving")
+        out.append(Walker(oid, loop, rng, table.hue_of(oid), height=float(rng.uniform(0.93, 1.07))))
+    return out
+
+
 def build_scene(preset: str, width: int = 320, height: int = 240, frames: int = 100, fps: float = 15.0,
                 seed: int = 0, world: str = "room", path: str = "arc", fov_deg: float | None = None) -> Scene:
     """Build the world, its furniture and the preset's moving objects, seeded and deterministic.
@@ -376,11 +385,8 @@ def build_scene(preset: str, width: int = 320, height: int = 240, frames: int = 
     static = [RoomShell(ROOM_LO.copy(), ROOM_HI.copy(), face_ids, face_tex)]
     static += _furniture(add, rng, hue_of)
 
-    movers = []
+    movers = walkers(preset, rng, table)
     duration = frames / fps
-    for loop in _walker_paths(preset, rng):
-        oid = add("person", "moving")
-        movers.append(Walker(oid, loop, rng, hue_of(oid), height=float(rng.uniform(0.93, 1.07))))
     if preset == "moved_box":
         oid = add("box", "moved")
         movers.append(CarriedBox(oid, rng, hue_of(oid), start=(1.6, 1.75, 0.75 + 0.15), end=(-0.5, 1.9, 0.15),
