@@ -28,13 +28,15 @@ from typing import Optional
 
 from dlrecon.cluster import LocalEngine, RayEngine, Resources
 from dlrecon.errors import DlreconError
+from dlrecon.io.artifacts import ARTIFACTS, MANIFEST, RUN_JSON, RUN_REPORT, IngestArtifact, TrackArtifact
 from dlrecon.io.sources import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
 from pipelines.runner import SCRATCH_PREFIX
 
 log = logging.getLogger("dlrecon")
 
 LIST_EXTENSIONS = {".txt", ".lst", ".list"}
-STAGE_NAMES = ("ingest", "precompute", "track", "map", "refine", "export")  # read from manifests only
+STAGE_NAMES = tuple(ARTIFACTS)  # read from manifests only
+BATCH_JSON, BATCH_HTML = "batch.json", "batch.html"  # OUT/: one row per input
 BATCH_DIR = ".batch"
 
 
@@ -103,7 +105,7 @@ def _manifest_ids(run: Path) -> dict:
     (an id alone may be a content hash, equal after a re-run that gave the same files)."""
     ids = {}
     for name in STAGE_NAMES:
-        f = run / name / "manifest.json"
+        f = run / name / MANIFEST
         try:
             m = json.loads(f.read_text())
             ids[name] = (m.get("id"), m.get("created"), f.stat().st_mtime_ns)
@@ -116,10 +118,10 @@ def _facts(run: Path) -> dict:
     """Frames, ATE (when the input had ground truth) and the report of a finished run folder."""
     out: dict = {}
     try:
-        out["frames"] = json.loads((run / "ingest" / "manifest.json").read_text())["summary"]["frames"]
-    except (OSError, ValueError, KeyError):
+        out["frames"] = IngestArtifact.in_run(run).manifest()["summary"]["frames"]
+    except (OSError, ValueError, KeyError, TypeError):
         pass
-    if (run / "track" / "poses.npz").is_file():
+    if TrackArtifact.in_run(run).poses_file.is_file():
         try:
             from dlrecon.eval.report import evaluate_run
 
@@ -129,8 +131,8 @@ def _facts(run: Path) -> dict:
                 out["alignment"] = result["alignment"]
         except Exception as exc:  # noqa: BLE001 - a metric must not fail a finished run
             log.warning("%s: no ATE (%s)", run.name, exc)
-    if (run / "report.html").is_file():
-        out["report"] = "report.html"
+    if (run / RUN_REPORT).is_file():
+        out["report"] = RUN_REPORT
     return out
 
 
@@ -231,7 +233,7 @@ def is_complete(run: Path, source: Path, args: argparse.Namespace) -> bool:
     from pipelines.runner import RunFolder
     from pipelines.stages import STAGES
 
-    if args.force or args.feedback or not (run / "run.json").is_file():
+    if args.force or args.feedback or not (run / RUN_JSON).is_file():
         return False
     folder = RunFolder(run, STAGES)
     try:
@@ -381,8 +383,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
                "cpus_per_task": args.cpus_per_task, "wall_s": round(time.perf_counter() - start, 2),
                "finished": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "counts": counts,
                "inputs": rows}
-    _write_atomic(out / "batch.json", json.dumps(summary, indent=1))
-    write_html(summary, out / "batch.html")
+    _write_atomic(out / BATCH_JSON, json.dumps(summary, indent=1))
+    write_html(summary, out / BATCH_HTML)
     for r in rows:
         if r["status"] == "failed":
             print(f"dlrecon: {r['name']}: {r['error']}", flush=True)

@@ -13,6 +13,7 @@ from typing import Optional
 from dlrecon import __version__
 from dlrecon.config import EXPORT_FORMATS, PRESETS, Config, apply_overrides, preset_overrides
 from dlrecon.errors import DlreconError
+from dlrecon.io.artifacts import RUN_CONFIG, RUN_EVAL, RUN_EVAL_PLOT, RUN_REPORT, ExportArtifact, IngestArtifact, TrackArtifact
 from dlrecon.progress import setup_logging
 from pipelines.runner import RunFolder, status_table
 from pipelines.stages import STAGES
@@ -135,9 +136,9 @@ def _write_run_report(folder: RunFolder) -> None:
     """RUN/report.html, once the export stage's folder is in place (a stage writes only its own folder)."""
     if folder.manifest("export") is None:
         return
-    from pipelines.report import write_report
+    from dlrecon.export.run_report import write_report
 
-    path = write_report(folder.path, folder.path / "report.html", folder.path / "export",
+    path = write_report(folder.path, folder.path / RUN_REPORT, ExportArtifact.in_run(folder.path).folder,
                         viewer_points=folder.load_config().export.viewer_points)
     log.info("report: %s", path)
 
@@ -170,7 +171,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     folder.create(force_into=args.force_into)
     with folder.lock():
         folder.set_source(args.input)
-        if not (folder.path / "config.yaml").exists():
+        if not (folder.path / RUN_CONFIG).exists():
             folder.save_config(Config())  # the defaults; each stage's sections are saved once it has succeeded
         for stage in STAGES:
             st = folder.state(stage.name, config)
@@ -239,7 +240,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     print(f"{'stage':<12}{'state':<9}{'time':>9}{'size':>11}  note")
     for row in status_table(folder, config):
         t = f"{row.wall_time_s:.1f} s" if row.wall_time_s is not None else "-"
-        note = row.reason if row.state != "done" else ""
+        note = row.reason if row.state != "done" else "; ".join(row.extra.values())  # the feedback a stage read
         print(f"{row.stage:<12}{row.state:<9}{t:>9}{_size(row.size_bytes):>11}  {note}")
     return 0
 
@@ -254,9 +255,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.gt is not None and not args.gt.is_dir():
         raise DlreconError(f"ground-truth folder not found: {args.gt}")
     offset = args.offset
-    frames_meta = folder.path / "ingest" / "frames.json"
-    if offset is None and args.gt is not None and frames_meta.is_file() and \
-            json.loads(frames_meta.read_text()).get("source_kind") == "video":
+    if offset is None and args.gt is not None and IngestArtifact.in_run(folder.path).source_kind() == "video":
         gt_stamps = load_ground_truth(folder.path, args.gt)[0]
         offset = float(gt_stamps[0]) if len(gt_stamps) else 0.0  # video frames are stamped from 0
         log.info("video input: its timestamps are shifted by %.6f s onto the ground truth (override with --offset)", offset)
@@ -264,10 +263,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     result = evaluate_run(folder.path, args.gt, time_offset=offset)
     if not result:
         raise DlreconError(f"nothing to evaluate in {folder.path}: no ground truth, or no track/map results yet")
-    tmp = folder.path / ".dlrecon-eval.json.tmp"
+    tmp = folder.path / f".dlrecon-{RUN_EVAL}.tmp"
     try:
         tmp.write_text(json.dumps(result, indent=1))
-        tmp.replace(folder.path / "eval.json")
+        tmp.replace(folder.path / RUN_EVAL)
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -278,33 +277,30 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if key in result:
             v = result[key]
             print(f"{label:<30}{v:>10.4f} {unit}" if isinstance(v, float) else f"{label:<30}{v:>10} {unit}")
-    poses = folder.path / "track" / "poses.npz"
-    if "ate_rmse_m" in result and poses.is_file():
+    if "ate_rmse_m" in result and TrackArtifact.in_run(folder.path).poses_file.is_file():
         aligned, gt_poses = aligned_trajectory(folder.path, result["alignment"], args.gt, offset)
-        png = plot_trajectory(aligned, gt_poses, folder.path / "eval_trajectory.png",
+        png = plot_trajectory(aligned, gt_poses, folder.path / RUN_EVAL_PLOT,
                               title=f"ATE {result['ate_rmse_m'] * 100:.2f} cm ({result['alignment']})")
         print(f"trajectory plot: {png}")
-    print(f"metrics: {folder.path / 'eval.json'}")
+    print(f"metrics: {folder.path / RUN_EVAL}")
     return 0
 
 
 def _gt_time_offset(folder: RunFolder, gt_dir: Path) -> float:
     """Seconds that put the run's frame stamps into the clock of the ground truth in `gt_dir` (as `eval --gt`)."""
-    import json
-
     from dlrecon.io.tum import read_trajectory
 
     gt_file = gt_dir / "groundtruth.txt"
     if not gt_file.is_file():
         raise DlreconError(f"--gt: {gt_dir} has no groundtruth.txt")
-    meta = folder.path / "ingest" / "frames.json"
-    if not meta.is_file():
-        raise DlreconError(f"--gt: run {folder.path} has no ingest/frames.json yet")
-    frames = json.loads(meta.read_text())
-    if frames.get("source_kind") != "video":
+    ingest = IngestArtifact.in_run(folder.path)
+    if not (ingest.folder / ingest.META).is_file():
+        raise DlreconError(f"--gt: run {folder.path} has no ingest/{ingest.META} yet")
+    if ingest.source_kind() != "video":
         return 0.0  # frames of a dataset folder carry its own stamps already
     gt_stamps = read_trajectory(gt_file)[0]
-    first = float(frames["timestamps"][0]) if frames.get("timestamps") else 0.0
+    stamps = ingest.timestamps()
+    first = float(stamps[0]) if len(stamps) else 0.0
     return float(gt_stamps[0]) - first if len(gt_stamps) else 0.0
 
 
@@ -351,7 +347,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise DlreconError(f"run {folder.path} has no export yet: run 'dlrecon export {folder.path}' first")
     with folder.lock():
         _write_run_report(folder)
-    print(folder.path / "report.html")
+    print(folder.path / RUN_REPORT)
     return 0
 
 

@@ -19,8 +19,9 @@ from typing import Optional
 from dlrecon.config import Config
 from dlrecon.editing import EditRequest, select_gaussians
 from dlrecon.errors import DlreconError
+from dlrecon.io.artifacts import EDITS, EditArtifact
 from dlrecon.io.gaussians import write_gaussians
-from pipelines.export import export_run, load_inputs
+from dlrecon.export.bundle import export_run, load_inputs
 from pipelines.runner import RunFolder
 
 log = logging.getLogger("dlrecon")
@@ -49,7 +50,7 @@ def run_edit(folder: RunFolder, config: Config, request: EditRequest, name: Opti
     inp = load_inputs({n: folder.path / n for n in export_stage.inputs})
     keep, summary = select_gaussians(inp.gmap, inp.objects, request)
     name = edit_name(request, name)
-    edits = folder.path / "edits"
+    edits = folder.path / EDITS
     final = edits / name
     if final.exists():
         raise DlreconError(f"edit {final} exists already; choose another --name")
@@ -60,12 +61,13 @@ def run_edit(folder: RunFolder, config: Config, request: EditRequest, name: Opti
     tmp.mkdir()
     try:
         inp.gmap = inp.gmap.subset(keep)
-        write_gaussians(tmp / "gaussians.npz", inp.gmap)
-        export_summary = export_run(inp, tmp / "export", config.export, formats)
+        art = EditArtifact(tmp)
+        write_gaussians(tmp / art.GAUSSIANS, inp.gmap)
+        export_summary = export_run(inp, tmp / art.EXPORT, config.export, formats)
         record = {"request": request.describe(), "source_map": str(inp.map_file), **summary,
                   "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
                   "export": export_summary}
-        (tmp / "edit.json").write_text(json.dumps(record, indent=1))
+        (tmp / art.RECORD).write_text(json.dumps(record, indent=1))
         tmp.rename(final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

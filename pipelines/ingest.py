@@ -7,7 +7,8 @@ import logging
 from dlrecon.io.frames import write_frameset
 from dlrecon.io.sources import open_source
 from dlrecon.progress import progress
-from pipelines.runner import Stage, StageContext
+from dlrecon.io.artifacts import IngestArtifact
+from pipelines.runner import StageContext, declare
 
 log = logging.getLogger("dlrecon")
 
@@ -31,5 +32,5 @@ def run(ctx: StageContext) -> dict:
             "undistorted": undistorted}
 
 
-STAGE = Stage("ingest", inputs=(), sections=("ingest",), run=run,
-              summary="frames, timestamps, intrinsics, depth and ground truth at the working resolution")
+STAGE = declare(IngestArtifact, reads=(), sections=("ingest",), run=run,
+                summary="frames, timestamps, intrinsics, depth and ground truth at the working resolution")

@@ -14,7 +14,8 @@ from dlrecon.mapping.artifacts import write_map_artifacts
 from dlrecon.mapping.keyframes import load_inputs
 from dlrecon.mapping.mapper import Mapper
 from dlrecon.progress import progress
-from pipelines.runner import Stage, StageContext
+from dlrecon.io.artifacts import IngestArtifact, MapArtifact, PrecomputeArtifact, TrackArtifact
+from pipelines.runner import StageContext, declare
 
 log = logging.getLogger("dlrecon")
 
@@ -37,5 +38,5 @@ def run(ctx: StageContext) -> dict:
     return summary
 
 
-STAGE = Stage("map", inputs=("ingest", "precompute", "track"), sections=("map",), run=run,
-              summary="Gaussian map with probability and labels, dynamic objects pruned, P_post feedback maps")
+STAGE = declare(MapArtifact, reads=(IngestArtifact, PrecomputeArtifact, TrackArtifact), sections=("map",), run=run,
+                summary="Gaussian map with probability and labels, dynamic objects pruned, P_post feedback maps")

@@ -6,7 +6,8 @@ import logging
 
 from dlrecon.progress import progress
 from dlrecon.semantics.batch import run_precompute
-from pipelines.runner import Stage, StageContext
+from dlrecon.io.artifacts import IngestArtifact, PrecomputeArtifact
+from pipelines.runner import StageContext, declare
 
 log = logging.getLogger("dlrecon")
 
@@ -19,5 +20,5 @@ def run(ctx: StageContext) -> dict:
     return summary
 
 
-STAGE = Stage("precompute", inputs=("ingest",), sections=("precompute",), run=run,
-              summary="instance label maps with ids stable over time, object table, metric depth")
+STAGE = declare(PrecomputeArtifact, reads=(IngestArtifact,), sections=("precompute",), run=run,
+                summary="instance label maps with ids stable over time, object table, metric depth")

@@ -3,7 +3,6 @@ dynamic regions); `refine.enabled=false` copies the map through (the ablation)."
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
@@ -11,39 +10,41 @@ import shutil
 import numpy as np
 import torch
 
+from dlrecon.io.artifacts import IngestArtifact, MapArtifact, PrecomputeArtifact, RefineArtifact, TrackArtifact
 from dlrecon.mapping.keyframes import load_inputs
 from dlrecon.mapping.mapper import Mapper
 from dlrecon.semantics.refine import refine_map
-from pipelines.runner import Stage, StageContext
+from pipelines.runner import StageContext, declare
 
 log = logging.getLogger("dlrecon")
 
 
 def run(ctx: StageContext) -> dict:
     cfg, mcfg = ctx.config.refine, ctx.config.map
-    map_dir = ctx.inputs["map"]
+    source, out = ctx.read(MapArtifact), RefineArtifact(ctx.out)
     if not cfg.enabled:
-        shutil.copyfile(map_dir / "gaussians.npz", ctx.out / "gaussians.npz")
-        (ctx.out / "merges.json").write_text("[]")
+        shutil.copyfile(source.gaussians_file, out.gaussians_file)
+        out.write_merges([])
         log.info("refine: disabled, map copied through")
         return {"enabled": False, "merges": 0}
     torch.set_num_threads(mcfg.threads or os.cpu_count() or 1)
     inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], mcfg.resolution_scale,
                          mcfg.depth_source, mcfg.far_quantile, mcfg.far_factor)
-    removed = json.loads((map_dir / "dynamic_objects.json").read_text())
+    removed = source.dynamic_objects()
     dynamic = {int(r["id"]) for r in removed}
     # the removed objects keep their loss mask, as in the map stage: refine must not repaint where they stood
-    mapper = Mapper.from_map(inputs, mcfg, np.load(map_dir / "gaussians.npz"),
+    mapper = Mapper.from_map(inputs, mcfg, np.load(source.gaussians_file),
                              {int(r["id"]): int(r["confirmed_keyframe"]) for r in removed})
     result = refine_map(mapper, dynamic, cfg.tau_match, cfg.merge_keyframes, cfg.tau_grad, cfg.iterations)
     floaters = mapper.clean()["floaters"]  # refine's steps move centres: the static export's bounds still hold
-    mapper.gmap.save(ctx.out / "gaussians.npz")
-    (ctx.out / "merges.json").write_text(json.dumps(result.merges, indent=1))
+    mapper.gmap.save(out.gaussians_file)
+    out.write_merges(result.merges)
     log.info("refine: %d label merges, %d Gaussians split in fragmented dynamic regions, %d iterations, "
              "%d floaters removed", len(result.merges), result.densified, result.iterations, floaters)
     return {"enabled": True, "merges": len(result.merges), "densified": result.densified,
             "gaussians": len(mapper.gmap), "floaters_removed": floaters}
 
 
-STAGE = Stage("refine", inputs=("ingest", "precompute", "track", "map"), sections=("map", "refine"), run=run,
-              summary="semantic label refinement: alias merges and densification of fragmented dynamic regions")
+STAGE = declare(RefineArtifact, reads=(IngestArtifact, PrecomputeArtifact, TrackArtifact, MapArtifact),
+                sections=("map", "refine"), run=run,
+                summary="semantic label refinement: alias merges and densification of fragmented dynamic regions")

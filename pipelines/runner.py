@@ -37,14 +37,14 @@ from typing import Callable, Iterator, Optional
 from dlrecon import __version__
 from dlrecon.config import Config, load_yaml
 from dlrecon.errors import DlreconError
+from dlrecon.io.artifacts import (EDITS, MANIFEST, RUN_CONFIG, RUN_EVAL, RUN_EVAL_PLOT, RUN_JSON, RUN_REPORT,
+                                  Artifact)
 
 log = logging.getLogger("dlrecon")
 
-MANIFEST = "manifest.json"
-RUN_JSON = "run.json"
 SCRATCH_PREFIX = ".dlrecon-"   # every temporary entry this program makes in a run folder starts with this
 # what else dlrecon writes at the top of a run folder (besides one folder per stage)
-RUN_ENTRIES = (RUN_JSON, "config.yaml", "report.html", "eval.json", "eval_trajectory.png", "edits")
+RUN_ENTRIES = (RUN_JSON, RUN_CONFIG, RUN_REPORT, RUN_EVAL, RUN_EVAL_PLOT, EDITS)
 _SCRATCH_RE = re.compile(r"^\.dlrecon-(tmp|old)-[A-Za-z0-9_]+-\d+$")
 
 
@@ -57,6 +57,26 @@ class StageContext:
     config: Config
     inputs: dict[str, Path]        # stage name -> its artifact folder
     source: Optional[Path] = None  # the input video/folder (ingest only)
+    optional: tuple[str, ...] = ()  # stages this one may read when their artifact is complete (feedback)
+    used_optional: dict[str, Optional[str]] = field(default_factory=dict)  # what it read: stage -> manifest id
+
+    def read(self, cls: type[Artifact]) -> Artifact:
+        """The input artifact of class `cls` (a declared input of the stage)."""
+        if cls.STAGE not in self.inputs:
+            raise DlreconError(f"stage reads {cls.STAGE}, which is not one of its inputs")
+        return cls(self.inputs[cls.STAGE])
+
+    def read_optional(self, cls: type[Artifact]) -> Optional[Artifact]:
+        """The optional input `cls` when its artifact is complete, else None; the runner records in this stage's
+        manifest which artifact (manifest id) was read."""
+        if cls.STAGE not in self.optional:
+            raise DlreconError(f"stage reads {cls.STAGE}, which is not one of its optional inputs")
+        art = cls.in_run(self.run_dir)
+        m = art.manifest()
+        if m is None or m.get("status") != "complete":
+            return None
+        self.used_optional[cls.STAGE] = m.get("id")
+        return art
 
 
 @dataclass(frozen=True)
@@ -67,6 +87,18 @@ class Stage:
     run: Callable[[StageContext], Optional[dict]]  # returns a summary stored in the manifest
     summary: str = ""
     outputs: tuple[str, ...] = ()      # glob patterns (relative to its folder) that a complete artifact always has
+    # stages read when present, whose manifest id is recorded but not checked for staleness: the feedback loop
+    # (track reads the map's P_post, then the map is made again from the new track: the map track read is
+    # by design never the current one)
+    optional: tuple[str, ...] = ()
+
+
+def declare(writes: type[Artifact], reads: tuple[type[Artifact], ...], sections: tuple[str, ...],
+            run: Callable[[StageContext], Optional[dict]], summary: str = "",
+            optional: tuple[type[Artifact], ...] = ()) -> Stage:
+    """A stage from the artifacts it reads and writes: its name, inputs and required outputs follow from them."""
+    return Stage(writes.STAGE, tuple(r.STAGE for r in reads), sections, run, summary, writes.OUTPUTS,
+                 tuple(o.STAGE for o in optional))
 
 
 @dataclass
@@ -228,13 +260,13 @@ class RunFolder:
     def require(self) -> None:
         if not self.path.is_dir():
             raise DlreconError(f"run folder not found: {self.path}")
-        if not (self.path / "run.json").exists():
+        if not (self.path / RUN_JSON).exists():
             raise DlreconError(f"{self.path} is not a dlrecon run folder (no run.json)")
 
     def load_config(self, config_file: Optional[Path] = None) -> Config:
         """Defaults, then the run's saved config, then a user config file."""
         config = Config()
-        saved = self.path / "config.yaml"
+        saved = self.path / RUN_CONFIG
         if saved.exists():
             load_yaml(saved, config)
         if config_file is not None:
@@ -251,9 +283,9 @@ class RunFolder:
             for name in sections:
                 setattr(saved, name, copy.deepcopy(getattr(config, name)))
             config = saved
-        tmp = self.path / f"{SCRATCH_PREFIX}config.yaml.tmp"
+        tmp = self.path / f"{SCRATCH_PREFIX}{RUN_CONFIG}.tmp"
         config.save(tmp)
-        tmp.replace(self.path / "config.yaml")
+        tmp.replace(self.path / RUN_CONFIG)
 
     def _info(self) -> dict:
         f = self.path / RUN_JSON
@@ -399,7 +431,7 @@ class RunFolder:
         if tmp.exists():
             shutil.rmtree(tmp)
         tmp.mkdir()
-        ctx = StageContext(self.path, tmp, config, {n: self.path / n for n in stage.inputs}, source)
+        ctx = StageContext(self.path, tmp, config, {n: self.path / n for n in stage.inputs}, source, stage.optional)
         start = time.perf_counter()
         try:
             with PeakMemory() as mem:
@@ -421,6 +453,7 @@ class RunFolder:
             "config": {s: config.to_dict()[s] for s in stage.sections},
             "config_hash": self.config_hash(stage, config),
             "inputs": self.expected_inputs(stage),
+            "optional_inputs": {name: ctx.used_optional.get(name) for name in stage.optional},
             "files": files,
             "summary": summary,
             "wall_time_s": round(wall, 3),
@@ -465,5 +498,18 @@ def status_table(folder: RunFolder, config: Config) -> list[StatusRow]:
     for st in folder.states(config):
         m = st.manifest or {}
         size = folder_size(folder.path / st.name) if (folder.path / st.name).is_dir() else None
-        rows.append(StatusRow(st.name, st.state, st.reason, m.get("wall_time_s"), size))
+        rows.append(StatusRow(st.name, st.state, st.reason, m.get("wall_time_s"), size,
+                              feedback_note(folder, m) if m else {}))
     return rows
+
+
+def feedback_note(folder: RunFolder, manifest: dict) -> dict:
+    """Which artifacts of the optional inputs (the feedback loop) a stage read: stage -> a note such as
+    'read map 3f2a... (since made again)'. Empty when it read none."""
+    notes = {}
+    for name, mid in (manifest.get("optional_inputs") or {}).items():
+        if mid is None:
+            continue
+        now = (folder.manifest(name) or {}).get("id")
+        notes[name] = f"read {name} {mid}" + ("" if now == mid else " (since made again)" if now else " (now gone)")
+    return notes

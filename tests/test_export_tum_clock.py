@@ -10,14 +10,14 @@ from dlrecon.config import ExportConfig
 from dlrecon.errors import DlreconError
 from dlrecon.io.tum import write_trajectory
 from pipelines.cli import _gt_time_offset
-from pipelines.export import RunInputs, tum_stamps
+from dlrecon.export.bundle import RunInputs, tum_stamps
 
 
 def inputs(kind: str) -> RunInputs:
     poses = np.tile(np.eye(4), (3, 1, 1))
     return RunInputs(frames=None, intrinsics=None, gmap=None, map_file=None, poses=poses,
-                     timestamps=np.array([0.0, 0.1, 0.2]), keyframes=np.array([0, 2]), objects={}, prob_dir=None,
-                     post_dir=None, source_kind=kind)
+                     timestamps=np.array([0.0, 0.1, 0.2]), keyframes=np.array([0, 2]), objects={}, track=None,
+                     map=None, source_kind=kind)
 
 
 def test_stamps_and_header_name_the_clock():

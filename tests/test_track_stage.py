@@ -10,7 +10,8 @@ import pytest
 from dlrecon.config import Config, apply_overrides
 from dlrecon.eval.trajectory import ate
 from dlrecon.io.exr import read_exr_channel, write_exr
-from dlrecon.io.frames import FrameSet, frame_name
+from dlrecon.io.artifacts import frame_name
+from dlrecon.io.frames import FrameSet
 from dlrecon.io.tum import read_trajectory
 from dlrecon.scenes import write_scene
 from pipelines import ingest, track

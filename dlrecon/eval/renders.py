@@ -3,39 +3,38 @@ map/gaussians.npz), rendered at the run's working resolution from the tracked po
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from dlrecon.geometry.camera import Intrinsics
+from dlrecon.errors import DlreconError
 from dlrecon.gaussians import rasterize
+from dlrecon.io.artifacts import IngestArtifact, TrackArtifact, newest_map
+from dlrecon.io.frames import FrameSet
+from dlrecon.io.gaussians import TRAINABLE
 from dlrecon.mapping.keyframes import camera_for
 
 
 def exported_map(run_dir: Path) -> Path | None:
     """The newest static map of a run folder (refine before map), or None."""
-    for stage in ("refine", "map"):
-        f = Path(run_dir) / stage / "gaussians.npz"
-        if f.is_file():
-            return f
-    return None
+    try:
+        return newest_map(run_dir)
+    except DlreconError:
+        return None
 
 
 def render_run(run_dir: Path, frames: list[int] | None = None) -> dict[int, np.ndarray]:
     """{frame index: uint8 RGB [H, W, 3]} of the exported map at each frame's tracked pose (default: every
     frame); {} when the run has no map or no poses yet."""
     run_dir = Path(run_dir)
-    map_file, poses_file = exported_map(run_dir), run_dir / "track" / "poses.npz"
-    intr_file = run_dir / "ingest" / "intrinsics.json"
-    if map_file is None or not poses_file.is_file() or not intr_file.is_file():
+    map_file, track, ingest = exported_map(run_dir), TrackArtifact.in_run(run_dir), IngestArtifact.in_run(run_dir)
+    if map_file is None or not track.poses_file.is_file() or not (ingest.folder / ingest.INTRINSICS).is_file():
         return {}
-    intr = Intrinsics.from_dict(json.loads(intr_file.read_text()))
-    poses = np.load(poses_file)["poses"]
+    intr = FrameSet(ingest.folder).intrinsics
+    poses = track.trajectory().poses
     g = np.load(map_file)
-    t = {k: torch.from_numpy(np.asarray(g[k], np.float32)) for k in ("means", "log_scales", "quats", "opacity_logits",
-                                                                      "colors")}
+    t = {k: torch.from_numpy(np.asarray(g[k], np.float32)) for k in TRAINABLE}
     out = {}
     with torch.no_grad():
         for f in range(len(poses)) if frames is None else frames:

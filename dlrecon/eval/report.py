@@ -28,6 +28,7 @@ from dlrecon.errors import DlreconError
 from dlrecon.eval.image import difference_mask, moving_mask, psnr, psnr_from_mse, ssim
 from dlrecon.eval.trajectory import align, associate, ate
 from dlrecon.eval.renders import exported_map, render_run
+from dlrecon.io.artifacts import IngestArtifact, TrackArtifact
 from dlrecon.io.tum import read_file_list, read_trajectory
 
 log = logging.getLogger("dlrecon")
@@ -55,9 +56,7 @@ def ground_truth_stems(run_dir: Path, gt_dir: Path | None, time_offset: float = 
     """{run frame index: the stem its ground-truth images carry}: with a ground-truth folder that has
     rgb.txt, the stem of the rgb.txt name whose timestamp pairs with the frame's (plus time_offset);
     otherwise (RUN/ingest, which names by index) NNNNNN."""
-    meta_file = Path(run_dir) / "ingest" / "frames.json"
-    meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
-    stamps = np.asarray(meta.get("timestamps", []), float)
+    stamps = IngestArtifact.in_run(run_dir).timestamps()
     by_index = {i: f"{i:06d}" for i in range(len(stamps))}
     if gt_dir is None or not (Path(gt_dir) / "rgb.txt").is_file():
         return by_index
@@ -73,12 +72,11 @@ def load_ground_truth(run_dir: Path, gt_dir: Path | None):
         if not f.is_file():
             raise DlreconError(f"ground-truth folder {gt_dir} has no groundtruth.txt")
         return read_trajectory(f)
-    f = run_dir / "ingest" / "gt_poses.npz"
-    if not f.is_file():
+    stamped = IngestArtifact.in_run(run_dir).stamped_ground_truth()
+    if stamped is None:
         return None
-    data = np.load(f)
-    valid = data["valid"].astype(bool) if "valid" in data else np.ones(len(data["poses"]), bool)
-    return np.asarray(data["timestamps"], float)[valid], np.asarray(data["poses"], float)[valid]
+    stamps, poses, valid = stamped
+    return stamps[valid], np.asarray(poses, float)[valid]
 
 
 def _load_renders(run_dir: Path, renders: dict | None) -> dict:
@@ -110,19 +108,19 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
     clean_plates_note (clean/ exists but no plate matched a rendered frame)."""
     run_dir = Path(run_dir)
     out: dict = {}
-    ingest = run_dir / "ingest"
+    ingest_art, track = IngestArtifact.in_run(run_dir), TrackArtifact.in_run(run_dir)
+    ingest = ingest_art.folder
     gt = load_ground_truth(run_dir, gt_dir)
-    est_file = run_dir / "track" / "poses.npz"
-    if gt is not None and est_file.is_file():
-        est = np.load(est_file)
-        if "metric" in est:  # the track's own word: depth in ingest does not make poses metric (track.use_depth)
-            metric = bool(est["metric"])
+    if gt is not None and track.poses_file.is_file():
+        est = track.trajectory()
+        if track.has_metric_flag():  # the track's own word: depth in ingest does not make poses metric
+            metric = est.metric
         else:  # poses.npz of older runs
-            metric = (ingest / "depth").is_dir() and any((ingest / "depth").glob("*.npy"))
+            metric = ingest_art.has(IngestArtifact.DEPTH) and any((ingest / IngestArtifact.DEPTH).glob("*.npy"))
         mode = "se3" if metric else "sim3"
-        ig, ie = associate(gt[0], np.asarray(est["timestamps"], float) + time_offset, MAX_DIFF_S)
+        ig, ie = associate(gt[0], est.timestamps + time_offset, MAX_DIFF_S)
         if len(ig) >= 3:
-            res = ate(gt[1][ig], np.asarray(est["poses"], float)[ie], mode)
+            res = ate(gt[1][ig], est.poses[ie], mode)
             out.update(ate_rmse_m=res["rmse"], ate_mean_m=res["mean"], ate_median_m=res["median"],
                        ate_std_m=res["std"], ate_max_m=res["max"], ate_pairs=res["count"], alignment=mode)
             if mode == "sim3":
@@ -133,13 +131,14 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
         out["map"] = str(exported_map(run_dir).relative_to(run_dir))
     gt_root = Path(gt_dir) if gt_dir is not None else ingest
     stems = ground_truth_stems(run_dir, gt_dir, time_offset) if gt_dir is not None else {}
-    dyn_ids = _dynamic_ids(gt_root / "objects.json")
+    # a ground-truth folder has the dataset layout, whose names RUN/ingest keeps (IngestArtifact)
+    dyn_ids = _dynamic_ids(gt_root / IngestArtifact.OBJECTS)
     psnrs, ssims, clean_psnrs = [], [], []
     moving_sq, moving_n = 0.0, 0
     for index, render in sorted(frames.items()):
         if render is None:
             continue
-        frame_path = _find_image(ingest / "frames", index)
+        frame_path = _find_image(ingest / IngestArtifact.FRAMES, index)
         frame = _read_rgb(frame_path) if frame_path else None
         if frame is not None and frame.shape == render.shape:
             psnrs.append(psnr(render, frame))
@@ -147,12 +146,12 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
         stem = stems.get(index) if gt_dir is not None else f"{index:06d}"
         if stem is None:
             continue
-        clean_path = _find_image(gt_root / "clean", stem)
+        clean_path = _find_image(gt_root / IngestArtifact.CLEAN, stem)
         clean = _fit(_read_rgb(clean_path) if clean_path else None, render.shape, cv2.INTER_AREA)
         if clean is None or clean.shape != render.shape:
             continue
         clean_psnrs.append(psnr(render, clean))
-        label_path = gt_root / "labels" / f"{stem}.png"
+        label_path = gt_root / IngestArtifact.LABELS / f"{stem}.png"
         if dyn_ids is not None and label_path.is_file():
             labels = _fit(cv2.imread(str(label_path), cv2.IMREAD_UNCHANGED), render.shape, cv2.INTER_NEAREST)
             mask = moving_mask(labels, dyn_ids)
@@ -169,8 +168,8 @@ def evaluate_run(run_dir: Path, gt_dir: Path | None = None, renders: dict | None
     if clean_psnrs:
         out["clean_psnr_db"] = float(np.mean(clean_psnrs))
         out["rendered_frames"] = len(clean_psnrs)
-    elif frames and (gt_root / "clean").is_dir():
-        out["clean_plates_note"] = (f"{gt_root / 'clean'} exists but none of its images matches a rendered frame "
+    elif frames and (gt_root / IngestArtifact.CLEAN).is_dir():
+        out["clean_plates_note"] = (f"{gt_root / IngestArtifact.CLEAN} exists but none of its images matches a rendered frame "
                                     "(looked up by the names in rgb.txt, else by frame index NNNNNN)")
         log.warning("eval: %s", out["clean_plates_note"])
     if moving_n:
@@ -185,9 +184,9 @@ def aligned_trajectory(run_dir: Path, mode: str, gt_dir: Path | None = None,
     gt = load_ground_truth(Path(run_dir), gt_dir)
     if gt is None:
         raise DlreconError(f"{run_dir} has no ground truth")
-    est = np.load(Path(run_dir) / "track" / "poses.npz")
-    ig, ie = associate(gt[0], np.asarray(est["timestamps"], float) + time_offset, MAX_DIFF_S)
-    aligned, _ = align(np.asarray(est["poses"], float)[ie], gt[1][ig], mode)
+    est = TrackArtifact.in_run(run_dir).trajectory()
+    ig, ie = associate(gt[0], est.timestamps + time_offset, MAX_DIFF_S)
+    aligned, _ = align(est.poses[ie], gt[1][ig], mode)
     return aligned, gt[1][ig]
 
 

@@ -11,6 +11,8 @@ from typing import Optional, Sequence
 import cv2
 import numpy as np
 
+from dlrecon.io.pictures import to_uint8
+
 STYLE = """
 body{font-family:system-ui,sans-serif;margin:1.5em auto;max-width:1200px;color:#222}
 h1{font-size:1.5em}h2{font-size:1.2em;margin-top:1.6em;border-bottom:1px solid #ccc}
@@ -20,13 +22,6 @@ td.n{text-align:right;font-variant-numeric:tabular-nums}
 figure{margin:0}figcaption{font-size:.8em;color:#555}img{display:block}
 .note{color:#666;font-size:.9em}
 """
-
-
-def to_uint8(image: np.ndarray) -> np.ndarray:
-    """Float images in [0, 1] (or uint8) [H, W] / [H, W, 3] -> uint8."""
-    if image.dtype == np.uint8:
-        return image
-    return np.round(np.clip(image, 0.0, 1.0) * 255).astype(np.uint8)
 
 
 def thumbnail(image: np.ndarray, width: int) -> np.ndarray:
@@ -44,12 +39,6 @@ def png_data_uri(image: np.ndarray) -> str:
     if not ok:
         raise ValueError("PNG encoding failed")
     return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
-
-
-def probability_picture(prob: np.ndarray) -> np.ndarray:
-    """A probability map [H, W] in [0, 1] as a uint8 RGB picture (dark = static, bright = dynamic)."""
-    gray = np.round(np.clip(prob, 0.0, 1.0) * 255).astype(np.uint8)
-    return cv2.applyColorMap(gray, cv2.COLORMAP_VIRIDIS)[..., ::-1].copy()
 
 
 class HtmlReport:

@@ -17,7 +17,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from dlrecon.export.frame import transform_points
-from dlrecon.export.palette import label_colors
+from dlrecon.io.pictures import label_colors
 from dlrecon.io.gaussians import GaussianArrays
 
 VIEWER_JS = Path(__file__).with_name("viewer.js")

@@ -16,22 +16,17 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from dlrecon.io.gaussians import LAYOUT, TRAINABLE, write_gaussians
+
 from .optim import Adam
 from .projection import quat_to_rotmat
 
-# name -> trailing shape, for the trainable parameters and the per-Gaussian attributes
-PARAMS: dict[str, tuple[int, ...]] = {
-    "means": (3,),  # world, metres
-    "log_scales": (3,),  # log of the standard deviations, log-metres
-    "quats": (4,),  # (w, x, y, z), normalised when used
-    "opacity_logits": (),  # sigmoid -> opacity
-    "colors": (3,),  # RGB in [0, 1]
-}
+# name -> trailing shape, for the trainable parameters and the per-Gaussian attributes (the file layout,
+# dlrecon.io.gaussians.LAYOUT, declares both)
+PARAMS: dict[str, tuple[int, ...]] = {k: LAYOUT[k][0] for k in TRAINABLE}
 ATTRS: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
-    "prob": ((), torch.float32),  # p_i, dynamic probability
-    "label": ((), torch.int32),  # l_i, object id (0 = none)
-    "created_kf": ((), torch.int32),  # k_i, keyframe ordinal that created it
-}
+    k: (shape, {np.float32: torch.float32, np.int32: torch.int32}[dt]) for k, (shape, dt) in LAYOUT.items()
+    if k not in TRAINABLE}
 # How a split shrinks the scale of the children (3DGS).
 SPLIT_SHRINK = 1.6
 
@@ -178,20 +173,18 @@ class GaussianMap:
     # ----- files (docs/ARTIFACTS.md, map/gaussians.npz)
     def arrays(self) -> dict[str, np.ndarray]:
         """Every parameter and attribute as numpy, quaternions normalised, the npz layout."""
-        out = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.params.items()}
+        out = {k: v.detach().cpu().numpy().astype(LAYOUT[k][1]) for k, v in self.params.items()}
         q = out["quats"]
         out["quats"] = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
-        out["prob"] = self.attrs["prob"].numpy().astype(np.float32)
-        out["label"] = self.attrs["label"].numpy().astype(np.int32)
-        out["created_kf"] = self.attrs["created_kf"].numpy().astype(np.int32)
+        out.update({k: v.numpy().astype(LAYOUT[k][1]) for k, v in self.attrs.items()})
         return out
 
     def save(self, path: Path) -> None:
-        np.savez_compressed(path, **self.arrays())
+        write_gaussians(path, self.arrays(), compressed=True)
 
     @staticmethod
     def load(path: Path, lrs: dict[str, float]) -> "GaussianMap":
         data = np.load(path)
         gmap = GaussianMap(lrs)
-        gmap.add(**{k: torch.from_numpy(np.asarray(data[k])) for k in list(PARAMS) + list(ATTRS)})
+        gmap.add(**{k: torch.from_numpy(np.asarray(data[k])) for k in LAYOUT})
         return gmap

@@ -17,35 +17,16 @@ import numpy as np
 from dlrecon.config import IngestConfig
 from dlrecon.errors import DlreconError
 from dlrecon.geometry.camera import Intrinsics
+from dlrecon.io.artifacts import IngestArtifact
+from dlrecon.io.pictures import write_png
 from dlrecon.io.sources import Source, select_indices
 from dlrecon.io.tum import associate
-
-
-def frame_name(index: int, ext: str) -> str:
-    """The file name of ingested frame `index`: 000042.png."""
-    return f"{index:06d}.{ext}"
 
 
 def working_size(width: int, height: int, long_side: int) -> tuple[int, int]:
     """(width, height) with the long side at most `long_side`, aspect kept; never upscaled."""
     scale = min(1.0, long_side / max(width, height))
     return max(1, round(width * scale)), max(1, round(height * scale))
-
-
-# PNG settings of the frames and label maps the stages write and read again: zlib level 1 and the "up" filter on
-# every row. Against libpng's adaptive filter choice (640x480 frames of a generated scene, OpenCV 5.1): writing
-# 43-48 -> 35-37 ms, reading 15 -> 11 ms, files 5% larger; uint16 label maps: writing 10 -> 4 ms, same size.
-# An OpenCV without the filter flag keeps its default.
-PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1] + (
-    [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP] if hasattr(cv2, "IMWRITE_PNG_FILTER") else [])
-
-
-def write_png(path: Path, image: np.ndarray) -> None:
-    """Write an RGB uint8 [H, W, 3] or a single-channel (uint8 / uint16) image losslessly."""
-    if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(str(path), image, PNG_PARAMS):
-        raise DlreconError(f"cannot write {path}")
 
 
 @dataclass
@@ -83,26 +64,27 @@ def write_frameset(out: Path, source: Source, cfg: IngestConfig,
     resize = (width, height) != (source.width, source.height)
     intrinsics = resolve_intrinsics(source, cfg).scaled(width, height)
 
-    (out / "frames").mkdir(parents=True)
+    art = IngestArtifact(out)
+    (out / art.FRAMES).mkdir(parents=True)
     stamps, names = [], []
     has_depth = source.has_depth()
     has_labels = has_clean = False
     for k, frame in enumerate(progress(source.frames(indices), len(indices), "ingest")):
         rgb = cv2.resize(frame.rgb, (width, height), interpolation=cv2.INTER_AREA) if resize else frame.rgb
-        write_png(out / "frames" / frame_name(k, "png"), rgb)
+        write_png(art.frame_path(k), rgb)
         if frame.depth is not None:
             depth = cv2.resize(frame.depth, (width, height), interpolation=cv2.INTER_NEAREST) if resize else frame.depth
-            (out / "depth").mkdir(exist_ok=True)
-            np.save(out / "depth" / frame_name(k, "npy"), depth.astype(np.float32))
+            (out / art.DEPTH).mkdir(exist_ok=True)
+            np.save(art.depth_path(k), depth.astype(np.float32))
         if frame.label is not None:
             label = cv2.resize(frame.label, (width, height), interpolation=cv2.INTER_NEAREST) if resize else frame.label
-            (out / "labels").mkdir(exist_ok=True)
-            write_png(out / "labels" / frame_name(k, "png"), label.astype(np.uint16))
+            (out / art.LABELS).mkdir(exist_ok=True)
+            write_png(art.label_path(k), label.astype(np.uint16))
             has_labels = True
         if frame.clean is not None:
             clean = cv2.resize(frame.clean, (width, height), interpolation=cv2.INTER_AREA) if resize else frame.clean
-            (out / "clean").mkdir(exist_ok=True)
-            write_png(out / "clean" / frame_name(k, "png"), clean)
+            (out / art.CLEAN).mkdir(exist_ok=True)
+            write_png(art.clean_path(k), clean)
             has_clean = True
         stamps.append(frame.timestamp)
         names.append(frame.name)
@@ -113,8 +95,7 @@ def write_frameset(out: Path, source: Source, cfg: IngestConfig,
 
     meta = {"count": len(stamps), "width": width, "height": height, "timestamps": stamps, "names": names,
             "source_indices": indices, "source_kind": source.kind, "has_clean": has_clean}
-    (out / "frames.json").write_text(json.dumps(meta))
-    (out / "intrinsics.json").write_text(json.dumps(intrinsics.to_dict(), indent=1))
+    art.write_meta(meta, intrinsics.to_dict())
 
     gt = source.ground_truth()
     has_gt = False
@@ -124,22 +105,23 @@ def write_frameset(out: Path, source: Source, cfg: IngestConfig,
         poses = np.tile(np.eye(4), (len(stamps), 1, 1))
         valid = np.zeros(len(stamps), bool)
         poses[ia], valid[ia] = gt_poses[ib], True
-        np.savez(out / "gt_poses.npz", poses=poses, valid=valid, timestamps=np.array(stamps))
+        art.write_ground_truth(poses, valid, np.array(stamps))
         has_gt = bool(valid.any())
     objects = source.objects()
     if objects is not None:
-        (out / "objects.json").write_text(json.dumps(objects, indent=1))
+        art.write_objects(objects)
     return IngestSummary(len(stamps), width, height, intrinsics, has_depth, has_gt, has_labels)
 
 
 class FrameSet:
-    """Read access to an ingest artifact folder."""
+    """Read access to an ingest artifact folder (the layout is `IngestArtifact`'s)."""
 
     def __init__(self, folder: Path):
         self.folder = Path(folder)
+        self.artifact = art = IngestArtifact(self.folder)
         try:
-            meta = json.loads((self.folder / "frames.json").read_text())
-            self.intrinsics = Intrinsics.from_dict(json.loads((self.folder / "intrinsics.json").read_text()))
+            meta = json.loads((self.folder / art.META).read_text())
+            self.intrinsics = Intrinsics.from_dict(json.loads((self.folder / art.INTRINSICS).read_text()))
         except FileNotFoundError as exc:
             raise DlreconError(f"{self.folder} is not an ingest folder ({Path(exc.filename).name} missing)") from None
         self.count: int = meta["count"]
@@ -147,9 +129,10 @@ class FrameSet:
         self.height: int = meta["height"]
         self.timestamps = np.asarray(meta["timestamps"], dtype=np.float64)
         self.names: list[str] = meta["names"]
-        self.has_depth = (self.folder / "depth").is_dir()
-        self.has_labels = (self.folder / "labels").is_dir()
-        self.has_clean = (self.folder / "clean").is_dir()
+        self.source_kind: str = meta.get("source_kind", "")
+        self.has_depth = art.has(art.DEPTH)
+        self.has_labels = art.has(art.LABELS)
+        self.has_clean = art.has(art.CLEAN)
 
     def __len__(self) -> int:
         return self.count
@@ -158,10 +141,13 @@ class FrameSet:
         if not 0 <= index < self.count:
             raise IndexError(f"frame {index} outside 0..{self.count - 1}")
 
+    def frame_path(self, index: int) -> Path:
+        return self.artifact.frame_path(index)
+
     def rgb(self, index: int) -> np.ndarray:
         """uint8 [H, W, 3] RGB."""
         self._check(index)
-        bgr = cv2.imread(str(self.folder / "frames" / frame_name(index, "png")), cv2.IMREAD_COLOR)
+        bgr = cv2.imread(str(self.artifact.frame_path(index)), cv2.IMREAD_COLOR)
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
     def depth(self, index: int) -> Optional[np.ndarray]:
@@ -169,31 +155,26 @@ class FrameSet:
         self._check(index)
         if not self.has_depth:
             return None
-        return np.load(self.folder / "depth" / frame_name(index, "npy"))
+        return np.load(self.artifact.depth_path(index))
 
     def label(self, index: int) -> Optional[np.ndarray]:
         """uint16 [H, W] dataset instance ids, or None."""
         self._check(index)
         if not self.has_labels:
             return None
-        return cv2.imread(str(self.folder / "labels" / frame_name(index, "png")), cv2.IMREAD_UNCHANGED)
+        return cv2.imread(str(self.artifact.label_path(index)), cv2.IMREAD_UNCHANGED)
 
     def clean(self, index: int) -> Optional[np.ndarray]:
         """uint8 [H, W, 3] clean plate, or None."""
         self._check(index)
-        path = self.folder / "clean" / frame_name(index, "png")
+        path = self.artifact.clean_path(index)
         if not path.exists():
             return None
         return cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
     def objects(self) -> Optional[dict]:
-        f = self.folder / "objects.json"
-        return json.loads(f.read_text()) if f.exists() else None
+        return self.artifact.objects()
 
     def ground_truth(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """(poses [N, 4, 4] camera-to-world per frame, valid [N] bool), or None."""
-        f = self.folder / "gt_poses.npz"
-        if not f.exists():
-            return None
-        data = np.load(f)
-        return data["poses"], data["valid"]
+        return self.artifact.ground_truth()

@@ -13,6 +13,20 @@ import numpy as np
 
 from dlrecon.errors import DlreconError
 
+# The npz layout of a Gaussian map, declared once: key -> (trailing shape, dtype), in file order. The first five
+# are the trainable parameters (dlrecon.gaussians.model.GaussianMap.params), the rest its attributes.
+LAYOUT: dict[str, tuple[tuple[int, ...], type]] = {
+    "means": ((3,), np.float32),           # world position (metres, or map units)
+    "log_scales": ((3,), np.float32),      # log of the standard deviations along the local axes
+    "quats": ((4,), np.float32),           # rotation (w, x, y, z), unit
+    "opacity_logits": ((), np.float32),    # logit of the opacity
+    "colors": ((3,), np.float32),          # RGB in [0, 1]
+    "prob": ((), np.float32),              # p_i, dynamic probability in [0, 1]
+    "label": ((), np.int32),               # l_i, object id, 0 = none
+    "created_kf": ((), np.int32),          # k_i, keyframe ordinal that created the Gaussian
+}
+TRAINABLE = ("means", "log_scales", "quats", "opacity_logits", "colors")
+
 
 @dataclass
 class GaussianArrays:
@@ -27,10 +41,8 @@ class GaussianArrays:
     label: np.ndarray           # [N] int32 object id, 0 = none
     created_kf: np.ndarray      # [N] int32 keyframe ordinal that created the Gaussian
 
-    DTYPES = {"means": np.float32, "log_scales": np.float32, "quats": np.float32, "opacity_logits": np.float32,
-              "colors": np.float32, "prob": np.float32, "label": np.int32, "created_kf": np.int32}
-    SHAPES = {"means": (3,), "log_scales": (3,), "quats": (4,), "opacity_logits": (), "colors": (3,),
-              "prob": (), "label": (), "created_kf": ()}
+    DTYPES = {k: dt for k, (_, dt) in LAYOUT.items()}
+    SHAPES = {k: shape for k, (shape, _) in LAYOUT.items()}
 
     def __post_init__(self) -> None:
         n = None
@@ -78,6 +90,7 @@ def read_gaussians(path: Path) -> GaussianArrays:
         raise DlreconError(f"Gaussian map {path}: {exc}") from None
 
 
-def write_gaussians(path: Path, gmap: GaussianArrays) -> None:
-    """Write a `gaussians.npz` (uncompressed, like the map stage)."""
-    np.savez(Path(path), **gmap.arrays())
+def write_gaussians(path: Path, gmap: GaussianArrays | dict, compressed: bool = False) -> None:
+    """Write a `gaussians.npz` from GaussianArrays or a key -> array mapping in the LAYOUT."""
+    arrays = gmap.arrays() if isinstance(gmap, GaussianArrays) else gmap
+    (np.savez_compressed if compressed else np.savez)(Path(path), **{k: arrays[k] for k in LAYOUT})

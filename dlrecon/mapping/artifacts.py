@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import matplotlib
 
 matplotlib.use("Agg")
@@ -13,45 +12,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from dlrecon.io.exr import write_exr  # noqa: E402
-from dlrecon.io.frames import FrameSet, frame_name  # noqa: E402
+from dlrecon.io.artifacts import MapArtifact  # noqa: E402
+from dlrecon.io.frames import FrameSet  # noqa: E402
+from dlrecon.io.pictures import label_image, probability_picture, titled_columns, to_uint8, write_png  # noqa: E402
 
 from .keyframes import MapInputs  # noqa: E402
-from .mapper import MapResult, Mapper, label_colors  # noqa: E402
+from .mapper import MapResult, Mapper  # noqa: E402
 
 PREVIEW_KEYFRAMES = 4
-
-
-def _png(path: Path, rgb: np.ndarray) -> None:
-    img = rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-    cv2.imwrite(str(path), img)
-
-
-def _u8(x: np.ndarray) -> np.ndarray:
-    return (np.clip(x, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
-
-
-def _heat(p: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor(cv2.applyColorMap(_u8(p), cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
-
-
 PREVIEW_TITLES = ("input frame", "map render", "rendered probability P^", "fused probability P_post",
                   "rendered labels")
-
-
-def _titles(width: int, titles: tuple[str, ...]) -> np.ndarray:
-    """A white band [24, width, 3] with one centred title per equal-width column."""
-    band = np.full((24, width, 3), 255, np.uint8)
-    col = width // len(titles)
-    for i, text in enumerate(titles):
-        scale = 0.45
-        (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-        while tw > col - 4 and scale > 0.25:
-            scale -= 0.05
-            (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-        cv2.putText(band, text, (i * col + max(2, (col - tw) // 2), 16), cv2.FONT_HERSHEY_SIMPLEX, scale,
-                    (0, 0, 0), 1, cv2.LINE_AA)
-    return band
 
 
 def render_working(mapper: Mapper, kf) -> dict[str, np.ndarray]:
@@ -65,44 +35,43 @@ def write_map_artifacts(out: Path, result: MapResult, inputs: MapInputs, frames:
                         mapper: Mapper | None = None) -> dict:
     """Write gaussians.npz (the static map), gaussians_dynamic.npz (what left it as dynamic), dynamic_objects.json, prob_post/, renders/, previews and loss curves; a summary."""
     out = Path(out)
+    art = MapArtifact(out)
     mapper = mapper or result.mapper
-    result.gmap.save(out / "gaussians.npz")
+    result.gmap.save(art.gaussians_file)
     if result.dynamic:  # what left the static map as dynamic: confirmed objects and high-p_i Gaussians
-        np.savez_compressed(out / "gaussians_dynamic.npz", **{k: np.concatenate([d[k] for d in result.dynamic])
-                                                               for k in result.dynamic[0]})
-    (out / "dynamic_objects.json").write_text(json.dumps([
+        art.write_gaussian_rows(art.DYNAMIC, result.dynamic)
+    art.write_dynamic_objects([
         {"id": r.id, "class": r.cls, "confirmed_keyframe": r.confirmed_keyframe, "confirmed_frame": r.confirmed_frame,
-         "gaussians_removed": r.gaussians_removed} for r in result.removals], indent=1))
+         "gaussians_removed": r.gaussians_removed} for r in result.removals])
     removed = [r.gaussians for r in result.removals if r.gaussians is not None]
     if removed:  # the dynamic objects' Gaussians as they were when removed (export shows them in the report)
-        np.savez_compressed(out / "removed_gaussians.npz", **{k: np.concatenate([g[k] for g in removed])
-                                                              for k in removed[0]})
-    (out / "prob_post").mkdir()
+        art.write_gaussian_rows(art.REMOVED, removed)
+    (out / art.PROB_POST).mkdir()
     for f, post in result.prob_post.items():
-        write_exr(out / "prob_post" / frame_name(f, "exr"), {"P": post})
-        _png(out / "prob_post" / frame_name(f, "png"), _heat(post))
-    (out / "renders").mkdir()
+        art.write_post(f, post)
+    (out / art.RENDERS).mkdir()
     kfs = inputs.keyframes
     pick = set(np.linspace(0, len(kfs) - 1, min(PREVIEW_KEYFRAMES, len(kfs))).round().astype(int).tolist())
     rows = []
     with torch.no_grad():
         for kf in kfs:
             r = render_working(mapper, kf)
-            _png(out / "renders" / frame_name(kf.frame, "png"), _u8(r["color"]))
+            write_png(art.render_path(kf.frame), to_uint8(r["color"]))
             if kf.ordinal in pick:
-                rows.append(np.concatenate([frames.rgb(kf.frame), _u8(r["color"]), _heat(r["prob"]),
-                                            _heat(result.prob_post[kf.frame]), label_colors(r["label"])], axis=1))
+                rows.append(np.concatenate([frames.rgb(kf.frame), to_uint8(r["color"]), probability_picture(r["prob"]),
+                                            probability_picture(result.prob_post[kf.frame]), label_image(r["label"])],
+                                           axis=1))
     if rows:
-        _png(out / "preview.png", np.concatenate([_titles(rows[0].shape[1], PREVIEW_TITLES)] + rows, axis=0))
-    (out / "losses.json").write_text(json.dumps(result.losses))
-    (out / "object_probability.json").write_text(json.dumps(result.object_probs))
+        write_png(out / art.PREVIEW, np.concatenate([titled_columns(rows[0].shape[1], PREVIEW_TITLES)] + rows, axis=0))
+    (out / art.LOSSES).write_text(json.dumps(result.losses))
+    (out / art.OBJECT_PROBABILITY).write_text(json.dumps(result.object_probs))
     fig, ax = plt.subplots(figsize=(8, 3))
     ax.plot([x["loss"] for x in result.losses], lw=0.8)
     ax.set_yscale("log")
     ax.set_xlabel("iteration (all windows, then the final pass)")
     ax.set_ylabel("loss")
     fig.tight_layout()
-    fig.savefig(out / "losses.png", dpi=80)
+    fig.savefig(out / art.LOSSES_PNG, dpi=80)
     plt.close(fig)
     spk = result.seconds_per_keyframe
     return {
@@ -116,5 +85,5 @@ def write_map_artifacts(out: Path, result: MapResult, inputs: MapInputs, frames:
         "seconds_per_keyframe": round(float(np.mean(spk)) if spk else 0.0, 3),
         "final_pass_s": round(result.final_seconds, 2),
         "map_resolution": [inputs.map_intrinsics.width, inputs.map_intrinsics.height],
-        "model_mb": round((out / "gaussians.npz").stat().st_size / 2**20, 3),
+        "model_mb": round(art.gaussians_file.stat().st_size / 2**20, 3),
     }

@@ -7,7 +7,6 @@ prob/*.exr, depth/*.exr at the BA grid).
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,8 +19,8 @@ from torch import Tensor
 from dlrecon.errors import DlreconError
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.gaussians import Camera
-from dlrecon.io.exr import read_exr_channel
-from dlrecon.io.frames import FrameSet, frame_name
+from dlrecon.io.artifacts import PrecomputeArtifact, TrackArtifact
+from dlrecon.io.frames import FrameSet
 
 log = logging.getLogger("dlrecon")
 
@@ -58,20 +57,13 @@ def camera_for(c2w: np.ndarray, intr: Intrinsics) -> Camera:
                   width=intr.width, height=intr.height)
 
 
-def _read_label(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise DlreconError(f"cannot read label map {path}")
-    return img.astype(np.int64)
-
-
 def choose_depth_source(wanted: str, frames: FrameSet, precompute_dir: Path, track_dir: Path, metric: bool) -> str:
     """The depth the map uses: `auto` takes measured depth (ingest), then a depth model's (precompute),
     when the poses are metric; otherwise the BA depth of the track stage, which shares the poses' scale."""
     have = {
         "ingest": frames.has_depth,
-        "precompute": (precompute_dir / "depth").is_dir(),
-        "track": (track_dir / "depth").is_dir(),
+        "precompute": PrecomputeArtifact(precompute_dir).has_depth,
+        "track": TrackArtifact(track_dir).has_depth,
     }
     if wanted != "auto":
         if not have[wanted]:
@@ -98,31 +90,25 @@ def load_inputs(ingest_dir: Path, precompute_dir: Path, track_dir: Path, scale: 
     """Read every keyframe, resized to `scale` x the working resolution; depths beyond the keyframe's
     `far_plane(depth, far_quantile, far_factor)` are clamped to it (far_quantile 1: no clamp)."""
     frames = FrameSet(ingest_dir)
-    try:
-        poses_npz = np.load(track_dir / "poses.npz")
-    except FileNotFoundError:
-        raise DlreconError(f"{track_dir} has no poses.npz: run the track stage first") from None
-    poses = poses_npz["poses"]
-    kf_frames = [int(i) for i in poses_npz["keyframes"]]
-    metric = bool(poses_npz["metric"]) if "metric" in poses_npz else False
+    pre, track = PrecomputeArtifact(precompute_dir), TrackArtifact(track_dir)
+    traj = track.trajectory()
+    poses, metric = traj.poses, traj.metric
+    kf_frames = [int(i) for i in traj.keyframes]
     source = choose_depth_source(depth_source, frames, precompute_dir, track_dir, metric)
     intr = frames.intrinsics
     w, h = max(8, round(frames.width * scale)), max(8, round(frames.height * scale))
     mintr = intr.scaled(w, h)
-    classes = {}
-    obj_file = precompute_dir / "objects.json"
-    if obj_file.exists():
-        classes = {int(k): str(v.get("class", "unknown")) for k, v in json.loads(obj_file.read_text()).items()}
+    classes = pre.classes()
 
     kfs = []
     for k, f in enumerate(kf_frames):
         rgb = cv2.resize(frames.rgb(f), (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
         if source == "ingest":
             depth = frames.depth(f)
-        elif source == "precompute":
-            depth = read_exr_channel(precompute_dir / "depth" / frame_name(f, "exr"), "Z")
         else:
-            depth = read_exr_channel(track_dir / "depth" / frame_name(f, "exr"), "Z")
+            depth = pre.depth(f) if source == "precompute" else track.depth(f)
+            if depth is None:
+                raise DlreconError(f"map: keyframe {f} has no {source} depth")
         depth = np.nan_to_num(depth.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
         if depth.shape != (h, w):
             interp = cv2.INTER_LINEAR if depth.shape[0] < h else cv2.INTER_NEAREST
@@ -130,15 +116,16 @@ def load_inputs(ingest_dir: Path, precompute_dir: Path, track_dir: Path, scale: 
             depth = cv2.resize(depth, (w, h), interpolation=interp) * valid
         if far_quantile < 1.0:
             depth = np.minimum(depth, far_plane(depth, far_quantile, far_factor)).astype(np.float32)
-        prob_path = track_dir / "prob" / frame_name(f, "exr")
-        prob_full = read_exr_channel(prob_path, "P") if prob_path.exists() else np.zeros((frames.height, frames.width), np.float32)
+        prob_full = track.prob(f)
+        prob_full = np.zeros((frames.height, frames.width), np.float32) if prob_full is None else prob_full
         prob_full = np.clip(np.nan_to_num(prob_full), 0.0, 1.0).astype(np.float32)
-        label_path = precompute_dir / "labels" / frame_name(f, "png")
-        label_full = _read_label(label_path) if label_path.exists() else np.zeros((frames.height, frames.width), np.int64)
+        label_full = pre.labels(f)
+        label_full = (np.zeros((frames.height, frames.width), np.int64) if label_full is None
+                      else label_full.astype(np.int64))
         prob = cv2.resize(prob_full, (w, h), interpolation=cv2.INTER_LINEAR)
         label = cv2.resize(label_full.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST).astype(np.int64)
         kfs.append(Keyframe(k, f, poses[f].astype(np.float64), torch.from_numpy(rgb), torch.from_numpy(depth),
                             torch.from_numpy(prob), torch.from_numpy(label), prob_full, label_full))
     if not kfs:
-        raise DlreconError(f"{track_dir}/poses.npz lists no keyframes")
+        raise DlreconError(f"{track.poses_file} lists no keyframes")
     return MapInputs(kfs, intr, mintr, source, metric, classes)

@@ -303,11 +303,3 @@ class Mapper:
                              "faint_removed": cleaned[-1].get("faint", 0)}
         return self.result
 
-
-def label_colors(labels: np.ndarray) -> np.ndarray:
-    """[H, W] int ids -> [H, W, 3] uint8 colours (0 black), stable per id."""
-    ids = labels.astype(np.int64)
-    rng = (ids * 2654435761) % (2**32)
-    rgb = np.stack([(rng >> 0) & 255, (rng >> 8) & 255, (rng >> 16) & 255], -1).astype(np.uint8)
-    rgb[ids == 0] = 0
-    return rgb

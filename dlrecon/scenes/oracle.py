@@ -8,14 +8,14 @@ keyframe and this one (else `p_static`). Layouts follow docs/ARTIFACTS.md.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
 
-from dlrecon.io.exr import write_exr
-from dlrecon.io.frames import FrameSet, frame_name, write_png
+from dlrecon.io.artifacts import PrecomputeArtifact, TrackArtifact
+from dlrecon.io.frames import FrameSet
 from dlrecon.scenes.dynamic import load_dynamic
 
 BA_DOWNSCALE = 8  # track/depth lies on the 1/8 BA grid
@@ -27,11 +27,12 @@ def write_oracle_precompute(ingest_dir: Path, out: Path) -> dict:
     if not frames.has_labels:
         raise ValueError(f"{ingest_dir} has no labels: the oracle needs a generated scene")
     classes = {int(k): v.get("class", "unknown") for k, v in (frames.objects() or {}).items()}
-    (out / "labels").mkdir(parents=True)
+    art = PrecomputeArtifact(out)
+    art.make_folders(depth=False)
     table: dict[int, dict] = {}
     for f in range(frames.count):
         lab = frames.label(f)
-        write_png(out / "labels" / frame_name(f, "png"), lab.astype(np.uint16))
+        art.write_labels(f, lab.astype(np.uint16))
         ids, counts = np.unique(lab, return_counts=True)
         for i, c in zip(ids.tolist(), counts.tolist()):
             if i == 0:
@@ -39,7 +40,7 @@ def write_oracle_precompute(ingest_dir: Path, out: Path) -> dict:
             row = table.setdefault(i, {"class": classes.get(i, "unknown"), "first_frame": f, "last_frame": f,
                                        "frames": 0, "pixels": 0})
             row["last_frame"], row["frames"], row["pixels"] = f, row["frames"] + 1, row["pixels"] + c
-    (out / "objects.json").write_text(json.dumps({str(k): v for k, v in sorted(table.items())}, indent=1))
+    art.write_objects({str(k): v for k, v in sorted(table.items())})
     return {"objects": len(table)}
 
 
@@ -65,11 +66,7 @@ def write_oracle_track(ingest_dir: Path, scene_dir: Path, out: Path, keyframe_st
     poses, _ = gt
     dynamic = load_dynamic(scene_dir)
     kfs = list(range(0, frames.count, keyframe_stride))
-    np.savez(out / "poses.npz", poses=poses, timestamps=frames.timestamps, keyframes=np.array(kfs),
-             metric=np.array(True))
-    (out / "keyframes.json").write_text(json.dumps({"keyframes": kfs, "edges": [[a, b] for a, b in zip(kfs, kfs[1:])]}))
-    (out / "prob").mkdir(parents=True)
-    (out / "depth").mkdir()
+    probs, depths = {}, {}
     bw, bh = max(1, frames.width // BA_DOWNSCALE), max(1, frames.height // BA_DOWNSCALE)
     moving_log = {}
     for n, f in enumerate(kfs):
@@ -79,10 +76,11 @@ def write_oracle_track(ingest_dir: Path, scene_dir: Path, out: Path, keyframe_st
         prob = np.full(lab.shape, p_static, np.float32)
         if moving:
             prob[np.isin(lab, sorted(moving))] = p_moving
-        write_exr(out / "prob" / frame_name(f, "exr"), {"P": prob})
+        probs[f] = prob
         depth = frames.depth(f)
-        if depth is not None:
-            write_exr(out / "depth" / frame_name(f, "exr"),
-                      {"Z": cv2.resize(depth, (bw, bh), interpolation=cv2.INTER_NEAREST)})
+        depths[f] = None if depth is None else cv2.resize(depth, (bw, bh), interpolation=cv2.INTER_NEAREST)
         moving_log[f] = sorted(moving)
+    result = SimpleNamespace(cam_to_world=poses, keyframes=kfs, edges=[[a, b] for a, b in zip(kfs, kfs[1:])],
+                             metric=True, prob=probs, depth=depths, residuals=[], intrinsics=None)
+    TrackArtifact(out).write(result, frames.timestamps, frames.rgb)
     return {"keyframes": len(kfs), "moving": moving_log}

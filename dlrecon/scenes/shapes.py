@@ -8,7 +8,7 @@ albedo and instance id at given hit points); `corners` bound it for screen-space
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

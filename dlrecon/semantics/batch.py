@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import importlib.machinery
-import json
 import logging
 import multiprocessing as mp
 import os
@@ -26,7 +25,8 @@ from dlrecon.config import PrecomputeConfig
 from dlrecon.depth.providers import make_depth, resolve_depth_kind
 from dlrecon.errors import DlreconError
 from dlrecon.io.exr import write_exr
-from dlrecon.io.frames import FrameSet, frame_name, write_png
+from dlrecon.io.artifacts import PrecomputeArtifact, frame_name
+from dlrecon.io.frames import FrameSet
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.dataset import DatasetSegmenter, class_table
 from dlrecon.semantics.embedding import HistogramEmbedder, MobileNetEmbedder, OnnxEmbedder
@@ -286,11 +286,9 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
     uses_model = "onnx" in (cfg.segmenter, cfg.embedder, depth_kind) or cfg.embedder == "mobilenet"
     workers = auto_workers(cfg.workers, frames.count, 1500.0 if uses_model else 400.0)
 
-    (out / "labels").mkdir(parents=True)
-    depth_dir = None
-    if depth_kind != "none":
-        depth_dir = out / "depth"
-        depth_dir.mkdir()
+    art = PrecomputeArtifact(out)
+    art.make_folders(depth=depth_kind != "none")
+    depth_dir = art.depth_path(0).parent if depth_kind != "none" else None
     dataset_ids = cfg.segmenter == "dataset"
     assoc = Associator(AssociationParams(tau_sim=cfg.tau_sim, iou_weight=cfg.iou_weight, tau_reid=cfg.tau_reid,
                                          group_after=cfg.group_after, motion_group_after=cfg.motion_group_after))
@@ -308,7 +306,7 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
             if lut.max() > np.iinfo(np.uint16).max:
                 raise DlreconError("precompute: more than 65535 objects; raise precompute.graph_merge")
             ids = lut.astype(np.uint16)[res.packed.labels]
-        write_png(out / "labels" / frame_name(i, "png"), ids)
+        art.write_labels(i, ids)
         seen.append(_id_counts(ids))
         _count(table, i, *seen[-1], lambda oid: classes_of.get(oid, "unknown") if dataset_ids else assoc.tracks[oid].cls)
         assoc_s.append(time.perf_counter() - t)
@@ -320,13 +318,12 @@ def run_precompute(ingest: Path, out: Path, cfg: PrecomputeConfig,
         for i, (uniq, counts) in enumerate(seen):
             renamed = lut[uniq]
             if (renamed != uniq).any():  # only frames that hold a renamed id are read and written again
-                path = out / "labels" / frame_name(i, "png")
-                write_png(path, lut[cv2.imread(str(path), cv2.IMREAD_UNCHANGED)])
+                art.write_labels(i, lut[art.labels(i)])
             uniq, where = np.unique(renamed, return_inverse=True)
             _count(table, i, uniq, np.bincount(where, counts).astype(np.int64), lambda oid: assoc.tracks[oid].cls)
     objects = {str(k): table[k] for k in sorted(table)}
-    (out / "objects.json").write_text(json.dumps(objects, indent=1))
-    preview_strip(frames, out / "labels", out / "preview.png")
+    art.write_objects(objects)
+    preview_strip(frames, art, out / art.PREVIEW)
     return {"frames": frames.count, "objects": len(objects), "segmenter": cfg.segmenter, "embedder": cfg.embedder,
             "depth": depth_kind, "workers": workers, "grouped_parts": len(aliases),
             "segment_ms_per_frame": round(1000 * float(np.mean(seg_s)), 1) if seg_s else 0.0,

@@ -7,49 +7,31 @@ CLI writes `RUN/report.html` after the export stage has been renamed into place.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import tempfile
 from pathlib import Path
 from typing import Optional
 
-import cv2
 import numpy as np
 
 from dlrecon import __version__
 from dlrecon.errors import DlreconError
-from dlrecon.export.palette import label_image
-from dlrecon.export.report import HtmlReport, probability_picture
-from dlrecon.io.exr import read_exr_channel
-from dlrecon.io.frames import frame_name
+from dlrecon.export.bundle import GLB_FILES
+from dlrecon.export.report import HtmlReport
+from dlrecon.io.artifacts import (ARTIFACTS, MANIFEST, ExportArtifact, IngestArtifact, MapArtifact,
+                                  PrecomputeArtifact, TrackArtifact, newest_map, run_source)
+from dlrecon.io.pictures import label_image, probability_picture, read_rgb, trajectory_picture
 
 log = logging.getLogger("dlrecon")
 
-STAGE_ORDER = ("ingest", "precompute", "track", "map", "refine", "export")
 MAX_LINKS_PER_FOLDER = 12
-
-
-def _manifest(folder: Path) -> Optional[dict]:
-    try:
-        return json.loads((folder / "manifest.json").read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-
-
-def _read_rgb(path: Path) -> Optional[np.ndarray]:
-    if not path.is_file():
-        return None
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        return None
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else img
 
 
 def _stage_rows(run_dir: Path, export_summary: Optional[dict]) -> list[list]:
     rows = []
-    for name in STAGE_ORDER:
-        m = _manifest(run_dir / name)
+    for name, cls in ARTIFACTS.items():
+        m = cls.in_run(run_dir).manifest()
         if name == "export" and export_summary is not None:
             t = sum(export_summary.get("timings_s", {}).values())
             rows.append([name, "running (this report)", round(t, 3), None, ""])
@@ -60,38 +42,16 @@ def _stage_rows(run_dir: Path, export_summary: Optional[dict]) -> list[list]:
 
 def _trajectory_picture(run_dir: Path) -> Optional[np.ndarray]:
     """Top view (x, z) of the estimated camera path with its keyframes, as an RGB image."""
-    f = run_dir / "track" / "poses.npz"
-    if not f.is_file():
+    track = TrackArtifact.in_run(run_dir)
+    if not track.poses_file.is_file():
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    data = np.load(f)
-    pos = data["poses"][:, :3, 3]
-    fig, ax = plt.subplots(figsize=(5, 4), dpi=100)
-    ax.plot(pos[:, 0], pos[:, 2], "-", color="tab:blue", lw=1.2, label="estimated")
-    if "keyframes" in data.files and len(data["keyframes"]):
-        kf = pos[data["keyframes"]]
-        ax.plot(kf[:, 0], kf[:, 2], ".", color="tab:orange", ms=4, label="keyframes")
-    ax.plot(pos[:1, 0], pos[:1, 2], "o", color="k", ms=5, label="start")
-    ax.set_xlabel("x")
-    ax.set_ylabel("z")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(fontsize=8)
-    ax.set_title("camera path, top view (own frame)", fontsize=9)
-    fig.tight_layout()
-    fig.canvas.draw()
-    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-    plt.close(fig)
-    return img
+    traj = track.trajectory()
+    return trajectory_picture(traj.poses, traj.keyframes, title="camera path (own frame)")
 
 
 def _ground_truth_section(rep: HtmlReport, run_dir: Path) -> bool:
     """ATE and the aligned trajectory against ingest's ground truth (dlrecon.eval); False when there is none."""
-    gt_file, est_file = run_dir / "ingest" / "gt_poses.npz", run_dir / "track" / "poses.npz"
-    if not (gt_file.is_file() and est_file.is_file()):
+    if IngestArtifact.in_run(run_dir).ground_truth() is None or not TrackArtifact.in_run(run_dir).poses_file.is_file():
         return False
     try:
         from dlrecon.eval import evaluate_run, plot_trajectory
@@ -110,7 +70,7 @@ def _ground_truth_section(rep: HtmlReport, run_dir: Path) -> bool:
     with tempfile.TemporaryDirectory() as tmp:
         png = plot_trajectory(aligned, gt_poses, Path(tmp) / "trajectory.png",
                               title=f"ATE {metrics['ate_rmse_m'] * 100:.2f} cm ({metrics['alignment']})")
-        picture = _read_rgb(png)
+        picture = read_rgb(png)
     if picture is not None:
         rep.images([("estimate (aligned) against ground truth", picture)], width=picture.shape[1])
     return True
@@ -122,35 +82,35 @@ def _viewer_section(rep: HtmlReport, run_dir: Path, export_dir: Path, max_points
     from dlrecon.export.viewer import removed_names, viewer_html, viewer_scene
     from dlrecon.io.gaussians import read_gaussians
 
-    map_file = next((f for f in (run_dir / "refine" / "gaussians.npz", run_dir / "map" / "gaussians.npz")
-                     if f.is_file()), None)
-    poses_file = run_dir / "track" / "poses.npz"
-    if map_file is None or not poses_file.is_file() or max_points <= 0:
+    try:
+        map_file = newest_map(run_dir)
+    except DlreconError:
+        return
+    track, mapped = TrackArtifact.in_run(run_dir), MapArtifact.in_run(run_dir)
+    if not track.poses_file.is_file() or max_points <= 0:
         return
     gmap = read_gaussians(map_file)
-    poses = np.load(poses_file)["poses"]
-    removed_file = run_dir / "map" / "removed_gaussians.npz"
-    removed = read_gaussians(removed_file) if removed_file.is_file() else None
-    dyn_file = run_dir / "map" / "dynamic_objects.json"
-    names = removed_names(json.loads(dyn_file.read_text())) if dyn_file.is_file() else {}
+    poses = track.trajectory().poses
+    removed = mapped.removed()
+    names = removed_names(mapped.dynamic_objects())
     try:  # the GLB's frame, as the export stage wrote it
-        m = np.asarray(json.loads((export_dir / "frame.json").read_text())["files"]["mesh/*.glb"]["file_from_world"])
-    except (OSError, KeyError, ValueError):
+        m = np.asarray((ExportArtifact(export_dir).frame() or {})["files"][GLB_FILES]["file_from_world"])
+    except (KeyError, ValueError, TypeError):
         m = ExportFrame.estimate(gmap.means[gmap.opacity >= 0.5], poses).file_from_world("y")
     rep.heading("3D view")
     rep.raw(viewer_html(viewer_scene(gmap, poses, m, removed, names, max_points)))
     if removed is None:
-        rep.paragraph("no removed objects to show (none were removed, or the map stage predates "
-                      "map/removed_gaussians.npz)", note=True)
+        rep.paragraph(f"no removed objects to show (none were removed, or the map stage predates "
+                      f"map/{MapArtifact.REMOVED})", note=True)
 
 
 def _thumb_frames(run_dir: Path, export_dir: Path, count: int) -> list[int]:
-    renders = sorted((export_dir / "renders").glob("color_*.png"))
+    renders = ExportArtifact(export_dir).render_frames()
     if renders:
-        return [int(p.stem.split("_")[1]) for p in renders][:count]
-    f = run_dir / "track" / "poses.npz"
-    if f.is_file():
-        kf = np.load(f)["keyframes"]
+        return renders[:count]
+    track = TrackArtifact.in_run(run_dir)
+    if track.poses_file.is_file():
+        kf = track.trajectory().keyframes
         if len(kf):
             idx = np.unique(np.round(np.linspace(0, len(kf) - 1, min(count, len(kf)))).astype(int))
             return [int(kf[i]) for i in idx]
@@ -158,19 +118,20 @@ def _thumb_frames(run_dir: Path, export_dir: Path, count: int) -> list[int]:
 
 
 def _picture_rows(rep: HtmlReport, run_dir: Path, export_dir: Path, frames: list[int]) -> None:
-    def exr_prob(folder: Path, k: int) -> Optional[np.ndarray]:
-        p = folder / frame_name(k, "exr")
-        return probability_picture(read_exr_channel(p, "P")) if p.is_file() else None
+    ingest, pre = IngestArtifact.in_run(run_dir), PrecomputeArtifact.in_run(run_dir)
+    track, mapped, export = TrackArtifact.in_run(run_dir), MapArtifact.in_run(run_dir), ExportArtifact(export_dir)
+
+    def picture(plane: Optional[np.ndarray]) -> Optional[np.ndarray]:
+        return None if plane is None else probability_picture(plane)
 
     rows = [
-        ("input frames", lambda k: _read_rgb(run_dir / "ingest" / "frames" / frame_name(k, "png"))),
-        ("segment labels (precompute)", lambda k: (lambda l: None if l is None else label_image(l))(
-            _read_rgb(run_dir / "precompute" / "labels" / frame_name(k, "png")))),
-        ("pixel probability P_k (track)", lambda k: exr_prob(run_dir / "track" / "prob", k)),
-        ("fused probability P_post (map)", lambda k: exr_prob(run_dir / "map" / "prob_post", k)),
-        ("map renders", lambda k: _read_rgb(export_dir / "renders" / f"color_{frame_name(k, 'png')}")),
-        ("rendered labels", lambda k: _read_rgb(export_dir / "renders" / f"label_{frame_name(k, 'png')}")),
-        ("rendered depth", lambda k: _read_rgb(export_dir / "renders" / f"depth_{frame_name(k, 'png')}")),
+        ("input frames", lambda k: read_rgb(ingest.frame_path(k))),
+        ("segment labels (precompute)", lambda k: None if pre.labels(k) is None else label_image(pre.labels(k))),
+        ("pixel probability P_k (track)", lambda k: picture(track.prob(k))),
+        ("fused probability P_post (map)", lambda k: picture(mapped.post(k))),
+        ("map renders", lambda k: read_rgb(export.render_path("color", k))),
+        ("rendered labels", lambda k: read_rgb(export.render_path("label", k))),
+        ("rendered depth", lambda k: read_rgb(export.render_path("depth", k))),
     ]
     for title, get in rows:
         items = []
@@ -190,7 +151,7 @@ def _export_links(report_path: Path, export_dir: Path) -> list[tuple[str, str]]:
     if not export_dir.is_dir():
         return links
     for p in sorted(export_dir.iterdir()):
-        if p.name.startswith(".") or p.name in ("manifest.json", report_path.name):
+        if p.name.startswith(".") or p.name in (MANIFEST, report_path.name):
             continue
         rel = os.path.relpath(p, base)
         if p.is_file():
@@ -209,17 +170,12 @@ def write_report(run_dir: Path, path: Path, export_dir: Optional[Path] = None,
                  export_summary: Optional[dict] = None, thumbnails: int = 6, viewer_points: int = 60000) -> Path:
     """Write the report of `run_dir` to `path`; `export_dir` is the export folder it links to (RUN/export)."""
     run_dir, path = Path(run_dir), Path(path)
-    export_dir = Path(export_dir) if export_dir is not None else run_dir / "export"
+    export_dir = Path(export_dir) if export_dir is not None else ExportArtifact.in_run(run_dir).folder
     if export_summary is None:
-        export_summary_m = _manifest(export_dir)
-        summary = (export_summary_m or {}).get("summary", {})
+        summary = (ExportArtifact(export_dir).manifest() or {}).get("summary", {})
     else:
         summary = export_summary
-    source = ""
-    try:
-        source = json.loads((run_dir / "run.json").read_text()).get("source", "")
-    except (OSError, json.JSONDecodeError):
-        pass
+    source = run_source(run_dir)
     rep = HtmlReport(f"dlrecon run {run_dir.resolve().name}")
     rep.paragraph(f"input: {source}   dlrecon {__version__}", note=True)
 
@@ -240,8 +196,7 @@ def write_report(run_dir: Path, path: Path, export_dir: Optional[Path] = None,
         _picture_rows(rep, run_dir, export_dir, frames)
 
     rep.heading("Removed dynamic objects")
-    dyn_file = run_dir / "map" / "dynamic_objects.json"
-    dynamic = json.loads(dyn_file.read_text()) if dyn_file.is_file() else []
+    dynamic = MapArtifact.in_run(run_dir).dynamic_objects()
     if dynamic:
         rep.table(["id", "class", "confirmed at keyframe", "Gaussians removed"],
                   [[d.get("id"), d.get("class"), d.get("confirmed_keyframe"), d.get("gaussians_removed")]
@@ -249,9 +204,8 @@ def write_report(run_dir: Path, path: Path, export_dir: Optional[Path] = None,
     else:
         rep.paragraph("none", note=True)
 
-    objects_file = export_dir / "objects" / "objects.json"
-    if objects_file.is_file():
-        table = json.loads(objects_file.read_text())
+    table = ExportArtifact(export_dir).objects()
+    if table is not None:
         rep.heading(f"Objects in the static map ({len(table)})")
         rep.table(["id", "class", "Gaussians"], [[o["id"], o["class"], o["gaussians"]] for o in table])
 
