@@ -32,15 +32,6 @@ def _coefficients(theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
     return a, b, c
 
 
-def so3_exp(phi: torch.Tensor) -> torch.Tensor:
-    """Rotation vectors [..., 3] (radians) -> rotation matrices [..., 3, 3] (Rodrigues)."""
-    theta = phi.norm(dim=-1)
-    a, b, _ = _coefficients(theta)
-    W = hat(phi)
-    eye = torch.eye(3, dtype=phi.dtype, device=phi.device).expand(W.shape)
-    return eye + a[..., None, None] * W + b[..., None, None] * (W @ W)
-
-
 def so3_log(R: torch.Tensor) -> torch.Tensor:
     """Rotation matrices [..., 3, 3] -> rotation vectors [..., 3], angle in [0, pi]."""
     cos = ((R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1) / 2).clamp(-1.0, 1.0)
