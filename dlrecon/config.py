@@ -204,6 +204,7 @@ class MapConfig:
     far_factor: float = param(1.5, min=1.0)            # a keyframe sees a Gaussian up to this x the depth it observed along that ray
     static_min_opacity: float = param(0.05, min=0.0, max=1.0)  # (paper: 0) the static map's last clean-up drops fainter Gaussians: what views carved nearly transparent (a mover's wake)
     far_quantile: float = param(0.9, min=0.0, max=1.0)  # (paper: 1.0) depths beyond far_factor x this quantile of a keyframe's depths are clamped there (1: off)
+    hidden_margin: float = param(0.3, min=0.0)         # (paper: 0) Gaussians more than this fraction behind the map's own rendered surface at every keyframe (and no pixel's top contributor) go (0: keep them; dlrecon/mapping/cleanup.py:hidden)
     threads: int = param(0, min=0)                     # torch + OpenMP threads; 0 = all cores (OMP_WAIT_POLICY=PASSIVE, dlrecon/__init__.py, keeps idle threads from spinning)
 
 
@@ -451,7 +452,7 @@ PRESETS: dict[str, list[str]] = {
         "track.sigma=1.0", "track.sigma_mad=0", "track.reprojection_cue=false", "track.weight_power=1",
         "track.min_weight_share=0", "track.prob_dilation=0", "track.vote_confidence=0",
         "map.reseed_after_removal=false", "map.static_max_prob=1.0", "map.min_views=0",
-        "map.static_min_opacity=0", "map.far_quantile=1.0",
+        "map.static_min_opacity=0", "map.far_quantile=1.0", "map.hidden_margin=0",
     ],
     "paper-full": [],
     "paper-no-pixel": ["track.use_probability=false", "map.use_pixel_probability=false"],

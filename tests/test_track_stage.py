@@ -98,10 +98,11 @@ def test_monocular_run_gives_every_frame_a_pose_up_to_scale(tmp_path, scene):
 
 
 def test_metric_run_with_depth_prior_and_feedback(tmp_path, scene):
-    def plant_feedback(run):
+    def plant_feedback(run):  # a complete map artifact (track trusts none without its manifest) with P_post only
         (run / "map" / "prob_post").mkdir(parents=True)
         for f in (0, 5, 10):
             write_exr(run / "map" / "prob_post" / frame_name(f, "exr"), {"P": np.zeros((120, 160), np.float32)})
+        (run / "map" / "manifest.json").write_text('{"stage": "map", "status": "complete", "id": "planted"}')
     run, manifest = _run(tmp_path, scene, True, "track.keyframe_max_gap=5", "track.use_feedback=true",
                          feedback=plant_feedback)
     frames, poses, kfs = _check_artifacts(run)
@@ -113,6 +114,7 @@ def test_metric_run_with_depth_prior_and_feedback(tmp_path, scene):
     assert abs(ate(gt, poses, "sim3")["scale"] - 1) < 0.3
     used = set(manifest["summary"]["feedback_frames"])
     assert used and used <= {0, 5, 10} and used <= set(kfs.tolist())
+    assert manifest["optional_inputs"] == {"map": "planted"}  # which map the feedback came from
 
 
 def test_ablation_switch_runs_without_probability(tmp_path, scene):

@@ -5,6 +5,9 @@
   largest depth within `grow_px` pixels, so a depth edge does not cut a surface off). A Gaussian that
   fewer than `min_views` keyframes see was never confirmed by a second view, or lies beyond every
   observed surface: a floater.
+- Hidden (no floaters under a floor): a Gaussian that lies behind the map's own rendered surface at every
+  keyframe it projects into, and is no pixel's most-contributing Gaussian, was seeded from depth that ran too
+  far (monocular BA depth at a grazing floor): no keyframe shows it, a 3D viewer would.
 - Dynamic split (no ghosts): Gaussians whose dynamic probability p_i stays above a threshold (objects
   the map never confirmed as dynamic, or fragments of them) leave the static map for their own file.
 """
@@ -70,3 +73,38 @@ def observed_bounds(keyframes: list[Keyframe], intr: Intrinsics) -> tuple[np.nda
         world = cam @ kf.c2w[:3, :3].T + kf.c2w[:3, 3]
         lo, hi = np.minimum(lo, world.min(0)), np.maximum(hi, world.max(0))
     return lo, hi
+
+
+def hidden(means: Tensor, views, intr: Intrinsics, margin: float, min_alpha: float = 0.5) -> Tensor:
+    """[N] bool: the Gaussians the map itself hides in every keyframe.
+
+    `views`: per keyframe (c2w [4, 4], depth [h, w] = sum d_i a_i T_i, alpha [h, w], top_index [h, w]) of the map
+    rendered there, at the intrinsics `intr`. A centre is in front at a keyframe when it projects into the image, in
+    front of the camera, onto a pixel the map covers (alpha >= min_alpha) and no farther than (1 + margin) x the
+    rendered depth there (depth / alpha); a pixel the map leaves uncovered cannot hide it. A Gaussian that projects
+    into some keyframe, is in front in none and is no pixel's most-contributing Gaussian lies behind the map's
+    surface wherever it is looked at: a floater under a floor or behind a wall, from depth that ran too far."""
+    n = means.shape[0]
+    pts = means.detach().double()
+    projected = torch.zeros(n, dtype=torch.bool)
+    front = torch.zeros(n, dtype=torch.bool)
+    top = torch.zeros(n, dtype=torch.bool)
+    for c2w, depth, alpha, top_index in views:
+        if top_index is not None:  # (the CUDA rasterizer gives none)
+            t = top_index.reshape(-1)
+            top[t[t >= 0]] = True
+        w2c = torch.from_numpy(np.linalg.inv(c2w))
+        p = pts @ w2c[:3, :3].T + w2c[:3, 3]
+        z = p[:, 2]
+        ok = z > 1e-6
+        zs = torch.where(ok, z, torch.ones_like(z))
+        u = torch.floor(intr.fx * p[:, 0] / zs + intr.cx + 0.5)
+        v = torch.floor(intr.fy * p[:, 1] / zs + intr.cy + 0.5)
+        h, w = depth.shape
+        ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        idx = torch.nonzero(ok).squeeze(1)
+        projected[idx] = True
+        a = alpha.double()[v[idx].long(), u[idx].long()]
+        d = depth.double()[v[idx].long(), u[idx].long()] / a.clamp_min(1e-9)
+        front[idx[(a < min_alpha) | (z[idx] <= (1.0 + margin) * d)]] = True
+    return projected & ~front & ~top

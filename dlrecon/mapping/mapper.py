@@ -40,7 +40,7 @@ from dlrecon.gaussians.losses import iso_loss, mapping_loss
 from dlrecon.gaussians.model import ATTRS, PARAMS, GaussianMap
 from dlrecon.probability.object_level import DynamicObjectSet, bayes_fuse, object_probabilities, power_scale
 
-from .cleanup import floaters
+from .cleanup import floaters, hidden
 from .keyframes import Keyframe, MapInputs, camera_for
 from .seeding import covisibility, sample_points, seed_gaussians, seed_mask
 
@@ -259,7 +259,7 @@ class Mapper:
     def clean(self) -> dict[str, int]:
         """Take the high-p_i Gaussians out of the static map (into result.dynamic) and drop the floaters."""
         cfg = self.cfg
-        out = {"dynamic": 0, "floaters": 0}
+        out = {"dynamic": 0, "floaters": 0, "hidden": 0}
         if not len(self.gmap):
             return out
         if cfg.use_pruning and cfg.static_max_prob < 1.0:
@@ -270,7 +270,17 @@ class Mapper:
         if cfg.min_views and len(self.gmap):
             out["floaters"] = self.gmap.remove(floaters(self.gmap.params["means"], self.inputs.keyframes, self.intr,
                                                         cfg.min_views, cfg.far_factor))
+        if cfg.hidden_margin > 0 and len(self.gmap):
+            out["hidden"] = self.gmap.remove(self.hidden(cfg.hidden_margin))
         return out
+
+    def hidden(self, margin: float) -> Tensor:
+        """[N] bool: Gaussians behind the map's own surface at every keyframe (cleanup.hidden)."""
+        views = []
+        for kf in self.inputs.keyframes:
+            r = self.render(kf)
+            views.append((kf.c2w, r.depth, r.alpha, r.top_index))
+        return hidden(self.gmap.params["means"], views, self.intr, margin)
 
     # ----- the whole run
     def run(self, progress: Callable[[Iterable, int, str], Iterable] = lambda it, total, desc: it) -> MapResult:
@@ -300,6 +310,7 @@ class Mapper:
         self.result.stats = {"gaussians": len(self.gmap), "scene_scale": self.scene_scale,
                              "dynamic_split": sum(c["dynamic"] for c in cleaned),
                              "floaters_removed": sum(c["floaters"] for c in cleaned),
+                             "hidden_removed": sum(c.get("hidden", 0) for c in cleaned),
                              "faint_removed": cleaned[-1].get("faint", 0)}
         return self.result
 
