@@ -7,7 +7,10 @@ from scipy.stats import chi2
 
 from dlrecon.flow.dis import DisFlow, forward_backward_confidence, photometric_confidence
 from dlrecon.geometry.epipolar import dense_sampson, fundamental_from_flow, sampson_error
-from dlrecon.probability.pixel import LabelGroups, aggregate_objects, chi2_probability, object_probability
+from dlrecon.probability.pixel import (LabelGroups, aggregate_objects, chi2_probability, dilate_probability,
+                                       flow_sampson_error, keyframe_probability, larger_error, noise_sigma,
+                                       object_probability, rigid_error)
+from dlrecon.tracking.grid import Grid
 
 # A camera moving along x: epipolar lines are the image rows, x2^T F x1 = v1 - v2.
 F_SIDEWAYS = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -57,7 +60,7 @@ def _textured(seed, shape=(120, 160)):
     return cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX)
 
 
-def test_fundamental_from_a_rigid_flow_and_a_planted_mover():
+def _rigid_flow_and_mover():
     H, W = 120, 160
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
     # a bumpy surface (not a plane: a plane leaves F undetermined) seen by a camera moving sideways and forward
@@ -71,6 +74,12 @@ def test_fundamental_from_a_rigid_flow_and_a_planted_mover():
     flow = np.stack([u2 - xs, v2 - ys], -1)
     mover = (ys > 40) & (ys < 80) & (xs > 100) & (xs < 140)
     flow[mover, 1] += 6.0  # moves across the epipolar lines
+    return flow, mover
+
+
+def test_fundamental_from_a_rigid_flow_and_a_planted_mover():
+    flow, mover = _rigid_flow_and_mover()
+    H, W = mover.shape
     F = fundamental_from_flow(flow, np.ones((H, W)), samples=4000, threshold=0.5)
     e = dense_sampson(F, flow)
     assert np.median(e[~mover]) < 0.05
@@ -133,3 +142,82 @@ def test_label_groups_found_once_give_the_same_aggregation():
         assert per_a == per_b and sorted(per_a) == [1, 2, 3, 4, 5]
     with pytest.raises(AssertionError):
         aggregate_objects(np.zeros((24, 31), np.float32), groups)
+
+
+# ----- the tracker's P_k maths as pure functions (issue 24)
+
+def test_zero_error_gives_p_zero_and_labels_take_their_object_value():
+    err = np.zeros((6, 8))
+    conf = np.ones((6, 8))
+    p, per = keyframe_probability(err, conf, 1.5, (16, 12))
+    assert p.shape == (12, 16) and p.dtype == np.float32 and not per
+    np.testing.assert_array_equal(p, 0.0)
+    err[:, 4:] = 3.0                                   # the right half: e = 2 sigma -> P = 1 - exp(-2)
+    labels = np.zeros((12, 16), np.uint16)
+    labels[:, 10:] = 7                                 # an object well inside that half
+    p, per = keyframe_probability(err, conf, 1.5, (16, 12), LabelGroups(labels))
+    assert per[7] == pytest.approx(1 - np.exp(-2.0), rel=1e-6)
+    np.testing.assert_allclose(p[:, 10:], 1 - np.exp(-2.0), rtol=1e-6)
+    np.testing.assert_array_equal(p[:, :6], 0.0)
+
+
+def test_noise_sigma_is_the_mad_standard_deviation_of_normal_errors():
+    rng = np.random.default_rng(0)
+    s = 2.0
+    err = np.abs(rng.normal(0.0, s, (200, 200)))       # |N(0, s)|: median 0.6745 s, so 1.4826 x median = s
+    conf = np.ones_like(err)
+    assert noise_sigma(err, conf, 0.5, 1.0) == pytest.approx(s, rel=0.02)
+    assert noise_sigma(err, conf, 0.5, 2.0) == pytest.approx(2 * s, rel=0.02)
+    assert noise_sigma(err, conf, 10.0, 1.0) == 10.0   # never below the fixed sigma
+    assert noise_sigma(err, conf, 0.5, 0.0) == 0.5     # sigma_mad 0: the fixed sigma only
+    few = np.zeros_like(conf)
+    few[0, :99] = 1.0                                  # under 100 confident pixels: the fixed sigma
+    assert noise_sigma(err, few, 0.5, 1.0) == 0.5
+    conf[err > np.median(err)] = 0.0                   # only confident pixels count: their median is lower
+    assert noise_sigma(err, conf, 0.5, 1.0) < 0.8 * s
+
+
+def test_dilation_grows_one_pixel_into_a_disc_and_the_opening_removes_it():
+    P = np.zeros((41, 41), np.float32)
+    P[20, 20] = 0.8
+    grown = dilate_probability(P, 3)
+    ys, xs = np.nonzero(grown)
+    assert set(np.unique(grown)) == {0.0, np.float32(0.8)}
+    assert np.hypot(ys - 20, xs - 20).max() == pytest.approx(3.0, abs=0.5) and len(ys) > 20
+    np.testing.assert_array_equal(dilate_probability(P, 3, opening=1), 0.0)   # speckle: opened away first
+    block = np.zeros_like(P)
+    block[10:30, 10:30] = 0.5                          # an object wider than the opening survives it (less its corners)
+    opened = dilate_probability(block, 0, opening=2)
+    np.testing.assert_array_equal(opened[:, 14:26], block[:, 14:26])
+    assert 0.97 * block.sum() < opened.sum() < block.sum()
+
+
+def test_rigid_error_takes_the_second_largest_residual_where_two_edges_see_the_pixel():
+    res = np.array([[1.0, 4.0, 2.0], [3.0, 0.0, 0.0], [2.0, 1.0, 0.0]])   # [E = 3, P = 3]
+    use = np.array([[True, True, True], [True, False, False], [True, True, False]])
+    # pixel 0: sorted 1 2 3 -> 2; pixel 1: two usable edges -> 1; pixel 2: one usable edge -> its 2
+    np.testing.assert_allclose(rigid_error(res, use, 2.0, 0.5), np.array([2.0, 1.0, 2.0]) * 2.0 / 0.5)
+    np.testing.assert_allclose(rigid_error(res[:1], use[:1], 1.0, 1.0), res[0])   # one edge: its residual
+    sampson = np.array([[1.0, 5.0]])
+    np.testing.assert_allclose(larger_error(sampson, np.array([[2.0, 1.0]]), 1.5), [[3.0, 5.0]])
+
+
+def test_grid_spread_writes_each_cell_over_its_pixels():
+    g = Grid(10, 7, 3)                                 # 3 x 2 cells; one ragged column and row
+    cells = np.arange(6, dtype=np.float32)
+    dense = g.spread(cells, 7, 10)
+    assert dense.shape == (7, 10) and dense.dtype == np.float32
+    np.testing.assert_allclose(g.pool(dense), cells, rtol=1e-6)
+    assert dense[6, 9] == cells[-1] and dense[0, 3] == cells[1]
+
+
+def test_flow_sampson_error_is_near_zero_on_the_rigid_flow_and_scaled_to_ingest_pixels():
+    flow, mover = _rigid_flow_and_mover()
+    conf = np.ones(mover.shape)
+    e1 = flow_sampson_error(flow, conf, 4000, 0.5, seed=0)
+    e2 = flow_sampson_error(flow, conf, 4000, 0.5, seed=0, scale=2.0)
+    assert e1.shape == mover.shape
+    assert np.median(e1[~mover]) < 0.05 and np.median(e1[mover]) > 2.0
+    np.testing.assert_array_equal(e2, e1 * 2.0)
+    F = fundamental_from_flow(flow, conf, samples=4000, threshold=0.5, seed=0)
+    np.testing.assert_array_equal(e1, dense_sampson(F, flow))

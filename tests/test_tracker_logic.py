@@ -9,6 +9,7 @@ import torch
 from dlrecon.config import TrackConfig
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
+from dlrecon.probability.pixel import dilate_probability, guarded_weight
 from dlrecon.tracking.keyframes import flow_magnitude
 from dlrecon.tracking.tracker import Tracker, TrackInputs
 
@@ -33,14 +34,15 @@ def _tracker(**overrides):
 
 
 def test_dilated_probability_grows_a_mover_by_the_radius():
-    tr = _tracker(prob_dilation=5.0)
     P = np.zeros((H, W), np.float32)
     P[60, 80] = 0.9
-    grown = tr._dilated(P)
+    grown = dilate_probability(P, 5)
     ys, xs = np.nonzero(grown > 0)
     assert grown.max() == pytest.approx(0.9)
     assert np.hypot(ys - 60, xs - 80).max() == pytest.approx(5.0, abs=0.5)
-    np.testing.assert_array_equal(_tracker(prob_dilation=0.0)._dilated(P), P)
+    np.testing.assert_array_equal(dilate_probability(P, 0), P)
+    # the tracker's radius is `prob_dilation` tracking pixels, here the ingest resolution
+    np.testing.assert_array_equal(_tracker(prob_dilation=5.0)._dilated(P), grown)
 
 
 def test_flow_on_dynamic_pixels_does_not_make_a_keyframe():
@@ -90,7 +92,6 @@ def test_non_keyframes_are_linked_to_the_keyframes_before_and_after_them():
 
 
 def test_guarded_weight_keeps_the_stillest_cells_when_p_calls_everything_dynamic():
-    from dlrecon.tracking.tracker import guarded_weight
     prob = np.linspace(0.0, 0.5, 11)                           # a trusted P: weights as (1 - P)^2
     np.testing.assert_allclose(guarded_weight(prob, 2.0, 0.1), (1 - prob) ** 2)
     prob = np.array([0.99, 0.95, 0.97, 0.9, 0.99, 0.98, 0.96, 0.99, 0.97, 0.92])

@@ -8,11 +8,21 @@ Optionally only pixels whose flow is confident vote for p_o: a static object nex
 gains pixels at the walker's occlusion boundary, where the flow (and so the Sampson error) is garbage;
 with enough of them (a floor crossed by three walkers) the first quartile, then the median, become
 occluded pixels and the whole object is called dynamic. The forward-backward check flags exactly those.
+
+The tracker's P_k maths, as functions of their arguments (the tracker only decides when each runs):
+`flow_sampson_error` (flow -> per-pixel error), `noise_sigma` (the chi-square scale of a keyframe's errors),
+`keyframe_probability` (error -> P~ -> P_k at the ingest resolution), `rigid_error` and `larger_error`
+(the reprojection cue folded into the error), `dilate_probability` and `guarded_weight` (P -> BA weight).
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
+
+from dlrecon.geometry.epipolar import dense_sampson, fundamental_from_flow
+
+MAD_TO_STD = 1.4826   # standard deviation / median absolute deviation of a normal distribution
 
 
 def chi2_probability(error: np.ndarray, sigma: float) -> np.ndarray:
@@ -85,3 +95,91 @@ def aggregate_objects(prob: np.ndarray, labels: np.ndarray | LabelGroups | None,
         per_object[int(oid)] = p_o
         flat_p[members] = p_o
     return flat_p.reshape(prob.shape), per_object
+
+
+def flow_sampson_error(flow: np.ndarray, confidence: np.ndarray, samples: int, threshold: float, seed: int,
+                  scale: float = 1.0) -> np.ndarray:
+    """Per-pixel Sampson error [h, w] of flow [h, w, 2] under its robust fundamental matrix (fit to the
+    pixels of confidence [h, w] with `samples` correspondences and inlier distance `threshold`, flow pixels),
+    times `scale` (flow -> ingest pixels, where sigma is defined); zeros where no F is found."""
+    F = fundamental_from_flow(flow, confidence, samples, threshold, seed=seed)
+    return np.zeros(flow.shape[:2]) if F is None else dense_sampson(F, flow) * scale
+
+
+def noise_sigma(error: np.ndarray, confidence: np.ndarray, sigma: float, sigma_mad: float,
+                min_pixels: int = 100) -> float:
+    """The chi-square scale of one keyframe's errors [h, w] (pixels): `sigma`, or `sigma_mad` x the robust
+    standard deviation of the errors over confidently matched pixels (confidence [h, w] > 0.5), read as
+    `MAD_TO_STD` x their median, where that is larger. F is fit to the dominant motion, so the median pixel
+    is static: its error is the flow's noise, which on real frames is several times a render's, and a fixed
+    sigma tuned on renders called noise motion (a segment over most of a real frame got p_o near 1 and all
+    of its BA weight went, starving the BA). `sigma` alone with `sigma_mad` <= 0 or under `min_pixels`
+    confident pixels."""
+    if sigma_mad <= 0:
+        return sigma
+    ok = confidence > 0.5
+    if ok.sum() < min_pixels:
+        return sigma
+    return max(sigma, sigma_mad * MAD_TO_STD * float(np.median(error[ok])))
+
+
+def keyframe_probability(error: np.ndarray, confidence: np.ndarray, sigma: float, size: tuple[int, int],
+                         labels: LabelGroups | np.ndarray | None = None,
+                         vote_confidence: float = 0.5) -> tuple[np.ndarray, dict[int, float]]:
+    """P_k at the ingest resolution size = (W, H) from a per-pixel error [h, w] (ingest pixels) and the flow
+    confidence [h, w]: P~ = `chi2_probability`(error, sigma), resized bilinearly to W x H, then aggregated
+    per object of `labels` [H, W] (`aggregate_objects`; with `vote_confidence` > 0 only pixels whose resized
+    confidence exceeds it vote). Returns (P_k float32 [H, W], {object id: p_o})."""
+    p_tilde = chi2_probability(error, sigma)
+    p_full = cv2.resize(p_tilde, size, interpolation=cv2.INTER_LINEAR)
+    conf_full = None
+    if labels is not None and vote_confidence > 0:
+        conf_full = cv2.resize(confidence.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+    return aggregate_objects(np.clip(p_full, 0.0, 1.0), labels, conf_full, vote_confidence)
+
+
+def rigid_error(residuals: np.ndarray, use: np.ndarray, scale: float, reprojection_sigma: float) -> np.ndarray:
+    """How rigidly inconsistent each grid pixel is, in units of `reprojection_sigma`, from its flow's residuals
+    against the rigid prediction over E edges (residuals [E, P] in flow pixels, use [E, P] bool, as from
+    `dlrecon.tracking.ba.rigid_residual`; `scale`: flow -> ingest pixels, where the sigma is defined) -> [P].
+
+    A pixel is inconsistent when at least two of its edges say so: the second-largest residual, the largest
+    where only one edge is usable. One occluded or long-baseline edge with bad flow alone called static
+    floors dynamic, and with (1 - P) that fed back into scale drift."""
+    srt = np.sort(residuals, 0)
+    worst = np.where(use.sum(0) >= 2, srt[-2], srt[-1]) if len(srt) >= 2 else srt[-1]
+    return worst * scale / reprojection_sigma
+
+
+def larger_error(error: np.ndarray, rigid: np.ndarray, sigma: float) -> np.ndarray:
+    """The larger of a Sampson error [h, w] (pixels) and a rigid error [h, w] in units of its own sigma
+    (`rigid_error` spread over the pixels), back in pixels of scale `sigma` for the chi-square CDF."""
+    return np.maximum(error, rigid * sigma)
+
+
+def dilate_probability(prob: np.ndarray, dilation: int, opening: int = 0) -> np.ndarray:
+    """P [H, W] grown by a max filter of radius `dilation` pixels (an ellipse), float32, for the BA weight:
+    flow is smooth across a moving object's outline, so the still pixels next to a walker carry part of its
+    motion. First, with `opening` > 0, a grey opening of that radius: P speckle narrower than the kernel
+    (per-pixel Sampson noise of real flow, with no labels to aggregate it) is not an object's outline and
+    must not be grown into a blanket (kitti_seq2 without labels: 40.2 cm weighted, 17.7 unweighted)."""
+    prob = prob.astype(np.float32)
+    if opening > 0:
+        prob = cv2.morphologyEx(prob, cv2.MORPH_OPEN,
+                                cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * opening + 1, 2 * opening + 1)))
+    if dilation <= 0:
+        return prob
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilation + 1, 2 * dilation + 1))
+    return cv2.dilate(prob, kernel)
+
+
+def guarded_weight(prob: np.ndarray, power: float, min_share: float) -> np.ndarray:
+    """BA weight (1 - P)^power of a keyframe's grid cells, prob [G] in [0, 1]. When that leaves less than
+    `min_share` of the cells' total weight (P calls nearly all of the view dynamic: a bad start or a crowd
+    filling the view), the `min_share` of cells with the lowest P keep full weight: the still part of the
+    world is never assumed to be smaller than that, and a keyframe with no weight lets the scale collapse."""
+    w = (1.0 - prob) ** power
+    if min_share <= 0 or w.mean() >= min_share:
+        return w
+    keep = prob <= np.quantile(prob, min_share)
+    return np.where(keep, 1.0, w)

@@ -42,6 +42,13 @@ class Grid:
         total = self.pool(np.where(valid, field, 0.0))
         return np.where(frac > 0, total / np.maximum(frac, 1e-12), 0.0), frac
 
+    def spread(self, values: np.ndarray, height: int, width: int) -> np.ndarray:
+        """Back from the grid to pixels: values [P] written over each cell's
+        factor x factor pixels, the ragged border repeating the last cells -> [height, width] (values' dtype)."""
+        f = self.factor
+        dense = np.repeat(np.repeat(np.asarray(values).reshape(self.gh, self.gw), f, 0), f, 1)
+        return np.pad(dense, ((0, height - dense.shape[0]), (0, width - dense.shape[1])), mode="edge")
+
     def targets(self, flow: np.ndarray) -> np.ndarray:
         """Where each cell centre lands under flow [H, W, 2] (mean flow of the cell), [P, 2] pixels."""
         return self.coords + self.pool(flow)

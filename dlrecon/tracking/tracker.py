@@ -26,10 +26,14 @@ and without given intrinsics the focal length is estimated from the first frames
 Threads: DIS flows run on `flow_threads` workers (OpenCV releases the GIL). Once a frame is a keyframe,
 the flows from it to the next frames start at once, and when those say which frame will likely be the
 next keyframe, that frame's edge and pending flows start too, all while the keyframe's BA runs on the main
-thread; the main loop takes what it needs from them and decides everything itself, so the result is the
-same with any number of workers. The workers' queue runs by priority: a keyframe's fundamental matrix
-first, then the flows the main loop needs now, then the read-ahead. The global BA uses every core
-(`global_threads`).
+thread (`dlrecon.tracking.readahead`); the main loop takes what it needs from them and decides everything
+itself, so the result is the same with any number of workers. The workers' queue runs by priority: a
+keyframe's fundamental matrix first, then the flows the main loop needs now, then the read-ahead. The
+global BA uses every core (`global_threads`).
+
+The P_k maths (Sampson error, noise sigma, chi-square, object aggregation, the reprojection cue, the BA
+weight's dilation and guard) are pure functions in `dlrecon.probability.pixel`; the tracker says when each
+runs and on what.
 
 Poses inside are world-to-camera (the BA's convention); the result is camera-to-world, world = the
 first keyframe's camera, in metres when the depth prior was used, else with |t| of the second keyframe = 1.
@@ -38,8 +42,6 @@ first keyframe's camera, in metres when the depth prior was used, else with |t| 
 from __future__ import annotations
 
 import os
-import threading
-from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
 
@@ -53,19 +55,17 @@ from dlrecon.flow.dis import DisFlow, FlowPool, forward_backward_confidence, pho
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.geometry.focal import focal_from_fundamentals
-from dlrecon.geometry.epipolar import (dense_sampson, fundamental_from_flow, relative_pose_from_flow,
-                                       triangulate_inverse_depth)
+from dlrecon.geometry.epipolar import fundamental_from_flow, relative_pose_from_flow, triangulate_inverse_depth
 from dlrecon.io.frames import working_size
-from dlrecon.probability.pixel import LabelGroups, aggregate_objects, chi2_probability
+from dlrecon.probability.pixel import (LabelGroups, dilate_probability, guarded_weight, keyframe_probability,
+                                       flow_sampson_error, larger_error, noise_sigma, rigid_error)
 from dlrecon.tracking.ba import (Camera, DepthPrior, MotionProblem, ScaleGauge, bundle_adjust, motion_only,
                                  rigid_residual)
 from dlrecon.tracking.filler import interpolated_world_to_cam
 from dlrecon.tracking.graph import Edge, KeyframeGraph, proximity_pairs
 from dlrecon.tracking.grid import Grid
 from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flow_magnitude
-
-FLOW_AHEAD = 4           # frames whose flow to a new keyframe is started while its BA runs
-URGENT, NEEDED, READ_AHEAD = 0, 1, 2   # worker queue priorities: what the main thread waits for next first
+from dlrecon.tracking.readahead import URGENT, ReadAhead
 FOCAL_F_THRESHOLD = 0.5  # MAGSAC inlier distance (tracking pixels) of the focal estimate's F: 1.0 left 365 px for 440 on a 40 deg scene, 0.5 436
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
 
@@ -128,18 +128,6 @@ def tracking_size(width: int, height: int, cfg: TrackConfig) -> tuple[int, int]:
     return max(1, round(width * scale)), max(1, round(height * scale))
 
 
-def guarded_weight(prob: np.ndarray, power: float, min_share: float) -> np.ndarray:
-    """BA weight (1 - P)^power of a keyframe's grid cells, prob [G] in [0, 1]. When that leaves less than
-    `min_share` of the cells' total weight (P calls nearly all of the view dynamic: a bad start or a crowd
-    filling the view), the `min_share` of cells with the lowest P keep full weight: the still part of the
-    world is never assumed to be smaller than that, and a keyframe with no weight lets the scale collapse."""
-    w = (1.0 - prob) ** power
-    if min_share <= 0 or w.mean() >= min_share:
-        return w
-    keep = prob <= np.quantile(prob, min_share)
-    return np.where(keep, 1.0, w)
-
-
 class Tracker:
     def __init__(self, cfg: TrackConfig, inputs: TrackInputs,
                  progress: Callable[[Iterable, int, str], Iterable] = _identity):
@@ -160,28 +148,22 @@ class Tracker:
         self.camera = Camera(ti.fx, ti.fy, ti.cx, ti.cy)
         self.grid = Grid(self.tw, self.th, cfg.grid_factor)
         self.rays = self.camera.rays(torch.from_numpy(self.grid.coords))
-        self.pool = FlowPool(1)
-        self._grays: dict[int, np.ndarray] = {}      # grey images of the frames the flow workers read ahead
-        self._ahead: dict[int, Future] = {}           # frame -> (flow, confidence) from the last keyframe, started early
         self._groups: dict[int, LabelGroups | None] = {}   # frame -> its label groups (newest keyframes)
-        self._older: list[tuple[int, Future, Future]] = []   # a new keyframe's flows to and from older keyframes
-        self._lock = threading.Lock()                 # guards the read-ahead's guesses below
-        self._generation = 0                          # bumped by each new keyframe: older read-ahead guesses are void
-        self._decided: dict[int, bool] = {}           # frame -> the read-ahead's guess "keyframe"
-        self._guessed: dict[int, dict] = {}           # frame -> the keyframe flows started for it on that guess
-        self._flows_ahead: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # read-ahead (flow, confidence) in so far
-        self._ahead_key: Optional[tuple] = None       # (ordinal, frame, grey image) of the keyframe read ahead from
+        self._older: list = []                        # a new keyframe's flows to and from older keyframes
         self.selector = KeyframeSelector(cfg.keyframe_flow, cfg.keyframe_max_gap, cfg.keyframe_min_confident)
         self.graph = KeyframeGraph()
         self.kf_frames: list[int] = []
         self.kf_gray: list[np.ndarray] = []
+        # the flows started before the main loop asks for them (the pool with workers is set by `run`)
+        self.reads = ReadAhead(cfg, inputs.count, self._gray, self.kf_gray, self.selector, self._guess_share,
+                               FlowPool(1))
         self.poses: list[torch.Tensor] = []        # world-to-camera [4, 4] per keyframe
         self.disps: list[torch.Tensor] = []        # inverse depth [P] per keyframe
         self.prob_grid: dict[int, np.ndarray] = {}  # keyframe ordinal -> BA probability on the grid [P]
         self.priors: list[Optional[tuple[np.ndarray, np.ndarray]]] = []  # (1/D~ [P], mask [P]) per keyframe
         self.links: dict[int, list[tuple[int, np.ndarray, np.ndarray]]] = {}  # frame -> [(keyframe, targets, conf)]
         self.pending: list[tuple[int, np.ndarray]] = []  # (frame, grey image) since the last keyframe
-        self.sigmas: dict[int, float] = {}            # keyframe ordinal -> chi-square scale of its errors (`_noise_sigma`)
+        self.sigmas: dict[int, float] = {}            # keyframe ordinal -> chi-square scale of its errors (`noise_sigma`)
         self.sampson: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # keyframe ordinal -> (Sampson error, confidence) [th, tw]
         self.result_prob: dict[int, np.ndarray] = {}
         self.result_objects: dict[int, dict[int, float]] = {}
@@ -256,8 +238,13 @@ class Tracker:
                 for k in range(len(self.kf_frames))}
 
     # ----- the sequential pass
+    @property
+    def pool(self) -> FlowPool:
+        """The flow workers (`flow_threads` during `run`)."""
+        return self.reads.pool
+
     def run(self) -> TrackResult:
-        self.pool = FlowPool(self.cfg.flow_threads or min(4, os.cpu_count() or 1))
+        self.reads.pool = FlowPool(self.cfg.flow_threads or min(4, os.cpu_count() or 1))
         try:
             return self._run()
         finally:
@@ -265,16 +252,13 @@ class Tracker:
 
     def _run(self) -> TrackResult:
         for t in self.progress(range(self.inputs.count), self.inputs.count, "track"):
-            gray = self._gray_cached(t)
-            for old in [f for f in list(self._grays) if f <= t]:   # workers may add frames meanwhile
-                self._grays.pop(old, None)
+            gray = self.reads.take(t)
             if t == 0:
-                self._prefetch(t, gray, 0)
+                self.reads.start(t, gray, 0)
                 self._add_keyframe(t, gray, None)
                 continue
             last = len(self.kf_frames) - 1
-            ahead = self._ahead.pop(t, None)
-            f, conf = ahead.result() if ahead is not None else self._frame_flow(self.kf_gray[last], t)
+            f, conf = self.reads.flow_from_keyframe(t, self.kf_gray[last])
             self.links[t] = [(last, self.grid.targets(f), self.grid.pool(conf))]
             if self.selector.is_keyframe(t, self.kf_frames[last], flow_magnitude(f, conf * self._static_share(last)),
                                          confident_fraction(conf)):
@@ -287,104 +271,14 @@ class Tracker:
         poses, fallbacks = self._fill()
         return self._result(poses, fallbacks)
 
-    def _gray_cached(self, frame: int) -> np.ndarray:
-        """`_gray(frame)`, kept until the main loop has passed the frame (the flow workers read ahead)."""
-        gray = self._grays.get(frame)
-        if gray is None:
-            gray = self._grays[frame] = self._gray(frame)
-        return gray
-
-    def _frame_flow(self, ref: np.ndarray, frame: int) -> tuple[np.ndarray, np.ndarray]:
-        """Flow (`flow_preset`) from a keyframe's grey image to `frame` and its one-way confidence."""
-        gray = self._gray_cached(frame)
-        f = self.pool.flow(self.cfg.flow_preset, ref, gray)
-        return f, photometric_confidence(ref, gray, f, self.cfg.photo_tau)
-
-    def _prefetch(self, frame: int, gray: np.ndarray, k: int) -> None:
-        """Once `frame` is keyframe k (ordinal), the flows from it to the
-        next `FLOW_AHEAD` frames start on the workers, and so do, once those flows say which frame will
-        likely be the next keyframe, that frame's keyframe flows (`_guess_next`). Whatever the main loop
-        does not use is dropped: the flows are the same either way, only their timing changes."""
-        with self._lock:
-            self._generation += 1
-            for fut in self._ahead.values():
-                fut.cancel()
-            for job in self._guessed.values():
-                for fut in job["futures"]:
-                    fut.cancel()
-            self._guessed, self._decided, self._ahead, self._flows_ahead = {}, {}, {}, {}
-            self._ahead_key = None
-            if self.pool.executor is None:   # no workers: nothing would run ahead, every flow is made when needed
-                return
-            self._ahead_key = (k, frame, gray)
-            last = min(self.inputs.count, frame + 1 + min(FLOW_AHEAD, self.cfg.keyframe_max_gap))
-            self._ahead = {t: self.pool.submit(self._ahead_task, self._generation, k, frame, gray, t, priority=READ_AHEAD)
-                           for t in range(frame + 1, last)}
-
-    def _ahead_task(self, generation: int, k: int, frame: int, gray: np.ndarray, t: int):
-        """A read-ahead flow from keyframe k (at `frame`) to frame t, then the guess whether t comes next
-        (once k has its first P_k: without it a walker's flow would make most guesses wrong)."""
-        f, conf = self._frame_flow(gray, t)
-        with self._lock:
-            if generation == self._generation:
-                self._flows_ahead[t] = (f, conf)
-                self._guess(k, frame, gray)
-        return f, conf
-
-    def _guess(self, k: int, frame: int, gray: np.ndarray) -> None:
-        """(under the lock) Guess "keyframe or not" for every read-ahead flow that is in, with the P_k of
-        keyframe k (at `frame`) as it is now, then start the next keyframe's flows on the first yes."""
-        if self.cfg.use_probability and frame not in self.result_prob:
-            return   # `_set_sampson` calls again once P_k is there
-        share = self._share_of(frame)
-        for t, (f, conf) in self._flows_ahead.items():
-            if t not in self._decided:
-                self._decided[t] = self.selector.is_keyframe(t, frame, flow_magnitude(f, conf * share),
-                                                             confident_fraction(conf))
-        self._guess_next(k, frame, gray)
-
-    def _guess_next(self, k: int, frame: int, gray: np.ndarray) -> None:
-        """(under the lock) The first read-ahead frame whose guess says keyframe, after frames that all
-        said no, gets its keyframe flows started (those `_keyframe_flows` would start)."""
-        for t in range(frame + 1, frame + 1 + FLOW_AHEAD):
-            if t not in self._decided:
-                return
-            if self._decided[t]:
-                if t not in self._guessed:
-                    self._guessed[t] = self._start_keyframe_flows(k, gray, self._gray_cached(t),
-                                                                  [(u, self._gray_cached(u)) for u in range(frame + 1, t)],
-                                                                  READ_AHEAD)
-                return
-
-    def _start_keyframe_flows(self, last: int, ref: np.ndarray, gray: np.ndarray, pending: list,
-                              priority: int = NEEDED) -> dict:
-        """Submit the flows a new keyframe (grey image `gray`) needs when keyframe `last` (grey `ref`) was
-        the last one and `pending` [(frame, grey)] came between."""
-        edge = self.cfg.edge_flow_preset
-
-        def submit(preset, a, b):
-            return self.pool.submit_flow(preset, a, b, priority=priority)
-        job = {"fwd": submit(edge, ref, gray) if edge != self.cfg.flow_preset else None, "bwd": submit(edge, gray, ref)}
-        older = [m for m in range(last - 1, last - self.cfg.graph_previous, -1) if m >= 0]
-        job["older"] = [(m, submit(edge, self.kf_gray[m], gray), submit(edge, gray, self.kf_gray[m])) for m in older]
-        job["pending"] = [(t, submit(self.cfg.flow_preset, gray, g), g) for t, g in pending]
-        job["futures"] = [f for f in (job["fwd"], job["bwd"]) if f is not None] + \
-            [f for _, a, b in job["older"] for f in (a, b)] + [f for _, f, _ in job["pending"]]
-        return job
-
     def _keyframe_flows(self, last: int, frame: int, gray: np.ndarray, f: np.ndarray):
         """Every flow a new keyframe needs, computed together on the workers (or already started by the
         read-ahead's guess): to and from the last keyframe at `edge_flow_preset` (with forward-backward
         confidences), both ways to the `graph_previous` - 1 keyframes before that, and from the new keyframe
         to each frame since the last one (those frames are filled in from both keyframes around them)."""
         tau = self.cfg.fb_tau
-        with self._lock:
-            job = self._guessed.pop(frame, None)
-            if job is not None and [t for t, _, _ in job["pending"]] != [t for t, _ in self.pending]:
-                job = None
-        if job is None:
-            job = self._start_keyframe_flows(last, self.kf_gray[last], gray, self.pending)
-        fwd, bwd, self._older, pending = job["fwd"], job["bwd"], job["older"], job["pending"]
+        job = self.reads.keyframe_flows(last, frame, gray, self.pending)
+        fwd, bwd, self._older, pending = job.fwd, job.bwd, job.older, job.pending
         nxt = len(self.kf_frames)
         for t, fut, g in pending:  # the frames since the last keyframe are filled in from both keyframes around them
             fp = fut.result()
@@ -412,6 +306,13 @@ class Tracker:
             return 1.0
         return 1.0 - cv2.resize(prob, (self.tw, self.th), interpolation=cv2.INTER_AREA)
 
+    def _guess_share(self, frame: int) -> np.ndarray | float | None:
+        """`_share_of` for the read-ahead's guesses; None while the keyframe at `frame` awaits its P_k
+        (without it a walker's flow would make most guesses wrong)."""
+        if self.cfg.use_probability and frame not in self.result_prob:
+            return None
+        return self._share_of(frame)
+
     def _add_link(self, a: int, b: int, f: np.ndarray, back: np.ndarray, kind: str) -> float:
         """Edges (a, b) and (b, a) from the flows a -> b and b -> a; returns the mean confidence."""
         tau = self.cfg.fb_tau
@@ -427,41 +328,21 @@ class Tracker:
 
     def _sampson_error(self, frame: int, flow: np.ndarray, conf: np.ndarray) -> np.ndarray:
         """Per-pixel Sampson error [th, tw] (ingest pixels) of a flow under its robust fundamental matrix."""
-        F = fundamental_from_flow(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, seed=frame)
-        # Sampson error in ingest pixels, where sigma is defined
-        return np.zeros(flow.shape[:2]) if F is None else dense_sampson(F, flow) * (self.W / self.tw)
+        return flow_sampson_error(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, frame,
+                             self.W / self.tw)
 
     def _set_sampson(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
         self.sampson[k] = (err, conf)
-        self.sigmas[k] = self._noise_sigma(err, conf)
+        self.sigmas[k] = noise_sigma(err, conf, self.cfg.sigma, self.cfg.sigma_mad)
         self._set_probability(k, err, conf)
-        with self._lock:   # the read-ahead's guesses waited for this P_k
-            if self._ahead_key is not None and self._ahead_key[0] == k:
-                self._guess(*self._ahead_key)
-
-    def _noise_sigma(self, err: np.ndarray, conf: np.ndarray) -> float:
-        """The chi-square scale of keyframe k's errors: `sigma`, or `sigma_mad` x the robust standard deviation of
-        its Sampson errors over confidently matched pixels (1.4826 x their median) where that is larger. F is fit
-        to the dominant motion, so the median pixel is static: its error is the flow's noise, which on real
-        frames is several times a render's, and a fixed sigma tuned on renders called noise motion (a segment
-        over most of a real frame got p_o near 1 and all of its BA weight went, starving the BA)."""
-        if self.cfg.sigma_mad <= 0:
-            return self.cfg.sigma
-        ok = conf > 0.5
-        if ok.sum() < 100:
-            return self.cfg.sigma
-        return max(self.cfg.sigma, self.cfg.sigma_mad * 1.4826 * float(np.median(err[ok])))
+        self.reads.probability_ready(k)   # the read-ahead's guesses waited for this P_k
 
     def _set_probability(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
-        """P_k from a per-pixel error [th, tw] (ingest pixels) and the flow confidence [th, tw]."""
+        """P_k from a per-pixel error [th, tw] (ingest pixels) and the flow confidence [th, tw]; the BA's P on
+        the grid from it, or from the map's P_post with `use_feedback`."""
         frame = self.kf_frames[k]
-        p_tilde = chi2_probability(err, self.sigmas.get(k, self.cfg.sigma))
-        p_full = cv2.resize(p_tilde, (self.W, self.H), interpolation=cv2.INTER_LINEAR)
-        labels = self._labels_of(frame)
-        conf_full = None
-        if labels is not None and self.cfg.vote_confidence > 0:
-            conf_full = cv2.resize(conf.astype(np.float32), (self.W, self.H), interpolation=cv2.INTER_LINEAR)
-        p_k, per_object = aggregate_objects(np.clip(p_full, 0.0, 1.0), labels, conf_full, self.cfg.vote_confidence)
+        p_k, per_object = keyframe_probability(err, conf, self.sigmas.get(k, self.cfg.sigma), (self.W, self.H),
+                                               self._labels_of(frame), self.cfg.vote_confidence)
         self.result_prob[frame] = p_k
         self.result_objects[frame] = per_object
         used = p_k
@@ -495,36 +376,17 @@ class Tracker:
         err_e, use = rigid_residual(torch.stack(self.poses), torch.stack(self.disps), self.rays, self.camera, k, others,
                                     torch.from_numpy(np.stack([e.target for e in edges])),
                                     torch.from_numpy(np.stack([e.confidence for e in edges])))
-        scale = self.W / self.tw   # tracking -> ingest pixels, where the sigmas are defined
-        # a pixel is rigidly inconsistent when at least two of its edges say so (the second-largest residual;
-        # the largest where only one edge is usable): one occluded or long-baseline edge with bad flow alone
-        # called static floors dynamic, and with (1 - P) that fed back into scale drift
-        srt = np.sort(err_e.numpy(), 0)
-        worst = np.where(use.numpy().sum(0) >= 2, srt[-2], srt[-1]) if len(srt) >= 2 else srt[-1]
-        sig = worst * scale / self.cfg.reprojection_sigma      # [P] in units of its own sigma
-        f = self.grid.factor
-        cells = sig.reshape(self.grid.gh, self.grid.gw).astype(np.float32)
-        dense = np.repeat(np.repeat(cells, f, 0), f, 1)
-        dense = np.pad(dense, ((0, self.th - dense.shape[0]), (0, self.tw - dense.shape[1])), mode="edge")
+        # [P] in units of its own sigma (the Sampson errors' ingest pixels: tracking -> ingest)
+        sig = rigid_error(err_e.numpy(), use.numpy(), self.W / self.tw, self.cfg.reprojection_sigma)
+        dense = self.grid.spread(sig.astype(np.float32), self.th, self.tw)
         err, conf = self.sampson[k]
-        # the larger of the two errors, each over its own scale, back in units of sigma for the chi-square CDF
-        self._set_probability(k, np.maximum(err, dense * self.cfg.sigma), conf)
+        self._set_probability(k, larger_error(err, dense, self.cfg.sigma), conf)
 
     def _dilated(self, prob: np.ndarray) -> np.ndarray:
-        """P [H, W] grown by `prob_dilation` tracking pixels (a max filter) for the BA weight: flow is smooth
-        across a moving object's outline, so the still pixels next to a walker carry part of its motion."""
-        prob = prob.astype(np.float32)
-        ro = int(round(self.cfg.prob_opening * self.W / self.tw))
-        if ro > 0:
-            # first a grey opening: P speckle narrower than the kernel (per-pixel Sampson noise of real flow, with
-            # no labels to aggregate it) is not an object's outline and must not be grown into a blanket
-            # (kitti_seq2 without labels: 40.2 cm weighted, 17.7 unweighted)
-            prob = cv2.morphologyEx(prob, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ro + 1, 2 * ro + 1)))
-        r = int(round(self.cfg.prob_dilation * self.W / self.tw))
-        if r <= 0:
-            return prob
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        return cv2.dilate(prob, kernel)
+        """P [H, W] after `prob_opening`, grown by `prob_dilation` (both radii in tracking pixels) for the BA
+        weight (`dilate_probability`)."""
+        return dilate_probability(prob, int(round(self.cfg.prob_dilation * self.W / self.tw)),
+                                  int(round(self.cfg.prob_opening * self.W / self.tw)))
 
     def _pool_full(self, field_full: np.ndarray) -> np.ndarray:
         """An ingest-resolution map [H, W] pooled onto the BA grid [P]."""
@@ -556,7 +418,7 @@ class Tracker:
         # k's fundamental matrix runs on a worker while k's pose is fitted (which reads only older keyframes' P),
         # queued before the next frames' flows to k, which then run during k's BA
         sampson = self.pool.submit(self._sampson_error, frame, back, conf_b, priority=URGENT)
-        self._prefetch(frame, gray, k)
+        self.reads.start(frame, gray, k)
         if k == 1:
             self._probability(0, f, conf)
         self._initialise(k, prior)
