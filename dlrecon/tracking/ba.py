@@ -297,6 +297,113 @@ def _linearize(kept, disps, rays, ii, cam, targets, weights, width, layout: "Sch
     return T_ji, H, v, C, g, Y.permute(0, 2, 1, 3).reshape(K, P, S * 6)
 
 
+def pose_system(T_ji: torch.Tensor, Hjj: torch.Tensor, vj: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor,
+                K: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pose block B [K, K, 6, 6] and gradient v [K, 6] of the normal equations from the per-edge target
+    blocks H_jj [E, 6, 6] and v_j [E, 6] (`_linearize`): with J_i = -J_j Ad(T_ji),
+    H_ii = Ad^T H_jj Ad, H_ij = -Ad^T H_jj, v_i = -Ad^T v_j, summed into the blocks of each edge's keyframes."""
+    Ad = se3.adjoint(T_ji).to(dtype)                                                       # [E, 6, 6]
+    AdT = Ad.transpose(1, 2)
+    Hij = -AdT @ Hjj
+    B = torch.zeros(K * K, 6, 6, dtype=dtype)
+    B.index_add_(0, ii * K + ii, -Hij @ Ad)
+    B.index_add_(0, ii * K + jj, Hij)
+    B.index_add_(0, jj * K + ii, Hij.transpose(1, 2))
+    B.index_add_(0, jj * K + jj, Hjj)
+    v = torch.zeros(K, 6, dtype=dtype)
+    v.index_add_(0, ii, (-AdT @ vj[..., None])[..., 0])
+    v.index_add_(0, jj, vj)
+    return B.view(K, K, 6, 6), v
+
+
+def add_depth_prior(C: torch.Tensor, g: torch.Tensor, disps: torch.Tensor,
+                    prior: DepthPrior) -> tuple[torch.Tensor, torch.Tensor]:
+    """The depth block C [K, P] and gradient g [K, P] with the prior lambda_D m (d - 1/D~)^2 added."""
+    return C + prior.weight * prior.mask, g + prior.weight * prior.mask * (prior.inv_depth - disps)
+
+
+def add_gauge(B: torch.Tensor, v: torch.Tensor, poses: torch.Tensor, gauge: ScaleGauge) -> None:
+    """The scale gauge's stiff prior on |t| of one keyframe added to B [K, K, 6, 6] and v [K, 6] (in place):
+    d|t| / d xi = [t^T / |t|, 0]."""
+    t = poses[gauge.index, :3, 3]
+    Jg = torch.cat([t / t.norm(), torch.zeros(3, dtype=t.dtype)])
+    B[gauge.index, gauge.index] += gauge.weight * torch.outer(Jg, Jg)
+    v[gauge.index] += gauge.weight * Jg * (gauge.norm - t.norm())
+
+
+def schur_solve(B: torch.Tensor, v: torch.Tensor, C: torch.Tensor, g: torch.Tensor, Yp: torch.Tensor,
+                layout: Schur, free: torch.Tensor, lam: float,
+                work_dtype: torch.dtype) -> Optional[tuple[torch.Tensor, torch.Tensor]]:
+    """The damped normal equations [[B, E], [E^T, C]] [xi; delta] = [v; g] solved by the Schur complement.
+
+    B [K, K, 6, 6] and v [K, 6] (pose dtype), the diagonal depth block C [K, P] and g [K, P] and the coupling
+    E in slots, Yp [K, P, 6S] (work dtype; `_linearize`); only the poses `free` [F] move. Levenberg damping:
+    each diagonal times (1 + lam), plus 1e-9. Reduced system (B - E C^-1 E^T) xi = v - E C^-1 g, solved by
+    Cholesky, then back-substitution delta = C^-1 (g - E^T xi). Returns (xi [K + 1, 6], the last row the
+    empty slots' zero, delta [K, P]) or None when the reduced system is not positive definite or its solution
+    not finite."""
+    K, S = layout.slot_pose.shape
+    nfree = len(free)
+    dtype = B.dtype
+    Bd = B.clone()
+    diag = torch.diagonal(torch.diagonal(Bd, dim1=0, dim2=1), dim1=0, dim2=1)   # [K, 6] view
+    diag += lam * diag + 1e-9
+    Cd = C * (1 + lam) + 1e-9
+    Cinv = 1.0 / Cd
+    M = (Yp * Cinv[..., None]).transpose(1, 2) @ Yp                       # [K, 6S, 6S]  E C^-1 E^T
+    M = M.view(K, S, 6, S, 6).permute(0, 1, 3, 2, 4)                       # [K, S, S, 6, 6]
+    pair = layout.slot_pose[:, :, None] * (K + 1) + layout.slot_pose[:, None, :]
+    reduced = torch.zeros((K + 1) * (K + 1), 6, 6, dtype=dtype)
+    reduced.index_add_(0, pair.reshape(-1), M.reshape(-1, 6, 6).to(dtype))
+    reduced = reduced.view(K + 1, K + 1, 6, 6)[:K, :K]
+    rhs_c = torch.zeros(K + 1, 6, dtype=dtype)
+    rhs_c.index_add_(0, layout.slot_pose.reshape(-1), ((Cinv * g)[:, None, :] @ Yp).reshape(-1, 6).to(dtype))
+    Sm = (Bd - reduced)[free][:, free].permute(0, 2, 1, 3).reshape(nfree * 6, nfree * 6)
+    rhs = (v - rhs_c[:K])[free].reshape(-1)
+    xi = torch.zeros(K + 1, 6, dtype=dtype)
+    if nfree:
+        sol = _solve_spd(Sm, rhs)
+        if sol is None or not torch.isfinite(sol).all():
+            return None
+        xi[free] = sol.view(nfree, 6)
+    delta = Cinv * (g - (Yp @ xi[layout.slot_pose].reshape(K, S * 6, 1).to(work_dtype))[..., 0])   # [K, P]
+    return xi, delta
+
+
+@dataclass
+class LMStep:
+    """One Levenberg-Marquardt iteration's outcome (`lm_attempts`)."""
+
+    accepted: bool
+    gain: float                 # cost - new cost of the accepted step (0 when none was)
+    lam: float                  # the damping for the next iteration
+    candidate: object = None    # what `evaluate` returned beside the accepted cost
+
+    def stalled(self, cost: float, rel_tol: float) -> bool:
+        """Stop: no step was accepted, or it lowered the cost (now `cost`) by at most `rel_tol` of it."""
+        return not self.accepted or self.gain <= rel_tol * max(cost, 1e-300)
+
+
+def lm_attempts(cost: float, lam: float, propose, evaluate, max_attempts: int,
+                finite_only: bool = False) -> LMStep:
+    """The accept / reject loop of one Levenberg-Marquardt iteration at robust cost `cost` and damping `lam`.
+
+    propose(lam) -> a step, or None when the damped system could not be solved (damping x 10, try again);
+    evaluate(step) -> (new cost, candidate). A step is accepted when it does not raise the cost (and, with
+    `finite_only`, the new cost is finite): damping / 3 (at least 1e-7); else damping x 4 and try again, up to
+    `max_attempts` tries in all."""
+    for _attempt in range(max_attempts):
+        step = propose(lam)
+        if step is None:
+            lam *= 10
+            continue
+        new_cost, candidate = evaluate(step)
+        if new_cost <= cost and (not finite_only or math.isfinite(new_cost)):
+            return LMStep(True, cost - new_cost, max(lam / 3, 1e-7), candidate)
+        lam *= 4
+    return LMStep(False, 0.0, lam)
+
+
 EXTENSION = Extension("dlrecon_ba", [Path(__file__).parent / "csrc" / "ba.cpp"], "bundle adjustment kernels")
 
 
@@ -342,72 +449,35 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
     log = []
     cost, rmse, kept = _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior, gauge, native)
     for it in range(iters):
-        # ---- per-pixel terms at the accepted state (see `_linearize`)
+        # 1. linearise at the accepted state: per-pixel Jacobians and IRLS weights -> per-edge blocks
         T_ji, Hjj, vj, C, g, Yp = _linearize(kept, disps, rays, ii, cam, targets, weights, width, layout, native)
-        # ---- normal equations: pose block B [K, K, 6, 6], gradient v [K, 6]; with J_i = -J_j Ad:
-        # H_ii = Ad^T H_jj Ad, H_ij = -Ad^T H_jj, v_i = -Ad^T v_j
-        Ad = se3.adjoint(T_ji).to(f64)                                                         # [E, 6, 6]
-        AdT = Ad.transpose(1, 2)
-        Hij = -AdT @ Hjj
-        B = torch.zeros(K * K, 6, 6, dtype=f64)
-        B.index_add_(0, ii * K + ii, -Hij @ Ad)
-        B.index_add_(0, ii * K + jj, Hij)
-        B.index_add_(0, jj * K + ii, Hij.transpose(1, 2))
-        B.index_add_(0, jj * K + jj, Hjj)
-        v = torch.zeros(K, 6, dtype=f64)
-        v.index_add_(0, ii, (-AdT @ vj[..., None])[..., 0])
-        v.index_add_(0, jj, vj)
+        # 2. normal equations: pose block B and gradient v from the edges, the depth prior on C and g, the gauge
+        B, v = pose_system(T_ji, Hjj, vj, ii, jj, K, f64)
         if prior is not None:
-            C = C + prior.weight * prior.mask
-            g = g + prior.weight * prior.mask * (prior.inv_depth - disps)
-        B = B.view(K, K, 6, 6)
-        if gauge is not None:  # d|t| / d xi = [t^T / |t|, 0]
-            t = poses[gauge.index, :3, 3]
-            Jg = torch.cat([t / t.norm(), torch.zeros(3, dtype=t.dtype)])
-            B[gauge.index, gauge.index] += gauge.weight * torch.outer(Jg, Jg)
-            v[gauge.index] += gauge.weight * Jg * (gauge.norm - t.norm())
+            C, g = add_depth_prior(C, g, disps, prior)
+        if gauge is not None:
+            add_gauge(B, v, poses, gauge)
 
-        accepted, gain = False, 0.0
-        for _attempt in range(max_attempts):
-            # ---- damping, Schur complement, solve, back-substitution
-            Bd = B.clone()
-            diag = torch.diagonal(torch.diagonal(Bd, dim1=0, dim2=1), dim1=0, dim2=1)   # [K, 6] view
-            diag += lam * diag + 1e-9
-            Cd = C * (1 + lam) + 1e-9
-            Cinv = 1.0 / Cd
-            M = (Yp * Cinv[..., None]).transpose(1, 2) @ Yp                       # [K, 6S, 6S]  E C^-1 E^T
-            M = M.view(K, S, 6, S, 6).permute(0, 1, 3, 2, 4)                       # [K, S, S, 6, 6]
-            pair = layout.slot_pose[:, :, None] * (K + 1) + layout.slot_pose[:, None, :]
-            reduced = torch.zeros((K + 1) * (K + 1), 6, 6, dtype=f64)
-            reduced.index_add_(0, pair.reshape(-1), M.reshape(-1, 6, 6).to(f64))
-            reduced = reduced.view(K + 1, K + 1, 6, 6)[:K, :K]
-            rhs_c = torch.zeros(K + 1, 6, dtype=f64)
-            rhs_c.index_add_(0, layout.slot_pose.reshape(-1), ((Cinv * g)[:, None, :] @ Yp).reshape(-1, 6).to(f64))
-            Sm = (Bd - reduced)[free][:, free].permute(0, 2, 1, 3).reshape(nfree * 6, nfree * 6)
-            rhs = (v - rhs_c[:K])[free].reshape(-1)
-            xi = torch.zeros(K + 1, 6, dtype=f64)
-            if nfree:
-                sol = _solve_spd(Sm, rhs)
-                if sol is None or not torch.isfinite(sol).all():
-                    lam *= 10
-                    continue
-                xi[free] = sol.view(nfree, 6)
-            delta = Cinv * (g - (Yp @ xi[layout.slot_pose].reshape(K, S * 6, 1).to(work_dtype))[..., 0])   # [K, P]
+        # 3. damped Schur complement solve, 4. update and cost, 5. Levenberg-Marquardt accept / reject
+        def propose(lam: float):
+            return schur_solve(B, v, C, g, Yp, layout, free, lam, work_dtype)
 
+        def evaluate(step):
+            xi, delta = step
             new_poses = poses.clone()
             new_poses[free] = se3.exp(xi[free]) @ poses[free]
             new_disps = (disps + delta).clamp(min=min_disp)
             new_cost, new_rmse, new_kept = _total_cost(new_poses, new_disps, rays, ii, jj, cam, targets, weights,
                                                        width, prior, gauge, native)
-            if new_cost <= cost and torch.isfinite(torch.tensor(new_cost)):
-                gain = cost - new_cost
-                poses, disps, cost, rmse, kept = new_poses, new_disps, new_cost, new_rmse, new_kept
-                lam = max(lam / 3, 1e-7)
-                accepted = True
-                break
-            lam *= 4
-        log.append({"iter": it, "cost": cost, "rmse": rmse, "lambda": lam, "accepted": accepted})
-        if not accepted or gain <= rel_tol * max(cost, 1e-300):
+            return new_cost, (new_poses, new_disps, new_cost, new_rmse, new_kept)
+
+        step = lm_attempts(cost, lam, propose, evaluate, max_attempts, finite_only=True)
+        lam = step.lam
+        if step.accepted:
+            poses, disps, cost, rmse, kept = step.candidate
+        log.append({"iter": it, "cost": cost, "rmse": rmse, "lambda": lam, "accepted": step.accepted})
+        # 6. stop when no step was accepted or the cost no longer falls
+        if step.stalled(cost, rel_tol):
             break
     return BAResult(poses, disps.to(f64), log)
 
@@ -428,6 +498,18 @@ def _exp_single(xi: np.ndarray) -> np.ndarray:
     T[:3, :3] += a * W + b * W2
     T[:3, 3] = (np.eye(3) + b * W + c * W2) @ rho
     return T
+
+
+def _damped_solve(H: np.ndarray, b: np.ndarray, lam: float) -> Optional[np.ndarray]:
+    """xi [6] from the damped system (H + diag(lam diag(H) + 1e-9)) xi = b (H [6, 6]) by Cholesky; None when
+    it is not positive definite or the solution not finite."""
+    A = H + np.diag(lam * np.diagonal(H) + 1e-9)
+    try:
+        L = np.linalg.cholesky(A)
+        sol = np.linalg.solve(L.T, np.linalg.solve(L, b))
+    except np.linalg.LinAlgError:
+        return None
+    return sol if np.isfinite(sol).all() else None
 
 
 def _pose64(T: torch.Tensor | np.ndarray) -> torch.Tensor:
@@ -517,27 +599,20 @@ class MotionProblem:
         T = init.numpy().astype(np.float64)
         cost, rmse = self.cost(T, width)
         for _ in range(iters):
+            # 1. linearise: the Gauss-Newton system of the pose at T
             H, b = self.normal_equations(T, width)
-            accepted, gain = False, 0.0
-            for _attempt in range(max_attempts):
-                A = H + np.diag(lam * np.diagonal(H) + 1e-9)
-                try:
-                    L = np.linalg.cholesky(A)
-                    sol = np.linalg.solve(L.T, np.linalg.solve(L, b))
-                except np.linalg.LinAlgError:
-                    sol = None
-                if sol is None or not np.isfinite(sol).all():
-                    lam *= 10
-                    continue
-                cand = _exp_single(sol) @ T
+
+            # 2. damped solve, 3. update and cost, 4. Levenberg-Marquardt accept / reject (as `bundle_adjust`)
+            def evaluate(xi: np.ndarray):
+                cand = _exp_single(xi) @ T
                 new_cost, new_rmse = self.cost(cand, width)
-                if new_cost <= cost:
-                    gain = cost - new_cost
-                    T, cost, rmse, accepted = cand, new_cost, new_rmse, True
-                    lam = max(lam / 3, 1e-7)
-                    break
-                lam *= 4
-            if not accepted or gain <= rel_tol * max(cost, 1e-300):
+                return new_cost, (cand, new_cost, new_rmse)
+
+            step = lm_attempts(cost, lam, lambda damping: _damped_solve(H, b, damping), evaluate, max_attempts)
+            lam = step.lam
+            if step.accepted:
+                T, cost, rmse = step.candidate
+            if step.stalled(cost, rel_tol):
                 break
         return torch.from_numpy(T).to(init.dtype), rmse
 
