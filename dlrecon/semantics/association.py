@@ -181,102 +181,154 @@ class Associator:
         Returns lut int64 [N + 1]: object id of each local label (lut[0] = 0).
         """
         n = len(classes)
-        size = self._small(labels.shape)
-        gray = cv2.cvtColor(cv2.resize(rgb, size, interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY)
-        local = cv2.resize(labels, size, interpolation=cv2.INTER_NEAREST).astype(np.int64)
+        gray, local = self._working_images(rgb, labels)
         pred = self.warp_previous(gray)
         lut = np.zeros(n + 1, np.int64)
-        matched_new = np.zeros(n + 1, bool)
-
-        in_view: list[int] = []
-        if pred is not None and n:
-            in_view = [int(i) for i in np.unique(pred) if i > 0 and int(i) in self.tracks]
-        if in_view:
-            col = np.zeros(int(pred.max()) + 1, np.int64)
-            col[in_view] = np.arange(1, len(in_view) + 1)
-            m = len(in_view) + 1
-            joint = np.bincount(local.ravel() * m + col[pred].ravel(), minlength=(n + 1) * m).reshape(n + 1, m)
-            inter = joint[1:, 1:].astype(np.float64)                  # [n, M]
-            area_new = joint[1:].sum(1, keepdims=True).astype(np.float64)
-            area_old = joint[:, 1:].sum(0, keepdims=True).astype(np.float64)
-            iou = inter / np.maximum(area_new + area_old - inter, 1)
-            contain = inter / np.maximum(area_new, 1)
-            parts = [self._members.get(t, [t]) for t in in_view]
-            owner = np.repeat(np.arange(len(in_view)), [len(m) for m in parts])
-            flat_parts = np.asarray([q for m in parts for q in m], np.int64)
-            part_sim = similarity(embeddings, np.stack([self.tracks[q].embedding for q in flat_parts]))
-            sim = np.zeros((n, len(in_view)), part_sim.dtype)
-            best_part = np.tile(np.asarray(in_view, np.int64), (n, 1))
-            for c in range(part_sim.shape[1]):                      # an object looks like its best-matching part
-                better = part_sim[:, c] > sim[:, owner[c]]
-                sim[better, owner[c]] = part_sim[better, c]
-                best_part[better, owner[c]] = flat_parts[c]
-            same = np.array([[c == self.tracks[t].cls for t in in_view] for c in classes], bool)
-            w = self.p.iou_weight
-            score = np.where(same, w * iou + (1 - w) * sim, -1.0)
-            used = set()
-            for flat in np.argsort(-score, axis=None):
-                k, j = divmod(int(flat), len(in_view))
-                if score[k, j] < self.p.tau_sim:
-                    break
-                if matched_new[k + 1] or j in used:
-                    continue
-                lut[k + 1] = best_part[k, j]
-                matched_new[k + 1] = True
-                used.add(j)
-            wp = self.p.part_iou_weight
-            covered = inter / np.maximum(area_old, 1)                 # share of each object inside each mask
-            merge = np.where(same & (covered >= self.p.cover), wp * covered + (1 - wp) * sim, -1.0)
-            merge[:, sorted(used)] = -1.0
-            for k in np.argsort(-area_new[:, 0]):                   # largest masks first
-                if matched_new[k + 1]:
-                    continue
-                cand = np.nonzero(merge[k] >= self.p.tau_sim)[0]
-                if len(cand):
-                    j = int(cand[np.argmax(inter[k, cand])])
-                    lut[k + 1] = best_part[k, j]
-                    matched_new[k + 1] = True
-                    used.add(j)
-                    merge[:, j] = -1.0
-            self._note_merges(covered, same, in_view, area_old[0] < self.p.group_max_area * local.size)
-            wf = self.p.fragment_iou_weight
-            frag = np.where(same & (contain >= self.p.contain), wf * contain + (1 - wf) * sim, -1.0)
-            for k in range(n):
-                if not matched_new[k + 1]:
-                    j = int(frag[k].argmax())
-                    if frag[k, j] >= self.p.tau_sim:
-                        lut[k + 1] = best_part[k, j]
-                        matched_new[k + 1] = True
-
-        gallery = [t for t in self.tracks if self.root(t) not in set(in_view)]
-        taken = set(int(v) for v in lut[1:] if v)
-        if gallery and not matched_new[1:].all():
-            g_emb = np.stack([self.tracks[t].embedding for t in gallery])
-            g_sim = similarity(embeddings, g_emb)
-            for k in np.argsort(-g_sim.max(1)):
-                if matched_new[k + 1]:
-                    continue
-                ok = [j for j in np.argsort(-g_sim[k]) if gallery[j] not in taken
-                      and self.tracks[gallery[j]].cls == classes[k] and g_sim[k, j] >= self.p.tau_reid]
-                if ok:
-                    lut[k + 1] = gallery[ok[0]]
-                    matched_new[k + 1] = True
-                    taken.add(gallery[ok[0]])
+        matched = np.zeros(n + 1, bool)
+        in_view = self._in_view(pred, n)
+        if in_view:   # the objects in view: best matches, then the merge and fragment rules
+            cand = self._candidates(local, pred, in_view, classes, embeddings)
+            used = self._match(cand, lut, matched)
+            covered = self._merge(cand, used, lut, matched)
+            self._note_merges(covered, cand.same, in_view, cand.area_old[0] < self.p.group_max_area * local.size)
+            self._fragments(cand, lut, matched)
+        self._reidentify(in_view, classes, embeddings, lut, matched)
         for k in range(n):
-            if not matched_new[k + 1]:
+            if not matched[k + 1]:
                 lut[k + 1] = self._new_track(index, classes[k], embeddings[k])
         part_of = lut.copy()                                        # the part each mask updates
         lut[1:] = [self.root(int(t)) for t in lut[1:]]
         if moving is not None and n:
-            ids = lut[local]
-            area = np.bincount(ids.ravel(), minlength=int(lut.max()) + 1)
-            small = self.p.group_max_area * ids.size
-            self._moving = {int(lut[k + 1]) for k in range(n)
-                            if moving[k] > self.p.moving_share and area[lut[k + 1]] < small}
-            self._note_comoving(ids, self._moving)
-            lut[1:] = [self.root(int(t)) for t in lut[1:]]
+            self._group_moving(lut, local, moving)
+        self._update_parts(index, local, part_of, embeddings)
+        self._prev_gray = gray
+        self._prev_ids = lut[local]
+        return lut
 
-        # update the parts seen: embedding from their largest piece
+    # ----- the phases of `step`
+    def _working_images(self, rgb: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's grey image uint8 [h, w] and its labels int64 [h, w] at the working size."""
+        size = self._small(labels.shape)
+        gray = cv2.cvtColor(cv2.resize(rgb, size, interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY)
+        local = cv2.resize(labels, size, interpolation=cv2.INTER_NEAREST).astype(np.int64)
+        return gray, local
+
+    def _in_view(self, pred: Optional[np.ndarray], n: int) -> list[int]:
+        """The tracked ids the warped previous id map shows (none without new masks or a previous frame)."""
+        if pred is None or not n:
+            return []
+        return [int(i) for i in np.unique(pred) if i > 0 and int(i) in self.tracks]
+
+    def _candidates(self, local: np.ndarray, pred: np.ndarray, in_view: list[int], classes: list[str],
+                    embeddings: np.ndarray) -> "_Candidates":
+        """Overlaps, appearance and class agreement of the n new masks (local [h, w]) with the M objects in
+        view of the warped id map pred [h, w]."""
+        n = len(classes)
+        col = np.zeros(int(pred.max()) + 1, np.int64)
+        col[in_view] = np.arange(1, len(in_view) + 1)
+        m = len(in_view) + 1
+        joint = np.bincount(local.ravel() * m + col[pred].ravel(), minlength=(n + 1) * m).reshape(n + 1, m)
+        inter = joint[1:, 1:].astype(np.float64)                  # [n, M]
+        area_new = joint[1:].sum(1, keepdims=True).astype(np.float64)
+        area_old = joint[:, 1:].sum(0, keepdims=True).astype(np.float64)
+        parts = [self._members.get(t, [t]) for t in in_view]
+        owner = np.repeat(np.arange(len(in_view)), [len(m) for m in parts])
+        flat_parts = np.asarray([q for m in parts for q in m], np.int64)
+        part_sim = similarity(embeddings, np.stack([self.tracks[q].embedding for q in flat_parts]))
+        sim = np.zeros((n, len(in_view)), part_sim.dtype)
+        best_part = np.tile(np.asarray(in_view, np.int64), (n, 1))
+        for c in range(part_sim.shape[1]):                      # an object looks like its best-matching part
+            better = part_sim[:, c] > sim[:, owner[c]]
+            sim[better, owner[c]] = part_sim[better, c]
+            best_part[better, owner[c]] = flat_parts[c]
+        same = np.array([[c == self.tracks[t].cls for t in in_view] for c in classes], bool)
+        return _Candidates(in_view, inter, area_new, area_old, sim, best_part, same)
+
+    def _match(self, cand: "_Candidates", lut: np.ndarray, matched: np.ndarray) -> set[int]:
+        """The first test: best pairs of fused score (IoU and appearance) above tau_sim, one to one, best first.
+        Writes lut and matched [n + 1]; returns the objects (columns) taken."""
+        iou = cand.inter / np.maximum(cand.area_new + cand.area_old - cand.inter, 1)
+        w = self.p.iou_weight
+        score = np.where(cand.same, w * iou + (1 - w) * cand.sim, -1.0)
+        used = set()
+        for flat in np.argsort(-score, axis=None):
+            k, j = divmod(int(flat), len(cand.in_view))
+            if score[k, j] < self.p.tau_sim:
+                break
+            if matched[k + 1] or j in used:
+                continue
+            lut[k + 1] = cand.best_part[k, j]
+            matched[k + 1] = True
+            used.add(j)
+        return used
+
+    def _merge(self, cand: "_Candidates", used: set[int], lut: np.ndarray, matched: np.ndarray) -> np.ndarray:
+        """The merge rule: a leftover mask, largest first, that covers most of an object left unmatched takes
+        the id of the one it covers most. Returns the share of each object inside each mask [n, M]."""
+        wp = self.p.part_iou_weight
+        covered = cand.inter / np.maximum(cand.area_old, 1)       # share of each object inside each mask
+        merge = np.where(cand.same & (covered >= self.p.cover), wp * covered + (1 - wp) * cand.sim, -1.0)
+        merge[:, sorted(used)] = -1.0
+        for k in np.argsort(-cand.area_new[:, 0]):               # largest masks first
+            if matched[k + 1]:
+                continue
+            ok = np.nonzero(merge[k] >= self.p.tau_sim)[0]
+            if len(ok):
+                j = int(ok[np.argmax(cand.inter[k, ok])])
+                lut[k + 1] = cand.best_part[k, j]
+                matched[k + 1] = True
+                used.add(j)
+                merge[:, j] = -1.0
+        return covered
+
+    def _fragments(self, cand: "_Candidates", lut: np.ndarray, matched: np.ndarray) -> None:
+        """The fragment rule: a leftover mask that lies mostly inside one object joins it."""
+        contain = cand.inter / np.maximum(cand.area_new, 1)
+        wf = self.p.fragment_iou_weight
+        frag = np.where(cand.same & (contain >= self.p.contain), wf * contain + (1 - wf) * cand.sim, -1.0)
+        for k in range(len(frag)):
+            if not matched[k + 1]:
+                j = int(frag[k].argmax())
+                if frag[k, j] >= self.p.tau_sim:
+                    lut[k + 1] = cand.best_part[k, j]
+                    matched[k + 1] = True
+
+    def _reidentify(self, in_view: list[int], classes: list[str], embeddings: np.ndarray, lut: np.ndarray,
+                    matched: np.ndarray) -> None:
+        """Re-entry: a leftover mask whose appearance matches an object out of view above tau_reid (same
+        class, best first, each object once) gets that id back."""
+        gallery = [t for t in self.tracks if self.root(t) not in set(in_view)]
+        taken = set(int(v) for v in lut[1:] if v)
+        if not gallery or matched[1:].all():
+            return
+        g_emb = np.stack([self.tracks[t].embedding for t in gallery])
+        g_sim = similarity(embeddings, g_emb)
+        for k in np.argsort(-g_sim.max(1)):
+            if matched[k + 1]:
+                continue
+            ok = [j for j in np.argsort(-g_sim[k]) if gallery[j] not in taken
+                  and self.tracks[gallery[j]].cls == classes[k] and g_sim[k, j] >= self.p.tau_reid]
+            if ok:
+                lut[k + 1] = gallery[ok[0]]
+                matched[k + 1] = True
+                taken.add(gallery[ok[0]])
+
+    def _group_moving(self, lut: np.ndarray, local: np.ndarray, moving: list[float]) -> None:
+        """The motion cue: the small objects seen moving this frame are noted, adjacent ones that move alike
+        counted (`_note_comoving`), and lut [n + 1] renamed to the groups' roots (in place)."""
+        n = len(lut) - 1
+        ids = lut[local]
+        area = np.bincount(ids.ravel(), minlength=int(lut.max()) + 1)
+        small = self.p.group_max_area * ids.size
+        self._moving = {int(lut[k + 1]) for k in range(n)
+                        if moving[k] > self.p.moving_share and area[lut[k + 1]] < small}
+        self._note_comoving(ids, self._moving)
+        lut[1:] = [self.root(int(t)) for t in lut[1:]]
+
+    def _update_parts(self, index: int, local: np.ndarray, part_of: np.ndarray, embeddings: np.ndarray) -> None:
+        """The parts seen in frame `index` (part_of [n + 1]: the part each mask updates): embedding moved
+        towards that of their largest piece (`embedding_momentum`), last frame and frame count."""
+        n = len(part_of) - 1
         areas = np.bincount(local.ravel(), minlength=n + 1)
         best_piece: dict[int, int] = {}
         for k in range(n):
@@ -291,6 +343,16 @@ class Associator:
                 t.embedding = e / max(np.linalg.norm(e), 1e-12)
             t.last_frame = index
             t.frames += 1
-        self._prev_gray = gray
-        self._prev_ids = lut[local]
-        return lut
+
+
+@dataclass
+class _Candidates:
+    """One frame's n new masks against the M tracked objects in view (`Associator._candidates`)."""
+
+    in_view: list[int]          # [M] object ids
+    inter: np.ndarray           # [n, M] pixels in common (working size)
+    area_new: np.ndarray        # [n, 1] pixels of each mask
+    area_old: np.ndarray        # [1, M] pixels of each warped object
+    sim: np.ndarray             # [n, M] appearance similarity to each object's best-matching part
+    best_part: np.ndarray       # [n, M] int64: that part's id (the id a match hands on)
+    same: np.ndarray            # [n, M] bool: same class
