@@ -374,3 +374,49 @@ def test_auto_backend_falls_back_to_the_twin_without_a_compiler(monkeypatch):
     assert torch.equal(auto.poses, twin.poses) and torch.equal(auto.disps, twin.disps)
     with pytest.raises(RuntimeError, match="no compiler"):
         bundle_adjust(poses, disps, rays, CAM, ii, jj, targets, weights, fixed, iters=2, gauge=gauge, backend="cpp")
+
+
+def test_schur_solve_equals_the_dense_solve_of_the_damped_normal_equations():
+    rays, poses, disps, ii, jj, targets = _scene(K=4)
+    poses, disps = _perturbed(poses, disps)
+    weights = torch.ones(targets.shape[:2], dtype=torch.float64)
+    K, P = disps.shape
+    layout = Schur.layout(ii, jj, K)
+    _, _, kept = ba_module._total_cost(poses, disps, rays, ii, jj, CAM, targets, weights, 0.5, None, None)
+    T_ji, Hjj, vj, C, g, Yp = ba_module._linearize(kept, disps, rays, ii, CAM, targets, weights, 0.5, layout)
+    B, v = ba_module.pose_system(T_ji, Hjj, vj, ii, jj, K, torch.float64)
+    free, lam = torch.tensor([1, 2, 3]), 0.1
+    xi, delta = ba_module.schur_solve(B, v, C, g, Yp, layout, free, lam, torch.float64)
+    # the coupling E [6K, KP] written out from its slots, then the whole damped system solved at once
+    S = layout.slot_pose.shape[1]
+    E = torch.zeros(K * 6, K * P, dtype=torch.float64)
+    for k in range(K):
+        for s in range(S):
+            m = int(layout.slot_pose[k, s])
+            if m < K:
+                E[m * 6:m * 6 + 6, k * P:(k + 1) * P] += Yp[k, :, s * 6:s * 6 + 6].T
+    Bf = B.permute(0, 2, 1, 3).reshape(K * 6, K * 6)
+    Bf = Bf + torch.diag(lam * torch.diagonal(Bf) + 1e-9)
+    Cf = torch.diag((C * (1 + lam) + 1e-9).reshape(-1))
+    A = torch.cat([torch.cat([Bf, E], 1), torch.cat([E.T, Cf], 1)], 0)
+    rhs = torch.cat([v.reshape(-1), g.reshape(-1)])
+    keep = torch.cat([torch.arange(6, 6 * K), torch.arange(6 * K, 6 * K + K * P)])   # pose 0 held
+    sol = torch.linalg.solve(A[keep][:, keep], rhs[keep])
+    torch.testing.assert_close(xi[1:K].reshape(-1), sol[:6 * (K - 1)], rtol=1e-7, atol=1e-9)
+    torch.testing.assert_close(delta.reshape(-1), sol[6 * (K - 1):], rtol=1e-7, atol=1e-9)
+    assert torch.equal(xi[0], torch.zeros(6, dtype=torch.float64)) and torch.equal(xi[K], xi[0])
+
+
+def test_lm_attempts_raise_the_damping_on_failures_and_lower_it_on_the_accepted_step():
+    tries = iter([None, "up", "down"])
+    costs = {"up": 12.0, "down": 7.0}
+    step = ba_module.lm_attempts(10.0, 1.0, lambda lam: next(tries), lambda s: (costs[s], s), max_attempts=6)
+    # 1 -> x10 (no solve) -> x4 (cost rose) -> accepted: / 3
+    assert step.accepted and step.candidate == "down" and step.gain == 3.0 and step.lam == pytest.approx(40 / 3)
+    assert not step.stalled(7.0, 0.1) and step.stalled(7.0, 0.5)
+    worse = ba_module.lm_attempts(10.0, 1e-3, lambda lam: "s", lambda s: (11.0, s), max_attempts=3)
+    assert not worse.accepted and worse.lam == pytest.approx(1e-3 * 4 ** 3) and worse.stalled(10.0, 0.0)
+    for finite_only, accepted in ((False, True), (True, False)):
+        inf = ba_module.lm_attempts(10.0, 1.0, lambda lam: "s", lambda s: (float("-inf"), s), 1, finite_only)
+        assert inf.accepted == accepted
+    assert ba_module.lm_attempts(1.0, 1e-8, lambda lam: "s", lambda s: (0.5, s), 1).lam == 1e-7   # damping floor
