@@ -30,7 +30,7 @@ two small objects that both move, share a boundary and move alike (mean flows wi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional
 
 import cv2

@@ -16,6 +16,11 @@ coupling E; the Schur complement (B - E C^-1 E^T) xi = v - E C^-1 w gives the po
 the depths. E is kept per keyframe ("slots": the keyframe's own pose and the poses its edges point to),
 so memory grows with edges x pixels, never keyframes^2 x pixels.
 
+`bundle_adjust` reads in numbered steps, each a function here: 1. linearise (`_linearize`), 2. normal
+equations (`pose_system`, `add_depth_prior`, `add_gauge`), 3. the damped Schur complement solve
+(`schur_solve`), 4. update and cost (`_total_cost`), 5. Levenberg-Marquardt accept / reject (`lm_attempts`,
+which `MotionProblem.fit` shares, with `_damped_solve` for its single 6 x 6 pose system).
+
 The per-pixel passes (projection and robust cost, the linearisation, the motion-only fits' sums, the
 rigid residual) run as C++ loops (csrc/ba.cpp, built on first use by `dlrecon.native`); the torch and
 numpy code beside each is its twin, used without a compiler and held equal to it by the tests.
@@ -443,9 +448,7 @@ def bundle_adjust(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, 
     if prior is not None:
         prior = DepthPrior(prior.inv_depth.to(work_dtype), prior.mask.to(work_dtype), prior.weight)
     free = torch.nonzero(~fixed)[:, 0]
-    nfree = len(free)
     layout = Schur.layout(ii, jj, K)
-    S = layout.slot_pose.shape[1]
     log = []
     cost, rmse, kept = _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, prior, gauge, native)
     for it in range(iters):

@@ -433,7 +433,6 @@ class Tracker:
         weight_of = self._weight_of()
         fwd = self.graph.edges[(k - 1, k)]
         bwd = self.graph.edges[(k, k - 1)]
-        P = self.grid.size
         if k == 1 and self.priors[0] is None:
             # monocular start: essential matrix between keyframes 0 and 1, |t| = 1, triangulated depths
             w = fwd.confidence * weight_of[0]
