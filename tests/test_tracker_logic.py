@@ -153,3 +153,47 @@ def test_flow_pool_runs_the_lowest_priority_number_first_and_cancels_what_waits_
     threading.Timer(0.2, gate.set).start()
     pool.close()                                            # waits for the running tasks, drops the queued one
     assert waiting.cancelled() and all(f.done() for f in running) and "never" not in order
+
+
+def test_read_ahead_waits_for_p_k_then_starts_the_guessed_keyframes_flows_once():
+    from dlrecon.flow.dis import DisFlow, FlowPool, to_gray
+    from dlrecon.tracking.keyframes import KeyframeSelector
+    from dlrecon.tracking.readahead import NEEDED, READ_AHEAD, ReadAhead
+
+    class CountingPool(FlowPool):   # records the priority of every flow submitted
+        def __init__(self):
+            super().__init__(2)
+            self.submitted = []
+
+        def submit_flow(self, preset, a, b, priority=1):
+            self.submitted.append(priority)
+            return super().submit_flow(preset, a, b, priority)
+
+    inputs = _inputs(8, shift_per_frame=3)
+    cfg = TrackConfig(long_side=W, keyframe_flow=4.0)     # 3 px a frame: frame 1 is no keyframe, frame 2 is
+    gray = [to_gray(inputs.rgb(i)) for i in range(8)]
+    shares: dict[int, float] = {}
+    pool = CountingPool()
+    reads = ReadAhead(cfg, 8, lambda i: gray[i], [gray[0]],
+                      KeyframeSelector(cfg.keyframe_flow, cfg.keyframe_max_gap, cfg.keyframe_min_confident),
+                      shares.get, pool)
+    try:
+        reads.start(0, gray[0], 0)
+        for t in range(1, 5):   # the read-ahead flows are those the main loop would make
+            f, conf = reads.flow_from_keyframe(t, gray[0])
+            f_now, conf_now = reads.frame_flow(gray[0], t)
+            np.testing.assert_array_equal(f, f_now)
+            np.testing.assert_array_equal(conf, conf_now)
+        assert pool.submitted == []            # keyframe 0 has no P_k yet: no guess
+        shares[0] = 1.0
+        reads.probability_ready(0)             # guesses: frame 2 comes next, its flows start
+        started = len(pool.submitted)
+        assert started > 0 and set(pool.submitted) == {READ_AHEAD}
+        job = reads.keyframe_flows(0, 2, gray[2], [(1, gray[1])])
+        assert len(pool.submitted) == started and [t for t, _, _ in job.pending] == [1]
+        np.testing.assert_array_equal(job.bwd.result(), DisFlow(cfg.edge_flow_preset)(gray[2], gray[0]))
+        other = reads.keyframe_flows(0, 3, gray[3], [(1, gray[1]), (2, gray[2])])   # not the guess: started now
+        assert len(pool.submitted) > started and set(pool.submitted[started:]) == {NEEDED}
+        assert [t for t, _, _ in other.pending] == [1, 2]
+    finally:
+        pool.close()
