@@ -9,6 +9,7 @@ import torch
 from dlrecon.config import TrackConfig
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
+from dlrecon.probability.pixel import dilate_probability, guarded_weight
 from dlrecon.tracking.keyframes import flow_magnitude
 from dlrecon.tracking.tracker import Tracker, TrackInputs
 
@@ -33,14 +34,15 @@ def _tracker(**overrides):
 
 
 def test_dilated_probability_grows_a_mover_by_the_radius():
-    tr = _tracker(prob_dilation=5.0)
     P = np.zeros((H, W), np.float32)
     P[60, 80] = 0.9
-    grown = tr._dilated(P)
+    grown = dilate_probability(P, 5)
     ys, xs = np.nonzero(grown > 0)
     assert grown.max() == pytest.approx(0.9)
     assert np.hypot(ys - 60, xs - 80).max() == pytest.approx(5.0, abs=0.5)
-    np.testing.assert_array_equal(_tracker(prob_dilation=0.0)._dilated(P), P)
+    np.testing.assert_array_equal(dilate_probability(P, 0), P)
+    # the tracker's radius is `prob_dilation` tracking pixels, here the ingest resolution
+    np.testing.assert_array_equal(_tracker(prob_dilation=5.0)._dilated(P), grown)
 
 
 def test_flow_on_dynamic_pixels_does_not_make_a_keyframe():
@@ -90,7 +92,6 @@ def test_non_keyframes_are_linked_to_the_keyframes_before_and_after_them():
 
 
 def test_guarded_weight_keeps_the_stillest_cells_when_p_calls_everything_dynamic():
-    from dlrecon.tracking.tracker import guarded_weight
     prob = np.linspace(0.0, 0.5, 11)                           # a trusted P: weights as (1 - P)^2
     np.testing.assert_allclose(guarded_weight(prob, 2.0, 0.1), (1 - prob) ** 2)
     prob = np.array([0.99, 0.95, 0.97, 0.9, 0.99, 0.98, 0.96, 0.99, 0.97, 0.92])
@@ -152,3 +153,47 @@ def test_flow_pool_runs_the_lowest_priority_number_first_and_cancels_what_waits_
     threading.Timer(0.2, gate.set).start()
     pool.close()                                            # waits for the running tasks, drops the queued one
     assert waiting.cancelled() and all(f.done() for f in running) and "never" not in order
+
+
+def test_read_ahead_waits_for_p_k_then_starts_the_guessed_keyframes_flows_once():
+    from dlrecon.flow.dis import DisFlow, FlowPool, to_gray
+    from dlrecon.tracking.keyframes import KeyframeSelector
+    from dlrecon.tracking.readahead import NEEDED, READ_AHEAD, ReadAhead
+
+    class CountingPool(FlowPool):   # records the priority of every flow submitted
+        def __init__(self):
+            super().__init__(2)
+            self.submitted = []
+
+        def submit_flow(self, preset, a, b, priority=1):
+            self.submitted.append(priority)
+            return super().submit_flow(preset, a, b, priority)
+
+    inputs = _inputs(8, shift_per_frame=3)
+    cfg = TrackConfig(long_side=W, keyframe_flow=4.0)     # 3 px a frame: frame 1 is no keyframe, frame 2 is
+    gray = [to_gray(inputs.rgb(i)) for i in range(8)]
+    shares: dict[int, float] = {}
+    pool = CountingPool()
+    reads = ReadAhead(cfg, 8, lambda i: gray[i], [gray[0]],
+                      KeyframeSelector(cfg.keyframe_flow, cfg.keyframe_max_gap, cfg.keyframe_min_confident),
+                      shares.get, pool)
+    try:
+        reads.start(0, gray[0], 0)
+        for t in range(1, 5):   # the read-ahead flows are those the main loop would make
+            f, conf = reads.flow_from_keyframe(t, gray[0])
+            f_now, conf_now = reads.frame_flow(gray[0], t)
+            np.testing.assert_array_equal(f, f_now)
+            np.testing.assert_array_equal(conf, conf_now)
+        assert pool.submitted == []            # keyframe 0 has no P_k yet: no guess
+        shares[0] = 1.0
+        reads.probability_ready(0)             # guesses: frame 2 comes next, its flows start
+        started = len(pool.submitted)
+        assert started > 0 and set(pool.submitted) == {READ_AHEAD}
+        job = reads.keyframe_flows(0, 2, gray[2], [(1, gray[1])])
+        assert len(pool.submitted) == started and [t for t, _, _ in job.pending] == [1]
+        np.testing.assert_array_equal(job.bwd.result(), DisFlow(cfg.edge_flow_preset)(gray[2], gray[0]))
+        other = reads.keyframe_flows(0, 3, gray[3], [(1, gray[1]), (2, gray[2])])   # not the guess: started now
+        assert len(pool.submitted) > started and set(pool.submitted[started:]) == {NEEDED}
+        assert [t for t, _, _ in other.pending] == [1, 2]
+    finally:
+        pool.close()
