@@ -35,6 +35,7 @@ demo: setup
 	$(VENV)/bin/dlrecon status runs/demo
 
 test: setup
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q
 
 clean:

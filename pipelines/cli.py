@@ -13,7 +13,15 @@ from typing import Optional
 from dlrecon import __version__
 from dlrecon.config import EXPORT_FORMATS, PRESETS, Config, apply_overrides, preset_overrides
 from dlrecon.errors import DlreconError
-from dlrecon.io.artifacts import RUN_CONFIG, RUN_EVAL, RUN_EVAL_PLOT, RUN_REPORT, ExportArtifact, IngestArtifact, TrackArtifact
+from dlrecon.io.artifacts import (
+    RUN_CONFIG,
+    RUN_EVAL,
+    RUN_EVAL_PLOT,
+    RUN_REPORT,
+    ExportArtifact,
+    IngestArtifact,
+    TrackArtifact,
+)
 from dlrecon.progress import setup_logging
 from pipelines.runner import RunFolder, status_table
 from pipelines.stages import STAGES

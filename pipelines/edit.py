@@ -19,9 +19,9 @@ from typing import Optional
 from dlrecon.config import Config
 from dlrecon.editing import EditRequest, select_gaussians
 from dlrecon.errors import DlreconError
+from dlrecon.export.bundle import export_run, load_inputs
 from dlrecon.io.artifacts import EDITS, EditArtifact
 from dlrecon.io.gaussians import write_gaussians
-from dlrecon.export.bundle import export_run, load_inputs
 from pipelines.runner import RunFolder
 
 log = logging.getLogger("dlrecon")

@@ -8,8 +8,14 @@ from typing import Iterable
 
 from dlrecon.export.bundle import export_run, load_inputs
 from dlrecon.export.run_report import write_report
-from dlrecon.io.artifacts import (ExportArtifact, IngestArtifact, MapArtifact, PrecomputeArtifact, RefineArtifact,
-                                  TrackArtifact)
+from dlrecon.io.artifacts import (
+    ExportArtifact,
+    IngestArtifact,
+    MapArtifact,
+    PrecomputeArtifact,
+    RefineArtifact,
+    TrackArtifact,
+)
 from pipelines.runner import Stage, StageContext, declare
 
 log = logging.getLogger("dlrecon")

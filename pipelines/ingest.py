@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import logging
 
+from dlrecon.io.artifacts import IngestArtifact
 from dlrecon.io.frames import write_frameset
 from dlrecon.io.sources import open_source
 from dlrecon.progress import progress
-from dlrecon.io.artifacts import IngestArtifact
 from pipelines.runner import StageContext, declare
 
 log = logging.getLogger("dlrecon")

@@ -9,12 +9,12 @@ import os
 import torch
 
 from dlrecon.gaussians.backend import cpp_available
+from dlrecon.io.artifacts import IngestArtifact, MapArtifact, PrecomputeArtifact, TrackArtifact
 from dlrecon.io.frames import FrameSet
 from dlrecon.mapping.artifacts import write_map_artifacts
 from dlrecon.mapping.keyframes import load_inputs
 from dlrecon.mapping.mapper import Mapper
 from dlrecon.progress import progress
-from dlrecon.io.artifacts import IngestArtifact, MapArtifact, PrecomputeArtifact, TrackArtifact
 from pipelines.runner import StageContext, declare
 
 log = logging.getLogger("dlrecon")

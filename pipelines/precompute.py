@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import logging
 
+from dlrecon.io.artifacts import IngestArtifact, PrecomputeArtifact
 from dlrecon.progress import progress
 from dlrecon.semantics.batch import run_precompute
-from dlrecon.io.artifacts import IngestArtifact, PrecomputeArtifact
 from pipelines.runner import StageContext, declare
 
 log = logging.getLogger("dlrecon")

@@ -37,8 +37,7 @@ from typing import Callable, Iterator, Optional
 from dlrecon import __version__
 from dlrecon.config import Config, load_yaml
 from dlrecon.errors import DlreconError
-from dlrecon.io.artifacts import (EDITS, MANIFEST, RUN_CONFIG, RUN_EVAL, RUN_EVAL_PLOT, RUN_JSON, RUN_REPORT,
-                                  Artifact)
+from dlrecon.io.artifacts import EDITS, MANIFEST, RUN_CONFIG, RUN_EVAL, RUN_EVAL_PLOT, RUN_JSON, RUN_REPORT, Artifact
 
 log = logging.getLogger("dlrecon")
 

@@ -17,8 +17,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from dlrecon.geometry.camera import Intrinsics
-from dlrecon.io.exr import write_exr
 from dlrecon.io.artifacts import frame_name
+from dlrecon.io.exr import write_exr
 from dlrecon.io.gaussians import GaussianArrays, write_gaussians
 from pipelines.runner import RunFolder, Stage
 

@@ -8,13 +8,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-
 from conftest import REPO
+
 from dlrecon.config import Config
 from dlrecon.errors import DlreconError
 from dlrecon.gaussians.model import ATTRS, PARAMS, GaussianMap
-from dlrecon.io.artifacts import (ARTIFACTS, MapArtifact, PrecomputeArtifact, TrackArtifact, newest_map,
-                                  RefineArtifact)
+from dlrecon.io.artifacts import ARTIFACTS, MapArtifact, PrecomputeArtifact, RefineArtifact, TrackArtifact, newest_map
 from dlrecon.io.gaussians import LAYOUT, read_gaussians
 from pipelines.runner import RunFolder, Stage, StageContext, declare, status_table
 from pipelines.stages import STAGES

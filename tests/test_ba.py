@@ -5,8 +5,17 @@ import torch
 
 from dlrecon.geometry import se3
 from dlrecon.tracking import ba as ba_module
-from dlrecon.tracking.ba import (Camera, DepthPrior, ScaleGauge, Schur, _solve_spd, bundle_adjust, motion_cost,
-                                 motion_only, reproject)
+from dlrecon.tracking.ba import (
+    Camera,
+    DepthPrior,
+    ScaleGauge,
+    Schur,
+    _solve_spd,
+    bundle_adjust,
+    motion_cost,
+    motion_only,
+    reproject,
+)
 
 CAM = Camera(200.0, 200.0, 79.5, 59.5)
 
@@ -247,6 +256,7 @@ def test_failed_cholesky_is_reported_and_an_unconstrained_pose_raises_damping_no
 @pytest.mark.parametrize("backend", ["cpp", "torch"])
 def test_rigid_residual_sees_motion_along_the_epipolar_line(backend):
     import numpy as np
+
     from dlrecon.geometry.epipolar import sampson_error
     from dlrecon.tracking.ba import rigid_residual
     rays, poses, disps, ii, jj, _ = _scene(K=3)

@@ -19,13 +19,12 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.runner import file_checksum
-
-from dlrecon.scenes import write_scene
 from dlrecon.config import PrecomputeConfig
+from dlrecon.scenes import write_scene
 from dlrecon.semantics.batch import frame_executor, run_precompute
 from pipelines.batch import collect_inputs, run_names
 from pipelines.cli import main
+from pipelines.runner import file_checksum
 
 REPO = Path(__file__).resolve().parents[1]
 STAGES = ("ingest", "precompute", "track", "map", "refine", "export")

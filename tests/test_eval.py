@@ -139,7 +139,7 @@ def test_evaluate_run(tmp_path):
     est[:, :3, 3] *= 2.0
     np.savez(run / "track/poses.npz", poses=est, timestamps=stamps, keyframes=np.arange(0, 30, 5), metric=False)
     rng = np.random.default_rng(0)
-    frames, renders = {}, {}
+    renders = {}
     for i in range(3):
         clean = (rng.random((24, 32, 3)) * 200).astype(np.uint8)
         frame = clean.copy()

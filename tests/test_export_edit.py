@@ -5,14 +5,14 @@ import json
 
 import numpy as np
 import pytest
+from export_world import OBJECTS, make_run, make_world
+from test_export_formats import random_map
 
 from dlrecon.editing import EditRequest, select_gaussians
 from dlrecon.errors import DlreconError
 from dlrecon.export.ply import read_gaussian_ply
 from dlrecon.io.gaussians import read_gaussians
-from export_world import OBJECTS, make_run, make_world
 from pipelines import cli
-from test_export_formats import random_map
 
 
 def test_select_by_class_label_and_keep():
@@ -130,9 +130,10 @@ def test_cli_edit_never_overwrites(run, monkeypatch, capsys):
 
 
 def test_cli_edit_needs_a_mapped_run(tmp_path, monkeypatch, capsys):
+    from export_world import fake_stages
+
     from pipelines import export
     from pipelines.runner import RunFolder
-    from export_world import fake_stages
 
     stages = fake_stages(make_world(spacing=0.2, frames=2, width=32, height=24))
     stages.append(export.make_stage(s.name for s in stages))

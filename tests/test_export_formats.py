@@ -8,11 +8,11 @@ from dlrecon.errors import DlreconError
 from dlrecon.export.colmap import map_points, read_colmap, write_colmap
 from dlrecon.export.exr import write_keyframe_exr
 from dlrecon.export.objects import iter_objects, object_class, object_stem
-from dlrecon.io.pictures import label_colors
 from dlrecon.export.ply import SH_C0, STANDARD, read_gaussian_ply, rgb_to_sh, sh_to_rgb, write_gaussian_ply
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.exr import read_exr
 from dlrecon.io.gaussians import GaussianArrays, read_gaussians, write_gaussians
+from dlrecon.io.pictures import label_colors
 from dlrecon.io.tum import read_trajectory, write_trajectory
 
 

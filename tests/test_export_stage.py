@@ -6,13 +6,13 @@ import re
 import numpy as np
 import pytest
 import trimesh
+from export_world import BOXES, box_distance, make_run, make_world, surface_distance
 
 from dlrecon.config import Config
 from dlrecon.export.colmap import read_colmap
 from dlrecon.export.ply import read_gaussian_ply
 from dlrecon.io.exr import read_exr
 from dlrecon.io.tum import read_trajectory, write_trajectory
-from export_world import BOXES, box_distance, make_run, make_world, surface_distance
 from pipelines import cli
 
 

@@ -8,9 +8,9 @@ import pytest
 
 from dlrecon.config import ExportConfig
 from dlrecon.errors import DlreconError
+from dlrecon.export.bundle import RunInputs, tum_stamps
 from dlrecon.io.tum import write_trajectory
 from pipelines.cli import _gt_time_offset
-from dlrecon.export.bundle import RunInputs, tum_stamps
 
 
 def inputs(kind: str) -> RunInputs:

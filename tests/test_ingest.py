@@ -4,8 +4,8 @@ import math
 import cv2
 import numpy as np
 import pytest
-
 from conftest import textured_frame, write_tum_folder, write_video
+
 from dlrecon.config import Config, apply_overrides
 from dlrecon.errors import DlreconError
 from dlrecon.io.frames import FrameSet, working_size, write_frameset

@@ -9,15 +9,14 @@ import pytest
 import torch
 
 from dlrecon.config import Config, apply_overrides
-from dlrecon.io.exr import read_exr_channel
 from dlrecon.gaussians import rasterize
+from dlrecon.io.exr import read_exr_channel
 from dlrecon.io.frames import FrameSet
 from dlrecon.mapping.keyframes import camera_for
 from dlrecon.scenes import points_inside_dynamic, write_scene
 from dlrecon.scenes.oracle import write_oracle_precompute, write_oracle_track
-from pipelines import cli, ingest
+from pipelines import cli, ingest, refine
 from pipelines import map as map_stage
-from pipelines import refine
 from pipelines.runner import RunFolder, Stage
 
 FEEDBACK_SEEN = []
@@ -84,7 +83,7 @@ def test_static_scene_psnr(static_scene, tmp_path):
 @pytest.mark.slow
 def test_moved_box_is_removed_and_the_table_stays(moved_box_scene, tmp_path):
     run = tmp_path / "run"
-    m = run_chain(moved_box_scene, run, ["map.max_iters=4", "map.final_iters=10", "map.seed_stride=1"])
+    run_chain(moved_box_scene, run, ["map.max_iters=4", "map.final_iters=10", "map.seed_stride=1"])
     objects = json.loads((moved_box_scene / "objects.json").read_text())
     box = next(int(k) for k, v in objects.items() if v["motion"] == "moved")
     person = next(int(k) for k, v in objects.items() if v["motion"] == "moving")

@@ -7,16 +7,21 @@ import pytest
 import torch
 
 from dlrecon.config import Config, apply_overrides
-from dlrecon.geometry.camera import Intrinsics
 from dlrecon.gaussians import backend as gbackend
 from dlrecon.gaussians.losses import iso_loss, mapping_loss, mapping_loss_torch, ssim_map
 from dlrecon.gaussians.model import GaussianMap
 from dlrecon.gaussians.projection import project_gaussians
+from dlrecon.geometry.camera import Intrinsics
 from dlrecon.mapping.keyframes import Keyframe, MapInputs, camera_for
 from dlrecon.mapping.mapper import Mapper
 from dlrecon.mapping.seeding import seed_gaussians, seed_mask
-from dlrecon.probability.object_level import (DynamicObjectSet, bayes_fuse, object_probabilities, power_scale,
-                                              recency_weights)
+from dlrecon.probability.object_level import (
+    DynamicObjectSet,
+    bayes_fuse,
+    object_probabilities,
+    power_scale,
+    recency_weights,
+)
 
 LRS = {"means": 0.01, "log_scales": 0.01, "quats": 0.01, "opacity_logits": 0.01, "colors": 0.01}
 

@@ -4,18 +4,16 @@ artifacts through the CLI, and a failing frame reported by index."""
 from __future__ import annotations
 
 import json
-import shutil
 
 import cv2
 import numpy as np
 import pytest
+from conftest import run_cli, write_tum_folder
 
 from dlrecon.config import PrecomputeConfig
 from dlrecon.errors import DlreconError
 from dlrecon.io.exr import read_exr_channel
 from dlrecon.semantics.batch import run_precompute
-
-from conftest import run_cli, write_tum_folder
 
 
 def _add_labels(root, n, width, height):
@@ -53,7 +51,7 @@ def test_dataset_labels_are_reproduced_exactly_through_the_cli(tmp_path):
 
 def test_default_segmenter_runs_end_to_end_on_a_plain_video(tmp_path, video):
     run = tmp_path / "run"
-    proc = run_cli("process", video, "-o", run, "--until", "precompute", "-q", "--set", "precompute.workers=2", check=0)
+    run_cli("process", video, "-o", run, "--until", "precompute", "-q", "--set", "precompute.workers=2", check=0)
     out = run / "precompute"
     labels = sorted((out / "labels").iterdir())
     assert len(labels) == 12 and not (out / "depth").exists()  # no depth input, no depth model: none
@@ -149,6 +147,7 @@ def test_precompute_workers_do_not_import_the_callers_main_module(tmp_path, vide
     import os
     import subprocess
     import sys
+
     from conftest import REPO
     run = tmp_path / "run"
     run_cli("process", video, "-o", run, "--until", "ingest", "-q", check=0)

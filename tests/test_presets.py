@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import pytest
-
 from conftest import run_cli, write_tum_folder
+
 from dlrecon.config import PRESETS, Config, apply_overrides, preset_overrides
 from dlrecon.errors import DlreconError
 

@@ -7,9 +7,18 @@ from scipy.stats import chi2
 
 from dlrecon.flow.dis import DisFlow, forward_backward_confidence, photometric_confidence
 from dlrecon.geometry.epipolar import dense_sampson, fundamental_from_flow, sampson_error
-from dlrecon.probability.pixel import (LabelGroups, aggregate_objects, chi2_probability, dilate_probability,
-                                       flow_sampson_error, keyframe_probability, larger_error, noise_sigma,
-                                       object_probability, rigid_error)
+from dlrecon.probability.pixel import (
+    LabelGroups,
+    aggregate_objects,
+    chi2_probability,
+    dilate_probability,
+    flow_sampson_error,
+    keyframe_probability,
+    larger_error,
+    noise_sigma,
+    object_probability,
+    rigid_error,
+)
 from dlrecon.tracking.grid import Grid
 
 # A camera moving along x: epipolar lines are the image rows, x2^T F x1 = v1 - v2.

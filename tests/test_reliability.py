@@ -7,19 +7,17 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import subprocess
 import random
+import shutil
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
 
-import pytest
-
 import numpy as np
+import pytest
 import yaml
-
 from conftest import REPO, run_cli, write_tum_folder, write_video
 
 

@@ -8,8 +8,8 @@ import sys
 import time
 
 import pytest
-
 from conftest import REPO, write_video
+
 from dlrecon.config import Config, apply_overrides
 from pipelines.runner import RunFolder, Stage
 

@@ -11,8 +11,15 @@ import pytest
 from dlrecon.config import Config
 from dlrecon.io.frames import FrameSet, write_frameset
 from dlrecon.io.sources import open_source
-from dlrecon.scenes import (LEVELS, CameraEffects, build_scene, effects_for, points_inside_dynamic, render_view,
-                            write_scene)
+from dlrecon.scenes import (
+    LEVELS,
+    CameraEffects,
+    build_scene,
+    effects_for,
+    points_inside_dynamic,
+    render_view,
+    write_scene,
+)
 from dlrecon.scenes.dynamic import dynamic_records
 from dlrecon.scenes.layout import ROOM_HI, ROOM_LO, intrinsics
 from dlrecon.scenes.realism import distort_normalized, distort_pixels, undistort_normalized

@@ -7,15 +7,14 @@ import numpy as np
 import pytest
 
 from dlrecon.depth.providers import OnnxDepth
-from dlrecon.flow.dis import DisFlow
 from dlrecon.errors import DlreconError
+from dlrecon.flow.dis import DisFlow
+from dlrecon.semantics import graph as G
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.embedding import HistogramEmbedder, OnnxEmbedder, mask_boxes, similarity
-from dlrecon.semantics import graph as G
 from dlrecon.semantics.graph import GraphSegmenter, merge_moving, rigid_motion_residual
 from dlrecon.semantics.instances import Instance, pack, unpack
 from dlrecon.semantics.yolo import YoloSegmenter, letterbox, names_from_metadata, nms
-
 from tests.onnx_models import TinyDepth, TinyEmbedder, TinyYoloSeg, export
 
 
@@ -323,6 +322,7 @@ def test_only_the_person_model_makes_a_person():
     """A person channel: the model's blob is class "person" and moves as the default regions under it do;
     every other region keeps "unknown"."""
     from types import SimpleNamespace
+
     from dlrecon.semantics.person import PersonSegmenter
     h, w = 60, 80
     blob = np.zeros((h, w), bool); blob[10:50, 30:50] = True
@@ -508,6 +508,7 @@ def test_graph_segmenter_packs_its_label_map_as_its_instances_would_pack():
 
 def test_shared_library_builds_once_loads_from_the_cache_and_reports_compiler_errors(tmp_path, monkeypatch):
     import ctypes
+
     from dlrecon.native import SharedLibrary
     monkeypatch.setenv("DLRECON_EXTENSIONS_DIR", str(tmp_path / "cache"))
     good = tmp_path / "good.cpp"

@@ -1,7 +1,6 @@
 """The track stage end to end on a small generated scene: artifacts, a pose for every frame, accuracy."""
 
 import json
-import shutil
 
 import cv2
 import numpy as np
@@ -9,8 +8,8 @@ import pytest
 
 from dlrecon.config import Config, apply_overrides
 from dlrecon.eval.trajectory import ate
-from dlrecon.io.exr import read_exr_channel, write_exr
 from dlrecon.io.artifacts import frame_name
+from dlrecon.io.exr import read_exr_channel, write_exr
 from dlrecon.io.frames import FrameSet
 from dlrecon.io.tum import read_trajectory
 from dlrecon.scenes import write_scene
@@ -140,7 +139,7 @@ def _mean_walker_probability(run):
 def test_reprojection_cue_raises_the_walkers_probability(tmp_path, scene):
     run_a, _ = _run(tmp_path / "cue", scene, False, "track.global_iters=2")
     run_b, _ = _run(tmp_path / "paper", scene, False, "track.global_iters=2", "track.reprojection_cue=false")
-    (mov_a, sta_a), (mov_b, sta_b) = _mean_walker_probability(run_a), _mean_walker_probability(run_b)
+    (mov_a, sta_a), (mov_b, _) = _mean_walker_probability(run_a), _mean_walker_probability(run_b)
     # measured: walker 0.41 with the cue, 0.13 without; static 0.21 and 0.01 (at 160x120 the 8-pixel BA cells
     # are coarse: the cue lifts static objects too, a known weakness)
     assert mov_a > mov_b + 0.2, (mov_a, mov_b)

@@ -39,13 +39,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+import machine_speed  # noqa: E402  (tools/, beside this script)
+
 from dlrecon.config import PRESETS  # noqa: E402
 from dlrecon.eval.report import MAX_DIFF_S, load_ground_truth  # noqa: E402
 from dlrecon.eval.trajectory import umeyama  # noqa: E402
 from dlrecon.io.tum import associate  # noqa: E402
 from dlrecon.scenes import points_inside_dynamic  # noqa: E402
-
-import machine_speed  # noqa: E402  (tools/, beside this script)
 
 ROWS = ("full", "no-pixel", "no-object", "no-refine")
 # what a user's monocular input holds of a generated scene: frames, their list and the lens

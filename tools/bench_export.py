@@ -34,9 +34,9 @@ def main() -> None:
 
     import torch
     import trimesh
+    from export_world import World, box_room, make_run, room_intrinsics, room_poses, surface_distance
 
     from dlrecon.config import EXPORT_FORMATS, Config
-    from export_world import World, box_room, make_run, room_intrinsics, room_poses, surface_distance
 
     if args.threads:
         torch.set_num_threads(args.threads)

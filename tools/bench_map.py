@@ -46,23 +46,22 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import machine_speed  # noqa: E402  (tools/, beside this script)
+
 from dlrecon.config import Config, apply_overrides  # noqa: E402
+from dlrecon.eval.map_checks import seen_within_far_plane  # noqa: E402
+from dlrecon.eval.renders import render_run  # noqa: E402
+from dlrecon.eval.trajectory import align  # noqa: E402
 from dlrecon.io.frames import FrameSet  # noqa: E402
+from dlrecon.io.tum import read_trajectory  # noqa: E402
+from dlrecon.mapping.cleanup import observed_bounds  # noqa: E402
+from dlrecon.mapping.keyframes import load_inputs  # noqa: E402
 from dlrecon.scenes import load_dynamic, points_inside_dynamic, write_scene  # noqa: E402
 from dlrecon.scenes.oracle import write_oracle_precompute, write_oracle_track  # noqa: E402
 from pipelines import ingest  # noqa: E402
 from pipelines import map as map_stage  # noqa: E402
 from pipelines.runner import RunFolder, Stage  # noqa: E402
-
-from dlrecon.eval.map_checks import seen_within_far_plane  # noqa: E402
-from dlrecon.eval.renders import render_run  # noqa: E402
-from dlrecon.eval.trajectory import align  # noqa: E402
-from dlrecon.io.tum import read_trajectory  # noqa: E402
-from dlrecon.mapping.cleanup import observed_bounds  # noqa: E402
-from dlrecon.mapping.keyframes import load_inputs  # noqa: E402
 from pipelines.stages import STAGES  # noqa: E402
-
-import machine_speed  # noqa: E402  (tools/, beside this script)
 
 VARIANTS = {"full": [], "no-pruning": ["map.use_pruning=false"]}
 

@@ -34,14 +34,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import machine_speed  # noqa: E402  (tools/, beside this script)
+
 from dlrecon.allocator import keep_freed_memory  # noqa: E402
 from dlrecon.config import PrecomputeConfig  # noqa: E402
 from dlrecon.semantics.association import AssociationParams, Associator  # noqa: E402
 from dlrecon.semantics.batch import make_embedder, make_segmenter  # noqa: E402
 from dlrecon.semantics.instances import pack, segment_packed  # noqa: E402
 from dlrecon.semantics.yolo import YoloSegmenter  # noqa: E402
-
-import machine_speed  # noqa: E402  (tools/, beside this script)
 
 
 def load(root: Path, n: int):
@@ -107,8 +107,7 @@ def run_stage(scene: Path, frames: int) -> tuple[float, dict]:
     """Ingest the scene's first `frames` frames and run the precompute stage on them with its default
     configuration (worker processes and all): (wall seconds of the precompute stage, its summary)."""
     from dlrecon.config import Config
-    from pipelines import ingest
-    from pipelines import precompute
+    from pipelines import ingest, precompute
     from pipelines.runner import RunFolder
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -16,8 +16,8 @@ import argparse
 import math
 import os
 import statistics
-import threading
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -110,7 +110,7 @@ def time_backend(params, extras, labels, cam, backend, repeats):
         with torch.no_grad():
             rasterize(*params, cam, extras=extras, labels=labels, backend=backend)
 
-    leaves = [p.clone().requires_grad_(True) for p in params] 
+    leaves = [p.clone().requires_grad_(True) for p in params]
     ex = extras.clone().requires_grad_(True)
 
     def fwd_bwd():

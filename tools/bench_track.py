@@ -36,14 +36,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import machine_speed  # noqa: E402  (tools/, beside this script)
+
 from dlrecon.config import Config  # noqa: E402
 from dlrecon.eval.trajectory import ate  # noqa: E402
 from dlrecon.io.frames import FrameSet  # noqa: E402
 from dlrecon.scenes import write_scene  # noqa: E402
 from dlrecon.scenes.realism import effects_for  # noqa: E402
 from dlrecon.tracking.tracker import Tracker, TrackInputs  # noqa: E402
-
-import machine_speed  # noqa: E402  (tools/, beside this script)
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -26,8 +26,8 @@ import numpy as np
 
 from dlrecon.errors import DlreconError
 from dlrecon.eval.image import difference_mask, moving_mask, psnr, psnr_from_mse, ssim
-from dlrecon.eval.trajectory import align, associate, ate
 from dlrecon.eval.renders import exported_map, render_run
+from dlrecon.eval.trajectory import align, associate, ate
 from dlrecon.io.artifacts import IngestArtifact, TrackArtifact
 from dlrecon.io.tum import read_file_list, read_trajectory
 

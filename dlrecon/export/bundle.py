@@ -28,8 +28,7 @@ from dlrecon.export.frame import DESCRIPTION, ExportFrame, transform_gaussians
 from dlrecon.export.objects import iter_objects, object_class, object_stem
 from dlrecon.export.ply import write_gaussian_ply
 from dlrecon.geometry.camera import Intrinsics
-from dlrecon.io.artifacts import (ExportArtifact, MapArtifact, PrecomputeArtifact, TrackArtifact, frame_name,
-                                  newest_map)
+from dlrecon.io.artifacts import ExportArtifact, MapArtifact, PrecomputeArtifact, TrackArtifact, frame_name, newest_map
 from dlrecon.io.frames import FrameSet
 from dlrecon.io.gaussians import GaussianArrays, read_gaussians
 from dlrecon.io.pictures import depth_picture, label_colors, label_image, write_png

@@ -19,8 +19,17 @@ from dlrecon import __version__
 from dlrecon.errors import DlreconError
 from dlrecon.export.bundle import GLB_FILES
 from dlrecon.export.report import HtmlReport
-from dlrecon.io.artifacts import (ARTIFACTS, MANIFEST, ExportArtifact, IngestArtifact, MapArtifact,
-                                  PrecomputeArtifact, TrackArtifact, newest_map, run_source)
+from dlrecon.io.artifacts import (
+    ARTIFACTS,
+    MANIFEST,
+    ExportArtifact,
+    IngestArtifact,
+    MapArtifact,
+    PrecomputeArtifact,
+    TrackArtifact,
+    newest_map,
+    run_source,
+)
 from dlrecon.io.pictures import label_image, probability_picture, read_rgb, trajectory_picture
 
 log = logging.getLogger("dlrecon")

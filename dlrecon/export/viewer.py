@@ -17,8 +17,8 @@ from typing import Optional, Sequence
 import numpy as np
 
 from dlrecon.export.frame import transform_points
-from dlrecon.io.pictures import label_colors
 from dlrecon.io.gaussians import GaussianArrays
+from dlrecon.io.pictures import label_colors
 
 VIEWER_JS = Path(__file__).with_name("viewer.js")
 MIN_OPACITY = 0.3   # ours: fainter Gaussians are left out of the view (they read as noise as opaque points)

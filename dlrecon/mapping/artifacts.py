@@ -17,7 +17,7 @@ from dlrecon.io.frames import FrameSet  # noqa: E402
 from dlrecon.io.pictures import label_image, probability_picture, titled_columns, to_uint8, write_png  # noqa: E402
 
 from .keyframes import MapInputs  # noqa: E402
-from .mapper import MapResult, Mapper  # noqa: E402
+from .mapper import Mapper, MapResult  # noqa: E402
 
 PREVIEW_KEYFRAMES = 4
 PREVIEW_TITLES = ("input frame", "map render", "rendered probability P^", "fused probability P_post",

@@ -17,8 +17,8 @@ import torch
 from torch import Tensor
 
 from dlrecon.errors import DlreconError
-from dlrecon.geometry.camera import Intrinsics
 from dlrecon.gaussians import Camera
+from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.artifacts import PrecomputeArtifact, TrackArtifact
 from dlrecon.io.frames import FrameSet
 

@@ -12,8 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from dlrecon.scenes import textures as tx
-from dlrecon.scenes.layout import (CarriedBox, LoopPath, ObjectTable, Scene, walkers,
-                                   intrinsics)
+from dlrecon.scenes.layout import CarriedBox, LoopPath, ObjectTable, Scene, intrinsics, walkers
 from dlrecon.scenes.shapes import Box, Cylinder, RoomShell, rot_z
 
 HALL_LO = np.array([-4.0, -3.2, 0.0])

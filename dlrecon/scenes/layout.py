@@ -180,7 +180,7 @@ def path_pose(path: str, s: float, t: float, seed: int) -> np.ndarray:
     if path == "walk":
         pose = camera_pose(s)
         phase = 2 * np.pi * 1.8 * t  # one step per half period of the bob
-        right, fwd = pose[:3, 0], pose[:3, 2]
+        right = pose[:3, 0]
         pose[:3, 3] += np.array([0, 0, 0.03 * (np.abs(np.sin(phase / 2)) - 0.5)]) + 0.02 * np.sin(phase / 4) * right
         pose[:3, :3] = _rot_axis(np.array([0.0, 0.0, 1.0]), np.deg2rad(2.5) * np.sin(phase / 4 + 0.5)) @ pose[:3, :3]
         return pose
@@ -308,7 +308,9 @@ def _furniture(add, rng, hue_of):
 
 
 def _walker_paths(preset: str, rng) -> list[LoopPath]:
-    jitter = lambda: float(rng.uniform(-0.3, 0.3))
+    def jitter() -> float:
+        return float(rng.uniform(-0.3, 0.3))
+
     if preset in ("walk", "moved_box"):
         return [LoopPath((0.6, 0.5), (1.2, 0.8), speed=0.8, phase=np.pi + jitter())]
     if preset == "crowd":

@@ -24,8 +24,8 @@ from dlrecon.allocator import keep_freed_memory
 from dlrecon.config import PrecomputeConfig
 from dlrecon.depth.providers import make_depth, resolve_depth_kind
 from dlrecon.errors import DlreconError
-from dlrecon.io.exr import write_exr
 from dlrecon.io.artifacts import PrecomputeArtifact, frame_name
+from dlrecon.io.exr import write_exr
 from dlrecon.io.frames import FrameSet
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.dataset import DatasetSegmenter, class_table

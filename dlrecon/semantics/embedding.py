@@ -119,6 +119,7 @@ class MobileNetEmbedder:
 
     def __init__(self, input_size: int = 224, threads: int = 1, mask_background: bool = True):
         import torch  # only this embedder needs torch in the precompute workers
+
         from dlrecon.semantics.mobilenet import MEAN, STD, fold_batch_norms, load_reid_weights
 
         # channels-last: ~2.5x faster batches on the CPU; folding the batch norms: ~1.5x more

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, Optional
+from typing import Optional, Protocol
 
 import numpy as np
 

@@ -28,8 +28,8 @@ numpy code beside each is its twin, used without a compiler and held equal to it
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
