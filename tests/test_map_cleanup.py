@@ -118,3 +118,31 @@ def test_refine_keeps_a_removed_objects_footprint_out_of_the_loss():
         c = m.gmap.params["colors"].detach()
         reds[bool(confirmed)] = float(c[patch, 0].mean() - c[patch, 1].mean())
     assert abs(reds[True]) < 0.01 and reds[False] > 0.03, reds
+
+
+def test_a_gaussian_behind_the_maps_own_surface_in_every_view_is_hidden():
+    """A wall at 2 m seen by two keyframes; a Gaussian 1 m behind it (the wall hides it in both views) is hidden,
+    one 5 cm behind the wall (within the margin), one no keyframe looks at, and any where the map covers no pixel,
+    are not."""
+    from dlrecon.mapping.cleanup import hidden
+
+    kfs = [_kf(0, 0.0), _kf(1, 0.05)]
+    m = _wall_mapper(kfs, _cfg())
+    m.gmap.params["opacity_logits"].data.fill_(4.0)  # an opaque wall
+    wall = len(m.gmap)
+    extra = torch.tensor([[0.0, 0.0, 3.0], [0.1, 0.0, 2.05], [3.0, 0.0, 3.0]], dtype=torch.float32)
+    m.gmap.add(means=extra, log_scales=torch.full((3, 3), -4.0), quats=torch.tensor([[1.0, 0, 0, 0]] * 3),
+               opacity_logits=torch.full((3,), 4.0), colors=torch.full((3, 3), 0.5), prob=torch.zeros(3),
+               label=torch.zeros(3, dtype=torch.int32), created_kf=torch.zeros(3, dtype=torch.int32))
+    views = []
+    for kf in kfs:
+        r = m.render(kf)
+        views.append((kf.c2w, r.depth, r.alpha, r.top_index))
+    out = hidden(m.gmap.params["means"], views, INTR, 0.3)
+    assert out[wall].item() and not out[wall + 1].item()  # 1 m behind: hidden; 5 cm: within 30%
+    assert not out[wall + 2].item()  # projects outside both images (u = 50 px + 19.5 px > 40)
+    assert out[:wall].sum().item() == 0  # the wall itself stays
+    empty = [(c2w, torch.zeros_like(d), torch.zeros_like(a), None) for c2w, d, a, _ in views]
+    assert hidden(m.gmap.params["means"], empty, INTR, 0.3).sum().item() == 0  # nothing drawn hides nothing
+    removed = m.clean()  # the stage's clean-up: the unseen one is a floater, the hidden one goes too
+    assert removed["floaters"] == 1 and removed["hidden"] == 1 and len(m.gmap) == wall + 1
