@@ -36,13 +36,14 @@ def run(ctx: StageContext) -> dict:
     mapper = Mapper.from_map(inputs, mcfg, np.load(source.gaussians_file),
                              {int(r["id"]): int(r["confirmed_keyframe"]) for r in removed})
     result = refine_map(mapper, dynamic, cfg.tau_match, cfg.merge_keyframes, cfg.tau_grad, cfg.iterations)
-    floaters = mapper.clean()["floaters"]  # refine's steps move centres: the static export's bounds still hold
+    cleaned = mapper.clean()  # refine's steps move centres: the static export's bounds still hold
     mapper.gmap.save(out.gaussians_file)
     out.write_merges(result.merges)
     log.info("refine: %d label merges, %d Gaussians split in fragmented dynamic regions, %d iterations, "
-             "%d floaters removed", len(result.merges), result.densified, result.iterations, floaters)
+             "%d floaters and %d hidden Gaussians removed", len(result.merges), result.densified, result.iterations,
+             cleaned["floaters"], cleaned["hidden"])
     return {"enabled": True, "merges": len(result.merges), "densified": result.densified,
-            "gaussians": len(mapper.gmap), "floaters_removed": floaters}
+            "gaussians": len(mapper.gmap), "floaters_removed": cleaned["floaters"], "hidden_removed": cleaned["hidden"]}
 
 
 STAGE = declare(RefineArtifact, reads=(IngestArtifact, PrecomputeArtifact, TrackArtifact, MapArtifact),

@@ -81,6 +81,7 @@ def write_map_artifacts(out: Path, result: MapResult, inputs: MapInputs, frames:
         "gaussians_removed": int(sum(r.gaussians_removed for r in result.removals)),
         "gaussians_dynamic_split": int(result.stats.get("dynamic_split", 0)),
         "floaters_removed": int(result.stats.get("floaters_removed", 0)),
+        "hidden_removed": int(result.stats.get("hidden_removed", 0)),
         "faint_removed": int(result.stats.get("faint_removed", 0)),
         "seconds_per_keyframe": round(float(np.mean(spk)) if spk else 0.0, 3),
         "final_pass_s": round(result.final_seconds, 2),
