@@ -62,7 +62,7 @@ def test_a_floater_behind_every_far_plane_is_removed():
     extra["means"] = extra["means"] * 2.0  # the same rays at 4 m: behind the wall in every view
     m.gmap.add(**extra)
     done = m.clean()
-    assert done == {"dynamic": 0, "floaters": len(extra["means"])} and len(m.gmap) == n_wall
+    assert done == {"dynamic": 0, "floaters": len(extra["means"]), "hidden": 0} and len(m.gmap) == n_wall
 
 
 def test_high_probability_gaussians_leave_the_static_map(tmp_path):
