@@ -230,3 +230,20 @@ def test_flow_sampson_error_is_near_zero_on_the_rigid_flow_and_scaled_to_ingest_
     np.testing.assert_array_equal(e2, e1 * 2.0)
     F = fundamental_from_flow(flow, conf, samples=4000, threshold=0.5, seed=0)
     np.testing.assert_array_equal(e1, dense_sampson(F, flow))
+
+
+def test_unlabelled_pixels_are_aggregated_over_square_blocks():
+    from dlrecon.probability.pixel import aggregate_objects, block_labels
+
+    assert block_labels(None, (4, 6), 0) is None  # off: no labels stay no labels
+    blocks = block_labels(None, (4, 6), 2)  # 2 blocks along the short side: 2 x 2 px squares, 3 columns
+    np.testing.assert_array_equal(blocks, [[1, 1, 2, 2, 3, 3], [1, 1, 2, 2, 3, 3], [4, 4, 5, 5, 6, 6],
+                                           [4, 4, 5, 5, 6, 6]])
+    labels = np.zeros((4, 6), np.uint16)
+    labels[:, :2] = 7  # a segment keeps its id; the unlabelled rest is numbered after it
+    out = block_labels(labels, (4, 6), 2)
+    assert (out[:, :2] == 7).all() and set(np.unique(out[:, 2:])) == {9, 10, 12, 13}
+    speckle = np.zeros((4, 6), np.float32)
+    speckle[0, 2] = 1.0  # one noisy pixel in a block of four: the block's median P, not the pixel's
+    p, per_object = aggregate_objects(speckle, blocks)
+    assert p[0, 2] == p[1, 3] and p[0, 2] < 0.5 and len(per_object) == 6

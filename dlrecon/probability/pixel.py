@@ -62,6 +62,23 @@ class LabelGroups:
         self.bounds = list(zip(starts, np.append(starts[1:], len(self.order))))
 
 
+def block_labels(labels: np.ndarray | None, shape: tuple[int, int], blocks: int) -> np.ndarray | None:
+    """Labels [H, W] whose unlabelled pixels (id 0; every pixel when `labels` is None) are given the id of
+    their square block, `blocks` blocks along the short side, numbered after the largest id; None stays None
+    and labels pass unchanged when `blocks` is 0. Per-pixel P~ of real flow is speckle: aggregated over a
+    block it is a usable P for what no segment claims (kitti_seq2, docs/BENCH_TRACK.md)."""
+    if blocks <= 0:
+        return labels
+    h, w = shape
+    side = max(1, int(np.ceil(min(h, w) / blocks)))
+    cols = -(-w // side)
+    block = (np.arange(h)[:, None] // side) * cols + (np.arange(w)[None, :] // side)
+    if labels is None:
+        return (block + 1).astype(np.int64)
+    labels = np.asarray(labels).astype(np.int64)
+    return np.where(labels == 0, labels.max() + 1 + block, labels)
+
+
 def aggregate_objects(prob: np.ndarray, labels: np.ndarray | LabelGroups | None, confidence: np.ndarray | None = None,
                       min_confidence: float = 0.5, min_share: float = 0.1) -> tuple[np.ndarray, dict[int, float]]:
     """P_k [H, W] from P~ [H, W] and instance labels [H, W] (0 = none) or their `LabelGroups`: each

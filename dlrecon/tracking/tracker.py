@@ -50,22 +50,39 @@ import numpy as np
 import torch
 
 from dlrecon.config import TrackConfig
-from dlrecon.flow.seeded import pair_with_fallback
 from dlrecon.flow.dis import DisFlow, FlowPool, forward_backward_confidence, photometric_confidence, to_gray
+from dlrecon.flow.seeded import pair_with_fallback
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
-from dlrecon.geometry.focal import focal_from_fundamentals
 from dlrecon.geometry.epipolar import fundamental_from_flow, relative_pose_from_flow, triangulate_inverse_depth
+from dlrecon.geometry.focal import focal_from_fundamentals
 from dlrecon.io.frames import working_size
-from dlrecon.probability.pixel import (LabelGroups, dilate_probability, guarded_weight, keyframe_probability,
-                                       flow_sampson_error, larger_error, noise_sigma, rigid_error)
-from dlrecon.tracking.ba import (Camera, DepthPrior, MotionProblem, ScaleGauge, bundle_adjust, motion_only,
-                                 rigid_residual)
+from dlrecon.probability.pixel import (
+    LabelGroups,
+    block_labels,
+    dilate_probability,
+    flow_sampson_error,
+    guarded_weight,
+    keyframe_probability,
+    larger_error,
+    noise_sigma,
+    rigid_error,
+)
+from dlrecon.tracking.ba import (
+    Camera,
+    DepthPrior,
+    MotionProblem,
+    ScaleGauge,
+    bundle_adjust,
+    motion_only,
+    rigid_residual,
+)
 from dlrecon.tracking.filler import interpolated_world_to_cam
 from dlrecon.tracking.graph import Edge, KeyframeGraph, proximity_pairs
 from dlrecon.tracking.grid import Grid
 from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flow_magnitude
 from dlrecon.tracking.readahead import URGENT, ReadAhead
+
 FOCAL_F_THRESHOLD = 0.5  # MAGSAC inlier distance (tracking pixels) of the focal estimate's F: 1.0 left 365 px for 440 on a 40 deg scene, 0.5 436
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
 
@@ -358,7 +375,7 @@ class Tracker:
         """The label groups of a keyframe, kept for the newest `window` keyframes (P_k is set again after
         each of their window BAs); None without labels."""
         if frame not in self._groups:
-            labels = self.inputs.labels(frame)
+            labels = block_labels(self.inputs.labels(frame), (self.H, self.W), self.cfg.unlabelled_blocks)
             self._groups[frame] = None if labels is None else LabelGroups(labels)
             for old in sorted(self._groups)[:-self.cfg.window]:
                 del self._groups[old]
