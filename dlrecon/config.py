@@ -139,10 +139,11 @@ class TrackConfig:
     prob_dilation: float = param(8.0, min=0.0)   # the BA weight's P is grown (max filter) by this radius in tracking pixels: flow smears a mover's motion onto its surroundings
     seed_below: float = param(0.5, min=0.0, max=1.0)  # ours: a keyframe pair whose DIS flow passes its forward-backward check on less of the image is flowed again from ORB matches' homography (dlrecon/flow/seeded.py)
     estimate_focal: bool = True                  # ours: when ingest only guessed the intrinsics (field of view), estimate the focal length from the first frames
-    # ... and track with it: off, the estimate is only reported. On two 40 deg scenes it moved the 65 deg guess
-    # (251 px for 440) to 365 and 532-551 px: closer, but 17-25% off, not the 3% asked for (see docs/BENCH_TRACK.md)
-    use_focal_estimate: bool = False
-    focal_pairs: int = param(9, min=2)           # frame pairs whose fundamental matrices the focal estimate uses
+    use_focal_estimate: bool = False             # ours: ... and track with it (else it is only reported)
+    focal_frames: int = param(60, min=3)         # ours: the focal estimate reads at most this many first frames
+    focal_views: int = param(12, min=3)          # ours: views of the focal estimate's bundle adjustment
+    focal_step: float = param(0.04, min=1e-3)    # ours: a view is kept each time its corner tracks moved this share of the image width
+    focal_max_sigma: float = param(0.03, min=0.0)  # ours: the estimate is used only if its Gauss-Newton spread (relative) is at most this
     prob_opening: float = param(0.0, min=0.0)    # ours: before that growth, a grey opening of this radius (tracking pixels) removes P speckle narrower than an object (0: none)
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # flow confidence a pixel needs to vote for its object's p_o (0: all vote, as in the paper)
     # --- not in the paper (issue 19): input that cannot give a camera path stops track with a one-line reason

@@ -12,8 +12,10 @@ a rotation of its own, are what makes the minimum sharp.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
+import cv2
 import numpy as np
 
 
@@ -58,3 +60,303 @@ def focal_from_fundamentals(Fs: Sequence[np.ndarray], cx: float, cy: float, gues
             fd = focal_cost(Fs, w, math.exp(d), cx, cy)
     x = 0.5 * (a + b)
     return math.exp(x), focal_cost(Fs, w, math.exp(x), cx, cy)
+
+
+# ----- multi-view: a bundle adjustment with the focal length as a parameter
+#
+# Two views say little about f on the motions video has: when both optical axes lie in one plane (a camera
+# turning about the vertical while it moves level, an orbit about a point) the principal points lie on
+# corresponding epipolar lines and the fundamental matrix is the same for a range of focal lengths (Bougnoux's
+# degeneracy): that is where the defect search above was 17-25% off. Three or more views of a turning camera
+# fix f (the rotation a wrong f would need differs from view to view), so the estimate below tracks corners
+# through the first frames (pyramidal Lucas-Kanade, forward-backward checked), keeps a view each time they
+# have moved `step_px`, builds poses and inverse depths for a candidate f (essential matrix of the first two
+# views, then PnP and triangulation view by view), and lets a robust bundle adjustment move f with the poses
+# and depths. A few starting values spread around the guess are tried; the lowest cost wins.
+
+@dataclass
+class FocalFit:
+    """A multi-view focal-length estimate (pixels of the images the tracks were taken in)."""
+
+    focal: float
+    cost: float                 # robust reprojection cost per observation at the optimum (px^2)
+    rel_sigma: float            # Gauss-Newton standard deviation of f relative to f (information of the views)
+    views: int
+    tracks: int
+    observations: int
+    starts: list = field(default_factory=list)   # (start f, final f, cost) per starting value
+
+
+def track_views(grays: Sequence[np.ndarray], step_px: float, max_views: int, max_corners: int = 300,
+                min_distance: int = 8, fb_max: float = 0.5) -> tuple[list[int], np.ndarray]:
+    """(frame indices of the kept views, observations float64 [V, T, 2] in pixels, NaN where a track is not
+    seen): corners followed frame to frame by pyramidal Lucas-Kanade (a point whose backward track misses its
+    start by more than `fb_max` px ends), a view kept each time the tracks' median motion since the last one
+    reaches `step_px`, new corners added at each kept view."""
+    lk = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+
+    def corners(gray: np.ndarray, taken: np.ndarray, want: int) -> np.ndarray:
+        mask = np.full(gray.shape, 255, np.uint8)
+        for x, y in taken:
+            cv2.circle(mask, (int(round(x)), int(round(y))), min_distance, 0, -1)
+        p = cv2.goodFeaturesToTrack(gray, want, 0.01, min_distance, mask=mask, blockSize=7)
+        return np.zeros((0, 2), np.float32) if p is None else p.reshape(-1, 2)
+
+    views, rows = [0], [{}]
+    pts = corners(grays[0], np.zeros((0, 2)), max_corners)
+    ids = np.arange(len(pts))
+    nxt = len(pts)
+    rows[0] = dict(zip(ids.tolist(), pts.astype(np.float64)))
+    last = pts.copy()            # positions at the last kept view of the live tracks
+    for t in range(1, len(grays)):
+        if len(pts) == 0:
+            break
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(grays[t - 1], grays[t], pts.reshape(-1, 1, 2), None, **lk)
+        p0, st0, _ = cv2.calcOpticalFlowPyrLK(grays[t], grays[t - 1], p1, None, **lk)
+        p1, p0 = p1.reshape(-1, 2), p0.reshape(-1, 2)
+        h, w = grays[t].shape[:2]
+        ok = ((st.ravel() == 1) & (st0.ravel() == 1) & (np.linalg.norm(p0 - pts, axis=1) < fb_max)
+              & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] <= h - 1))
+        pts, ids, last = p1[ok], ids[ok], last[ok]
+        if len(pts) and np.median(np.linalg.norm(pts - last, axis=1)) >= step_px:
+            views.append(t)
+            rows.append(dict(zip(ids.tolist(), pts.astype(np.float64))))
+            if len(views) >= max_views:
+                break
+            new = corners(grays[t], pts, max_corners - len(pts)) if len(pts) < max_corners else np.zeros((0, 2), np.float32)
+            pts = np.concatenate([pts, new]).astype(np.float32)
+            ids = np.concatenate([ids, np.arange(nxt, nxt + len(new))])
+            nxt += len(new)
+            rows[-1].update(zip(ids[-len(new):].tolist(), new.astype(np.float64)) if len(new) else [])
+            last = pts.copy()
+    obs = np.full((len(views), nxt, 2), np.nan)
+    for v, row in enumerate(rows):
+        if row:
+            k = np.fromiter(row.keys(), int)
+            obs[v, k] = np.array(list(row.values()))
+    seen = (~np.isnan(obs[..., 0])).sum(0) >= 2
+    return views, obs[:, seen]
+
+
+def _rotations(rvecs: np.ndarray) -> np.ndarray:
+    """Rotation matrices [N, 3, 3] of axis-angle vectors [N, 3] (Rodrigues)."""
+    theta = np.linalg.norm(rvecs, axis=1)[:, None, None]
+    k = rvecs / np.maximum(theta[:, :, 0], 1e-12)
+    Kx = _skew(k)
+    return np.eye(3) + np.sin(theta) * Kx + (1 - np.cos(theta)) * Kx @ Kx
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """[N, 3, 3] cross-product matrices of vectors [N, 3]."""
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 0] = -v[:, 2], v[:, 1], v[:, 2]
+    S[:, 1, 2], S[:, 2, 0], S[:, 2, 1] = -v[:, 0], -v[:, 1], v[:, 0]
+    return S
+
+
+def _apply(R: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """R [N, 3, 3] x [N, 3] -> [N, 3], written out (einsum was the bottleneck here)."""
+    return R[:, :, 0] * x[:, 0:1] + R[:, :, 1] * x[:, 1:2] + R[:, :, 2] * x[:, 2:3]
+
+
+class _Problem:
+    """Observations [V, T, 2] of T tracks in V views; each track's point lies on the ray through its first
+    observation (its anchor view) at inverse depth rho. Unknowns: f (as log f) and the world-to-camera poses
+    (R [V, 3, 3], t [V, 3]) of views 1..V-1 (view 0 is the world), updated as R <- exp([dw]x) R, t <- t + dt --
+    the "camera" block, C = 1 + 6 (V - 1) -- and rho per track."""
+
+    def __init__(self, obs: np.ndarray, cx: float, cy: float):
+        self.V, self.T = obs.shape[:2]
+        self.C = 1 + 6 * (self.V - 1)
+        self.cx, self.cy = cx, cy
+        seen = ~np.isnan(obs[..., 0])
+        self.anchor = seen.argmax(0)                            # [T]
+        v, j = np.nonzero(seen & (np.arange(self.V)[:, None] != self.anchor[None, :]))
+        self.ov, self.oj, self.uv = v, j, obs[v, j]             # observations other than the anchors
+        self.oa = self.anchor[j]
+        self.auv = obs[self.oa, j]                              # the anchor observation of each
+
+    def _chain(self, logf: float, R: np.ndarray, t: np.ndarray, rho: np.ndarray):
+        f = math.exp(logf)
+        m = np.column_stack([(self.auv[:, 0] - self.cx) / f, (self.auv[:, 1] - self.cy) / f, np.ones(len(self.oj))])
+        Ra, Rv = R[self.oa], R[self.ov]
+        d = m / rho[self.oj, None] - t[self.oa]
+        Xw = _apply(np.transpose(Ra, (0, 2, 1)), d)                # R_a^T (X_a - t_a)
+        Xv = _apply(Rv, Xw) + t[self.ov]
+        z = np.where(np.abs(Xv[:, 2]) < 1e-9, 1e-9, Xv[:, 2])
+        uv = np.column_stack([f * Xv[:, 0] / z + self.cx, f * Xv[:, 1] / z + self.cy])
+        return f, m, Ra, Rv, d, Xw, Xv, z, uv
+
+    def residuals(self, logf: float, R: np.ndarray, t: np.ndarray, rho: np.ndarray) -> np.ndarray:
+        """[N, 2] reprojection errors (pixels) of the observations."""
+        return self._chain(logf, R, t, rho)[-1] - self.uv
+
+    def jacobians(self, logf: float, R: np.ndarray, t: np.ndarray, rho: np.ndarray):
+        """(residuals [N, 2], local camera-block Jacobian [N, 2, 13] -- log f, the observing view's (dw, dt), the
+        anchor's (dw, dt) -- with its columns in the camera block [N, 13] (C, a dummy, for view 0), inverse-
+        depth derivative [N, 2])."""
+        f, m, Ra, Rv, d, Xw, Xv, z, uv = self._chain(logf, R, t, rho)
+        n = len(z)
+        P = np.zeros((n, 2, 3))                                    # d pixel / d Xv
+        P[:, 0, 0] = P[:, 1, 1] = f / z
+        P[:, 0, 2], P[:, 1, 2] = -f * Xv[:, 0] / z ** 2, -f * Xv[:, 1] / z ** 2
+        RvRaT = Rv @ np.transpose(Ra, (0, 2, 1))
+        r_ = rho[self.oj, None]
+        J = np.empty((n, 2, 13))
+        dX_dlogf = _apply(RvRaT, -np.column_stack([m[:, 0], m[:, 1], np.zeros(n)]) / r_)
+        J[:, :, 0] = uv - [self.cx, self.cy] + np.einsum("nij,nj->ni", P, dX_dlogf)
+        J[:, :, 1:4] = P @ -_skew(_apply(Rv, Xw))                  # exp([dw]x) R_v X_w + t_v
+        J[:, :, 4:7] = P
+        J[:, :, 7:10] = P @ (RvRaT @ _skew(d))                     # R_a^T exp(-[dw]x) (X_a - t_a)
+        J[:, :, 10:13] = -(P @ RvRaT)
+        cols = np.empty((n, 13), int)
+        cols[:, 0] = 0
+        for k, views in ((1, self.ov), (7, self.oa)):
+            base = np.where(views > 0, 1 + 6 * (views - 1), -1)
+            for c in range(6):
+                cols[:, k + c] = np.where(base >= 0, base + c, self.C)
+        Jr = np.einsum("nij,nj->ni", P, _apply(RvRaT, -m / r_ ** 2))
+        return uv - self.uv, J, cols, Jr
+
+
+def _robust(r: np.ndarray, scale: float) -> tuple[float, np.ndarray]:
+    """Cauchy cost sum c^2 log(1 + |r|^2 / c^2) of residuals [N, 2] and the IRLS weight [N] of each."""
+    q = (r ** 2).sum(1) / scale ** 2
+    return float(scale ** 2 * np.log1p(q).sum()), 1.0 / (1.0 + q)
+
+
+def _bundle(prob: _Problem, logf: float, R: np.ndarray, t: np.ndarray, rho: np.ndarray, free_focal: bool,
+            scale_px: float, iters: int):
+    """Levenberg-Marquardt on the robust (IRLS) reprojection cost with the inverse depths eliminated (Schur
+    complement: each rho is one scalar, so its block is diagonal). Returns (log f, R, t, rho, cost, reduced
+    normal matrix at the end [C, C])."""
+    cost, _ = _robust(prob.residuals(logf, R, t, rho), scale_px)
+    lam, T = 1e-3, prob.T
+    C1 = prob.C + 1                                                   # the camera block and a dummy column
+    for _ in range(iters):
+        r, J, cols, Jr = prob.jacobians(logf, R, t, rho)
+        cost, w = _robust(r, scale_px)
+        # normal equations from each observation's 13 local columns, summed into place by bincount
+        Jw = J * w[:, None, None]
+        outer = np.einsum("nki,nkj->nij", Jw, J)                       # [N, 13, 13]
+        Hcc = np.bincount((cols[:, :, None] * C1 + cols[:, None, :]).ravel(), outer.ravel(), C1 * C1).reshape(C1, C1)
+        gc = np.bincount(cols.ravel(), np.einsum("nki,nk->ni", Jw, r).ravel(), C1)
+        hcr = np.einsum("nki,nk->ni", Jw, Jr)                          # [N, 13]
+        Hcr = np.bincount((prob.oj[:, None] * C1 + cols).ravel(), hcr.ravel(), T * C1).reshape(T, C1)
+        Hrr = np.bincount(prob.oj, w * (Jr ** 2).sum(1), T) + 1e-12
+        gr = np.bincount(prob.oj, w * (Jr * r).sum(1), T)
+        Hcc, gc, Hcr = Hcc[:-1, :-1], gc[:-1], Hcr[:, :-1]
+        if not free_focal:
+            Hcc[0, :], Hcc[:, 0], gc[0], Hcr[:, 0] = 0.0, 0.0, 0.0, 0.0
+            Hcc[0, 0] = 1.0
+        improved, rel = False, 0.0
+        for _try in range(8):
+            Hl = Hrr * (1 + lam)                                       # damped: diag(H) (1 + lambda)
+            A = Hcc + lam * np.diag(np.diag(Hcc) + 1e-9) - np.einsum("ti,tj->ij", Hcr, Hcr / Hl[:, None])
+            b = gc - np.einsum("ti,t->i", Hcr, gr / Hl)
+            try:
+                dc = -np.linalg.solve(A, b)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            dr = -(gr + np.einsum("ti,i->t", Hcr, dc)) / Hl
+            step = dc[1:].reshape(-1, 6)
+            nR, nt = R.copy(), t.copy()
+            nR[1:] = _rotations(step[:, :3]) @ R[1:]
+            nt[1:] = t[1:] + step[:, 3:]
+            nlogf, nrho = logf + dc[0], np.maximum(rho + dr, 1e-4)
+            ncost, _ = _robust(prob.residuals(nlogf, nR, nt, nrho), scale_px)
+            if ncost < cost:
+                rel = (cost - ncost) / max(cost, 1e-12)
+                logf, R, t, rho, cost = nlogf, nR, nt, nrho, ncost
+                lam = max(lam / 3, 1e-7)
+                improved = True
+                break
+            lam *= 4
+        if not improved or rel < 1e-7:
+            break
+    S = Hcc - np.einsum("ti,tj->ij", Hcr, Hcr / Hrr[:, None])        # reduced normal matrix, undamped
+    return logf, R, t, rho, cost, S
+
+
+def _initial(obs: np.ndarray, f: float, cx: float, cy: float, prob: _Problem):
+    """(R [V, 3, 3], t [V, 3], rho [T]) for focal length f: the first two views' essential matrix, then view by
+    view PnP on the points triangulated so far and triangulation of the tracks it newly sees; None when the
+    first pair fails."""
+    K = calibration(f, cx, cy)
+    V, T = obs.shape[:2]
+    seen = ~np.isnan(obs[..., 0])
+    both = seen[0] & seen[1]
+    if both.sum() < 12:
+        return None
+    E, mask = cv2.findEssentialMat(obs[0, both], obs[1, both], K, cv2.RANSAC, 0.999, 1.0)
+    if E is None or E.shape != (3, 3):
+        return None
+    _, R, t, _ = cv2.recoverPose(E, obs[0, both], obs[1, both], K, mask=mask)
+    Rt = [np.eye(3, 4), np.hstack([R, t])]
+    X = np.full((T, 3), np.nan)                                   # world points
+
+    def triangulate(a: int, b: int, sel: np.ndarray) -> None:
+        if not sel.any():
+            return
+        P = cv2.triangulatePoints(K @ Rt[a], K @ Rt[b], obs[a, sel].T, obs[b, sel].T)
+        Xs = (P[:3] / P[3]).T
+        za = (Xs @ Rt[a][:, :3].T + Rt[a][:, 3])[:, 2]
+        zb = (Xs @ Rt[b][:, :3].T + Rt[b][:, 3])[:, 2]
+        good = (za > 0) & (zb > 0) & np.isfinite(Xs).all(1)
+        idx = np.nonzero(sel)[0][good]
+        X[idx] = Xs[good]
+
+    triangulate(0, 1, both)
+    for v in range(2, V):
+        known = seen[v] & ~np.isnan(X[:, 0])
+        pose = None
+        if known.sum() >= 8:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(X[known], obs[v, known], K, None, reprojectionError=2.0,
+                                                     iterationsCount=100, flags=cv2.SOLVEPNP_EPNP)
+            if ok and inl is not None and len(inl) >= 6:
+                pose = np.hstack([cv2.Rodrigues(rvec)[0], tvec])
+        Rt.append(pose if pose is not None else Rt[-1].copy())
+        for a in range(v):
+            triangulate(a, v, seen[v] & seen[a] & np.isnan(X[:, 0]) & (prob.anchor == a))
+    R = np.stack([p[:, :3] for p in Rt])
+    t = np.stack([p[:, 3] for p in Rt])
+    rho = np.full(T, np.nan)
+    good = ~np.isnan(X[:, 0])
+    a = prob.anchor[good]
+    za = _apply(R[a], X[good])[:, 2] + t[a, 2]
+    rho[good] = 1.0 / np.maximum(za, 1e-3)
+    # tracks never triangulated (too little parallax: far points) start at the median's depth, far ones
+    rho[~good] = np.median(rho[good]) * 0.5 if good.any() else 0.1
+    return R, t, rho
+
+
+def focal_from_tracks(obs: np.ndarray, cx: float, cy: float, guess: float, span: float = 2.5, grid: int = 7,
+                      scale_px: float = 0.5, grid_iters: int = 6, iters: int = 40) -> Optional[FocalFit]:
+    """The focal length (pixels) of views with tracks obs [V, T, 2] (NaN: not seen; `track_views`), principal
+    point (cx, cy), square pixels. A robust bundle adjustment (Cauchy, width `scale_px`) has local minima in f
+    when started far from it, so: for each of `grid` focal lengths log-spaced over [guess / span, guess * span]
+    the reconstruction is built and adjusted with f held (`grid_iters` steps), and from the lowest-cost one f
+    is freed (`iters` steps). None with fewer than 3 views, 20 tracks or no start that could be built."""
+    if obs.shape[0] < 3 or obs.shape[1] < 20:
+        return None
+    prob = _Problem(obs, cx, cy)
+    tried = []
+    for f0 in np.exp(np.linspace(math.log(guess / span), math.log(guess * span), grid)):
+        init = _initial(obs, float(f0), cx, cy, prob)
+        if init is None:
+            continue
+        logf, R, t, rho, cost, _ = _bundle(prob, math.log(f0), *init, False, scale_px, grid_iters)
+        tried.append((float(f0), cost / len(prob.ov), (R, t, rho)))
+    if not tried:
+        return None
+    f0, _, start = min(tried, key=lambda x: x[1])
+    logf, R, t, rho, cost, S = _bundle(prob, math.log(f0), *start, True, scale_px, iters)
+    r = prob.residuals(logf, R, t, rho)
+    s2 = float(np.mean(np.minimum((r ** 2).sum(1), 9 * scale_px ** 2)) / 2)
+    try:
+        rel = math.sqrt(max(np.linalg.pinv(S, rcond=1e-12)[0, 0] * s2, 0.0))   # log f's sigma: f's relative one
+    except np.linalg.LinAlgError:
+        rel = float("inf")
+    return FocalFit(math.exp(logf), cost / len(prob.ov), rel, obs.shape[0], obs.shape[1], len(prob.ov),
+                    [(f, c) for f, c, _ in tried])

@@ -52,7 +52,7 @@ from dlrecon.flow.seeded import pair_with_fallback
 from dlrecon.flow.dis import DisFlow, FlowPool, forward_backward_confidence, photometric_confidence, to_gray
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
-from dlrecon.geometry.focal import focal_from_fundamentals
+from dlrecon.geometry.focal import focal_from_tracks, track_views
 from dlrecon.geometry.epipolar import (dense_sampson, fundamental_from_flow, relative_pose_from_flow,
                                        triangulate_inverse_depth)
 from dlrecon.io.frames import working_size
@@ -66,7 +66,6 @@ from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flo
 
 FLOW_AHEAD = 4           # frames whose flow to a new keyframe is started while its BA runs
 URGENT, NEEDED, READ_AHEAD = 0, 1, 2   # worker queue priorities: what the main thread waits for next first
-FOCAL_F_THRESHOLD = 0.5  # MAGSAC inlier distance (tracking pixels) of the focal estimate's F: 1.0 left 365 px for 440 on a 40 deg scene, 0.5 436
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
 
 
@@ -191,36 +190,18 @@ class Tracker:
         self.restarts: list[int] = []                # keyframes whose pose came from the two-view start
 
     def _estimate_focal(self, ti: Intrinsics) -> Optional[float]:
-        """The focal length (tracking pixels) from the first frames (`dlrecon.geometry.focal`), when ingest only
-        guessed it from a field of view: fundamental matrices of up to `focal_pairs` pairs of frames spaced so
-        that the median flow reaches `keyframe_flow` x 2, then the one-dimensional essential-matrix search.
-        None (keep the guess) with fewer than two usable pairs. Records guess and estimate in `self.focal`."""
-        dis = DisFlow(self.cfg.edge_flow_preset)
-        n = self.inputs.count
-        g0 = self._gray(0)
-        gap = min(15, n - 1)
-        for t in range(1, min(16, n)):
-            f = dis(g0, self._gray(t))
-            if np.median(np.linalg.norm(f, axis=-1)) > 2 * self.cfg.keyframe_flow:
-                gap = t
-                break
-        Fs, weights = [], []
-        for j in range(self.cfg.focal_pairs):
-            a, b = j * gap, (j + 1) * gap
-            if b >= n or gap < 1:
-                break
-            ga, gb = self._gray(a), self._gray(b)
-            f, _back, conf = dis.pair(ga, gb, self.cfg.fb_tau)
-            F = fundamental_from_flow(f, conf, self.cfg.fundamental_samples, FOCAL_F_THRESHOLD, seed=a)
-            if F is not None:
-                Fs.append(F)
-                weights.append(float((conf > 0.5).mean()))
-        self.focal.update(guess=ti.fx, pairs=len(Fs), gap=gap)
-        if len(Fs) < 2:
+        """The focal length (tracking pixels) from the first `focal_frames` frames, when ingest only guessed it
+        from a field of view: corner tracks over up to `focal_views` views and a bundle adjustment with f free
+        (`dlrecon.geometry.focal`). None (keep the guess) when the views do not pin f down to `focal_max_sigma`
+        (relative). Records guess, estimate and its spread in `self.focal`."""
+        grays = [self._gray(t) for t in range(min(self.inputs.count, self.cfg.focal_frames))]
+        views, obs = track_views(grays, self.cfg.focal_step * self.tw, self.cfg.focal_views)
+        fit = focal_from_tracks(obs, ti.cx, ti.cy, ti.fx)
+        self.focal.update(guess=ti.fx, views=len(views), tracks=int(obs.shape[1]))
+        if fit is None:
             return None
-        f, cost = focal_from_fundamentals(Fs, ti.cx, ti.cy, ti.fx, weights)
-        self.focal.update(estimate=f, cost=cost)
-        return f
+        self.focal.update(estimate=fit.focal, cost=fit.cost, rel_sigma=fit.rel_sigma)
+        return fit.focal if fit.rel_sigma <= self.cfg.focal_max_sigma else None
 
     # ----- per-frame inputs at the tracking resolution
     def _gray(self, frame: int) -> np.ndarray:
