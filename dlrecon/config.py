@@ -144,6 +144,7 @@ class TrackConfig:
     focal_views: int = param(12, min=3)          # ours: views of the focal estimate's bundle adjustment
     focal_step: float = param(0.04, min=1e-3)    # ours: a view is kept each time its corner tracks moved this share of the image width
     focal_max_sigma: float = param(0.03, min=0.0)  # ours: the estimate is used only if its Gauss-Newton spread (relative) is at most this
+    focal_min_contrast: float = param(1.5, min=1.0)  # ours: ... and the cost profile over f rises to this x its lowest (crowd s1, walkers over most of the view: 1.1-1.3; rooms 3.1-4.0, kitti_seq2 1.7)
     prob_opening: float = param(0.0, min=0.0)    # ours: before that growth, a grey opening of this radius (tracking pixels) removes P speckle narrower than an object (0: none)
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # flow confidence a pixel needs to vote for its object's p_o (0: all vote, as in the paper)
     # --- not in the paper (issue 19): input that cannot give a camera path stops track with a one-line reason

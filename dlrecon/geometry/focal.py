@@ -81,6 +81,8 @@ class FocalFit:
     focal: float
     cost: float                 # robust reprojection cost per observation at the optimum (px^2)
     rel_sigma: float            # Gauss-Newton standard deviation of f relative to f (information of the views)
+    inliers: float              # share of the observations reprojected within 2 Cauchy widths
+    contrast: float             # highest / lowest cost of the profile over f: near 1, the views say little about f
     views: int
     tracks: int
     observations: int
@@ -88,7 +90,7 @@ class FocalFit:
 
 
 def track_views(grays: Sequence[np.ndarray], step_px: float, max_views: int, max_corners: int = 300,
-                min_distance: int = 8, fb_max: float = 0.5) -> tuple[list[int], np.ndarray]:
+                min_distance: int = 8, fb_max: float = 1.0, quality: float = 0.001) -> tuple[list[int], np.ndarray]:
     """(frame indices of the kept views, observations float64 [V, T, 2] in pixels, NaN where a track is not
     seen): corners followed frame to frame by pyramidal Lucas-Kanade (a point whose backward track misses its
     start by more than `fb_max` px ends), a view kept each time the tracks' median motion since the last one
@@ -99,7 +101,7 @@ def track_views(grays: Sequence[np.ndarray], step_px: float, max_views: int, max
         mask = np.full(gray.shape, 255, np.uint8)
         for x, y in taken:
             cv2.circle(mask, (int(round(x)), int(round(y))), min_distance, 0, -1)
-        p = cv2.goodFeaturesToTrack(gray, want, 0.01, min_distance, mask=mask, blockSize=7)
+        p = cv2.goodFeaturesToTrack(gray, want, quality, min_distance, mask=mask, blockSize=7)
         return np.zeros((0, 2), np.float32) if p is None else p.reshape(-1, 2)
 
     views, rows = [0], [{}]
@@ -332,7 +334,8 @@ def _initial(obs: np.ndarray, f: float, cx: float, cy: float, prob: _Problem):
 
 
 def focal_from_tracks(obs: np.ndarray, cx: float, cy: float, guess: float, span: float = 2.5, grid: int = 7,
-                      scale_px: float = 0.5, grid_iters: int = 6, iters: int = 40) -> Optional[FocalFit]:
+                      scale_px: float = 0.5, grid_iters: int = 6, iters: int = 40,
+                      reject_px: float = 1.5) -> Optional[FocalFit]:
     """The focal length (pixels) of views with tracks obs [V, T, 2] (NaN: not seen; `track_views`), principal
     point (cx, cy), square pixels. A robust bundle adjustment (Cauchy, width `scale_px`) has local minima in f
     when started far from it, so: for each of `grid` focal lengths log-spaced over [guess / span, guess * span]
@@ -352,11 +355,22 @@ def focal_from_tracks(obs: np.ndarray, cx: float, cy: float, guess: float, span:
         return None
     f0, _, start = min(tried, key=lambda x: x[1])
     logf, R, t, rho, cost, S = _bundle(prob, math.log(f0), *start, True, scale_px, iters)
+    if reject_px > 0:
+        # observations the fit leaves far off (movers, track slips) would still pull f: drop them, refit
+        r = prob.residuals(logf, R, t, rho)
+        out = np.linalg.norm(r, axis=1) > reject_px
+        kept = obs.copy()
+        kept[prob.ov[out], prob.oj[out]] = np.nan
+        prob = _Problem(kept, cx, cy)
+        logf, R, t, rho, cost, S = _bundle(prob, logf, R, t, rho, True, scale_px, iters)
     r = prob.residuals(logf, R, t, rho)
     s2 = float(np.mean(np.minimum((r ** 2).sum(1), 9 * scale_px ** 2)) / 2)
     try:
         rel = math.sqrt(max(np.linalg.pinv(S, rcond=1e-12)[0, 0] * s2, 0.0))   # log f's sigma: f's relative one
     except np.linalg.LinAlgError:
         rel = float("inf")
-    return FocalFit(math.exp(logf), cost / len(prob.ov), rel, obs.shape[0], obs.shape[1], len(prob.ov),
+    inl = float(np.mean(np.linalg.norm(r, axis=1) < 2 * scale_px))
+    costs = [c for _, c, _ in tried]
+    return FocalFit(math.exp(logf), cost / len(prob.ov), rel, inl, max(costs) / max(min(costs), 1e-12),
+                    obs.shape[0], obs.shape[1], len(prob.ov),
                     [(f, c) for f, c, _ in tried])

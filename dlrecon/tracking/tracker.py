@@ -192,16 +192,19 @@ class Tracker:
     def _estimate_focal(self, ti: Intrinsics) -> Optional[float]:
         """The focal length (tracking pixels) from the first `focal_frames` frames, when ingest only guessed it
         from a field of view: corner tracks over up to `focal_views` views and a bundle adjustment with f free
-        (`dlrecon.geometry.focal`). None (keep the guess) when the views do not pin f down to `focal_max_sigma`
-        (relative). Records guess, estimate and its spread in `self.focal`."""
+        (`dlrecon.geometry.focal`). None (keep the guess) when the views do not pin f down: a profile of the cost
+        over f flatter than `focal_min_contrast`, or a spread above `focal_max_sigma` (relative). Records guess,
+        estimate and both measures in `self.focal`."""
         grays = [self._gray(t) for t in range(min(self.inputs.count, self.cfg.focal_frames))]
         views, obs = track_views(grays, self.cfg.focal_step * self.tw, self.cfg.focal_views)
         fit = focal_from_tracks(obs, ti.cx, ti.cy, ti.fx)
         self.focal.update(guess=ti.fx, views=len(views), tracks=int(obs.shape[1]))
         if fit is None:
             return None
-        self.focal.update(estimate=fit.focal, cost=fit.cost, rel_sigma=fit.rel_sigma)
-        return fit.focal if fit.rel_sigma <= self.cfg.focal_max_sigma else None
+        self.focal.update(estimate=fit.focal, cost=fit.cost, rel_sigma=fit.rel_sigma, contrast=fit.contrast)
+        ok = fit.contrast >= self.cfg.focal_min_contrast and fit.rel_sigma <= self.cfg.focal_max_sigma
+        self.focal["trusted"] = bool(ok)
+        return fit.focal if ok else None
 
     # ----- per-frame inputs at the tracking resolution
     def _gray(self, frame: int) -> np.ndarray:
