@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -81,3 +82,17 @@ def test_track_views_keeps_a_view_per_step_of_motion():
     assert obs.shape[0] == len(views) and obs.shape[1] > 100
     seen = ~np.isnan(obs[..., 0])
     assert seen.sum(0).min() >= 2                                # every track is seen in two views or more
+
+
+@pytest.mark.slow
+def test_focal_estimate_on_a_generator_scene_with_a_40_degree_lens(tmp_path):
+    """The same target on the scene generator's room (a walker and a moved box, its own textures and noise),
+    read the way the track stage reads it: within 3% and trusted."""
+    from dlrecon.scenes import write_scene
+
+    write_scene(tmp_path / "scene", "moved_box", W, H, 24, 15.0, seed=21, video=False, workers=1, fov_deg=40.0)
+    names = [line.split()[1] for line in (tmp_path / "scene" / "rgb.txt").read_text().splitlines()
+             if not line.startswith("#")]
+    imgs = [cv2.imread(str(tmp_path / "scene" / n))[..., ::-1].copy() for n in names]
+    tr = Tracker(TrackConfig(), TrackInputs(len(imgs), np.arange(len(imgs)) / 15.0, GUESS, lambda i: imgs[i]))
+    assert tr.focal["trusted"] and abs(tr.focal["estimate"] / F40 - 1) < 0.03
