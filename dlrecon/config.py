@@ -139,7 +139,10 @@ class TrackConfig:
     prob_dilation: float = param(8.0, min=0.0)   # the BA weight's P is grown (max filter) by this radius in tracking pixels: flow smears a mover's motion onto its surroundings
     seed_below: float = param(0.5, min=0.0, max=1.0)  # ours: a keyframe pair whose DIS flow passes its forward-backward check on less of the image is flowed again from ORB matches' homography (dlrecon/flow/seeded.py)
     estimate_focal: bool = True                  # ours: when ingest only guessed the intrinsics (field of view), estimate the focal length from the first frames
-    use_focal_estimate: bool = False             # ours: ... and track with it (else it is only reported)
+    # ... and track with it when the views pin it down (else it is only reported). Sim(3) ATE, guess -> estimate: 40 deg
+    # moved_box s11 68.9 -> 35.5 cm (true f: 36.0), walk s13 45.9 -> 30.6 (31.2), crowd s12 not trusted, unchanged;
+    # the bundled sample 1.19 -> 0.76; kitti_seq2 (also tuned on) 256 -> 31 (11.4; the rest is the principal point)
+    use_focal_estimate: bool = True
     focal_frames: int = param(60, min=3)         # ours: the focal estimate reads at most this many first frames
     focal_views: int = param(12, min=3)          # ours: views of the focal estimate's bundle adjustment
     focal_step: float = param(0.04, min=1e-3)    # ours: a view is kept each time its corner tracks moved this share of the image width

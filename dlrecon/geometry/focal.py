@@ -1,12 +1,13 @@
-"""The focal length of an uncalibrated camera from the fundamental matrices of a few frame pairs.
+"""The focal length of an uncalibrated camera (square pixels, principal point at the image centre, as the
+ingest guess assumes), two ways.
 
-With the right calibration K, E = K^T F K is an essential matrix: its two non-zero singular values are
-equal (Mendonca and Cipolla's self-calibration criterion). With square pixels and the principal point at
-the image centre (what the ingest guess assumes too), K has one unknown, the focal length f, and the
-defect (s1 - s2) / s1 of K(f)^T F K(f), summed over pairs, is a one-dimensional cost: searched over a log
-grid around the guess, then refined by golden section. Pure translation (F = [e]x for every f) and a
-motion about the optical axis say nothing about f; several pairs spread over the first frames, each with
-a rotation of its own, are what makes the minimum sharp.
+Two views: with the right calibration K, E = K^T F K is an essential matrix, its two non-zero singular values
+equal (Mendonca and Cipolla's criterion); the defect (s1 - s2) / s1 of K(f)^T F K(f), summed over pairs, is
+searched over f (`focal_from_fundamentals`). Exact on exact F, but on the motions video has it is weak: see
+below. Kept as the known-answer reference of the criterion.
+
+Many views (what the Tracker uses, `track_views` + `focal_from_tracks`): corner tracks over the first frames
+and a robust bundle adjustment with f as a parameter.
 """
 
 from __future__ import annotations
@@ -71,8 +72,9 @@ def focal_from_fundamentals(Fs: Sequence[np.ndarray], cx: float, cy: float, gues
 # fix f (the rotation a wrong f would need differs from view to view), so the estimate below tracks corners
 # through the first frames (pyramidal Lucas-Kanade, forward-backward checked), keeps a view each time they
 # have moved `step_px`, builds poses and inverse depths for a candidate f (essential matrix of the first two
-# views, then PnP and triangulation view by view), and lets a robust bundle adjustment move f with the poses
-# and depths. A few starting values spread around the guess are tried; the lowest cost wins.
+# views, then PnP and triangulation view by view), adjusts them with f held for a grid of f (the profile of
+# the cost over f), then frees f from the grid's best. Pure translation leaves the profile flat (the scene
+# scales with f), and so do views filled by movers: the profile's contrast says whether to trust it.
 
 @dataclass
 class FocalFit:
@@ -86,7 +88,7 @@ class FocalFit:
     views: int
     tracks: int
     observations: int
-    starts: list = field(default_factory=list)   # (start f, final f, cost) per starting value
+    profile: list = field(default_factory=list)  # (f, cost per observation with f held) over the grid
 
 
 def track_views(grays: Sequence[np.ndarray], step_px: float, max_views: int, max_corners: int = 300,
@@ -355,10 +357,9 @@ def focal_from_tracks(obs: np.ndarray, cx: float, cy: float, guess: float, span:
         return None
     f0, _, start = min(tried, key=lambda x: x[1])
     logf, R, t, rho, cost, S = _bundle(prob, math.log(f0), *start, True, scale_px, iters)
-    if reject_px > 0:
+    out = np.linalg.norm(prob.residuals(logf, R, t, rho), axis=1) > reject_px
+    if reject_px > 0 and out.any() and (~out).sum() >= 40:
         # observations the fit leaves far off (movers, track slips) would still pull f: drop them, refit
-        r = prob.residuals(logf, R, t, rho)
-        out = np.linalg.norm(r, axis=1) > reject_px
         kept = obs.copy()
         kept[prob.ov[out], prob.oj[out]] = np.nan
         prob = _Problem(kept, cx, cy)

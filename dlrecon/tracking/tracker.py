@@ -66,6 +66,7 @@ from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flo
 
 FLOW_AHEAD = 4           # frames whose flow to a new keyframe is started while its BA runs
 URGENT, NEEDED, READ_AHEAD = 0, 1, 2   # worker queue priorities: what the main thread waits for next first
+FOCAL_SPAN = 2.5          # the focal estimate searches [guess / span, guess * span] (a 65 deg guess: lenses of 29-116 deg)
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
 
 
@@ -197,12 +198,13 @@ class Tracker:
         estimate and both measures in `self.focal`."""
         grays = [self._gray(t) for t in range(min(self.inputs.count, self.cfg.focal_frames))]
         views, obs = track_views(grays, self.cfg.focal_step * self.tw, self.cfg.focal_views)
-        fit = focal_from_tracks(obs, ti.cx, ti.cy, ti.fx)
+        fit = focal_from_tracks(obs, ti.cx, ti.cy, ti.fx, span=FOCAL_SPAN)
         self.focal.update(guess=ti.fx, views=len(views), tracks=int(obs.shape[1]))
         if fit is None:
             return None
         self.focal.update(estimate=fit.focal, cost=fit.cost, rel_sigma=fit.rel_sigma, contrast=fit.contrast)
-        ok = fit.contrast >= self.cfg.focal_min_contrast and fit.rel_sigma <= self.cfg.focal_max_sigma
+        ok = (fit.contrast >= self.cfg.focal_min_contrast and fit.rel_sigma <= self.cfg.focal_max_sigma
+              and ti.fx / FOCAL_SPAN <= fit.focal <= ti.fx * FOCAL_SPAN)
         self.focal["trusted"] = bool(ok)
         return fit.focal if ok else None
 
