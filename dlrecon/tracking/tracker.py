@@ -49,7 +49,7 @@ import torch
 
 from dlrecon.config import TrackConfig
 from dlrecon.flow.seeded import pair_with_fallback
-from dlrecon.flow.dis import DisFlow, FlowPool, forward_backward_confidence, photometric_confidence, to_gray
+from dlrecon.flow.dis import FlowPool, forward_backward_confidence, photometric_confidence, to_gray
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.geometry.focal import focal_from_tracks, track_views
