@@ -150,8 +150,15 @@ class TrackConfig:
     prob_dilation: float = param(8.0, min=0.0)   # ours (paper: 0): the BA weight's P is grown (max filter) by this radius in tracking pixels: flow smears a mover's motion onto its surroundings
     seed_below: float = param(0.5, min=0.0, max=1.0)  # ours: a keyframe pair whose DIS flow passes its forward-backward check on less of the image is flowed again from ORB matches' homography (dlrecon/flow/seeded.py)
     estimate_focal: bool = True                  # ours: when ingest only guessed the intrinsics (field of view), estimate the focal length from the first frames
-    use_focal_estimate: bool = False             # ours: ... and track with it; off, the estimate is only reported (it is 17-25% off on 40 deg scenes)
-    focal_pairs: int = param(9, min=2)           # ours: frame pairs whose fundamental matrices the focal estimate uses
+    # ... and track with it when the views pin it down (else it is only reported). Sim(3) ATE, guess -> estimate: 40 deg
+    # moved_box s11 68.9 -> 35.5 cm (true f: 36.0), walk s13 45.9 -> 30.6 (31.2), crowd s12 not trusted, unchanged;
+    # the bundled sample 1.19 -> 0.76; kitti_seq2 (also tuned on) 256 -> 31 (11.4; the rest is the principal point)
+    use_focal_estimate: bool = True              # ours: track with the estimate when it is trusted (docs/BENCH_TRACK.md, "Unknown intrinsics")
+    focal_frames: int = param(60, min=3)         # ours: the focal estimate reads at most this many first frames
+    focal_views: int = param(12, min=3)          # ours: views of the focal estimate's bundle adjustment
+    focal_step: float = param(0.04, min=1e-3)    # ours: a view is kept each time its corner tracks moved this share of the image width
+    focal_max_sigma: float = param(0.03, min=0.0)  # ours: the estimate is used only if its Gauss-Newton spread (relative) is at most this
+    focal_min_contrast: float = param(1.5, min=1.0)  # ours: ... and the cost profile over f rises to this x its lowest (crowd s1, walkers over most of the view: 1.1-1.3; rooms 3.1-4.0, kitti_seq2 1.7)
     prob_opening: float = param(0.0, min=0.0)    # ours: before that growth, a grey opening of this radius (tracking pixels) removes P speckle narrower than an object (0: none, as in the paper)
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # ours (paper: 0): flow confidence a pixel needs to vote for its object's p_o (0: all vote)
     unlabelled_blocks: int = param(0, min=0)  # ours, off: pixels no segment claims (id 0, or no labels at all) are aggregated over square blocks, this many along the short side (1: squares of the short side), instead of keeping per-pixel P~ (0: per pixel, as in the paper); docs/BENCH_TRACK.md: helps kitti_seq2 without labels, hurts a synthetic crowd

@@ -51,7 +51,8 @@ def run(ctx: StageContext) -> dict:
     if "estimate" in result.focal:
         log.info("track: focal length %.1f px estimated from the first frames (ingest guessed %.1f from the field of "
                  "view; %s; tracking pixels)", result.focal["estimate"], result.focal["guess"],
-                 "used" if cfg.use_focal_estimate else "not used: track.use_focal_estimate=false")
+                 "used" if cfg.use_focal_estimate and result.focal.get("trusted") else
+                 "not used: " + ("not trusted" if cfg.use_focal_estimate else "track.use_focal_estimate=false"))
     log.info("track: %d frames, %d keyframes, %d edges, %s%s", frames.count, len(result.keyframes), len(result.edges),
              "metric" if result.metric else "up to scale",
              f", P_post used for {len(result.feedback_used)} keyframes" if result.feedback_used else "")

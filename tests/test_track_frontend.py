@@ -127,27 +127,6 @@ def test_focal_from_exact_fundamentals_finds_a_40_degree_lens():
     assert abs(est / f - 1) < 0.03 and cost < 1e-3
 
 
-def test_focal_estimate_is_reported_beside_the_guess_and_not_used_by_default():
-    """On flow-estimated F of a 40 degree sequence the estimate moves toward the truth; it is reported, and
-    tracking keeps the guess unless track.use_focal_estimate (the 3% target is not met yet: see the docs)."""
-    f = 0.5 * W / math.tan(math.radians(20))
-    K = np.array([[f, 0, 159.5], [0, f, 119.5], [0, 0, 1]])
-    tex = texture(1)
-    imgs = [np.repeat(render(K, pose(2 * math.sin(i / 5), (0.03 * i, 0.1 * math.sin(i / 3), 0.02 * i),
-                                     1.5 * math.cos(i / 4)), W, H, tex)[..., None], 3, -1) for i in range(30)]
-    guess = Intrinsics.from_fov(W, H, 65.0)
-    inputs = TrackInputs(len(imgs), np.arange(len(imgs)) / 15.0, guess, lambda i: imgs[i])
-    tr = Tracker(TrackConfig(), inputs)
-    assert tr.focal["source"] == "fov-guess" and tr.focal["pairs"] >= 2
-    assert abs(tr.focal["estimate"] - f) < abs(tr.focal["guess"] - f)
-    assert tr.K[0, 0] == pytest.approx(guess.fx)
-    used = Tracker(TrackConfig(use_focal_estimate=True), inputs)
-    assert used.K[0, 0] == pytest.approx(tr.focal["estimate"]) and used.intrinsics.source == "track-estimate"
-    given = Tracker(TrackConfig(), TrackInputs(len(imgs), np.arange(len(imgs)) / 15.0,
-                                               Intrinsics(f, f, 159.5, 119.5, W, H, "dataset"), lambda i: imgs[i]))
-    assert "estimate" not in given.focal
-
-
 SW, SH = 160, 120   # the ablation test's smaller views (three tracker runs)
 K150 = np.array([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]])
 

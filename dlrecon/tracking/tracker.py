@@ -50,12 +50,15 @@ import numpy as np
 import torch
 
 from dlrecon.config import TrackConfig
-from dlrecon.flow.dis import DisFlow, FlowPool, forward_backward_confidence, photometric_confidence, to_gray
+from dlrecon.flow.dis import FlowPool, forward_backward_confidence, photometric_confidence, to_gray
 from dlrecon.flow.seeded import pair_with_fallback
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
-from dlrecon.geometry.epipolar import fundamental_from_flow, relative_pose_from_flow, triangulate_inverse_depth
-from dlrecon.geometry.focal import focal_from_fundamentals
+from dlrecon.geometry.epipolar import (
+    relative_pose_from_flow,
+    triangulate_inverse_depth,
+)
+from dlrecon.geometry.focal import focal_from_tracks, track_views
 from dlrecon.io.frames import working_size
 from dlrecon.probability.pixel import (
     LabelGroups,
@@ -83,7 +86,7 @@ from dlrecon.tracking.grid import Grid
 from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flow_magnitude
 from dlrecon.tracking.readahead import URGENT, ReadAhead
 
-FOCAL_F_THRESHOLD = 0.5  # MAGSAC inlier distance (tracking pixels) of the focal estimate's F: 1.0 left 365 px for 440 on a 40 deg scene, 0.5 436
+FOCAL_SPAN = 2.5          # the focal estimate searches [guess / span, guess * span] (a 65 deg guess: lenses of 29-116 deg)
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
 
 
@@ -190,36 +193,22 @@ class Tracker:
         self.restarts: list[int] = []                # keyframes whose pose came from the two-view start
 
     def _estimate_focal(self, ti: Intrinsics) -> Optional[float]:
-        """The focal length (tracking pixels) from the first frames (`dlrecon.geometry.focal`), when ingest only
-        guessed it from a field of view: fundamental matrices of up to `focal_pairs` pairs of frames spaced so
-        that the median flow reaches `keyframe_flow` x 2, then the one-dimensional essential-matrix search.
-        None (keep the guess) with fewer than two usable pairs. Records guess and estimate in `self.focal`."""
-        dis = DisFlow(self.cfg.edge_flow_preset)
-        n = self.inputs.count
-        g0 = self._gray(0)
-        gap = min(15, n - 1)
-        for t in range(1, min(16, n)):
-            f = dis(g0, self._gray(t))
-            if np.median(np.linalg.norm(f, axis=-1)) > 2 * self.cfg.keyframe_flow:
-                gap = t
-                break
-        Fs, weights = [], []
-        for j in range(self.cfg.focal_pairs):
-            a, b = j * gap, (j + 1) * gap
-            if b >= n or gap < 1:
-                break
-            ga, gb = self._gray(a), self._gray(b)
-            f, _back, conf = dis.pair(ga, gb, self.cfg.fb_tau)
-            F = fundamental_from_flow(f, conf, self.cfg.fundamental_samples, FOCAL_F_THRESHOLD, seed=a)
-            if F is not None:
-                Fs.append(F)
-                weights.append(float((conf > 0.5).mean()))
-        self.focal.update(guess=ti.fx, pairs=len(Fs), gap=gap)
-        if len(Fs) < 2:
+        """The focal length (tracking pixels) from the first `focal_frames` frames, when ingest only guessed it
+        from a field of view: corner tracks over up to `focal_views` views and a bundle adjustment with f free
+        (`dlrecon.geometry.focal`). None (keep the guess) when the views do not pin f down: a profile of the cost
+        over f flatter than `focal_min_contrast`, or a spread above `focal_max_sigma` (relative). Records guess,
+        estimate and both measures in `self.focal`."""
+        grays = [self._gray(t) for t in range(min(self.inputs.count, self.cfg.focal_frames))]
+        views, obs = track_views(grays, self.cfg.focal_step * self.tw, self.cfg.focal_views)
+        fit = focal_from_tracks(obs, ti.cx, ti.cy, ti.fx, span=FOCAL_SPAN)
+        self.focal.update(guess=ti.fx, views=len(views), tracks=int(obs.shape[1]))
+        if fit is None:
             return None
-        f, cost = focal_from_fundamentals(Fs, ti.cx, ti.cy, ti.fx, weights)
-        self.focal.update(estimate=f, cost=cost)
-        return f
+        self.focal.update(estimate=fit.focal, cost=fit.cost, rel_sigma=fit.rel_sigma, contrast=fit.contrast)
+        ok = (fit.contrast >= self.cfg.focal_min_contrast and fit.rel_sigma <= self.cfg.focal_max_sigma
+              and ti.fx / FOCAL_SPAN <= fit.focal <= ti.fx * FOCAL_SPAN)
+        self.focal["trusted"] = bool(ok)
+        return fit.focal if ok else None
 
     # ----- per-frame inputs at the tracking resolution
     def _gray(self, frame: int) -> np.ndarray:
