@@ -23,6 +23,22 @@ from dlrecon.geometry.camera import Intrinsics
 from .keyframes import Keyframe
 
 
+def project_centres(pts: Tensor, c2w: np.ndarray, intr: Intrinsics, shape: tuple[int, int]):
+    """Centres pts [N, 3] (world, float64) in a camera c2w [4, 4]: (indices [M] of those in front of it whose
+    pixel (u, v), rounded, lies in an image of `shape` (h, w); their u [M], v [M] long; their depth z [M])."""
+    w2c = torch.from_numpy(np.linalg.inv(c2w))
+    p = pts @ w2c[:3, :3].T + w2c[:3, 3]
+    z = p[:, 2]
+    ok = z > 1e-6
+    zs = torch.where(ok, z, torch.ones_like(z))
+    u = torch.floor(intr.fx * p[:, 0] / zs + intr.cx + 0.5)
+    v = torch.floor(intr.fy * p[:, 1] / zs + intr.cy + 0.5)
+    h, w = shape
+    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    idx = torch.nonzero(ok).squeeze(1)
+    return idx, u[idx].long(), v[idx].long(), z[idx]
+
+
 def view_support(means: Tensor, keyframes: list[Keyframe], intr: Intrinsics, far_factor: float,
                  grow_px: int = 2) -> Tensor:
     """[N] int32: how many keyframes see each centre of means [N, 3] (world). intr: the keyframes'
@@ -39,18 +55,9 @@ def view_support(means: Tensor, keyframes: list[Keyframe], intr: Intrinsics, far
         near_max = torch.nn.functional.max_pool2d(depth[None, None], k, 1, grow_px)[0, 0]
         far = float(depth.max())
         near_max = torch.where(near_max > 0, near_max, torch.full_like(near_max, far))
-        w2c = torch.from_numpy(np.linalg.inv(kf.c2w))
-        p = pts @ w2c[:3, :3].T + w2c[:3, 3]
-        z = p[:, 2]
-        ok = z > 1e-6
-        zs = torch.where(ok, z, torch.ones_like(z))
-        u = torch.floor(intr.fx * p[:, 0] / zs + intr.cx + 0.5)
-        v = torch.floor(intr.fy * p[:, 1] / zs + intr.cy + 0.5)
-        h, w = depth.shape
-        ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        idx = torch.nonzero(ok).squeeze(1)
-        d = near_max[v[idx].long(), u[idx].long()]
-        seen = z[idx] <= far_factor * d
+        idx, u, v, z = project_centres(pts, kf.c2w, intr, depth.shape)
+        d = near_max[v, u]
+        seen = z <= far_factor * d
         count[idx[seen]] += 1
     return count
 
@@ -93,18 +100,9 @@ def hidden(means: Tensor, views, intr: Intrinsics, margin: float, min_alpha: flo
         if top_index is not None:  # (the CUDA rasterizer gives none)
             t = top_index.reshape(-1)
             top[t[t >= 0]] = True
-        w2c = torch.from_numpy(np.linalg.inv(c2w))
-        p = pts @ w2c[:3, :3].T + w2c[:3, 3]
-        z = p[:, 2]
-        ok = z > 1e-6
-        zs = torch.where(ok, z, torch.ones_like(z))
-        u = torch.floor(intr.fx * p[:, 0] / zs + intr.cx + 0.5)
-        v = torch.floor(intr.fy * p[:, 1] / zs + intr.cy + 0.5)
-        h, w = depth.shape
-        ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        idx = torch.nonzero(ok).squeeze(1)
+        idx, u, v, z = project_centres(pts, c2w, intr, depth.shape)
         projected[idx] = True
-        a = alpha.double()[v[idx].long(), u[idx].long()]
-        d = depth.double()[v[idx].long(), u[idx].long()] / a.clamp_min(1e-9)
-        front[idx[(a < min_alpha) | (z[idx] <= (1.0 + margin) * d)]] = True
+        a = alpha.double()[v, u]
+        d = depth.double()[v, u] / a.clamp_min(1e-9)
+        front[idx[(a < min_alpha) | (z <= (1.0 + margin) * d)]] = True
     return projected & ~front & ~top
