@@ -133,7 +133,11 @@ class RayEngine:
         if self.address is None:
             cores = os.cpu_count() or 1
             cpus = self.workers * self.resources.cpus if self.workers > 0 else cores
-            kwargs.update(num_cpus=cpus, num_gpus=int(self.resources.gpus * max(1, self.workers)) or None)
+            kwargs.update(num_cpus=cpus, num_gpus=int(self.resources.gpus * max(1, self.workers)) or None,
+                          # Ray runs its workers at nice 15 by default: beside any other busy process they then get
+                          # a fraction of a core, and an input took longer under Ray than under the local engine,
+                          # whose workers run at the caller's priority. A cluster joined by address keeps its own.
+                          _system_config={"worker_niceness": 0})
         else:
             kwargs["address"] = self.address
         if ray.is_initialized():  # a caller (a test, a notebook) already holds a Ray connection: use it

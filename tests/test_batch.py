@@ -262,3 +262,26 @@ def test_copy_back_makes_runs_on_the_node_and_resumes_from_what_came_back(scenes
         assert {k: v["sha256"] for k, v in a.items()} == {k: v["sha256"] for k, v in b.items()}, stage
     assert sorted(p.name for p in out.iterdir()) == [".batch", "batch.html", "batch.json", "s1"]
     assert not (out / "s1" / ".lock").exists() and not (out / "s1" / ".dlrecon-lock").exists()  # the node's lock stays there
+
+
+def _niceness(job: dict) -> dict:
+    import os
+    return {"nice": os.nice(0), "omp": os.environ.get("OMP_NUM_THREADS")}
+
+
+@needs_ray
+def test_a_local_ray_instance_runs_its_tasks_at_normal_priority():
+    """Ray's default worker niceness (15) would let any busy process starve an input; the local engine's
+    workers run at the caller's priority, and so must Ray's, with the task's thread count in the environment."""
+    import sys
+
+    import ray
+    from ray import cloudpickle
+
+    from dlrecon.cluster import RayEngine, Resources
+    if ray.is_initialized():
+        ray.shutdown()
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers do not see tests/ on their path
+    with RayEngine(workers=1, resources=Resources(cpus=1)) as engine:
+        (index, result, error), = list(engine.map(_niceness, [{}]))
+    assert error is None and result == {"nice": os.nice(0), "omp": "1"}
