@@ -392,7 +392,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     return 1 if counts["failed"] else 0
 
 
-def add_parser(sub, common, config_options) -> None:
+def add_parser(sub, common, config_options, input_options) -> None:
     """The `batch` subcommand (pipelines/cli.py calls this)."""
     p = sub.add_parser("batch", help="process many inputs, one run folder each under OUT, locally or on a Ray cluster")
     common(p)
@@ -418,9 +418,4 @@ def add_parser(sub, common, config_options) -> None:
     p.add_argument("--force", action="store_true", help="re-run every stage of every input")
     p.add_argument("--until", choices=STAGE_NAMES, help="stop each input after this stage")
     p.add_argument("--feedback", type=int, default=0, metavar="N", help="as for process")
-    p.add_argument("--intrinsics", help="fx,fy,cx,cy for every input (as for process)")
-    p.add_argument("--long-side", type=int, help="as for process")
-    p.add_argument("--stride", type=int, help="as for process")
-    p.add_argument("--start", type=int, help="as for process")
-    p.add_argument("--end", type=int, help="as for process")
-    p.add_argument("--max-frames", type=int, help="as for process")
+    input_options(p)  # the same for every input, as for process

@@ -41,6 +41,16 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug messages")
 
 
+def _input_options(p: argparse.ArgumentParser) -> None:
+    """How ingest reads an input (process and batch): intrinsics, working resolution, frame selection."""
+    p.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels of the input (else the dataset's or a field-of-view guess)")
+    p.add_argument("--long-side", type=int, help="working resolution: longest side in pixels (default 640)")
+    p.add_argument("--stride", type=int, help="keep every n-th frame")
+    p.add_argument("--start", type=int, help="first frame index")
+    p.add_argument("--end", type=int, help="frame index to stop before")
+    p.add_argument("--max-frames", type=int, help="at most this many frames")
+
+
 def _config_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, help="YAML file with config sections (see dlrecon/config.py)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -68,12 +78,7 @@ def build_parser() -> Parser:
     p.add_argument("--feedback", type=int, default=0, metavar="N",
                    help="after the chain, N times: re-run track on the map's P_post (track.use_feedback=true), "
                         "then map and the stages after it")
-    p.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels of the input (else the dataset's or a field-of-view guess)")
-    p.add_argument("--long-side", type=int, help="working resolution: longest side in pixels (default 640)")
-    p.add_argument("--stride", type=int, help="keep every n-th frame")
-    p.add_argument("--start", type=int, help="first frame index")
-    p.add_argument("--end", type=int, help="frame index to stop before")
-    p.add_argument("--max-frames", type=int, help="at most this many frames")
+    _input_options(p)
 
     p = sub.add_parser("run", help="re-run one stage of a run folder (later stages become stale)")
     _common(p)
@@ -119,7 +124,7 @@ def build_parser() -> Parser:
     p.add_argument("run_dir", type=Path, metavar="RUN")
 
     from pipelines.batch import add_parser as add_batch_parser
-    add_batch_parser(sub, _common, _config_options)
+    add_batch_parser(sub, _common, _config_options, _input_options)
     return parser
 
 

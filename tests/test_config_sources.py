@@ -133,4 +133,11 @@ def test_every_function_equations_md_names_exists(module, name):
 
 def test_every_preset_names_real_keys_with_valid_values():
     for name in PRESETS:
-        apply_overrides(Config(), preset_overrides(name))  # raises DlreconError on a bad key or value
+        overrides = preset_overrides(name)
+        cfg = apply_overrides(Config(), overrides)  # raises DlreconError on a bad key or value
+        for item in overrides:  # ... and each one took: the config now holds the value it names
+            key, value = item.split("=", 1)
+            section, field = key.split(".")
+            got = getattr(getattr(cfg, section), field)
+            want = value.lower() == "true" if isinstance(got, bool) else type(got)(value)
+            assert got == want, (name, item, got)

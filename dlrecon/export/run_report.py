@@ -133,9 +133,12 @@ def _picture_rows(rep: HtmlReport, run_dir: Path, export_dir: Path, frames: list
     def picture(plane: Optional[np.ndarray]) -> Optional[np.ndarray]:
         return None if plane is None else probability_picture(plane)
 
+    def labels(ids: Optional[np.ndarray]) -> Optional[np.ndarray]:
+        return None if ids is None else label_image(ids)
+
     rows = [
         ("input frames", lambda k: read_rgb(ingest.frame_path(k))),
-        ("segment labels (precompute)", lambda k: None if pre.labels(k) is None else label_image(pre.labels(k))),
+        ("segment labels (precompute)", lambda k: labels(pre.labels(k))),
         ("pixel probability P_k (track)", lambda k: picture(track.prob(k))),
         ("fused probability P_post (map)", lambda k: picture(mapped.post(k))),
         ("map renders", lambda k: read_rgb(export.render_path("color", k))),

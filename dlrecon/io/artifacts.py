@@ -368,10 +368,8 @@ class RefineArtifact(Artifact):
 def newest_map(run_or_inputs) -> Path:
     """The map the user gets: refine/gaussians.npz when the refine stage wrote one, else map/gaussians.npz.
     `run_or_inputs`: a run folder, or a stage name -> folder mapping (a stage's inputs)."""
-    if isinstance(run_or_inputs, dict):
-        folders = {k: v for k, v in run_or_inputs.items()}
-    else:
-        folders = {s: Path(run_or_inputs) / s for s in ("refine", "map")}
+    folders = (run_or_inputs if isinstance(run_or_inputs, dict)
+               else {s: Path(run_or_inputs) / s for s in ("refine", "map")})
     for cls in (RefineArtifact, MapArtifact):
         folder = folders.get(cls.STAGE)
         if folder is not None and cls(folder).gaussians_file.is_file():
