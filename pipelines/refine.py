@@ -38,11 +38,14 @@ def run(ctx: StageContext) -> dict:
     result = refine_map(mapper, dynamic, cfg.tau_match, cfg.merge_keyframes, cfg.tau_grad, cfg.iterations)
     cleaned = mapper.clean()  # refine's steps move centres: the static export's bounds still hold
     mapper.gmap.save(out.gaussians_file)
+    if mapper.result.dynamic:  # kept, not dropped: the same file as the map stage's, for what left in refine
+        out.write_gaussian_rows(out.DYNAMIC, mapper.result.dynamic)
     out.write_merges(result.merges)
     log.info("refine: %d label merges, %d Gaussians split in fragmented dynamic regions, %d iterations, "
              "%d floaters and %d hidden Gaussians removed", len(result.merges), result.densified, result.iterations,
              cleaned["floaters"], cleaned["hidden"])
     return {"enabled": True, "merges": len(result.merges), "densified": result.densified,
+            "dynamic_split": cleaned["dynamic"],
             "gaussians": len(mapper.gmap), "floaters_removed": cleaned["floaters"], "hidden_removed": cleaned["hidden"]}
 
 

@@ -72,6 +72,21 @@ def test_track_artifact_writes_what_it_reads(tmp_path):
     assert any(line.startswith("1.1") for line in text)
 
 
+def test_one_file_holds_what_left_the_static_map_and_the_removed_objects_are_its_rows(tmp_path):
+    art = MapArtifact(tmp_path)
+    assert art.dynamic() is None and art.removed_objects() is None
+    confirmed, split = _random_map(5, seed=1).arrays(), _random_map(4, seed=2).arrays()
+    confirmed["label"][:] = 7  # an object the map confirmed and removed
+    split["label"][:] = [3, 3, 0, 7]  # high-p_i Gaussians: two of another object, one unlabelled, one of object 7
+    art.write_gaussian_rows(art.DYNAMIC, [confirmed, split])
+    assert len(art.dynamic().means) == 9
+    assert art.removed_objects() is None  # no object was confirmed: the rows are all high-p_i splits
+    art.write_dynamic_objects([{"id": 7, "class": "unknown", "confirmed_keyframe": 2, "gaussians_removed": 5}])
+    removed = art.removed_objects()
+    assert removed.label.tolist() == [7] * 6
+    np.testing.assert_array_equal(removed.means[:5], confirmed["means"])
+
+
 def test_missing_artifacts_read_as_nothing_or_fail_in_one_line(tmp_path):
     with pytest.raises(DlreconError, match="run the track stage first"):
         TrackArtifact(tmp_path).trajectory()
@@ -100,7 +115,7 @@ def test_every_stage_declares_its_artifacts():
 
 
 def test_no_artifact_file_name_is_spelled_outside_its_module():
-    names = ["poses.npz", "gaussians.npz", "gaussians_dynamic.npz", "removed_gaussians.npz", "gt_poses.npz",
+    names = ["poses.npz", "gaussians.npz", "gaussians_dynamic.npz", "gt_poses.npz",
              "dynamic_objects.json", "keyframes.json", "frames.json", "intrinsics.json", "merges.json",
              "residuals.json", "object_probability.json", "manifest.json", "run.json", "edit.json",
              "frame.json", "map_3dgs.ply", "map_semantic.ply", "prob_post"]

@@ -100,7 +100,7 @@ def _viewer_section(rep: HtmlReport, run_dir: Path, export_dir: Path, max_points
         return
     gmap = read_gaussians(map_file)
     poses = track.trajectory().poses
-    removed = mapped.removed()
+    removed = mapped.removed_objects()
     names = removed_names(mapped.dynamic_objects())
     try:  # the GLB's frame, as the export stage wrote it
         m = np.asarray((ExportArtifact(export_dir).frame() or {})["files"][GLB_FILES]["file_from_world"])
@@ -109,8 +109,7 @@ def _viewer_section(rep: HtmlReport, run_dir: Path, export_dir: Path, max_points
     rep.heading("3D view")
     rep.raw(viewer_html(viewer_scene(gmap, poses, m, removed, names, max_points)))
     if removed is None:
-        rep.paragraph(f"no removed objects to show (none were removed, or the map stage predates "
-                      f"map/{MapArtifact.REMOVED})", note=True)
+        rep.paragraph("no removed objects to show (the map removed none)", note=True)
 
 
 def _thumb_frames(run_dir: Path, export_dir: Path, count: int) -> list[int]:

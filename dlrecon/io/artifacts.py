@@ -89,6 +89,10 @@ class Artifact:
         p = self._frame(sub, index, "exr")
         return read_exr_channel(p, channel) if p.is_file() else None
 
+    def write_gaussian_rows(self, name: str, parts: list[dict]) -> None:
+        """Rows of Gaussians (dicts of arrays in the gaussians.npz layout), concatenated, compressed."""
+        np.savez_compressed(self.folder / name, **{k: np.concatenate([p[k] for p in parts]) for k in parts[0]})
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}({str(self.folder)!r})"
 
@@ -304,11 +308,12 @@ class TrackArtifact(Artifact):
 # ----------------------------------------------------------------------------------------------- map
 class MapArtifact(Artifact):
     """gaussians.npz (the static map, dlrecon.io.gaussians layout), gaussians_dynamic.npz (what left it as
-    dynamic), removed_gaussians.npz (the removed objects as they were), dynamic_objects.json, prob_post/NNNNNN.exr
+    dynamic: the confirmed objects' Gaussians as they were when removed, and the Gaussians whose p_i stayed
+    high), dynamic_objects.json (the confirmed objects), prob_post/NNNNNN.exr
     (P_post, channel P, + .png), renders/NNNNNN.png, preview.png, losses.json/.png, object_probability.json."""
 
     STAGE = "map"
-    GAUSSIANS, DYNAMIC, REMOVED = "gaussians.npz", "gaussians_dynamic.npz", "removed_gaussians.npz"
+    GAUSSIANS, DYNAMIC = "gaussians.npz", "gaussians_dynamic.npz"
     DYNAMIC_OBJECTS, PROB_POST, RENDERS, PREVIEW = "dynamic_objects.json", "prob_post", "renders", "preview.png"
     LOSSES, LOSSES_PNG, OBJECT_PROBABILITY = "losses.json", "losses.png", "object_probability.json"
     OUTPUTS = (GAUSSIANS, DYNAMIC_OBJECTS)
@@ -329,16 +334,24 @@ class MapArtifact(Artifact):
         """[{"id", "class", "confirmed_keyframe", "confirmed_frame", "gaussians_removed"}]; [] without the file."""
         return _json(self.folder / self.DYNAMIC_OBJECTS, [])
 
-    def removed(self) -> Optional[GaussianArrays]:
-        f = self.folder / self.REMOVED
+    def dynamic(self) -> Optional[GaussianArrays]:
+        """Every Gaussian that left the static map; None without the file (nothing left it)."""
+        f = self.folder / self.DYNAMIC
         return read_gaussians(f) if f.is_file() else None
+
+    def removed_objects(self) -> Optional[GaussianArrays]:
+        """The confirmed objects' Gaussians (the rows of gaussians_dynamic.npz labelled with an id of
+        dynamic_objects.json); None when no object was removed."""
+        ids = [int(d["id"]) for d in self.dynamic_objects() if "id" in d]
+        rows = self.dynamic() if ids else None
+        if rows is None:
+            return None
+        keep = np.isin(rows.label, ids)
+        return rows.subset(keep) if keep.any() else None
 
     def write_dynamic_objects(self, removals: list[dict]) -> None:
         write_json(self.folder / self.DYNAMIC_OBJECTS, removals, indent=1)
 
-    def write_gaussian_rows(self, name: str, parts: list[dict]) -> None:
-        """Rows of Gaussians (dicts of arrays in the gaussians.npz layout), concatenated, compressed."""
-        np.savez_compressed(self.folder / name, **{k: np.concatenate([p[k] for p in parts]) for k in parts[0]})
 
     def write_post(self, index: int, post: np.ndarray) -> None:
         (self.folder / self.PROB_POST).mkdir(exist_ok=True)
@@ -351,10 +364,12 @@ class MapArtifact(Artifact):
 
 
 class RefineArtifact(Artifact):
-    """gaussians.npz (the refined map, same layout as map's) and merges.json (the label merges)."""
+    """gaussians.npz (the refined map, same layout as map's), merges.json (the label merges), and
+    gaussians_dynamic.npz when refine's clean-up took Gaussians whose p_i rose above map.static_max_prob out of
+    the static map (map's layout; map/gaussians_dynamic.npz holds what left it before)."""
 
     STAGE = "refine"
-    GAUSSIANS, MERGES = "gaussians.npz", "merges.json"
+    GAUSSIANS, MERGES, DYNAMIC = "gaussians.npz", "merges.json", MapArtifact.DYNAMIC
     OUTPUTS = (GAUSSIANS,)
 
     @property

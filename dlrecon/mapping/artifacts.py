@@ -33,7 +33,7 @@ def render_working(mapper: Mapper, kf) -> dict[str, np.ndarray]:
 
 def write_map_artifacts(out: Path, result: MapResult, inputs: MapInputs, frames: FrameSet,
                         mapper: Mapper | None = None) -> dict:
-    """Write gaussians.npz (the static map), gaussians_dynamic.npz (what left it as dynamic), dynamic_objects.json, prob_post/, renders/, previews and loss curves; a summary."""
+    """Write gaussians.npz (the static map), gaussians_dynamic.npz (what left it as dynamic: the confirmed objects, whose rows the report shows, and high-p_i Gaussians), dynamic_objects.json, prob_post/, renders/, previews and loss curves; a summary."""
     out = Path(out)
     art = MapArtifact(out)
     mapper = mapper or result.mapper
@@ -43,9 +43,6 @@ def write_map_artifacts(out: Path, result: MapResult, inputs: MapInputs, frames:
     art.write_dynamic_objects([
         {"id": r.id, "class": r.cls, "confirmed_keyframe": r.confirmed_keyframe, "confirmed_frame": r.confirmed_frame,
          "gaussians_removed": r.gaussians_removed} for r in result.removals])
-    removed = [r.gaussians for r in result.removals if r.gaussians is not None]
-    if removed:  # the dynamic objects' Gaussians as they were when removed (export shows them in the report)
-        art.write_gaussian_rows(art.REMOVED, removed)
     (out / art.PROB_POST).mkdir()
     for f, post in result.prob_post.items():
         art.write_post(f, post)

@@ -58,7 +58,6 @@ class Removal:
     confirmed_keyframe: int  # keyframe ordinal
     confirmed_frame: int
     gaussians_removed: int
-    gaussians: dict | None = None  # the removed Gaussians (GaussianMap.arrays() layout), for the report's 3D view
 
 
 @dataclass
@@ -245,9 +244,8 @@ class Mapper:
             rows = self.gmap.extract(self.gmap.attrs["label"] == o)
             self.result.dynamic.append(rows)
             removed = len(rows["means"])
-            snapshot = rows  # the removed object's Gaussians, for the report's 3D view
             cls = self.inputs.classes.get(o, "unknown")
-            self.result.removals.append(Removal(o, cls, kf.ordinal, kf.frame, removed, snapshot))
+            self.result.removals.append(Removal(o, cls, kf.ordinal, kf.frame, removed))
             log.info("map: object %d (%s) confirmed dynamic at keyframe %d (frame %d); %d Gaussians removed",
                      o, cls, kf.ordinal, kf.frame, removed)
         if confirmed and self.cfg.reseed_after_removal:
