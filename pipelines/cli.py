@@ -172,6 +172,17 @@ def _prepare(folder: RunFolder, args: argparse.Namespace, extra: list[str]) -> C
     return config
 
 
+def _warn_unsaved(args: argparse.Namespace, later) -> None:
+    """Options are saved with the stage they govern once it has run: say so when --until left some unsaved."""
+    done = {sec for st in STAGES[: len(STAGES) - len(later)] for sec in st.sections}
+    pending = {sec for st in later for sec in st.sections} - done
+    given = preset_overrides(getattr(args, "preset", None)) + list(args.overrides)
+    keys = sorted({o.split("=", 1)[0] for o in given if o.split(".", 1)[0] in pending})
+    if keys:
+        log.warning("not saved (their stages did not run, --until %s): %s; give them again when those stages run",
+                    args.until, ", ".join(keys))
+
+
 def cmd_process(args: argparse.Namespace) -> int:
     if not args.input.exists():
         raise DlreconError(f"input not found: {args.input}")
@@ -196,6 +207,7 @@ def cmd_process(args: argparse.Namespace) -> int:
                 folder.run_stage(stage, config)
             folder.save_config(config, stage.sections)
             if stage.name == args.until:
+                _warn_unsaved(args, STAGES[STAGES.index(stage) + 1:])
                 break
         if args.feedback:
             _feedback_rounds(folder, config, args.feedback)

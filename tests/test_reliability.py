@@ -150,6 +150,11 @@ def test_9_options_of_a_failed_command_do_not_stick(tmp_path, tiny, cli):
     assert _manifest(run, "ingest")["summary"]["frames"] == 6
     cli("process", tiny, "-o", run, "--until", "ingest", "--stride", "2", check=0)  # a command that succeeded sticks
     assert yaml.safe_load((run / "config.yaml").read_text())["ingest"]["stride"] == 2
+    # the options of stages that --until kept from running are not saved either, and the command says so
+    out = cli("process", tiny, "-o", run, "--until", "ingest", "--set", "map.densify_every=7", check=0)
+    assert "not saved (their stages did not run, --until ingest): map.densify_every" in out.stderr
+    assert yaml.safe_load((run / "config.yaml").read_text())["map"]["densify_every"] != 7
+    assert "not saved" not in cli("process", tiny, "-o", run, "--until", "ingest", "--stride", "2", check=0).stderr
 
 
 @pytest.mark.slow
