@@ -2,7 +2,7 @@
 the local engine, against one plain `dlrecon process` at a time with all cores.
 
     python tools/bench_batch.py [--scenes 4] [--width 128 --height 96 --frames 12] [--out runs/bench_batch]
-        [--modes local-1,ray-1,local-2,ray-2,process]
+        [--modes local-1,ray-1,local-2,ray-2,process] [--repeat 1]
 
 Generates the scenes (moved_box / walk, seeds 41...), then times each mode from start to end of its command
 (the engine's start-up included, as a user meets it) on fresh output folders. In the batch modes every
@@ -11,7 +11,9 @@ task is given one core: --cpus-per-task 1 (OMP/MKL threads 1) and the stages' ow
 (all cores). Targets of issue 26: ray-2 at least 1.7x faster than ray-1; ray at most 10% slower than local
 with the same workers. The batch modes' run folders are checked equal to each other (sha256 of every
 manifest-listed file but export/report.html, which records timings). The machine is shared: the
-machine_speed lines and load averages are printed before and after.
+machine_speed lines and load averages are printed before and after, and `--repeat N` runs the modes N times
+in turn (local-1, ray-1, ..., then again) and compares the fastest of each mode's N walls, so that a spell of
+load from other jobs lands on one repeat of one mode rather than on the comparison.
 """
 
 from __future__ import annotations
@@ -63,6 +65,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench_batch")
     ap.add_argument("--modes", default="local-1,ray-1,local-2,ray-2,process")
+    ap.add_argument("--repeat", type=int, default=1, help="run the modes this many times in turn; the fastest counts")
     args = ap.parse_args(argv)
 
     from dlrecon.scenes import write_scene
@@ -75,8 +78,8 @@ def main(argv=None) -> int:
             shutil.rmtree(p, ignore_errors=True)
             write_scene(p, ("moved_box", "walk")[k % 2], args.width, args.height, args.frames, 15.0, 41 + k, workers=1)
         scenes.append(p)
-    times, runs, inside = {}, {}, {}
-    for mode in args.modes.split(","):
+    times, runs, inside, walls = {}, {}, {}, {}
+    for mode in [m for _ in range(max(1, args.repeat)) for m in args.modes.split(",")]:
         out = args.out / mode
         shutil.rmtree(out, ignore_errors=True)
         load = os.getloadavg()[0]
@@ -90,12 +93,17 @@ def main(argv=None) -> int:
                         "--cpus-per-task", "1", *ONE_CORE)
             runs[mode] = {p.name: files(out / p.name) for p in scenes}
             b = json.loads((out / "batch.json").read_text())
-            inside[mode] = (b["wall_s"], sum(r["seconds"] for r in b["inputs"]))
-        times[mode] = t
+            if t < times.get(mode, float("inf")):
+                inside[mode] = (b["wall_s"], sum(r["seconds"] for r in b["inputs"]))
+        walls.setdefault(mode, []).append(t)
+        times[mode] = min(walls[mode])
         print(f"{mode:<8} {t:7.1f} s  (load at start {load:.1f})", flush=True)
     print(speed_line("after"), f"load {os.getloadavg()[0]:.1f}", flush=True)
 
-    print(f"\n{args.scenes} scenes {args.width}x{args.height}, {args.frames} frames each")
+    print(f"\n{args.scenes} scenes {args.width}x{args.height}, {args.frames} frames each"
+          + (f"; the fastest of {args.repeat} runs per mode (all: "
+             + ", ".join(f"{m} {'/'.join(f'{w:.1f}' for w in ws)}" for m, ws in walls.items()) + ")"
+             if args.repeat > 1 else ""))
     # engine wall: the batch's own clock (engine start to the last result); task s: the sum of the inputs'
     # `dlrecon process` times inside their workers (what neither engine can make faster)
     print(f"{'mode':<10}{'wall s':>9}{'s/scene':>9}{'vs 1 worker':>13}{'vs local':>10}{'engine wall':>13}{'task s':>9}")
