@@ -170,6 +170,16 @@ class TrackConfig:
 
 
 @dataclass
+class SegmentConfig:
+    """Not in the paper (issue 21): the keyframes segmented again after track, with the rigid motion cue of its
+    poses and BA depth (dlrecon/semantics/posed.py); the map reads these labels in place of precompute's."""
+    enabled: bool = False                        # off: the stage writes segment.json only and map reads precompute's labels (docs/BENCH_PRECOMPUTE.md, issue 21)
+    offsets: list[int] = param([-4, -2, 2, 4])    # neighbour frames of the motion cue, relative to the keyframe
+    min_px: float = param(1.5, min=0.0)          # smallest residual threshold, px at 320 px
+    relative: float = param(3.0, min=0.0)        # ... or this x the neighbour's median residual, when larger
+
+
+@dataclass
 class MapConfig:
     """Object-level probability, pruning, feedback and the map's loss (paper §3.2 "Object-Level Probability
     Estimation" and "Probability Update", Eqs. 6-7; §3.4 "Mapping", Eqs. 11-14). Why the tuned defaults are
@@ -255,6 +265,7 @@ class Config:
     ingest: IngestConfig = field(default_factory=IngestConfig)
     precompute: PrecomputeConfig = field(default_factory=PrecomputeConfig)
     track: TrackConfig = field(default_factory=TrackConfig)
+    segment: SegmentConfig = field(default_factory=SegmentConfig)
     map: MapConfig = field(default_factory=MapConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     export: ExportConfig = field(default_factory=ExportConfig)

@@ -9,7 +9,7 @@ import os
 import torch
 
 from dlrecon.gaussians.backend import cpp_available
-from dlrecon.io.artifacts import IngestArtifact, MapArtifact, PrecomputeArtifact, TrackArtifact
+from dlrecon.io.artifacts import IngestArtifact, MapArtifact, PrecomputeArtifact, SegmentArtifact, TrackArtifact
 from dlrecon.io.frames import FrameSet
 from dlrecon.mapping.artifacts import write_map_artifacts
 from dlrecon.mapping.keyframes import load_inputs
@@ -23,8 +23,9 @@ log = logging.getLogger("dlrecon")
 def run(ctx: StageContext) -> dict:
     cfg = ctx.config.map
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
+    seg = ctx.read(SegmentArtifact)  # its labels when the segment stage made any (segment.enabled), else precompute's
     inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], cfg.resolution_scale,
-                         cfg.depth_source, cfg.far_quantile, cfg.far_factor)
+                         cfg.depth_source, cfg.far_quantile, cfg.far_factor, seg if seg.has_labels else None)
     mi = inputs.map_intrinsics
     log.info("map: %d keyframes at %dx%d (mapping resolution), depth from %s%s", len(inputs.keyframes), mi.width,
              mi.height, inputs.depth_source, "" if inputs.metric else " (poses up to scale)")
@@ -38,5 +39,5 @@ def run(ctx: StageContext) -> dict:
     return summary
 
 
-STAGE = declare(MapArtifact, reads=(IngestArtifact, PrecomputeArtifact, TrackArtifact), sections=("map",), run=run,
+STAGE = declare(MapArtifact, reads=(IngestArtifact, PrecomputeArtifact, TrackArtifact, SegmentArtifact), sections=("map",), run=run,
                 summary="Gaussian map with probability and labels, dynamic objects pruned, P_post feedback maps")

@@ -10,7 +10,8 @@ import shutil
 import numpy as np
 import torch
 
-from dlrecon.io.artifacts import IngestArtifact, MapArtifact, PrecomputeArtifact, RefineArtifact, TrackArtifact
+from dlrecon.io.artifacts import (IngestArtifact, MapArtifact, PrecomputeArtifact, RefineArtifact, SegmentArtifact,
+                                  TrackArtifact)
 from dlrecon.mapping.keyframes import load_inputs
 from dlrecon.mapping.mapper import Mapper
 from dlrecon.semantics.refine import refine_map
@@ -28,8 +29,9 @@ def run(ctx: StageContext) -> dict:
         log.info("refine: disabled, map copied through")
         return {"enabled": False, "merges": 0}
     torch.set_num_threads(mcfg.threads or os.cpu_count() or 1)
+    seg = ctx.read(SegmentArtifact)  # the labels the map was made with
     inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], mcfg.resolution_scale,
-                         mcfg.depth_source, mcfg.far_quantile, mcfg.far_factor)
+                         mcfg.depth_source, mcfg.far_quantile, mcfg.far_factor, seg if seg.has_labels else None)
     removed = source.dynamic_objects()
     dynamic = {int(r["id"]) for r in removed}
     # the removed objects keep their loss mask, as in the map stage: refine must not repaint where they stood
@@ -46,6 +48,6 @@ def run(ctx: StageContext) -> dict:
             "gaussians": len(mapper.gmap), "floaters_removed": cleaned["floaters"], "hidden_removed": cleaned["hidden"]}
 
 
-STAGE = declare(RefineArtifact, reads=(IngestArtifact, PrecomputeArtifact, TrackArtifact, MapArtifact),
+STAGE = declare(RefineArtifact, reads=(IngestArtifact, PrecomputeArtifact, TrackArtifact, SegmentArtifact, MapArtifact),
                 sections=("map", "refine"), run=run,
                 summary="semantic label refinement: alias merges and densification of fragmented dynamic regions")

@@ -17,6 +17,13 @@ of the image):
 Variants: "mono" = the stage's default without depth (no motion cue; --person adds the mediapipe person
 channel); --homography adds the monocular path with the homography motion cue (precompute.motion=homography); "GT depth" = the default with the scene's depth (rigid cue), a diagnostic. The world is scene.json's
 `world` (else "room"). --table prints markdown rows per world, variant and class, averaged over objects.
+
+--after-track RUNS (issue 21): the path a video takes, on the keyframes the map reads. Each scene's video.mp4
+(monocular: no depth, intrinsics guessed) goes through ingest, precompute and track with the defaults into
+RUNS/SCENE (reused when complete); then on track's keyframes: "precompute (mono)" = that run's labels, "segment
+(BA rigid cue)" = the segment pass (dlrecon/semantics/posed.py) on track's poses and BA depth, and "GT depth
+(diagnostic)" = the precompute segmenter with the scene's depth run on every frame, scored on the keyframes.
+Switches are then per 100 keyframes.
 """
 
 from __future__ import annotations
@@ -152,6 +159,69 @@ def shaped_yolo_model(path: Path) -> Path:
     return path
 
 
+def tracked_run(scene: Path, runs: Path, frames: int) -> Path:
+    """RUNS/SCENE with ingest (scene's video.mp4), precompute and track at their defaults (reused when done)."""
+    from dlrecon.config import Config
+    from pipelines import ingest, precompute, track
+    from pipelines.runner import RunFolder
+
+    stages = [ingest.STAGE, precompute.STAGE, track.STAGE]
+    folder = RunFolder(runs / scene.name, stages)
+    folder.create()
+    folder.set_source(scene / "video.mp4")
+    cfg = Config()
+    cfg.ingest.max_frames = frames
+    with folder.lock():
+        for stage in stages:
+            if folder.state(stage.name, cfg).state != "done":
+                folder.run_stage(stage, cfg)
+    return folder.path
+
+
+def after_track(root: Path, runs: Path, frames: list, movers: dict, world: str, K: np.ndarray, n: int,
+                gt_depth: bool) -> list[dict]:
+    """The --after-track variants of one scene (module docstring): rows as main's."""
+    from dlrecon.io.artifacts import PrecomputeArtifact, TrackArtifact
+    from dlrecon.io.frames import FrameSet
+    from dlrecon.semantics.posed import segment_keyframes, track_intrinsics
+
+    run = tracked_run(root, runs, n)
+    fs, track, pre = FrameSet(run / "ingest"), TrackArtifact(run / "track"), PrecomputeArtifact(run / "precompute")
+    traj = track.trajectory()
+    kfs = [int(f) for f in traj.keyframes]
+    gts = [frames[f][2] for f in kfs]
+    t = time.perf_counter()
+    ids, _, timing = segment_keyframes(fs, traj, track.depth, track_intrinsics(track, fs).K, PrecomputeConfig())
+    wall = time.perf_counter() - t
+    variants = {"precompute (mono)": [pre.labels(f) for f in kfs], "segment (BA rigid cue)": [ids[f] for f in kfs]}
+    if gt_depth:
+        cfg = PrecomputeConfig()
+        source = types.SimpleNamespace(count=len(frames), intrinsics=types.SimpleNamespace(K=K),
+                                       rgb=lambda i: frames[i][0])
+        seg, emb = make_segmenter(cfg, source, depth_kind="dataset"), make_embedder(cfg)
+        assoc = Associator(AssociationParams(tau_sim=cfg.tau_sim, iou_weight=cfg.iou_weight, tau_reid=cfg.tau_reid,
+                                             group_after=cfg.group_after, motion_group_after=cfg.motion_group_after))
+        preds = []
+        for i, (rgb, depth, _) in enumerate(frames[:fs.count]):
+            p = segment_packed(seg, rgb, depth, i)
+            preds.append(assoc.step(i, rgb, p.labels, p.classes, emb(rgb, p.labels, len(p)), p.moving)[p.labels])
+        rename = assoc.renaming()
+        variants["GT depth (diagnostic)"] = [rename[preds[f]] for f in kfs]
+    print(f"  {len(kfs)} keyframes of {fs.count} frames; segment pass {1000 * wall / len(kfs):.0f} ms/keyframe "
+          f"({timing['segment_ms_per_keyframe']:.0f} segmentation incl. flows, {timing['associate_ms_per_keyframe']:.0f} "
+          f"embed + association), {1000 * wall / fs.count:.0f} ms per frame of the video")
+    rows = []
+    for name, preds in variants.items():
+        per = evaluate(preds, gts, movers)
+        print(f"  {name}")
+        for o, r in per.items():
+            print(f"    {r['class']:8s} #{o:<3d} IoU {r['iou']:.2f}  dominant {r['dominant']:.2f}  "
+                  f"switches/100 kf {r['switches_per_100']:5.1f}  static leak {r['leak']:.3f} "
+                  f"(> 5 %: {r['leak_frames']:.2f} of keyframes)  visible {r['visible']}")
+            rows.append(dict(r, world=world, variant=name, scene=root.name, ms=1000 * wall / fs.count))
+    return rows
+
+
 def world_of(root: Path) -> str:
     return json.loads((root / "scene.json").read_text()).get("world", "room")
 
@@ -173,6 +243,8 @@ def main() -> int:
     ap.add_argument("--onnx-shaped", action="store_true",
                     help="also time the onnx segmenter's own work (letterbox, decoding, NMS, masks) on an untrained "
                          "model with yolov8n-seg's output shapes (needs the onnx test dependency)")
+    ap.add_argument("--after-track", type=Path, metavar="RUNS",
+                    help="the keyframe variants after track (module docstring), run folders under RUNS")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     # as the stage's worker processes do, so that the timings here are theirs
@@ -204,6 +276,10 @@ def main() -> int:
         for name, model in onnx_models:
             seg = YoloSegmenter(str(model))
             print(f"  {name:24s} segment {median_ms(lambda f: pack(seg(f[0]), f[0].shape[:2]), frames):6.1f} ms/frame")
+        if args.after_track:
+            rows += after_track(root, args.after_track, frames, movers, world, K, args.frames,
+                                not args.no_depth_diagnostic)
+            continue
         source = types.SimpleNamespace(count=len(frames), intrinsics=types.SimpleNamespace(K=K),
                                        rgb=lambda i: frames[i][0])
         for variant, (use_depth, motion) in variants.items():
@@ -243,7 +319,7 @@ def main() -> int:
     if args.table and rows:
         print("\n| world | variant | class | objects | IoU | dominant | switches/100 | static leak | frames leak > 5 % |")
         print("|---|---|---|---|---|---|---|---|---|")
-        for key in sorted({(r["world"], r["variant"], r["class"]) for r in rows}, key=lambda k: (k[0], k[1] != "mono", k[2])):
+        for key in sorted({(r["world"], r["variant"], r["class"]) for r in rows}, key=lambda k: (k[0], k[1] not in ("mono", "precompute (mono)"), k[2])):
             sel = [r for r in rows if (r["world"], r["variant"], r["class"]) == key]
             mean = lambda f: float(np.mean([r[f] for r in sel]))
             print(f"| {key[0]} | {key[1]} | {key[2]} | {len(sel)} | {mean('iou'):.2f} (min {min(r['iou'] for r in sel):.2f}) | "

@@ -301,6 +301,20 @@ class TrackArtifact(Artifact):
             write_json(out / self.INTRINSICS, result.intrinsics.to_dict(), indent=1)
 
 
+# ----------------------------------------------------------------------------------------------- segment
+class SegmentArtifact(PrecomputeArtifact):
+    """segment.json (`{"enabled": bool, "keyframes": [frames labelled]}`), and with `segment.enabled`
+    labels/NNNNNN.png (uint16 object ids, keyframes only), objects.json, preview.png: precompute's layout, from
+    the rigid cue of the track stage's poses and BA depth (dlrecon/semantics/posed.py)."""
+
+    STAGE = "segment"
+    RECORD = "segment.json"
+    OUTPUTS = (RECORD,)
+
+    def write_record(self, enabled: bool, keyframes: list[int]) -> None:
+        write_json(self.folder / self.RECORD, {"enabled": enabled, "keyframes": keyframes})
+
+
 # ----------------------------------------------------------------------------------------------- map
 class MapArtifact(Artifact):
     """gaussians.npz (the static map, dlrecon.io.gaussians layout), gaussians_dynamic.npz (what left it as
@@ -413,4 +427,4 @@ class EditArtifact(Artifact):
 
 # the artifact class of each stage, in chain order
 ARTIFACTS: dict[str, type[Artifact]] = {c.STAGE: c for c in (IngestArtifact, PrecomputeArtifact, TrackArtifact,
-                                                               MapArtifact, RefineArtifact, ExportArtifact)}
+                                                               SegmentArtifact, MapArtifact, RefineArtifact, ExportArtifact)}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -86,11 +87,14 @@ def far_plane(depth: np.ndarray, quantile: float, factor: float) -> float:
 
 
 def load_inputs(ingest_dir: Path, precompute_dir: Path, track_dir: Path, scale: float,
-                depth_source: str = "auto", far_quantile: float = 0.9, far_factor: float = 1.5) -> MapInputs:
+                depth_source: str = "auto", far_quantile: float = 0.9, far_factor: float = 1.5,
+                labels: Optional[PrecomputeArtifact] = None) -> MapInputs:
     """Read every keyframe, resized to `scale` x the working resolution; depths beyond the keyframe's
-    `far_plane(depth, far_quantile, far_factor)` are clamped to it (far_quantile 1: no clamp)."""
+    `far_plane(depth, far_quantile, far_factor)` are clamped to it (far_quantile 1: no clamp). Labels and
+    classes come from `labels` (the segment stage's artifact) when given, else from precompute."""
     frames = FrameSet(ingest_dir)
     pre, track = PrecomputeArtifact(precompute_dir), TrackArtifact(track_dir)
+    lab = pre if labels is None else labels
     traj = track.trajectory()
     poses, metric = traj.poses, traj.metric
     kf_frames = [int(i) for i in traj.keyframes]
@@ -98,7 +102,7 @@ def load_inputs(ingest_dir: Path, precompute_dir: Path, track_dir: Path, scale: 
     intr = frames.intrinsics
     w, h = max(8, round(frames.width * scale)), max(8, round(frames.height * scale))
     mintr = intr.scaled(w, h)
-    classes = pre.classes()
+    classes = lab.classes()
 
     kfs = []
     for k, f in enumerate(kf_frames):
@@ -119,7 +123,7 @@ def load_inputs(ingest_dir: Path, precompute_dir: Path, track_dir: Path, scale: 
         prob_full = track.prob(f)
         prob_full = np.zeros((frames.height, frames.width), np.float32) if prob_full is None else prob_full
         prob_full = np.clip(np.nan_to_num(prob_full), 0.0, 1.0).astype(np.float32)
-        label_full = pre.labels(f)
+        label_full = lab.labels(f)
         label_full = (np.zeros((frames.height, frames.width), np.int64) if label_full is None
                       else label_full.astype(np.int64))
         prob = cv2.resize(prob_full, (w, h), interpolation=cv2.INTER_LINEAR)

@@ -414,11 +414,16 @@ class GraphSegmenter:
         """int32 [H, W] region labels 0..n-1 for rgb uint8 [H, W, 3] (+ depth float32 [H, W] metres)."""
         return self.segment(rgb, depth, index)[0]
 
-    def segment(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None,
-                index: int = 0) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    def segment(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0,
+                motion: Optional[tuple[np.ndarray, np.ndarray]] = None) -> tuple[np.ndarray, Optional[np.ndarray]]:
         """(labels int32 [H, W]: regions 0..n-1 and -1 for the background (module docstring, 5), float [n] share
         of each region's pixels seen moving, None without a motion cue) for rgb uint8 [H, W, 3] (+ depth float32
-        [H, W] metres)."""
+        [H, W] metres).
+
+        `motion` (optional) is a cue from outside in place of the segmenter's own: (soft [H, W] float, the
+        residual over its threshold clipped to [0, 2] (a pixel moves above 1), flow [H, W, 2] pixels to a
+        neighbour frame), used as the homography cue's residual is (a feature, a cut along the moving pixels,
+        co-moving merges): the rigid cue of the track stage's poses and depth (dlrecon/semantics/posed.py)."""
         H, W = rgb.shape[:2]
         s = min(1.0, self.p.long_side / max(H, W))
         w, h = max(1, round(W * s)), max(1, round(H * s))
@@ -432,7 +437,10 @@ class GraphSegmenter:
             filled = _fill_holes(dsmall)
             if filled is not None:
                 geo = (np.log(np.maximum(filled, 1e-3)) * self.p.depth_scale)[..., None]
-        mv, flow, res_feat = self._motion(small, dsmall, index, W, H)
+        if motion is None:
+            mv, flow, res_feat = self._motion(small, dsmall, index, W, H)
+        else:
+            mv, flow, res_feat = self._given_motion(motion, w, h, W)
         feat = lab if geo is None else np.dstack([lab, geo])
         if res_feat is not None:  # the motion residual cuts regions where colour (and depth) cannot
             feat = np.dstack([feat, res_feat])
@@ -478,6 +486,15 @@ class GraphSegmenter:
             out = cv2.resize(out.astype(np.uint16), (W, H), interpolation=cv2.INTER_NEAREST).astype(np.int32)
         return out - 1, share
 
+    def _given_motion(self, motion: tuple[np.ndarray, np.ndarray], w: int, h: int, W: int):
+        """`_motion`'s triple from a cue given from outside (see `segment`), at the working size w x h."""
+        soft, flow = motion
+        if soft.shape[:2] != (h, w):
+            soft = cv2.resize(soft.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+            flow = cv2.resize(flow.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) * (w / W)
+        soft = np.clip(soft, 0.0, 2.0).astype(np.float32)
+        return 0.5 * soft, flow.astype(np.float32), (soft * self.p.motion_scale)[..., None]
+
     def _motion(self, small: np.ndarray, dsmall: Optional[np.ndarray], index: int, W: int, H: int):
         """(moving pixels bool [h, w], flow [h, w, 2] of the homography cue, its residual as a feature [h, w, 1])
         at the working size; Nones where there is no cue (no next frame) or a part does not apply."""
@@ -510,10 +527,11 @@ class GraphSegmenter:
         present = np.flatnonzero(np.bincount(labels.ravel() + 1)[1:])
         return [Instance(labels == k, moving=0.0 if share is None else float(share[k])) for k in present.tolist()]
 
-    def packed(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0) -> Packed:
+    def packed(self, rgb: np.ndarray, depth: Optional[np.ndarray] = None, index: int = 0,
+               motion: Optional[tuple[np.ndarray, np.ndarray]] = None) -> Packed:
         """pack(self(rgb, depth, index)) without a mask per region: the label map renumbered from 1 (0: the
-        background)."""
-        labels, share = self.segment(rgb, depth, index)
+        background); `motion` as in `segment`."""
+        labels, share = self.segment(rgb, depth, index, motion)
         counts = np.bincount(labels.ravel() + 1)
         counts[0] = 0
         present = np.flatnonzero(counts)  # a region may vanish in the upsampling

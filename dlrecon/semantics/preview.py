@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -12,9 +13,12 @@ from dlrecon.io.frames import FrameSet
 from dlrecon.io.pictures import label_image, write_png
 
 
-def preview_strip(frames: FrameSet, labels: PrecomputeArtifact, path: Path, count: int = 6, height: int = 160) -> None:
-    """Write `path`: `count` evenly spaced frames (top row) and their labels over the frame (bottom row)."""
-    picks = np.unique(np.linspace(0, frames.count - 1, min(count, frames.count)).round().astype(int))
+def preview_strip(frames: FrameSet, labels: PrecomputeArtifact, path: Path, count: int = 6, height: int = 160,
+                  frames_shown: Optional[list[int]] = None) -> None:
+    """Write `path`: `count` evenly spaced frames (of `frames_shown`, the frames that have labels; default every
+    frame) (top row) and their labels over the frame (bottom row)."""
+    shown = np.arange(frames.count) if frames_shown is None else np.asarray(frames_shown, int)
+    picks = np.unique(shown[np.linspace(0, len(shown) - 1, min(count, len(shown))).round().astype(int)])
     width = max(1, round(frames.width * height / frames.height))
     top, bottom = [], []
     for i in picks:

@@ -1,0 +1,246 @@
+"""Segmentation after tracking: the rigid motion cue from the track stage's poses and BA depth.
+
+Monocular, the precompute stage has no depth, so its graph segmenter has colour only (docs/BENCH_PRECOMPUTE.md:
+held-out mover IoU 0.31-0.34 against 0.62-0.86 with the scene's depth). Once the track stage has run there are
+poses for every frame and a dense BA depth per keyframe; this pass segments each keyframe again with them:
+
+1. Depth: the keyframe's BA depth (one value per `track.grid_factor` pixels) is upsampled as log-depth, guided by
+   the frame's grey image (a guided filter), so depth edges follow the image's edges. Rays whose depth ran off
+   (BA depth far beyond the scene) are clamped to `far_factor` x the `far_quantile` of the keyframe's depths.
+2. Motion: for each neighbour frame j (`offsets` frames away), the rigid flow of every pixel is where the BA
+   depth and the relative pose T_j<-k take it; the observed flow is DIS flow k -> j. The residual (pixels at
+   the working size) is their distance, the smallest over three depths per pixel (the upsampled one and the
+   local minimum and maximum of the BA grid around it: a pixel on a depth edge is explained by one side's depth),
+   and it counts only where the flow passes its forward-backward check (occlusions are not motion). Each
+   neighbour's residual is divided by its threshold, max(`min_px`, `relative` x its median: the parallax the BA
+   depth leaves unexplained); the cue is the mean over the neighbours that saw the pixel. The BA fitted each
+   mover's depth to its flow along the epipolar lines of the BA's own edges, so one neighbour could explain a
+   mover by a wrong depth; several neighbours at different gaps, before and after, cannot all be.
+3. Segmentation: the graph segmenter (dlrecon/semantics/graph.py) on colour + that depth, with the cue as its
+   motion (a feature, a cut along the moving pixels, moving regions kept from still ones, co-moving neighbours
+   merged); depth edges forbid merges there.
+4. Ids: the keyframes in order through the same temporal association as precompute (flow-warped overlap and
+   appearance), so ids are stable over the keyframes; they are this pass's own, not precompute's.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import cv2
+import numpy as np
+
+from dlrecon.config import PrecomputeConfig
+from dlrecon.errors import DlreconError
+from dlrecon.flow.dis import DisFlow, warp
+from dlrecon.geometry.camera import Intrinsics
+from dlrecon.io.artifacts import TrackArtifact
+from dlrecon.semantics.association import AssociationParams, Associator
+from dlrecon.semantics.batch import make_embedder
+from dlrecon.semantics.graph import GraphParams, GraphSegmenter
+from dlrecon.semantics.instances import Packed
+
+
+@dataclass
+class PosedParams:
+    offsets: tuple[int, ...] = (-4, -2, 2, 4)  # neighbour frames of the motion cue, relative to the keyframe
+    min_px: float = 1.5          # px at the working size: smallest residual threshold
+    relative: float = 3.0        # ... or this x the neighbour's median residual, when larger
+    fb_px: float = 1.0           # forward-backward error (px) over which a pixel's flow to a neighbour is not used
+    guide_radius: int = 4        # guided-filter radius of the depth upsampling, px at the working size
+    guide_eps: float = 1e-3      # guided-filter regulariser (grey in [0, 1], log-depth)
+    far_quantile: float = 0.9
+    far_factor: float = 3.0
+    long_side: int = 320         # working size (that of the graph segmenter)
+
+
+def _clean_depth(depth: np.ndarray, quantile: float, factor: float) -> Optional[np.ndarray]:
+    """BA depth with non-finite and non-positive values set to the median and far rays clamped; None if none is
+    valid."""
+    d = np.asarray(depth, np.float32)
+    ok = np.isfinite(d) & (d > 0)
+    if ok.sum() < 4:
+        return None
+    far = factor * float(np.quantile(d[ok], quantile))
+    return np.where(ok, np.minimum(d, far), float(np.median(d[ok]))).astype(np.float32)
+
+
+def upsample_depth(depth: np.ndarray, gray: np.ndarray, p: PosedParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(guided, local min, local max) depth float32 [h, w] at gray's size from BA depth [h', w'] (cleaned)."""
+    h, w = gray.shape
+    logd = np.log(depth)
+    up = cv2.resize(logd, (w, h), interpolation=cv2.INTER_LINEAR)
+    guide = gray.astype(np.float32) / 255.0
+    guided = cv2.ximgproc.guidedFilter(guide, up, p.guide_radius, p.guide_eps)
+    kernel = np.ones((3, 3), np.uint8)
+    lo = cv2.resize(cv2.erode(logd, kernel), (w, h), interpolation=cv2.INTER_NEAREST)
+    hi = cv2.resize(cv2.dilate(logd, kernel), (w, h), interpolation=cv2.INTER_NEAREST)
+    return np.exp(guided), np.exp(lo), np.exp(hi)
+
+
+def rigid_flow(depth: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """float32 [h, w, 2]: where the camera motion T (4x4, neighbour <- keyframe camera) takes each pixel of depth
+    [h, w] (K 3x3 at that size), minus the pixel; pixels behind the neighbour camera get NaN."""
+    h, w = depth.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    z = depth
+    x, y = (xs - cx) / fx * z, (ys - cy) / fy * z
+    R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
+    cam = [R[r, 0] * x + R[r, 1] * y + R[r, 2] * z + t[r] for r in range(3)]
+    front = cam[2] > 1e-6 * np.maximum(z, 1e-6)
+    zc = np.where(front, cam[2], 1.0)
+    flow = np.stack([fx * cam[0] / zc + cx - xs, fy * cam[1] / zc + cy - ys], -1)
+    flow[~front] = np.nan
+    return flow
+
+
+def rigid_cue(gray: np.ndarray, neighbours: list[tuple[np.ndarray, np.ndarray]], depths: tuple[np.ndarray, ...],
+              K: np.ndarray, p: PosedParams, flow: Callable[[np.ndarray, np.ndarray], np.ndarray]):
+    """(soft float32 [h, w]: the mean over neighbours of residual / threshold, clipped to [0, 2]; the observed flow
+    to the first neighbour [h, w, 2]) for the keyframe's grey image, its neighbours [(grey, T neighbour <- keyframe)]
+    and its depth candidates (`upsample_depth`); None when no neighbour is given."""
+    if not neighbours:
+        return None
+    total = np.zeros(gray.shape, np.float32)
+    seen = np.zeros(gray.shape, np.float32)
+    first = None
+    for g, T in neighbours:
+        fwd, bwd = flow(gray, g), flow(g, gray)
+        if first is None:
+            first = fwd
+        back = warp(bwd, fwd)
+        fb = np.linalg.norm(fwd + back, axis=2)
+        ok = np.isfinite(fb) & (fb < p.fb_px + 0.05 * np.linalg.norm(fwd, axis=2))
+        res = None
+        for d in depths:
+            r = np.linalg.norm(fwd - rigid_flow(d, K, T), axis=2)
+            r = np.where(np.isfinite(r), r, np.inf)
+            res = r if res is None else np.minimum(res, r)
+        ok &= np.isfinite(res)
+        if ok.sum() < 0.1 * ok.size:
+            continue
+        thr = max(p.min_px, p.relative * float(np.median(res[ok])))
+        total += np.where(ok, np.minimum(res / thr, 2.0), 0.0)
+        seen += ok
+    if first is None:
+        return None
+    soft = np.where(seen > 0, total / np.maximum(seen, 1), 0.0).astype(np.float32)
+    return soft, first
+
+
+class PosedSegmenter:
+    """Segments keyframes with the rigid cue of known poses and depth (the module docstring, 1-3).
+
+    rgb(frame) -> uint8 [H, W, 3]; poses [N, 4, 4] camera-to-world; K 3x3 at the frames' size H x W."""
+
+    def __init__(self, rgb: Callable[[int], np.ndarray], poses: np.ndarray, K: np.ndarray, count: int,
+                 params: PosedParams = PosedParams(), graph: GraphParams = GraphParams()):
+        self.rgb, self.poses, self.count = rgb, np.asarray(poses, np.float64), count
+        self.K = np.asarray(K, np.float64)
+        self.p = params
+        self.graph = GraphSegmenter(graph)
+        self._flow = DisFlow("medium")
+        self.seconds = []
+
+    def _small(self, img: np.ndarray) -> np.ndarray:
+        H, W = img.shape[:2]
+        s = min(1.0, self.p.long_side / max(H, W))
+        if s >= 1:
+            return img
+        return cv2.resize(img, (max(1, round(W * s)), max(1, round(H * s))), interpolation=cv2.INTER_AREA)
+
+    def motion(self, frame: int, depth: np.ndarray) -> tuple[Optional[tuple[np.ndarray, np.ndarray]], np.ndarray]:
+        """(the cue (soft, flow) at the working size or None, the upsampled depth [h, w]) of keyframe `frame`
+        with BA depth `depth` (its own grid)."""
+        rgb = self.rgb(frame)
+        H, W = rgb.shape[:2]
+        gray = cv2.cvtColor(self._small(rgb), cv2.COLOR_RGB2GRAY)
+        h, w = gray.shape
+        Ks = self.K.copy()
+        Ks[0] *= w / W
+        Ks[1] *= h / H
+        clean = _clean_depth(depth, self.p.far_quantile, self.p.far_factor)
+        if clean is None:
+            return None, np.zeros((h, w), np.float32)
+        depths = upsample_depth(clean, gray, self.p)
+        world_from_k = self.poses[frame]
+        neighbours = []
+        for o in self.p.offsets:
+            j = frame + o
+            if 0 <= j < self.count and j != frame:
+                T = np.linalg.inv(self.poses[j]) @ world_from_k
+                neighbours.append((cv2.cvtColor(self._small(self.rgb(j)), cv2.COLOR_RGB2GRAY), T))
+        return rigid_cue(gray, neighbours, depths, Ks, self.p, self._flow), depths[0]
+
+    def packed(self, frame: int, depth: np.ndarray) -> Packed:
+        """The keyframe's regions (the graph segmenter's packed label map at the frame's size)."""
+        t = time.perf_counter()
+        rgb = self.rgb(frame)
+        cue, dsmall = self.motion(frame, depth)
+        H, W = rgb.shape[:2]
+        dfull = cv2.resize(dsmall, (W, H), interpolation=cv2.INTER_LINEAR) if dsmall.shape != (H, W) else dsmall
+        out = self.graph.packed(rgb, dfull if dfull.any() else None, frame, cue)
+        self.seconds.append(time.perf_counter() - t)
+        return out
+
+
+def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.ndarray]], K: np.ndarray,
+                      pre: PrecomputeConfig, params: PosedParams = PosedParams(),
+                      progress: Callable = lambda it, total, desc: it) -> tuple[dict[int, np.ndarray], dict, dict]:
+    """({keyframe: uint16 [H, W] object ids}, objects.json's table, timings) for the track stage's keyframes.
+
+    frames: a FrameSet (rgb(i), count); trajectory: track's (poses, keyframes); ba_depth(frame) its BA depth (None
+    where missing: that keyframe is segmented on colour alone); K 3x3 at the frames' size (the intrinsics track
+    used); pre: precompute's config, whose graph and association settings this pass shares."""
+    graph = GraphParams(k=pre.graph_k, merge_threshold=pre.graph_merge, min_area=pre.graph_min_area,
+                        max_share=pre.max_share)
+    seg = PosedSegmenter(frames.rgb, trajectory.poses, K, frames.count, params, graph)
+    emb = make_embedder(pre)
+    assoc = Associator(AssociationParams(tau_sim=pre.tau_sim, iou_weight=pre.iou_weight, tau_reid=pre.tau_reid,
+                                         group_after=pre.group_after, motion_group_after=pre.motion_group_after))
+    ids: dict[int, np.ndarray] = {}
+    assoc_s = []
+    keyframes = [int(f) for f in trajectory.keyframes]
+    for f in progress(keyframes, len(keyframes), "segment"):
+        depth = ba_depth(f)
+        rgb = frames.rgb(f)
+        if depth is None:
+            p = seg.graph.packed(rgb, None, f)
+        else:
+            p = seg.packed(f, depth)
+        t = time.perf_counter()
+        e = emb(rgb, p.labels, len(p))
+        lut = assoc.step(f, rgb, p.labels, p.classes, e, p.moving)
+        if lut.max() > np.iinfo(np.uint16).max:
+            raise DlreconError("segment: more than 65535 objects; raise precompute.graph_merge")
+        ids[f] = lut.astype(np.uint16)[p.labels]
+        assoc_s.append(time.perf_counter() - t)
+    rename = assoc.renaming().astype(np.uint16)
+    table: dict[int, dict] = {}
+    for f in keyframes:
+        ids[f] = rename[ids[f]]
+        counts = np.bincount(ids[f].ravel())
+        for oid in np.flatnonzero(counts).tolist():
+            if oid == 0:
+                continue
+            entry = table.setdefault(oid, {"class": assoc.tracks[oid].cls, "first_frame": f, "last_frame": f,
+                                           "frames": 0, "pixels": 0})
+            entry["last_frame"] = f
+            entry["frames"] += 1
+            entry["pixels"] += int(counts[oid])
+    timing = {"segment_ms_per_keyframe": round(1000 * float(np.mean(seg.seconds)), 1) if seg.seconds else 0.0,
+              "associate_ms_per_keyframe": round(1000 * float(np.mean(assoc_s)), 1) if assoc_s else 0.0}
+    return ids, {str(k): table[k] for k in sorted(table)}, timing
+
+
+def track_intrinsics(track: TrackArtifact, frames) -> Intrinsics:
+    """The intrinsics the track stage's poses and depth belong to: its focal estimate where it used one, else
+    ingest's (frames.intrinsics)."""
+    f = track.folder / TrackArtifact.INTRINSICS
+    if f.is_file():
+        return Intrinsics.from_dict(json.loads(f.read_text()))
+    return frames.intrinsics
