@@ -55,6 +55,7 @@ class PosedParams:
     far_quantile: float = 0.9
     far_factor: float = 3.0
     long_side: int = 320         # working size (that of the graph segmenter)
+    carry: float = 0.0           # the previous keyframe's cue, warped by flow, counts at this weight (0: not at all)
 
 
 def _clean_depth(depth: np.ndarray, quantile: float, factor: float) -> Optional[np.ndarray]:
@@ -101,14 +102,14 @@ def rigid_flow(depth: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
 def rigid_cue(gray: np.ndarray, neighbours: list[tuple[np.ndarray, np.ndarray]], depths: tuple[np.ndarray, ...],
               K: np.ndarray, p: PosedParams, flow: Callable[[np.ndarray, np.ndarray], np.ndarray]):
     """(soft float32 [h, w]: the mean over neighbours of residual / threshold, clipped to [0, 2]; the observed flow
-    to the first neighbour [h, w, 2]) for the keyframe's grey image, its neighbours [(grey, T neighbour <- keyframe)]
+    to the first neighbour [h, w, 2], which should be the nearest) for the keyframe's grey image, its neighbours [(grey, T neighbour <- keyframe)]
     and its depth candidates (`upsample_depth`); None when no neighbour is given."""
     if not neighbours:
         return None
     total = np.zeros(gray.shape, np.float32)
     seen = np.zeros(gray.shape, np.float32)
     first = None
-    for g, T in neighbours:
+    for g, T in neighbours:  # nearest first
         fwd, bwd = flow(gray, g), flow(g, gray)
         if first is None:
             first = fwd
@@ -144,6 +145,7 @@ class PosedSegmenter:
         self.p = params
         self.graph = GraphSegmenter(graph)
         self._flow = DisFlow("medium")
+        self._last: Optional[tuple[np.ndarray, np.ndarray]] = None  # the previous keyframe's (grey, soft cue)
         self.seconds = []
 
     def _small(self, img: np.ndarray) -> np.ndarray:
@@ -169,12 +171,18 @@ class PosedSegmenter:
         depths = upsample_depth(clean, gray, self.p)
         world_from_k = self.poses[frame]
         neighbours = []
-        for o in self.p.offsets:
+        for o in sorted(self.p.offsets, key=lambda o: (abs(o), -o)):  # nearest first: its flow is the cue's
             j = frame + o
             if 0 <= j < self.count and j != frame:
                 T = np.linalg.inv(self.poses[j]) @ world_from_k
                 neighbours.append((cv2.cvtColor(self._small(self.rgb(j)), cv2.COLOR_RGB2GRAY), T))
-        return rigid_cue(gray, neighbours, depths, Ks, self.p, self._flow), depths[0]
+        cue = rigid_cue(gray, neighbours, depths, Ks, self.p, self._flow)
+        if cue is not None and self.p.carry > 0:
+            if self._last is not None and self._last[0].shape == gray.shape:
+                back = warp(self._last[1][..., None], self._flow(gray, self._last[0]))[..., 0]
+                cue = (np.maximum(cue[0], self.p.carry * np.nan_to_num(back)), cue[1])
+            self._last = (gray, cue[0])
+        return cue, depths[0]
 
     def packed(self, frame: int, depth: np.ndarray) -> Packed:
         """The keyframe's regions (the graph segmenter's packed label map at the frame's size)."""
@@ -196,8 +204,10 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
     frames: a FrameSet (rgb(i), count); trajectory: track's (poses, keyframes); ba_depth(frame) its BA depth (None
     where missing: that keyframe is segmented on colour alone); K 3x3 at the frames' size (the intrinsics track
     used); pre: precompute's config, whose graph and association settings this pass shares."""
+    # adjacent moving regions merge whatever the BA depth between them says: the BA's depth of a mover is fitted
+    # to flow that moves against the camera, under a low weight (its parts' depths scatter)
     graph = GraphParams(k=pre.graph_k, merge_threshold=pre.graph_merge, min_area=pre.graph_min_area,
-                        max_share=pre.max_share)
+                        max_share=pre.max_share, motion_depth_jump=np.inf)
     seg = PosedSegmenter(frames.rgb, trajectory.poses, K, frames.count, params, graph)
     emb = make_embedder(pre)
     assoc = Associator(AssociationParams(tau_sim=pre.tau_sim, iou_weight=pre.iou_weight, tau_reid=pre.tau_reid,
