@@ -423,7 +423,8 @@ class GraphSegmenter:
         `motion` (optional) is a cue from outside in place of the segmenter's own: (soft [H, W] float, the
         residual over its threshold clipped to [0, 2] (a pixel moves above 1), flow [H, W, 2] pixels to a
         neighbour frame), used as the homography cue's residual is (a feature, a cut along the moving pixels,
-        co-moving merges): the rigid cue of the track stage's poses and depth (dlrecon/semantics/posed.py)."""
+        co-moving merges), or with flow None as the rigid cue's moving pixels are (soft > 1): the rigid cue of
+        the track stage's poses and depth (dlrecon/semantics/posed.py)."""
         H, W = rgb.shape[:2]
         s = min(1.0, self.p.long_side / max(H, W))
         w, h = max(1, round(W * s)), max(1, round(H * s))
@@ -491,7 +492,10 @@ class GraphSegmenter:
         soft, flow = motion
         if soft.shape[:2] != (h, w):
             soft = cv2.resize(soft.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
-            flow = cv2.resize(flow.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) * (w / W)
+            if flow is not None:
+                flow = cv2.resize(flow.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) * (w / W)
+        if flow is None:  # as the rigid cue: moving pixels only (no feature, no cut, no flow test)
+            return soft > 1.0, None, None
         soft = np.clip(soft, 0.0, 2.0).astype(np.float32)
         return 0.5 * soft, flow.astype(np.float32), (soft * self.p.motion_scale)[..., None]
 

@@ -56,6 +56,12 @@ class PosedParams:
     far_factor: float = 3.0
     long_side: int = 320         # working size (that of the graph segmenter)
     carry: float = 0.0           # the previous keyframe's cue, warped by flow, counts at this weight (0: not at all)
+    moving_depth_jump: float = np.inf  # adjacent moving regions merge under this mean boundary log-depth jump (colour
+    # units, graph.GraphParams.motion_depth_jump); inf: whatever the BA depth between them says
+    cut: bool = True             # the cue as the homography cue's is used (a feature, a cut, co-moving merges), else
+    # as the rigid cue's (moving pixels only; graph.GraphSegmenter.segment)
+    assoc_long_side: int = 160   # working size of the association's flow and overlaps (keyframes lie further apart
+    # than frames: a larger size finds their flow better)
 
 
 def _clean_depth(depth: np.ndarray, quantile: float, factor: float) -> Optional[np.ndarray]:
@@ -191,6 +197,8 @@ class PosedSegmenter:
         cue, dsmall = self.motion(frame, depth)
         H, W = rgb.shape[:2]
         dfull = cv2.resize(dsmall, (W, H), interpolation=cv2.INTER_LINEAR) if dsmall.shape != (H, W) else dsmall
+        if cue is not None and not self.p.cut:
+            cue = (cue[0], None)
         out = self.graph.packed(rgb, dfull if dfull.any() else None, frame, cue)
         self.seconds.append(time.perf_counter() - t)
         return out
@@ -204,14 +212,13 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
     frames: a FrameSet (rgb(i), count); trajectory: track's (poses, keyframes); ba_depth(frame) its BA depth (None
     where missing: that keyframe is segmented on colour alone); K 3x3 at the frames' size (the intrinsics track
     used); pre: precompute's config, whose graph and association settings this pass shares."""
-    # adjacent moving regions merge whatever the BA depth between them says: the BA's depth of a mover is fitted
-    # to flow that moves against the camera, under a low weight (its parts' depths scatter)
     graph = GraphParams(k=pre.graph_k, merge_threshold=pre.graph_merge, min_area=pre.graph_min_area,
-                        max_share=pre.max_share, motion_depth_jump=np.inf)
+                        max_share=pre.max_share, motion_depth_jump=params.moving_depth_jump)
     seg = PosedSegmenter(frames.rgb, trajectory.poses, K, frames.count, params, graph)
     emb = make_embedder(pre)
     assoc = Associator(AssociationParams(tau_sim=pre.tau_sim, iou_weight=pre.iou_weight, tau_reid=pre.tau_reid,
-                                         group_after=pre.group_after, motion_group_after=pre.motion_group_after))
+                                         group_after=pre.group_after, motion_group_after=pre.motion_group_after,
+                                         long_side=params.assoc_long_side))
     ids: dict[int, np.ndarray] = {}
     assoc_s = []
     keyframes = [int(f) for f in trajectory.keyframes]
