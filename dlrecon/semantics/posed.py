@@ -49,8 +49,10 @@ class PosedParams:
     offsets: tuple[int, ...] = (-4, -2, 2, 4)  # neighbour frames of the motion cue, relative to the keyframe
     min_px: float = 1.5          # px at the working size: smallest residual threshold
     relative: float = 3.0        # ... or this x the neighbour's median residual, when larger
+    min_eig: float = 0.0         # pixels whose structure tensor's smaller eigenvalue is under this x the frame's median
+    # are left out of the cue (flow along stripes and on plain surfaces is not measured: the aperture problem)
     fb_px: float = 1.0           # forward-backward error (px) over which a pixel's flow to a neighbour is not used
-    guide_radius: int = 4        # guided-filter radius of the depth upsampling, px at the working size
+    guide_radius: int = 4        # guided-filter radius of the depth upsampling, px at the working size (0: bilinear)
     guide_eps: float = 1e-3      # guided-filter regulariser (grey in [0, 1], log-depth)
     far_quantile: float = 0.9
     far_factor: float = 3.0
@@ -81,7 +83,7 @@ def upsample_depth(depth: np.ndarray, gray: np.ndarray, p: PosedParams) -> tuple
     logd = np.log(depth)
     up = cv2.resize(logd, (w, h), interpolation=cv2.INTER_LINEAR)
     guide = gray.astype(np.float32) / 255.0
-    guided = cv2.ximgproc.guidedFilter(guide, up, p.guide_radius, p.guide_eps)
+    guided = cv2.ximgproc.guidedFilter(guide, up, p.guide_radius, p.guide_eps) if p.guide_radius > 0 else up
     kernel = np.ones((3, 3), np.uint8)
     lo = cv2.resize(cv2.erode(logd, kernel), (w, h), interpolation=cv2.INTER_NEAREST)
     hi = cv2.resize(cv2.dilate(logd, kernel), (w, h), interpolation=cv2.INTER_NEAREST)
@@ -114,6 +116,10 @@ def rigid_cue(gray: np.ndarray, neighbours: list[tuple[np.ndarray, np.ndarray]],
         return None
     total = np.zeros(gray.shape, np.float32)
     seen = np.zeros(gray.shape, np.float32)
+    textured = None
+    if p.min_eig > 0:
+        eig = cv2.cornerMinEigenVal(gray, 5, 3)
+        textured = eig > p.min_eig * float(np.median(eig))
     first = None
     for g, T in neighbours:  # nearest first
         fwd, bwd = flow(gray, g), flow(g, gray)
@@ -128,6 +134,8 @@ def rigid_cue(gray: np.ndarray, neighbours: list[tuple[np.ndarray, np.ndarray]],
             r = np.where(np.isfinite(r), r, np.inf)
             res = r if res is None else np.minimum(res, r)
         ok &= np.isfinite(res)
+        if textured is not None:
+            ok &= textured
         if ok.sum() < 0.1 * ok.size:
             continue
         thr = max(p.min_px, p.relative * float(np.median(res[ok])))
