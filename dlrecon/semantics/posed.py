@@ -39,7 +39,7 @@ from dlrecon.flow.dis import DisFlow, warp
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.artifacts import TrackArtifact
 from dlrecon.semantics.association import AssociationParams, Associator
-from dlrecon.semantics.batch import make_embedder
+from dlrecon.semantics.batch import _count, _id_counts, make_embedder
 from dlrecon.semantics.graph import GraphParams, GraphSegmenter
 from dlrecon.semantics.instances import Packed
 
@@ -248,15 +248,7 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
     table: dict[int, dict] = {}
     for f in keyframes:
         ids[f] = rename[ids[f]]
-        counts = np.bincount(ids[f].ravel())
-        for oid in np.flatnonzero(counts).tolist():
-            if oid == 0:
-                continue
-            entry = table.setdefault(oid, {"class": assoc.tracks[oid].cls, "first_frame": f, "last_frame": f,
-                                           "frames": 0, "pixels": 0})
-            entry["last_frame"] = f
-            entry["frames"] += 1
-            entry["pixels"] += int(counts[oid])
+        _count(table, f, *_id_counts(ids[f]), lambda oid: assoc.tracks[oid].cls)
     timing = {"segment_ms_per_keyframe": round(1000 * float(np.mean(seg.seconds)), 1) if seg.seconds else 0.0,
               "associate_ms_per_keyframe": round(1000 * float(np.mean(assoc_s)), 1) if assoc_s else 0.0}
     return ids, {str(k): table[k] for k in sorted(table)}, timing
