@@ -19,20 +19,13 @@ from dlrecon.semantics.graph import GraphParams
 from dlrecon.semantics.posed import PosedParams, PosedSegmenter, rigid_flow, segment_keyframes
 from pipelines import ingest, segment
 from pipelines.runner import RunFolder, Stage
+from test_segmentation_motion import texture  # the same wall: smooth noise that colour cannot split
 
 H, W = 120, 160
 F = 100.0   # focal length, px
 Z = 4.0     # the wall's depth, m
 STEP = 0.08  # the camera's step to the right per frame, m: the wall moves F * STEP / Z = 2 px left per frame
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
-
-
-def texture(h, w, seed):
-    """Smooth grey-green noise (values 90-170): flow finds it, and colour cannot tell two pieces of it apart."""
-    rng = np.random.default_rng(seed)
-    noise = cv2.resize(rng.integers(90, 170, (h // 6, w // 6), dtype=np.uint8), (w, h), interpolation=cv2.INTER_CUBIC)
-    g = cv2.GaussianBlur(noise, (0, 0), 1.5)
-    return np.dstack([g, g, (0.8 * g).astype(np.uint8)])
 
 
 WALL = texture(H, W + 160, seed=1)
