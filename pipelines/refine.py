@@ -10,8 +10,14 @@ import shutil
 import numpy as np
 import torch
 
-from dlrecon.io.artifacts import (IngestArtifact, MapArtifact, PrecomputeArtifact, RefineArtifact, SegmentArtifact,
-                                  TrackArtifact)
+from dlrecon.io.artifacts import (
+    IngestArtifact,
+    MapArtifact,
+    PrecomputeArtifact,
+    RefineArtifact,
+    SegmentArtifact,
+    TrackArtifact,
+)
 from dlrecon.mapping.keyframes import load_inputs
 from dlrecon.mapping.mapper import Mapper
 from dlrecon.semantics.refine import refine_map

@@ -8,6 +8,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from test_segmentation_motion import texture  # the same wall: smooth noise that colour cannot split
 
 from dlrecon.config import Config, PrecomputeConfig, apply_overrides
 from dlrecon.io.artifacts import PrecomputeArtifact, SegmentArtifact, frame_name
@@ -19,7 +20,6 @@ from dlrecon.semantics.graph import GraphParams
 from dlrecon.semantics.posed import PosedParams, PosedSegmenter, rigid_flow, segment_keyframes
 from pipelines import ingest, segment
 from pipelines.runner import RunFolder, Stage
-from test_segmentation_motion import texture  # the same wall: smooth noise that colour cannot split
 
 H, W = 120, 160
 F = 100.0   # focal length, px
