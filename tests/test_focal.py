@@ -26,15 +26,17 @@ def turning_path(i: int) -> np.ndarray:
     return pose(2.5 * math.sin(i / 6), (0.04 * i, 0.05 * math.sin(i / 3), 0.03 * i), 1.5 * math.cos(i / 4))
 
 
-def exact_tracks(f: float, cam_to_world: list[np.ndarray], noise_px: float, seed: int = 0) -> np.ndarray:
-    """Observations [V, T, 2] of random points of the box room seen by every view, with Gaussian noise."""
+def exact_tracks(f: float, cam_to_world: list[np.ndarray], noise_px: float, seed: int = 0, k1: float = 0.0) -> np.ndarray:
+    """Observations [V, T, 2] of random points of the box room seen by every view, with Gaussian noise, through
+    a lens with radial distortion k1 (OpenCV's model, normalised coordinates)."""
     rng = np.random.default_rng(seed)
     X = np.column_stack([rng.uniform(-2.5, 2.5, 400), rng.uniform(-1.2, 1.0, 400), rng.uniform(2.5, 5.0, 400)])
     obs = np.full((len(cam_to_world), len(X), 2), np.nan)
     for v, c2w in enumerate(cam_to_world):
         w2c = np.linalg.inv(c2w)
         Xc = X @ w2c[:3, :3].T + w2c[:3, 3]
-        uv = f * Xc[:, :2] / Xc[:, 2:] + [159.5, 119.5] + rng.normal(0, noise_px, (len(X), 2))
+        x = Xc[:, :2] / Xc[:, 2:]
+        uv = f * x * (1 + k1 * (x ** 2).sum(1, keepdims=True)) + [159.5, 119.5] + rng.normal(0, noise_px, (len(X), 2))
         inside = (Xc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
         obs[v, inside] = uv[inside]
     return obs
@@ -45,6 +47,38 @@ def test_bundle_adjustment_finds_the_focal_length_of_exact_projections():
     fit = focal_from_tracks(obs, 159.5, 119.5, GUESS.fx)
     assert fit is not None and abs(fit.focal / F40 - 1) < 0.01
     assert fit.contrast > 2.0 and fit.rel_sigma < 0.03 and fit.inliers > 0.9
+
+
+@pytest.mark.parametrize("k1", [-0.12, -0.25, 0.1])
+def test_distortion_left_in_the_tracks_is_fitted_beside_f(k1):
+    """A lens's radial distortion left in the frames pulls the pinhole f 10-23% off; fitted beside f it gives f
+    within 1.5% and k1 to within a few hundredths, clearly off zero; on undistorted tracks k1 stays under the
+    Tracker's threshold and the pinhole f is untouched."""
+    views = [turning_path(3 * i) for i in range(8)]
+    fit = focal_from_tracks(exact_tracks(F40, views, noise_px=0.3, k1=k1), 159.5, 119.5, GUESS.fx, distortion=True)
+    assert abs(fit.focal / F40 - 1) > 0.08                       # the pinhole fit is fooled
+    assert abs(fit.lens_focal / F40 - 1) < 0.015 and abs(fit.k1 - k1) < 0.03
+    assert abs(fit.k1) >= max(TrackConfig().focal_min_k1, 4 * fit.k1_sigma)
+    clean = focal_from_tracks(exact_tracks(F40, views, noise_px=0.3), 159.5, 119.5, GUESS.fx, distortion=True)
+    plain = focal_from_tracks(exact_tracks(F40, views, noise_px=0.3), 159.5, 119.5, GUESS.fx)
+    assert clean.focal == plain.focal and abs(clean.k1) < TrackConfig().focal_min_k1
+
+
+def test_focal_estimate_on_distorted_frames_with_k1_fitted():
+    """Rendered frames of a 40 degree lens with k1 = -0.12 left in (what a phone video without calibration has),
+    `focal_distortion` on: the Tracker finds the distortion and reports k1 beside the pinhole estimate (13% off
+    here), and tracks with the lens fit's f, which is closer (6% here: on rendered tracks f and k1 are far less
+    separable than on exact ones, which is why the key is off by default). Off, nothing of it is fitted."""
+    tex = texture(1)
+    K = np.array([[F40, 0, 159.5], [0, F40, 119.5], [0, 0, 1]])
+    imgs = [np.repeat(render(K, turning_path(i), W, H, tex, k1=-0.12)[..., None], 3, -1) for i in range(30)]
+    inputs = TrackInputs(len(imgs), np.arange(len(imgs)) / 15.0, GUESS, lambda i: imgs[i])
+    tr = Tracker(TrackConfig(focal_distortion=True), inputs)
+    assert tr.focal["distortion_found"] and abs(tr.focal["k1"] + 0.12) < 0.04
+    pinhole, lens = abs(tr.focal["pinhole_estimate"] / F40 - 1), abs(tr.focal["estimate"] / F40 - 1)
+    assert pinhole > 0.08 and lens < pinhole and tr.focal["trusted"] and tr.K[0, 0] == pytest.approx(tr.focal["estimate"])
+    off = Tracker(TrackConfig(), inputs)
+    assert "k1" not in off.focal and off.focal["estimate"] == pytest.approx(tr.focal["pinhole_estimate"])
 
 
 def test_pure_translation_says_nothing_about_f_and_is_not_trusted():

@@ -32,10 +32,15 @@ def texture(seed: int, size: int = 512) -> np.ndarray:
     return 255 * out / out.max()
 
 
-def render(K: np.ndarray, cam_to_world: np.ndarray, W: int, H: int, tex: np.ndarray) -> np.ndarray:
-    """uint8 [H, W] view of a box room (walls x = +-3, floor y = 1.2, ceiling y = -1.5, back z = 5; y down)."""
+def render(K: np.ndarray, cam_to_world: np.ndarray, W: int, H: int, tex: np.ndarray, k1: float = 0.0) -> np.ndarray:
+    """uint8 [H, W] view of a box room (walls x = +-3, floor y = 1.2, ceiling y = -1.5, back z = 5; y down),
+    through a lens with radial distortion k1 (x_d = x (1 + k1 |x|^2), normalised coordinates) when k1 != 0."""
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(K).T @ cam_to_world[:3, :3].T
+    norm = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(K).T
+    if k1:
+        from dlrecon.geometry.focal import undistort_radial
+        norm[..., :2] = undistort_radial(norm[..., :2].reshape(-1, 2), k1).reshape(H, W, 2)
+    rays = norm @ cam_to_world[:3, :3].T
     o = cam_to_world[:3, 3]
     best = np.full((H, W), np.inf)
     u, v = np.zeros((H, W)), np.zeros((H, W))

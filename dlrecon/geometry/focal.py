@@ -89,6 +89,12 @@ class FocalFit:
     tracks: int
     observations: int
     profile: list = field(default_factory=list)  # (f, cost per observation with f held) over the grid
+    # with `distortion`: the same views under a lens with radial distortion k1 (OpenCV's model), f refitted
+    lens_focal: Optional[float] = None
+    k1: Optional[float] = None
+    k1_sigma: Optional[float] = None            # Gauss-Newton standard deviation of k1
+    lens_rel_sigma: Optional[float] = None      # ... and of f relative to f, k1 free beside it
+    lens_cost: Optional[float] = None
 
 
 def track_views(grays: Sequence[np.ndarray], step_px: float, max_views: int, max_corners: int = 300,
@@ -142,6 +148,15 @@ def track_views(grays: Sequence[np.ndarray], step_px: float, max_views: int, max
     return views, obs[:, seen]
 
 
+def undistort_radial(xd: np.ndarray, k1: float, iterations: int = 12) -> np.ndarray:
+    """Ideal normalised coordinates [N, 2] of distorted ones xd [N, 2] under x_d = x (1 + k1 |x|^2), by
+    fixed-point iteration (converges for lens-like |k1| |x|^2 well under 1)."""
+    x = np.array(xd, np.float64)
+    for _ in range(iterations):
+        x = xd / (1 + k1 * (x ** 2).sum(1, keepdims=True))
+    return x
+
+
 def _rotations(rvecs: np.ndarray) -> np.ndarray:
     """Rotation matrices [N, 3, 3] of axis-angle vectors [N, 3] (Rodrigues)."""
     theta = np.linalg.norm(rvecs, axis=1)[:, None, None]
@@ -167,11 +182,15 @@ class _Problem:
     """Observations [V, T, 2] of T tracks in V views; each track's point lies on the ray through its first
     observation (its anchor view) at inverse depth rho. Unknowns: f (as log f) and the world-to-camera poses
     (R [V, 3, 3], t [V, 3]) of views 1..V-1 (view 0 is the world), updated as R <- exp([dw]x) R, t <- t + dt --
-    the "camera" block, C = 1 + 6 (V - 1) -- and rho per track."""
+    the "camera" block, C = 1 + 6 (V - 1) -- and rho per track. With `distortion`, the radial coefficient k1
+    of OpenCV's lens model (x_d = x (1 + k1 |x|^2), normalised coordinates) is a second intrinsic, C = 2 + 6
+    (V - 1): predictions are distorted, anchor observations undistorted (`undistort_radial`)."""
 
-    def __init__(self, obs: np.ndarray, cx: float, cy: float):
+    def __init__(self, obs: np.ndarray, cx: float, cy: float, distortion: bool = False):
         self.V, self.T = obs.shape[:2]
-        self.C = 1 + 6 * (self.V - 1)
+        self.distortion = distortion
+        self.ni = 2 if distortion else 1                        # intrinsics in the camera block: log f (, k1)
+        self.C = self.ni + 6 * (self.V - 1)
         self.cx, self.cy = cx, cy
         seen = ~np.isnan(obs[..., 0])
         self.anchor = seen.argmax(0)                            # [T]
@@ -180,43 +199,62 @@ class _Problem:
         self.oa = self.anchor[j]
         self.auv = obs[self.oa, j]                              # the anchor observation of each
 
-    def _chain(self, logf: float, R: np.ndarray, t: np.ndarray, rho: np.ndarray):
+    def _chain(self, logf: float, R: np.ndarray, t: np.ndarray, rho: np.ndarray, k1: float = 0.0):
         f = math.exp(logf)
-        m = np.column_stack([(self.auv[:, 0] - self.cx) / f, (self.auv[:, 1] - self.cy) / f, np.ones(len(self.oj))])
+        if self.distortion:
+            a = undistort_radial(np.column_stack([self.auv[:, 0] - self.cx, self.auv[:, 1] - self.cy]) / f, k1)
+            m = np.column_stack([a, np.ones(len(self.oj))])
+        else:
+            m = np.column_stack([(self.auv[:, 0] - self.cx) / f, (self.auv[:, 1] - self.cy) / f, np.ones(len(self.oj))])
         Ra, Rv = R[self.oa], R[self.ov]
         d = m / rho[self.oj, None] - t[self.oa]
         Xw = _apply(np.transpose(Ra, (0, 2, 1)), d)                # R_a^T (X_a - t_a)
         Xv = _apply(Rv, Xw) + t[self.ov]
         z = np.where(np.abs(Xv[:, 2]) < 1e-9, 1e-9, Xv[:, 2])
-        uv = np.column_stack([f * Xv[:, 0] / z + self.cx, f * Xv[:, 1] / z + self.cy])
+        if self.distortion:
+            x = Xv[:, :2] / z[:, None]
+            uv = f * x * (1 + k1 * (x ** 2).sum(1, keepdims=True)) + [self.cx, self.cy]
+        else:
+            uv = np.column_stack([f * Xv[:, 0] / z + self.cx, f * Xv[:, 1] / z + self.cy])
         return f, m, Ra, Rv, d, Xw, Xv, z, uv
 
-    def residuals(self, logf: float, R: np.ndarray, t: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    def residuals(self, logf: float, R: np.ndarray, t: np.ndarray, rho: np.ndarray, k1: float = 0.0) -> np.ndarray:
         """[N, 2] reprojection errors (pixels) of the observations."""
-        return self._chain(logf, R, t, rho)[-1] - self.uv
+        return self._chain(logf, R, t, rho, k1)[-1] - self.uv
 
-    def jacobians(self, logf: float, R: np.ndarray, t: np.ndarray, rho: np.ndarray):
-        """(residuals [N, 2], local camera-block Jacobian [N, 2, 13] -- log f, the observing view's (dw, dt), the
-        anchor's (dw, dt) -- with its columns in the camera block [N, 13] (C, a dummy, for view 0), inverse-
-        depth derivative [N, 2])."""
-        f, m, Ra, Rv, d, Xw, Xv, z, uv = self._chain(logf, R, t, rho)
-        n = len(z)
+    def jacobians(self, logf: float, R: np.ndarray, t: np.ndarray, rho: np.ndarray, k1: float = 0.0):
+        """(residuals [N, 2], local camera-block Jacobian [N, 2, 12 + ni] -- log f (and k1), the observing view's
+        (dw, dt), the anchor's (dw, dt) -- with its columns in the camera block [N, 12 + ni] (C, a dummy, for
+        view 0), inverse-depth derivative [N, 2])."""
+        f, m, Ra, Rv, d, Xw, Xv, z, uv = self._chain(logf, R, t, rho, k1)
+        n, ni = len(z), self.ni
         P = np.zeros((n, 2, 3))                                    # d pixel / d Xv
         P[:, 0, 0] = P[:, 1, 1] = f / z
         P[:, 0, 2], P[:, 1, 2] = -f * Xv[:, 0] / z ** 2, -f * Xv[:, 1] / z ** 2
+        if self.distortion:                                        # d distorted / d ideal (normalised), [n, 2, 2]
+            x = Xv[:, :2] / z[:, None]
+            D = 2 * k1 * x[:, :, None] * x[:, None, :]
+            D[:, 0, 0] += 1 + k1 * (x ** 2).sum(1)
+            D[:, 1, 1] += 1 + k1 * (x ** 2).sum(1)
+            P = D @ P
         RvRaT = Rv @ np.transpose(Ra, (0, 2, 1))
         r_ = rho[self.oj, None]
-        J = np.empty((n, 2, 13))
-        dX_dlogf = _apply(RvRaT, -np.column_stack([m[:, 0], m[:, 1], np.zeros(n)]) / r_)
-        J[:, :, 0] = uv - [self.cx, self.cy] + np.einsum("nij,nj->ni", P, dX_dlogf)
-        J[:, :, 1:4] = P @ -_skew(_apply(Rv, Xw))                  # exp([dw]x) R_v X_w + t_v
-        J[:, :, 4:7] = P
-        J[:, :, 7:10] = P @ (RvRaT @ _skew(d))                     # R_a^T exp(-[dw]x) (X_a - t_a)
-        J[:, :, 10:13] = -(P @ RvRaT)
-        cols = np.empty((n, 13), int)
-        cols[:, 0] = 0
-        for k, views in ((1, self.ov), (7, self.oa)):
-            base = np.where(views > 0, 1 + 6 * (views - 1), -1)
+        J = np.empty((n, 2, 12 + ni))
+        if self.distortion:   # the intrinsics reach the anchors' rays through the undistortion: central differences
+            for c, (dl, dk) in enumerate(((1e-6, 0.0), (0.0, 1e-6))):
+                J[:, :, c] = (self._chain(logf + dl, R, t, rho, k1 + dk)[-1]
+                              - self._chain(logf - dl, R, t, rho, k1 - dk)[-1]) / 2e-6
+        else:
+            dX_dlogf = _apply(RvRaT, -np.column_stack([m[:, 0], m[:, 1], np.zeros(n)]) / r_)
+            J[:, :, 0] = uv - [self.cx, self.cy] + np.einsum("nij,nj->ni", P, dX_dlogf)
+        J[:, :, ni:ni + 3] = P @ -_skew(_apply(Rv, Xw))            # exp([dw]x) R_v X_w + t_v
+        J[:, :, ni + 3:ni + 6] = P
+        J[:, :, ni + 6:ni + 9] = P @ (RvRaT @ _skew(d))            # R_a^T exp(-[dw]x) (X_a - t_a)
+        J[:, :, ni + 9:ni + 12] = -(P @ RvRaT)
+        cols = np.empty((n, 12 + ni), int)
+        cols[:, :ni] = np.arange(ni)
+        for k, views in ((ni, self.ov), (ni + 6, self.oa)):
+            base = np.where(views > 0, ni + 6 * (views - 1), -1)
             for c in range(6):
                 cols[:, k + c] = np.where(base >= 0, base + c, self.C)
         Jr = np.einsum("nij,nj->ni", P, _apply(RvRaT, -m / r_ ** 2))
@@ -230,15 +268,15 @@ def _robust(r: np.ndarray, scale: float) -> tuple[float, np.ndarray]:
 
 
 def _bundle(prob: _Problem, logf: float, R: np.ndarray, t: np.ndarray, rho: np.ndarray, free_focal: bool,
-            scale_px: float, iters: int):
+            scale_px: float, iters: int, k1: float = 0.0):
     """Levenberg-Marquardt on the robust (IRLS) reprojection cost with the inverse depths eliminated (Schur
-    complement: each rho is one scalar, so its block is diagonal). Returns (log f, R, t, rho, cost, reduced
-    normal matrix at the end [C, C])."""
-    cost, _ = _robust(prob.residuals(logf, R, t, rho), scale_px)
+    complement: each rho is one scalar, so its block is diagonal); k1 is free when `prob.distortion`. Returns
+    (log f, R, t, rho, cost, reduced normal matrix at the end [C, C], k1)."""
+    cost, _ = _robust(prob.residuals(logf, R, t, rho, k1), scale_px)
     lam, T = 1e-3, prob.T
     C1 = prob.C + 1                                                   # the camera block and a dummy column
     for _ in range(iters):
-        r, J, cols, Jr = prob.jacobians(logf, R, t, rho)
+        r, J, cols, Jr = prob.jacobians(logf, R, t, rho, k1)
         cost, w = _robust(r, scale_px)
         # normal equations from each observation's 13 local columns, summed into place by bincount
         Jw = J * w[:, None, None]
@@ -264,15 +302,16 @@ def _bundle(prob: _Problem, logf: float, R: np.ndarray, t: np.ndarray, rho: np.n
                 lam *= 10
                 continue
             dr = -(gr + np.einsum("ti,i->t", Hcr, dc)) / Hl
-            step = dc[1:].reshape(-1, 6)
+            step = dc[prob.ni:].reshape(-1, 6)
             nR, nt = R.copy(), t.copy()
             nR[1:] = _rotations(step[:, :3]) @ R[1:]
             nt[1:] = t[1:] + step[:, 3:]
             nlogf, nrho = logf + dc[0], np.maximum(rho + dr, 1e-4)
-            ncost, _ = _robust(prob.residuals(nlogf, nR, nt, nrho), scale_px)
+            nk1 = k1 + dc[1] if prob.distortion else k1
+            ncost, _ = _robust(prob.residuals(nlogf, nR, nt, nrho, nk1), scale_px)
             if ncost < cost:
                 rel = (cost - ncost) / max(cost, 1e-12)
-                logf, R, t, rho, cost = nlogf, nR, nt, nrho, ncost
+                logf, R, t, rho, cost, k1 = nlogf, nR, nt, nrho, ncost, nk1
                 lam = max(lam / 3, 1e-7)
                 improved = True
                 break
@@ -280,7 +319,7 @@ def _bundle(prob: _Problem, logf: float, R: np.ndarray, t: np.ndarray, rho: np.n
         if not improved or rel < 1e-7:
             break
     S = Hcc - np.einsum("ti,tj->ij", Hcr, Hcr / Hrr[:, None])        # reduced normal matrix, undamped
-    return logf, R, t, rho, cost, S
+    return logf, R, t, rho, cost, S, k1
 
 
 def _initial(obs: np.ndarray, f: float, cx: float, cy: float, prob: _Problem):
@@ -337,33 +376,39 @@ def _initial(obs: np.ndarray, f: float, cx: float, cy: float, prob: _Problem):
 
 def focal_from_tracks(obs: np.ndarray, cx: float, cy: float, guess: float, span: float = 2.5, grid: int = 7,
                       scale_px: float = 0.5, grid_iters: int = 6, iters: int = 40,
-                      reject_px: float = 1.5) -> Optional[FocalFit]:
+                      reject_px: float = 1.5, distortion: bool = False) -> Optional[FocalFit]:
     """The focal length (pixels) of views with tracks obs [V, T, 2] (NaN: not seen; `track_views`), principal
     point (cx, cy), square pixels. A robust bundle adjustment (Cauchy, width `scale_px`) has local minima in f
     when started far from it, so: for each of `grid` focal lengths log-spaced over [guess / span, guess * span]
     the reconstruction is built and adjusted with f held (`grid_iters` steps), and from the lowest-cost one f
-    is freed (`iters` steps). None with fewer than 3 views, 20 tracks or no start that could be built."""
+    is freed (`iters` steps). None with fewer than 3 views, 20 tracks or no start that could be built.
+    With `distortion`, the pinhole solution then starts a second adjustment with k1 free beside f (the
+    `lens_*` and `k1*` fields; the pinhole ones are unchanged): a lens's barrel distortion left in the frames
+    biases the pinhole f (+13% at k1 = -0.12 on a 40 degree lens), and f and k1 are told apart by views that
+    see the same points near the centre and near the edge."""
     if obs.shape[0] < 3 or obs.shape[1] < 20:
         return None
     prob = _Problem(obs, cx, cy)
+    obs_used = obs
     tried = []
     for f0 in np.exp(np.linspace(math.log(guess / span), math.log(guess * span), grid)):
         init = _initial(obs, float(f0), cx, cy, prob)
         if init is None:
             continue
-        logf, R, t, rho, cost, _ = _bundle(prob, math.log(f0), *init, False, scale_px, grid_iters)
+        logf, R, t, rho, cost, _, _ = _bundle(prob, math.log(f0), *init, False, scale_px, grid_iters)
         tried.append((float(f0), cost / len(prob.ov), (R, t, rho)))
     if not tried:
         return None
     f0, _, start = min(tried, key=lambda x: x[1])
-    logf, R, t, rho, cost, S = _bundle(prob, math.log(f0), *start, True, scale_px, iters)
+    logf, R, t, rho, cost, S, _ = _bundle(prob, math.log(f0), *start, True, scale_px, iters)
     out = np.linalg.norm(prob.residuals(logf, R, t, rho), axis=1) > reject_px
     if reject_px > 0 and out.any() and (~out).sum() >= 40:
         # observations the fit leaves far off (movers, track slips) would still pull f: drop them, refit
         kept = obs.copy()
         kept[prob.ov[out], prob.oj[out]] = np.nan
+        obs_used = kept
         prob = _Problem(kept, cx, cy)
-        logf, R, t, rho, cost, S = _bundle(prob, logf, R, t, rho, True, scale_px, iters)
+        logf, R, t, rho, cost, S, _ = _bundle(prob, logf, R, t, rho, True, scale_px, iters)
     r = prob.residuals(logf, R, t, rho)
     s2 = float(np.mean(np.minimum((r ** 2).sum(1), 9 * scale_px ** 2)) / 2)
     try:
@@ -372,6 +417,16 @@ def focal_from_tracks(obs: np.ndarray, cx: float, cy: float, guess: float, span:
         rel = float("inf")
     inl = float(np.mean(np.linalg.norm(r, axis=1) < 2 * scale_px))
     costs = [c for _, c, _ in tried]
-    return FocalFit(math.exp(logf), cost / len(prob.ov), rel, inl, max(costs) / max(min(costs), 1e-12),
-                    obs.shape[0], obs.shape[1], len(prob.ov),
-                    [(f, c) for f, c, _ in tried])
+    fit = FocalFit(math.exp(logf), cost / len(prob.ov), rel, inl, max(costs) / max(min(costs), 1e-12),
+                   obs.shape[0], obs.shape[1], len(prob.ov),
+                   [(f, c) for f, c, _ in tried])
+    if distortion:
+        lens = _Problem(obs_used, cx, cy, distortion=True)
+        lf, _, _, _, lcost, S, k1 = _bundle(lens, logf, R, t, rho, True, scale_px, iters, 0.0)
+        try:
+            cov = np.linalg.pinv(S, rcond=1e-12)[:2, :2] * s2
+        except np.linalg.LinAlgError:
+            cov = np.full((2, 2), np.inf)
+        fit.lens_focal, fit.k1, fit.lens_cost = math.exp(lf), float(k1), lcost / len(lens.ov)
+        fit.lens_rel_sigma, fit.k1_sigma = (math.sqrt(max(float(cov[i, i]), 0.0)) for i in range(2))
+    return fit

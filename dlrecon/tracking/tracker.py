@@ -197,18 +197,29 @@ class Tracker:
         from a field of view: corner tracks over up to `focal_views` views and a bundle adjustment with f free
         (`dlrecon.geometry.focal`). None (keep the guess) when the views do not pin f down: a profile of the cost
         over f flatter than `focal_min_contrast`, or a spread above `focal_max_sigma` (relative). Records guess,
-        estimate and both measures in `self.focal`."""
+        estimate and both measures in `self.focal`; with `focal_distortion`, also k1 fitted beside f (and its f
+        used when k1 is clearly off zero)."""
         grays = [self._gray(t) for t in range(min(self.inputs.count, self.cfg.focal_frames))]
         views, obs = track_views(grays, self.cfg.focal_step * self.tw, self.cfg.focal_views)
-        fit = focal_from_tracks(obs, ti.cx, ti.cy, ti.fx, span=FOCAL_SPAN)
+        fit = focal_from_tracks(obs, ti.cx, ti.cy, ti.fx, span=FOCAL_SPAN, distortion=self.cfg.focal_distortion)
         self.focal.update(guess=ti.fx, views=len(views), tracks=int(obs.shape[1]))
         if fit is None:
             return None
-        self.focal.update(estimate=fit.focal, cost=fit.cost, rel_sigma=fit.rel_sigma, contrast=fit.contrast)
-        ok = (fit.contrast >= self.cfg.focal_min_contrast and fit.rel_sigma <= self.cfg.focal_max_sigma
-              and ti.fx / FOCAL_SPAN <= fit.focal <= ti.fx * FOCAL_SPAN)
+        focal, rel_sigma = fit.focal, fit.rel_sigma
+        self.focal.update(estimate=focal, cost=fit.cost, rel_sigma=rel_sigma, contrast=fit.contrast)
+        if fit.k1 is not None:
+            # lens distortion left in the frames (no calibration.json to undo it) biases the pinhole f: where the
+            # fit with k1 free finds k1 clearly off zero, its f is the estimate (the frames stay distorted)
+            lens = bool(abs(fit.k1) >= max(self.cfg.focal_min_k1, 4 * fit.k1_sigma))
+            self.focal.update(k1=fit.k1, k1_sigma=fit.k1_sigma, lens_focal=fit.lens_focal, lens_cost=fit.lens_cost,
+                              distortion_found=lens)
+            if lens:
+                focal, rel_sigma = fit.lens_focal, fit.lens_rel_sigma
+                self.focal.update(pinhole_estimate=fit.focal, estimate=focal, rel_sigma=rel_sigma)
+        ok = (fit.contrast >= self.cfg.focal_min_contrast and rel_sigma <= self.cfg.focal_max_sigma
+              and ti.fx / FOCAL_SPAN <= focal <= ti.fx * FOCAL_SPAN)
         self.focal["trusted"] = bool(ok)
-        return fit.focal if ok else None
+        return focal if ok else None
 
     # ----- per-frame inputs at the tracking resolution
     def _gray(self, frame: int) -> np.ndarray:
