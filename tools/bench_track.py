@@ -12,7 +12,9 @@ Headline columns run the default monocular path, with nothing from the ground tr
                        strided), same intrinsics; its ATE is over the frames it registered
 Diagnostics (labelled "oracle"): (d) the data set's own labels instead of the graph segmenter (generator
 scenes only), (a0) --paper: the paper's P alone (Sampson only, every pixel voting), --depth: the data set's
-depth as metric prior (SE(3) ATE).
+depth as metric prior (SE(3) ATE), (e) --clean: the generator's clean plates (the movers taken out of the
+images, same camera effects), unweighted: the floor that a perfect weighting could reach. The movers' share of
+the pixels is printed per scene.
 
 Scenes: generator presets x seeds x --realism levels (rendered into --cache once; tune on seeds 1-6, report
 on 11-14), the bundled sample with --sample, and any TUM-layout folder with groundtruth.txt with --real
@@ -49,13 +51,15 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def prepare(scene: Path, run: Path) -> Path:
-    """`dlrecon process SCENE -o RUN --until precompute` once (the default ingest and segmenter); returns RUN."""
+    """`dlrecon process SCENE -o RUN --until precompute --set precompute.depth=none` once (the default ingest and
+    segmenter, monocular: a generator scene's depth images would otherwise reach the segmenter's rigid motion cue,
+    which a video never has); returns RUN."""
     if not (run / "precompute" / "manifest.json").exists():
         shutil.rmtree(run, ignore_errors=True)
         run.parent.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ, PYTHONPATH=str(REPO))
         subprocess.run([sys.executable, "-m", "pipelines.cli", "-q", "process", str(scene), "-o", str(run),
-                        "--until", "precompute"], check=True, env=env, cwd=REPO)
+                        "--until", "precompute", "--set", "precompute.depth=none"], check=True, env=env, cwd=REPO)
     return run
 
 
@@ -100,6 +104,35 @@ def run_dlrecon(fs: FrameSet, labels: list, use_probability: bool, depth: bool, 
             "ms_wall": 1000 * wall / fs.count, "keyframes": len(res.keyframes),
             "p_moving": float(np.mean(p_mov)) if p_mov else float("nan"),
             "p_static": float(np.mean(p_sta)) if p_sta else float("nan")}
+
+
+def clean_scene(folder: Path) -> Path | None:
+    """A sibling of a generator scene whose frames are its clean plates (static objects only, the same camera
+    and effects): what tracking gives with the movers gone from the images, the floor no weighting can beat.
+    None when the scene has no clean plates."""
+    if not (folder / "clean").is_dir():
+        return None
+    out = folder.parent / (folder.name + "_clean")
+    if not (out / "rgb.txt").exists():   # copies: ingest refuses files that resolve outside the scene folder
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True)
+        for item in folder.iterdir():
+            if item.is_file() and item.name != "video.mp4":
+                shutil.copy(item, out / item.name)
+        shutil.copytree(folder / "clean", out / "rgb")
+        shutil.copytree(folder / "depth", out / "depth")
+    return out
+
+
+def mover_share(fs: FrameSet) -> tuple[float, float] | None:
+    """(mean, largest) share of a frame's pixels that the data set labels as moving objects (None without
+    labels): the most any weighting can take out of the BA (a small share bounds the gain over unweighted)."""
+    objects = fs.objects() or {}
+    moving = [int(k) for k, v in objects.items() if v.get("motion") in ("moving", "moved")]
+    if fs.label(0) is None:
+        return None
+    shares = [float(np.isin(fs.label(i), moving).mean()) for i in range(fs.count)]
+    return float(np.mean(shares)), float(np.max(shares))
 
 
 def run_colmap(fs: FrameSet, max_frames: int, seconds: float) -> dict:
@@ -167,6 +200,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-oracle", action="store_true", help="skip (d), the data set's labels")
     ap.add_argument("--paper", action="store_true", help="also (a0), the paper's P alone (oracle labels)")
     ap.add_argument("--depth", action="store_true", help="also (a) and (b) with the dataset depth as metric prior")
+    ap.add_argument("--clean", action="store_true",
+                    help="also (e), an oracle: the scene's clean plates (no movers, same camera effects), unweighted")
     args = ap.parse_args(argv)
 
     scenes = []
@@ -195,6 +230,10 @@ def main(argv=None) -> int:
         labels = graph_labels(run, fs.count)
         gt = fs.ground_truth()[0]
         path = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+        share = mover_share(fs)
+        if share is not None:
+            print(f"{name}: movers cover {100 * share[0]:.1f}% of the pixels on average, {100 * share[1]:.1f}% at most",
+                  flush=True)
         methods = [("(a) dlrecon", lambda: run_dlrecon(fs, labels, True, False)),
                    ("(b) unweighted", lambda: run_dlrecon(fs, labels, False, False))]
         if not args.no_colmap:
@@ -204,6 +243,10 @@ def main(argv=None) -> int:
             methods.append(("(d) oracle labels", lambda: run_dlrecon(fs, truth, True, False)))
             if args.paper:
                 methods.append(("(a0) oracle, paper P", lambda: run_dlrecon(fs, truth, True, False, paper=True)))
+        if generated and args.clean and clean_scene(folder) is not None:
+            plates = prepare(clean_scene(folder), args.cache / "runs" / (name.replace(" ", "_") + "_clean"))
+            cfs = FrameSet(plates / "ingest")
+            methods.append(("(e) clean plates, no P", lambda: run_dlrecon(cfs, [None] * cfs.count, False, False)))
         if args.depth:
             methods += [("(a) + depth prior", lambda: run_dlrecon(fs, labels, True, True)),
                         ("(b) + depth prior", lambda: run_dlrecon(fs, labels, False, True))]
