@@ -211,6 +211,21 @@ def test_rigid_error_takes_the_second_largest_residual_where_two_edges_see_the_p
     np.testing.assert_allclose(larger_error(sampson, np.array([[2.0, 1.0]]), 1.5), [[3.0, 5.0]])
 
 
+def test_rigid_error_scale_follows_the_residuals_robust_spread_with_reprojection_mad():
+    """Static pixels whose rigid residual is 2 px everywhere (real flow against the BA's prediction) and one
+    mover at 20 px: with the fixed 1 px sigma every pixel is 2 sigma off; with the MAD floor the static ones are
+    under 1 sigma and the mover stays far out. A floor never lowers the sigma below the fixed one."""
+    res = np.full((2, 100), 2.0)
+    res[:, 0] = 20.0
+    use = np.ones_like(res, bool)
+    fixed = rigid_error(res, use, 1.0, 1.0)
+    mad = rigid_error(res, use, 1.0, 1.0, sigma_mad=2.0)
+    assert fixed[1] == pytest.approx(2.0) and mad[1] == pytest.approx(2.0 / (2 * 1.4826 * 2.0))
+    assert mad[0] / mad[1] == pytest.approx(10.0) and mad[0] > 3
+    small = rigid_error(res * 0.1, use, 1.0, 1.0, sigma_mad=2.0)
+    np.testing.assert_allclose(small, rigid_error(res * 0.1, use, 1.0, 1.0))   # 0.2 px spread: the fixed sigma holds
+
+
 def test_grid_spread_writes_each_cell_over_its_pixels():
     g = Grid(10, 7, 3)                                 # 3 x 2 cells; one ragged column and row
     cells = np.arange(6, dtype=np.float32)

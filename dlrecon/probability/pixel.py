@@ -155,17 +155,26 @@ def keyframe_probability(error: np.ndarray, confidence: np.ndarray, sigma: float
     return aggregate_objects(np.clip(p_full, 0.0, 1.0), labels, conf_full, vote_confidence)
 
 
-def rigid_error(residuals: np.ndarray, use: np.ndarray, scale: float, reprojection_sigma: float) -> np.ndarray:
+def rigid_error(residuals: np.ndarray, use: np.ndarray, scale: float, reprojection_sigma: float,
+                sigma_mad: float = 0.0, min_pixels: int = 20) -> np.ndarray:
     """How rigidly inconsistent each grid pixel is, in units of `reprojection_sigma`, from its flow's residuals
     against the rigid prediction over E edges (residuals [E, P] in flow pixels, use [E, P] bool, as from
     `dlrecon.tracking.ba.rigid_residual`; `scale`: flow -> ingest pixels, where the sigma is defined) -> [P].
 
     A pixel is inconsistent when at least two of its edges say so: the second-largest residual, the largest
     where only one edge is usable. One occluded or long-baseline edge with bad flow alone called static
-    floors dynamic, and with (1 - P) that fed back into scale drift."""
+    floors dynamic, and with (1 - P) that fed back into scale drift.
+
+    With `sigma_mad` > 0 the sigma is at least `sigma_mad` x the robust spread (`MAD_TO_STD` x median) of
+    that residual over the usable pixels, as `noise_sigma` does for the Sampson error: the BA's rigid
+    prediction of real flow misses static pixels by more than a render's, and a fixed sigma calls that motion."""
     srt = np.sort(residuals, 0)
     worst = np.where(use.sum(0) >= 2, srt[-2], srt[-1]) if len(srt) >= 2 else srt[-1]
-    return worst * scale / reprojection_sigma
+    sigma = reprojection_sigma
+    usable = use.any(0)
+    if sigma_mad > 0 and usable.sum() >= min_pixels:
+        sigma = max(sigma, sigma_mad * MAD_TO_STD * float(np.median(worst[usable])) * scale)
+    return worst * scale / sigma
 
 
 def larger_error(error: np.ndarray, rigid: np.ndarray, sigma: float) -> np.ndarray:

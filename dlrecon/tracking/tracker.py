@@ -394,7 +394,8 @@ class Tracker:
                                     torch.from_numpy(np.stack([e.target for e in edges])),
                                     torch.from_numpy(np.stack([e.confidence for e in edges])))
         # [P] in units of its own sigma (the Sampson errors' ingest pixels: tracking -> ingest)
-        sig = rigid_error(err_e.numpy(), use.numpy(), self.W / self.tw, self.cfg.reprojection_sigma)
+        sig = rigid_error(err_e.numpy(), use.numpy(), self.W / self.tw, self.cfg.reprojection_sigma,
+                          self.cfg.reprojection_mad)
         dense = self.grid.spread(sig.astype(np.float32), self.th, self.tw)
         err, conf = self.sampson[k]
         self._set_probability(k, larger_error(err, dense, self.cfg.sigma), conf)
