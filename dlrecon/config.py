@@ -145,6 +145,7 @@ class TrackConfig:
     reprojection_cue: bool = True                # ours (paper: false): after each window BA, P_k also from the flow's residual against the rigid prediction (BA depth + poses); false: Eq. 5's Sampson-only P~
     refresh_members: int = param(4, min=1)       # ours: after a window BA, P_k is refreshed for this many newest window members
     reprojection_sigma: float = param(1.0, min=1e-6)  # ours: scale (ingest pixels) of that residual in the chi-square CDF
+    reprojection_mad: float = param(0.0, min=0.0)  # ours, off: that scale is at least this x the residual's robust spread over the keyframe's usable pixels (as sigma_mad for the Sampson error; 0: the fixed scale)
     weight_power: float = param(4.0, min=0.0)    # ours (paper: 1): BA weight (1 - P)^power (Eq. 10: 1 - P); higher silences half-trusted movers (p_o 0.8 keeps 0.2 of its weight at 1, 0.002 at 4)
     min_weight_share: float = param(0.1, min=0.0, max=1.0)  # ours (paper: 0): a keyframe whose (1 - P)^power weight sums under this share of its cells keeps its lowest-P cells of that share at full weight
     prob_dilation: float = param(8.0, min=0.0)   # ours (paper: 0): the BA weight's P is grown (max filter) by this radius in tracking pixels: flow smears a mover's motion onto its surroundings
@@ -159,6 +160,8 @@ class TrackConfig:
     focal_step: float = param(0.04, min=1e-3)    # ours: a view is kept each time its corner tracks moved this share of the image width
     focal_max_sigma: float = param(0.03, min=0.0)  # ours: the estimate is used only if its Gauss-Newton spread (relative) is at most this
     focal_min_contrast: float = param(1.5, min=1.0)  # ours: ... and the cost profile over f rises to this x its lowest (crowd s1, walkers over most of the view: 1.1-1.3; rooms 3.1-4.0, kitti_seq2 1.7)
+    focal_distortion: bool = False               # ours, off: the focal estimate also fits a radial distortion k1 beside f; its f replaces the pinhole one when k1 is clearly there (below). Off: on generator rooms k1 is not observable from the first frames' tracks (freeing it lowers the cost under 0.5%; realism 1 without distortion "found" k1 -0.07, realism 2's -0.12 read -0.075 +- 0.025), docs/BENCH_TRACK.md
+    focal_min_k1: float = param(0.05, min=0.0)   # ours: ... |k1| at least this and at least 4 of its Gauss-Newton sigmas (exact 40 deg tracks: k1 0 fits -0.02 +- 0.006; -0.12 left in the frames makes the pinhole f 11-13% off)
     prob_opening: float = param(0.0, min=0.0)    # ours: before that growth, a grey opening of this radius (tracking pixels) removes P speckle narrower than an object (0: none, as in the paper)
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # ours (paper: 0): flow confidence a pixel needs to vote for its object's p_o (0: all vote)
     unlabelled_blocks: int = param(0, min=0)  # ours, off: pixels no segment claims (id 0, or no labels at all) are aggregated over square blocks, this many along the short side (1: squares of the short side), instead of keeping per-pixel P~ (0: per pixel, as in the paper); docs/BENCH_TRACK.md: helps kitti_seq2 without labels, hurts a synthetic crowd
