@@ -43,6 +43,7 @@ from dlrecon.probability.object_level import DynamicObjectSet, bayes_fuse, objec
 from .cleanup import floaters, hidden
 from .keyframes import Keyframe, MapInputs, camera_for
 from .seeding import covisibility, sample_points, seed_gaussians, seed_mask
+from .transient import see_through
 
 log = logging.getLogger("dlrecon")
 
@@ -150,6 +151,13 @@ class Mapper:
         k = 2 * REMOVED_GROW_PX + 1
         return torch.nn.functional.max_pool2d(m, k, 1, REMOVED_GROW_PX)[0, 0] > 0
 
+    def see_through(self, kf: Keyframe) -> Tensor:
+        """[h, w] bool: pixels of kf whose depth lies behind the map's opaque surface and whose colour disagrees
+        with it (`transient.see_through`, map.see_through / map.see_through_color)."""
+        out = self.render(kf)
+        return see_through(out.color, out.depth, out.alpha, kf.rgb, kf.depth, self.cfg.see_through,
+                           self.cfg.see_through_color)
+
     def _confirmed_ids(self) -> Tensor:
         return torch.tensor(sorted(self.dynamic.confirmed), dtype=torch.int64)
 
@@ -161,6 +169,8 @@ class Mapper:
         recent: list[float] = []
         densify_until = max_iters if densify_until is None else densify_until
         weights = [self._weight(kf) for kf in window]  # the dynamic set does not change within a window
+        if cfg.see_through > 0 and len(self.gmap):  # what a view sees through the map weighs 0 (transient.py)
+            weights = [w.masked_fill(self.see_through(kf), 0.0) for kf, w in zip(window, weights)]
         it = 0
         for it in range(1, max_iters + 1):
             if not len(self.gmap):
