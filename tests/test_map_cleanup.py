@@ -8,7 +8,7 @@ import torch
 from dlrecon.config import Config, apply_overrides
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.mapping.artifacts import write_map_artifacts
-from dlrecon.mapping.cleanup import floaters, observed_bounds, view_support
+from dlrecon.mapping.cleanup import floaters, free_space, observed_bounds, view_support
 from dlrecon.mapping.keyframes import Keyframe, MapInputs
 from dlrecon.mapping.mapper import Mapper
 from dlrecon.mapping.seeding import seed_gaussians, seed_mask
@@ -62,7 +62,7 @@ def test_a_floater_behind_every_far_plane_is_removed():
     extra["means"] = extra["means"] * 2.0  # the same rays at 4 m: behind the wall in every view
     m.gmap.add(**extra)
     done = m.clean()
-    assert done == {"dynamic": 0, "floaters": len(extra["means"]), "hidden": 0} and len(m.gmap) == n_wall
+    assert done == {"dynamic": 0, "floaters": len(extra["means"]), "hidden": 0, "free_space": 0} and len(m.gmap) == n_wall
 
 
 def test_high_probability_gaussians_leave_the_static_map(tmp_path):
@@ -146,3 +146,22 @@ def test_a_gaussian_behind_the_maps_own_surface_in_every_view_is_hidden():
     assert hidden(m.gmap.params["means"], empty, INTR, 0.3).sum().item() == 0  # nothing drawn hides nothing
     removed = m.clean()  # the stage's clean-up: the unseen one is a floater, the hidden one goes too
     assert removed["floaters"] == 1 and removed["hidden"] == 1 and len(m.gmap) == wall + 1
+
+
+def test_a_gaussian_static_views_see_through_is_free_space():
+    """A wall at 2 m seen from three positions. A Gaussian 1 m in front of it (a mover's wake: every view sees the
+    wall through it) is free space; one 10 cm in front of the wall agrees with it (within the margin); one seen
+    through only where P is high (the views that saw through it were of the mover itself) stays."""
+    kfs = [_kf(0, 0.0), _kf(1, 0.05), _kf(2, 0.1)]
+    pts = torch.tensor([[0.05, 0.0, 2.0], [0.05, 0.0, 1.0], [0.05, 0.0, 1.9], [30.0, 0.0, 1.0]])
+    assert free_space(pts, kfs, INTR, 0.2).tolist() == [False, True, False, False]  # the last: in no image
+    moving = [_kf(0, 0.0, prob=0.9), _kf(1, 0.05, prob=0.9), _kf(2, 0.1)]
+    assert free_space(pts, moving, INTR, 0.2).tolist() == [False, False, False, False]  # one static view is not two
+    # the wall's own Gaussians never go, through the mapper's clean-up either
+    m = _wall_mapper(kfs, _cfg("map.free_space_margin=0.2"))
+    n_wall = len(m.gmap)
+    extra = seed_gaussians(kfs[0], INTR, seed_mask(kfs[0], None, None, 8, 0.5, 0.9, set()), 8, 0.5)
+    extra["means"] = extra["means"] * 0.5  # the same rays at 1 m: in front of the wall in every view
+    m.gmap.add(**extra)
+    done = m.clean()
+    assert done["free_space"] == len(extra["means"]) and done["floaters"] == 0 and len(m.gmap) == n_wall

@@ -8,6 +8,10 @@
 - Hidden (no floaters under a floor): a Gaussian that lies behind the map's own rendered surface at every
   keyframe it projects into, and is no pixel's most-contributing Gaussian, was seeded from depth that ran too
   far (monocular BA depth at a grazing floor): no keyframe shows it, a 3D viewer would.
+- Free space (no ghosts in a mover's wake): a Gaussian whose centre lies well in front of what static keyframes
+  observed along its ray (they see through it to a farther surface) in at least two keyframes, and in more of
+  them than agree with it, sits where no static surface is: a mover's wake. Views carve such Gaussians nearly
+  transparent but never quite away; this test needs no opacity.
 - Dynamic split (no ghosts): Gaussians whose dynamic probability p_i stays above a threshold (objects
   the map never confirmed as dynamic, or fragments of them) leave the static map for their own file.
 """
@@ -106,3 +110,33 @@ def hidden(means: Tensor, views, intr: Intrinsics, margin: float, min_alpha: flo
         d = depth.double()[v, u] / a.clamp_min(1e-9)
         front[idx[(a < min_alpha) | (z <= (1.0 + margin) * d)]] = True
     return projected & ~front & ~top
+
+
+def free_space(means: Tensor, keyframes: list[Keyframe], intr: Intrinsics, margin: float, max_prob: float = 0.5,
+               grow_px: int = 2) -> Tensor:
+    """[N] bool: Gaussians that static observations see through. At keyframe k a centre (depth z, pixel (u, v)) is
+    seen through when even the nearest observed depth within `grow_px` pixels lies beyond (1 + margin) z and
+    P_k there is at most max_prob; it agrees with k when z lies within [d_min / (1 + margin), d_max (1 + margin)]
+    of the depths observed there. Seen through in >= 2 keyframes and in more than agree: free space.
+    intr: the keyframes' (mapping) intrinsics; depth 0 = no observation (says nothing)."""
+    assert means.dim() == 2 and means.shape[1] == 3, f"means must be [N, 3], got {list(means.shape)}"
+    n = means.shape[0]
+    through = torch.zeros(n, dtype=torch.int32)
+    agree = torch.zeros(n, dtype=torch.int32)
+    pts = means.detach().double()
+    k = 2 * grow_px + 1
+    for kf in keyframes:
+        depth = kf.depth.double()
+        if not bool((depth > 0).any()):
+            continue
+        big = torch.where(depth > 0, depth, torch.full_like(depth, float("inf")))
+        d_min = -torch.nn.functional.max_pool2d(-big[None, None], k, 1, grow_px)[0, 0]
+        d_max = torch.nn.functional.max_pool2d(depth[None, None], k, 1, grow_px)[0, 0]
+        idx, u, v, z = project_centres(pts, kf.c2w, intr, depth.shape)
+        observed = depth[v, u] > 0
+        lo, hi = d_min[v, u], d_max[v, u]
+        seen_through = observed & (lo > (1.0 + margin) * z) & (kf.prob[v, u].double() <= max_prob)
+        agrees = observed & (z >= lo / (1.0 + margin)) & (z <= hi * (1.0 + margin))
+        through[idx[seen_through]] += 1
+        agree[idx[agrees]] += 1
+    return (through >= 2) & (through > agree)

@@ -13,8 +13,8 @@ Per keyframe k (poses stay as tracked):
    as dynamic, so it renders nothing dynamic there);
 4. object level: p_o from recency weights; confirmed objects lose all their Gaussians and seed no more.
 
-Then the static map is cleaned (`cleanup`): Gaussians whose p_i stays above static_max_prob and those
-fewer than min_views keyframes see leave it; the keyframes seed again where that left the map empty
+Then the static map is cleaned (`cleanup`): Gaussians whose p_i stays above static_max_prob, those
+fewer than min_views keyframes see, and those static views see through (free space) leave it; the keyframes seed again where that left the map empty
 (pixels with P_k above static_max_prob excepted); a final pass over all keyframes; the clean-up again,
 and the Gaussians fainter than static_min_opacity go.
 What leaves the static map as dynamic (confirmed objects and high-p_i Gaussians) is kept in
@@ -40,7 +40,7 @@ from dlrecon.gaussians.losses import iso_loss, mapping_loss
 from dlrecon.gaussians.model import ATTRS, PARAMS, GaussianMap
 from dlrecon.probability.object_level import DynamicObjectSet, bayes_fuse, object_probabilities, power_scale
 
-from .cleanup import floaters, hidden
+from .cleanup import floaters, free_space, hidden
 from .keyframes import Keyframe, MapInputs, camera_for
 from .seeding import covisibility, sample_points, seed_gaussians, seed_mask
 from .transient import see_through
@@ -272,7 +272,7 @@ class Mapper:
     def clean(self) -> dict[str, int]:
         """Take the high-p_i Gaussians out of the static map (into result.dynamic) and drop the floaters."""
         cfg = self.cfg
-        out = {"dynamic": 0, "floaters": 0, "hidden": 0}
+        out = {"dynamic": 0, "floaters": 0, "hidden": 0, "free_space": 0}
         if not len(self.gmap):
             return out
         if cfg.use_pruning and cfg.static_max_prob < 1.0:
@@ -283,6 +283,9 @@ class Mapper:
         if cfg.min_views and len(self.gmap):
             out["floaters"] = self.gmap.remove(floaters(self.gmap.params["means"], self.inputs.keyframes, self.intr,
                                                         cfg.min_views, cfg.far_factor))
+        if cfg.free_space_margin > 0 and len(self.gmap):
+            out["free_space"] = self.gmap.remove(free_space(self.gmap.params["means"], self.inputs.keyframes, self.intr,
+                                                            cfg.free_space_margin, cfg.static_max_prob))
         if cfg.hidden_margin > 0 and len(self.gmap):
             out["hidden"] = self.gmap.remove(self.hidden(cfg.hidden_margin))
         return out
@@ -325,6 +328,7 @@ class Mapper:
                              "dynamic_split": sum(c["dynamic"] for c in cleaned),
                              "floaters_removed": sum(c["floaters"] for c in cleaned),
                              "hidden_removed": sum(c.get("hidden", 0) for c in cleaned),
+                             "free_space_removed": sum(c.get("free_space", 0) for c in cleaned),
                              "faint_removed": cleaned[-1].get("faint", 0)}
         return self.result
 
