@@ -214,9 +214,9 @@ class MapConfig:
     static_min_opacity: float = param(0.05, min=0.0, max=1.0)  # (paper: 0) the static map's last clean-up drops fainter Gaussians: what views carved nearly transparent (a mover's wake)
     far_quantile: float = param(0.9, min=0.0, max=1.0)  # (paper: 1.0) depths beyond far_factor x this quantile of a keyframe's depths are clamped there (1: off)
     hidden_margin: float = param(0.3, min=0.0)         # (paper: 0) Gaussians more than this fraction behind the map's own rendered surface at every keyframe (and no pixel's top contributor) go (0: keep them; dlrecon/mapping/cleanup.py:hidden)
-    free_space_margin: float = param(0.0, min=0.0)     # (paper: 0) Gaussians that static keyframes see through (their depth > (1 + this) x the centre's) in >= 2 views and in more than agree go (0: keep; dlrecon/mapping/cleanup.py:free_space)
-    see_through: float = param(0.0, min=0.0)           # (paper: 0) a view's pixels whose depth lies more than this fraction behind the map's opaque surface weigh 0 (0: off; dlrecon/mapping/transient.py)
-    see_through_color: float = param(0.0, min=0.0, max=1.0)  # ... and only where the colour differs by more than this (mean abs, 5x5 box; 0: depth alone)
+    free_space_margin: float = param(0.2, min=0.0)     # (paper: 0) Gaussians that static keyframes see through (their depth > (1 + this) x the centre's) in >= 2 views and in more than agree go (0: keep; dlrecon/mapping/cleanup.py:free_space)
+    see_through: float = param(0.3, min=0.0)           # (paper: 0) a view's pixels whose depth lies more than this fraction behind the map's opaque surface weigh 0 (0: off; dlrecon/mapping/transient.py)
+    see_through_color: float = param(0.1, min=0.0, max=1.0)  # ours: and only where the colour differs by more than this (mean abs, 5x5 box; 0: depth alone)
     threads: int = param(0, min=0)                     # torch + OpenMP threads; 0 = all cores (OMP_WAIT_POLICY=PASSIVE, dlrecon/__init__.py, keeps idle threads from spinning)
 
 
@@ -465,6 +465,7 @@ PRESETS: dict[str, list[str]] = {
         "track.min_weight_share=0", "track.prob_dilation=0", "track.vote_confidence=0",
         "map.reseed_after_removal=false", "map.static_max_prob=1.0", "map.min_views=0",
         "map.static_min_opacity=0", "map.far_quantile=1.0", "map.hidden_margin=0",
+        "map.free_space_margin=0", "map.see_through=0",
     ],
     "paper-full": [],
     "paper-no-pixel": ["track.use_probability=false", "map.use_pixel_probability=false"],
