@@ -199,7 +199,6 @@ class MapConfig:
     final_iters: int = param(60, min=0)                # final pass over all keyframes (window_size random keyframes each)
     densify_every: int = param(10, min=1)              # iterations between densify/prune rounds
     densify_grad: float = param(0.0002, min=0.0)       # 3DGS screen-space gradient threshold
-    densify_window_end: bool = False                   # (ours) a densify round at the end of every keyframe's window (they stop before densify_every)
     min_opacity: float = param(0.005, min=0.0, max=1.0)
     max_gaussians: int = param(300000, min=1)
     lr_means: float = param(0.0005, min=0.0)           # metres per step (scaled by the scene's depth)

@@ -162,9 +162,8 @@ class Mapper:
         return torch.tensor(sorted(self.dynamic.confirmed), dtype=torch.int64)
 
     def optimise(self, window: list[Keyframe], max_iters: int, min_iters: int, tag, densify_until: int | None = None,
-                 resample: bool = False, densify_at_end: bool = False) -> int:
-        """Adam steps on the summed window loss; returns the number of iterations run. densify_at_end: a densify
-        round after the last step too, unless one just ran (windows that stop before densify_every)."""
+                 resample: bool = False) -> int:
+        """Adam steps on the summed window loss; returns the number of iterations run."""
         cfg = self.cfg
         stats = GradientStats(len(self.gmap))
         recent: list[float] = []
@@ -203,8 +202,6 @@ class Mapper:
                 r = np.array(recent[-cfg.var_history:])
                 if r.var() / max(r.mean() ** 2, 1e-12) < cfg.tau_var:
                     break
-        if densify_at_end and it and it % cfg.densify_every != 0 and len(self.gmap):
-            densify_and_prune(self.gmap, stats, self.rule, self.generator)
         return it
 
     def feedback(self, kf: Keyframe) -> np.ndarray:
@@ -305,8 +302,7 @@ class Mapper:
         for kf in progress(kfs, len(kfs), "map"):
             t0 = time.perf_counter()
             self.grow(kf)
-            self.optimise(self.window(kf.ordinal), cfg.max_iters, cfg.min_iters, kf.ordinal,
-                          densify_at_end=cfg.densify_window_end)
+            self.optimise(self.window(kf.ordinal), cfg.max_iters, cfg.min_iters, kf.ordinal)
             self.result.prob_post[kf.frame] = self.feedback(kf)
             self.prune_objects(kf)
             self.result.seconds_per_keyframe.append(time.perf_counter() - t0)
