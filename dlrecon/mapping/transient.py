@@ -2,7 +2,7 @@
 
 Monocular BA depth on a moving object is wrong, and wrong in one direction on the scenes we measured: a walker
 that moves with the camera has less parallax than the room, so the BA puts him 1.3-2.2x as deep as the wall
-behind him (generator moved_box seed 5: every keyframe). Where the tracker's P_k misses him, the map's loss
+behind him (generator moved_box seed 5: 19 of its 23 keyframes). Where the tracker's P_k misses him, the map's loss
 asks for his colour at that depth, so it carves the wall and paints him on what lies behind it: a ghost that
 shows in every nearby view.
 
