@@ -6,7 +6,8 @@ Per keyframe k (poses stay as tracked):
 1. render the map at k; seed Gaussians where it is empty or behind the observation (`seeding`);
 2. optimise k and its most covisible earlier keyframes with the DL-SLAM loss until the relative
    variance of the recent window losses drops below tau_var (or the iteration cap); the pixels of
-   objects in the global dynamic set weigh 0 in every keyframe (P = 1 there, as in P_post);
+   objects in the global dynamic set weigh 0 in every keyframe (P = 1 there, as in P_post); so do the pixels a view sees
+   through the map's opaque surface (`transient`: a mover whose depth lies behind the wall);
 3. feedback: P^_k rendered, P' = P^_k ** gamma, P_post = Bayes(P', P_k); visible Gaussians whose
    centres are not occluded and land on their own label take p_i = P_post at their pixel; in the
    written P_post, pixels of objects already in the global dynamic set are 1 (the map removed them
