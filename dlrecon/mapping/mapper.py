@@ -6,15 +6,16 @@ Per keyframe k (poses stay as tracked):
 1. render the map at k; seed Gaussians where it is empty or behind the observation (`seeding`);
 2. optimise k and its most covisible earlier keyframes with the DL-SLAM loss until the relative
    variance of the recent window losses drops below tau_var (or the iteration cap); the pixels of
-   objects in the global dynamic set weigh 0 in every keyframe (P = 1 there, as in P_post);
+   objects in the global dynamic set weigh 0 in every keyframe (P = 1 there, as in P_post); so do the pixels a view sees
+   through the map's opaque surface (`transient`: a mover whose depth lies behind the wall);
 3. feedback: P^_k rendered, P' = P^_k ** gamma, P_post = Bayes(P', P_k); visible Gaussians whose
    centres are not occluded and land on their own label take p_i = P_post at their pixel; in the
    written P_post, pixels of objects already in the global dynamic set are 1 (the map removed them
    as dynamic, so it renders nothing dynamic there);
 4. object level: p_o from recency weights; confirmed objects lose all their Gaussians and seed no more.
 
-Then the static map is cleaned (`cleanup`): Gaussians whose p_i stays above static_max_prob and those
-fewer than min_views keyframes see leave it; the keyframes seed again where that left the map empty
+Then the static map is cleaned (`cleanup`): Gaussians whose p_i stays above static_max_prob, those
+fewer than min_views keyframes see, and those static views see through (free space) leave it; the keyframes seed again where that left the map empty
 (pixels with P_k above static_max_prob excepted); a final pass over all keyframes; the clean-up again,
 and the Gaussians fainter than static_min_opacity go.
 What leaves the static map as dynamic (confirmed objects and high-p_i Gaussians) is kept in
@@ -40,9 +41,10 @@ from dlrecon.gaussians.losses import iso_loss, mapping_loss
 from dlrecon.gaussians.model import ATTRS, PARAMS, GaussianMap
 from dlrecon.probability.object_level import DynamicObjectSet, bayes_fuse, object_probabilities, power_scale
 
-from .cleanup import floaters, hidden
+from .cleanup import floaters, free_space, hidden
 from .keyframes import Keyframe, MapInputs, camera_for
 from .seeding import covisibility, sample_points, seed_gaussians, seed_mask
+from .transient import see_through
 
 log = logging.getLogger("dlrecon")
 
@@ -149,6 +151,13 @@ class Mapper:
         k = 2 * REMOVED_GROW_PX + 1
         return torch.nn.functional.max_pool2d(m, k, 1, REMOVED_GROW_PX)[0, 0] > 0
 
+    def see_through(self, kf: Keyframe) -> Tensor:
+        """[h, w] bool: pixels of kf whose depth lies behind the map's opaque surface and whose colour disagrees
+        with it (`transient.see_through`, map.see_through / map.see_through_color)."""
+        out = self.render(kf)
+        return see_through(out.color, out.depth, out.alpha, kf.rgb, kf.depth, self.cfg.see_through,
+                           self.cfg.see_through_color)
+
     def _confirmed_ids(self) -> Tensor:
         return torch.tensor(sorted(self.dynamic.confirmed), dtype=torch.int64)
 
@@ -160,6 +169,8 @@ class Mapper:
         recent: list[float] = []
         densify_until = max_iters if densify_until is None else densify_until
         weights = [self._weight(kf) for kf in window]  # the dynamic set does not change within a window
+        if cfg.see_through > 0 and len(self.gmap):  # what a view sees through the map weighs 0 (transient.py)
+            weights = [w.masked_fill(self.see_through(kf), 0.0) for kf, w in zip(window, weights)]
         it = 0
         for it in range(1, max_iters + 1):
             if not len(self.gmap):
@@ -257,7 +268,7 @@ class Mapper:
     def clean(self) -> dict[str, int]:
         """Take the high-p_i Gaussians out of the static map (into result.dynamic) and drop the floaters."""
         cfg = self.cfg
-        out = {"dynamic": 0, "floaters": 0, "hidden": 0}
+        out = {"dynamic": 0, "floaters": 0, "hidden": 0, "free_space": 0}
         if not len(self.gmap):
             return out
         if cfg.use_pruning and cfg.static_max_prob < 1.0:
@@ -268,6 +279,9 @@ class Mapper:
         if cfg.min_views and len(self.gmap):
             out["floaters"] = self.gmap.remove(floaters(self.gmap.params["means"], self.inputs.keyframes, self.intr,
                                                         cfg.min_views, cfg.far_factor))
+        if cfg.free_space_margin > 0 and len(self.gmap):
+            out["free_space"] = self.gmap.remove(free_space(self.gmap.params["means"], self.inputs.keyframes, self.intr,
+                                                            cfg.free_space_margin, cfg.static_max_prob))
         if cfg.hidden_margin > 0 and len(self.gmap):
             out["hidden"] = self.gmap.remove(self.hidden(cfg.hidden_margin))
         return out
@@ -309,6 +323,7 @@ class Mapper:
                              "dynamic_split": sum(c["dynamic"] for c in cleaned),
                              "floaters_removed": sum(c["floaters"] for c in cleaned),
                              "hidden_removed": sum(c.get("hidden", 0) for c in cleaned),
+                             "free_space_removed": sum(c.get("free_space", 0) for c in cleaned),
                              "faint_removed": cleaned[-1].get("faint", 0)}
         return self.result
 
