@@ -214,6 +214,9 @@ class MapConfig:
     far_quantile: float = param(0.9, min=0.0, max=1.0)  # (paper: 1.0) depths beyond far_factor x this quantile of a keyframe's depths are clamped there (1: off)
     hidden_margin: float = param(0.3, min=0.0)         # (paper: 0) Gaussians more than this fraction behind the map's own rendered surface at every keyframe (and no pixel's top contributor) go (0: keep them; dlrecon/mapping/cleanup.py:hidden)
     threads: int = param(0, min=0)                     # torch + OpenMP threads; 0 = all cores (OMP_WAIT_POLICY=PASSIVE, dlrecon/__init__.py, keeps idle threads from spinning)
+    # the loop's order (issue 23; docs/BENCH_ABLATION.md "The loop's order")
+    feedback_after_pruning: bool = False               # (paper: true) P^_k is rendered after keyframe k's pruning, from the purified map; false: before it
+    loss_uses_post: bool = False                       # (paper: true) a keyframe's loss weight in later windows is 1 - P_post (its feedback); false: 1 - P_k always
 
 
 @dataclass

@@ -303,3 +303,51 @@ def test_removed_objects_weigh_nothing_in_every_keyframe():
         assert len(c) == len(patch)  # no densification: row i is still the Gaussian of pixel i
         reds[confirmed] = float(c[patch, 0].mean() - c[patch, 1].mean())
     assert abs(reds[True]) < 0.01 and reds[False] > 0.03  # measured 0.003 and 0.040
+
+
+def _wall_and_object_mapper(intr, overrides: list[str]):
+    """The wall of `_wall_keyframes` seeded from its empty view (p_i = 0.05, label 0) and, 0.5 m in front of
+    it, object 7's patch seeded with p_i = 1, one keyframe short of confirmation (streak 2 of 3)."""
+    kfs = _wall_keyframes(intr)
+    cfg = apply_overrides(Config(), ["map.densify_every=1000", *overrides]).map
+    m = Mapper(MapInputs(kfs, intr, intr, "ingest", True), cfg)
+    m.gmap.add(**seed_gaussians(kfs[1], intr, seed_mask(kfs[1], None, None, 1, 0.5, 0.9, set()), 1, 0.5))
+    front = Keyframe(0, 0, kfs[0].c2w, kfs[0].rgb, torch.full((30, 40), 1.5), torch.ones(30, 40), kfs[0].label,
+                     *(np.zeros((30, 40), np.float32), np.zeros((30, 40), np.int64)))
+    m.gmap.add(**seed_gaussians(front, intr, kfs[0].label == 7, 1, 0.9))
+    m.dynamic.streak[7] = 2
+    return m, kfs
+
+
+@pytest.mark.parametrize("after", [False, True])
+def test_feedback_renders_the_purified_map_in_the_papers_order(after):
+    """map.feedback_after_pruning: P^_k comes from the map after keyframe k's pruning (the paper's purified
+    map), so the confirmed object's pixels render the wall behind it (p_i 0.05), not the object (p_i 1)."""
+    intr = Intrinsics(50.0, 50.0, 19.5, 14.5, 40, 30)
+    m, kfs = _wall_and_object_mapper(intr, [f"map.feedback_after_pruning={str(after).lower()}",
+                                            "map.reseed_after_removal=false", "map.max_iters=2", "map.min_iters=1",
+                                            "map.final_iters=0", "map.hidden_margin=0"])
+    m.run()
+    assert 7 in m.dynamic.confirmed and m.result.removals[0].confirmed_keyframe == 0
+    patch = m.post[0][12:18, 17:23]
+    if after:
+        assert float(patch.max()) < 0.05  # P_k 0.05 fused with the wall's low rendered probability
+    else:
+        assert float(patch.min()) > 0.5  # the object, still in the map, rendered p close to 1
+
+
+@pytest.mark.parametrize("use_post", [False, True])
+def test_later_windows_weigh_a_keyframe_by_its_post(use_post):
+    """map.loss_uses_post: once keyframe k had its feedback, its loss weight in later windows is 1 - P_post."""
+    intr = Intrinsics(50.0, 50.0, 19.5, 14.5, 40, 30)
+    m, kfs = _wall_and_object_mapper(intr, [f"map.loss_uses_post={str(use_post).lower()}"])
+    before = m._weight(kfs[0])
+    assert torch.allclose(before, torch.full_like(before, 0.95))  # no feedback yet: 1 - P_k
+    post = m.feedback(kfs[0])
+    assert post.shape == (30, 40)
+    after = m._weight(kfs[0])
+    if use_post:
+        torch.testing.assert_close(after, 1.0 - m.post[0])
+        assert float(after[12:18, 17:23].max()) < 0.6 and float(after[:5].min()) > 0.95  # object down, wall up
+    else:
+        assert torch.equal(after, before)

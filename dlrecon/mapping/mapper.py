@@ -93,6 +93,7 @@ class Mapper:
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.points = [sample_points(kf, self.intr, COVIS_POINTS) for kf in inputs.keyframes]
+        self.post: dict[int, Tensor] = {}  # keyframe ordinal -> [h, w] P_post at the mapping resolution (feedback)
         self.result = MapResult(self.gmap, {}, [], [], [], [], 0.0, mapper=self)
 
     @classmethod
@@ -138,7 +139,8 @@ class Mapper:
         """[h, w] loss weight 1 - P of a keyframe; 0 on the pixels of objects in the global dynamic set, in
         every keyframe (the map removed them: P = 1 there, as in the written P_post). Otherwise an earlier
         view that saw the object standing still (P low) would paint it back onto the Gaussians behind it."""
-        w = (1.0 - kf.prob) if self.cfg.use_pixel_probability else torch.ones_like(kf.prob)
+        prob = self.post.get(kf.ordinal, kf.prob) if self.cfg.loss_uses_post else kf.prob
+        w = (1.0 - prob) if self.cfg.use_pixel_probability else torch.ones_like(kf.prob)
         if self.cfg.use_pruning and self.dynamic.confirmed:
             w = w.masked_fill(self.removed_mask(kf), 0.0)
         return w
@@ -204,6 +206,7 @@ class Mapper:
         else:
             out, p_map = None, torch.zeros_like(kf.prob)
         post = bayes_fuse(p_map, kf.prob)
+        self.post[kf.ordinal] = post
         if out is not None:
             self._update_gaussian_probs(kf, out, post)
         full_h, full_w = kf.prob_full.shape
@@ -290,8 +293,12 @@ class Mapper:
             t0 = time.perf_counter()
             self.grow(kf)
             self.optimise(self.window(kf.ordinal), cfg.max_iters, cfg.min_iters, kf.ordinal)
-            self.result.prob_post[kf.frame] = self.feedback(kf)
-            self.prune_objects(kf)
+            if cfg.feedback_after_pruning:  # the paper's order: P^_k from the map purified at k
+                self.prune_objects(kf)
+                self.result.prob_post[kf.frame] = self.feedback(kf)
+            else:
+                self.result.prob_post[kf.frame] = self.feedback(kf)
+                self.prune_objects(kf)
             self.result.seconds_per_keyframe.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         cleaned = [self.clean()]
