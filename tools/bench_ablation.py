@@ -3,12 +3,16 @@
     python tools/bench_ablation.py [SCENE ...] [--presets moved_box,crowd,walk] [--seeds 21] [--frames 100]
         [--width 320 --height 240] [--real DIR ...] [--rows full,no-pixel,no-object,no-refine]
         [--work /tmp/bench_ablation] [--generate-arg=--realism=2 ...] [--json out.json]
+        [--variant NAME=SECTION.KEY=VALUE[,SECTION.KEY=VALUE...] ...] [--set SECTION.KEY=VALUE ...]
 
 Every row is `dlrecon process` on monocular input, as a user runs it: the scene's RGB frames and its
 calibration, nothing else (a generated scene is handed over as a copy without depth, labels, clean plates
 or objects), default settings but for the row's switches. `dlrecon eval RUN --gt SCENE` then scores the run
 against the scene's ground truth: ATE after a Sim(3) alignment, PSNR / SSIM of the map against the input
-frames, clean-plate PSNR over all pixels and over the pixels a moving object covers, plus the share of the
+frames, clean-plate PSNR over all pixels and over the pixels a moving object covers (and that split by the
+objects' motion in the scene's objects.json: "moving" ones, e.g. walkers, and "moved" ones, e.g. a box put
+down elsewhere, each scored by the same `evaluate_run` on a view of the scene that marks only that class
+non-static), plus the share of the
 exported static map's Gaussians (`export/map_3dgs.ply`, mapped into the ground-truth frame by the trajectory's
 Sim(3) alignment) whose centres lie inside a moving or moved object's volume at any time, and wall time per
 input frame over all stages.
@@ -20,6 +24,8 @@ Rows (the paper's Table 5; the presets in `dlrecon/config.py` PRESETS carry the 
 - `no-object`: without object-level probability: no pruning of objects from the map (`map.use_pruning=false`);
 - `no-refine`: without semantic refinement (`refine.enabled=false`).
 Real sequences (`--real`, any TUM-layout folder with groundtruth.txt, e.g. KITTI frames) give ATE only.
+`--variant NAME=KEYS` adds a row: `paper-full` plus those `--set` overrides (e.g. the loop's orders,
+`--variant purified=map.feedback_after_pruning=true`); `--set` applies to every row.
 """
 
 from __future__ import annotations
@@ -104,11 +110,51 @@ def inside_share(run: Path, scene: Path, alignment: str) -> float:
     return float(points_inside_dynamic(s * means @ R.T + t, scene).mean())
 
 
-def run_row(name: str, source: Path, gt: Path, work: Path, synthetic: bool) -> dict:
+def class_view(scene: Path, motion: str, cache: Path) -> Path | None:
+    """A view of a generated scene (links to its files) whose objects.json marks only the objects of this
+    motion class non-static; None when the scene has none of them."""
+    table = json.loads((scene / "objects.json").read_text()) if (scene / "objects.json").is_file() else {}
+    if not any(v.get("motion") == motion for v in table.values()):
+        return None
+    out = cache / f"{scene.name}.{motion}"
+    if not out.is_dir():
+        tmp = out.with_name(out.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for entry in scene.iterdir():
+            if entry.name != "objects.json":
+                (tmp / entry.name).symlink_to(entry.resolve())
+        view = {k: {**v, "motion": v.get("motion") if v.get("motion") == motion else "static"} for k, v in table.items()}
+        (tmp / "objects.json").write_text(json.dumps(view))
+        tmp.rename(out)
+    return out
+
+
+def class_psnrs(run: Path, scene: Path, cache: Path) -> dict[str, float]:
+    """Clean-plate PSNR over the pixels of the "moving" and of the "moved" objects, one class at a time."""
+    from dlrecon.eval.renders import render_run
+    from dlrecon.eval.report import evaluate_run
+
+    frames = None
+    out = {}
+    for motion in ("moving", "moved"):
+        view = class_view(scene, motion, cache)
+        if view is None:
+            out[f"clean_psnr_only_{motion}_db"] = math.nan
+            continue
+        frames = render_run(run) if frames is None else frames
+        out[f"clean_psnr_only_{motion}_db"] = evaluate_run(run, view, renders=frames).get("clean_psnr_moving_db", math.nan)
+    return out
+
+
+def run_row(name: str, source: Path, gt: Path, work: Path, synthetic: bool, overrides: list[str] = (),
+            preset: str | None = None) -> dict:
     run = work / name
     shutil.rmtree(run, ignore_errors=True)
     t0 = time.perf_counter()
-    proc = cli("process", str(source), "-o", str(run), "--preset", f"paper-{name}" if name != "full" else "paper-full")
+    preset = preset or (f"paper-{name}" if name != "full" else "paper-full")
+    sets = [a for o in overrides for a in ("--set", o)]
+    proc = cli("process", str(source), "-o", str(run), "--preset", preset, *sets)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         return {"row": name, "error": (proc.stderr.strip().splitlines() or ["?"])[-1]}
@@ -118,9 +164,12 @@ def run_row(name: str, source: Path, gt: Path, work: Path, synthetic: bool) -> d
     count = len(frames.get("frames", frames.get("timestamps", []))) or 1
     row = {"row": name, "wall_s": wall, "ms_per_frame": 1000 * wall / count, "frames": count,
            "ate_cm": 100 * result["ate_rmse_m"] if "ate_rmse_m" in result else math.nan,
-           "alignment": result.get("alignment", "-")}
+           "ate_sd_cm": 100 * result["ate_std_m"] if "ate_std_m" in result else math.nan,
+           "alignment": result.get("alignment", "-"), "overrides": list(overrides)}
     for key in ("psnr_db", "ssim", "clean_psnr_db", "clean_psnr_moving_db"):
         row[key] = result.get(key, math.nan)
+    row.update(class_psnrs(run, gt, work.parent.parent / "views") if synthetic else
+               {"clean_psnr_only_moving_db": math.nan, "clean_psnr_only_moved_db": math.nan})
     row["inside_pct"] = 100 * inside_share(run, gt, result.get("alignment", "sim3")) if synthetic else math.nan
     summary = json.loads((run / "map" / "manifest.json").read_text()).get("summary", {})
     row["removed"] = summary.get("dynamic_objects", "-")
@@ -132,15 +181,17 @@ def fmt(v, spec: str) -> str:
 
 
 def table(scene: str, rows: list[dict]) -> str:
-    head = "| scene | row | ATE cm | PSNR dB | SSIM | clean PSNR dB | clean PSNR movers dB | inside % | ms/frame |"
-    lines = [head, "|" + "---|" * 9]
+    head = ("| scene | row | ATE cm | ATE S.D. cm | PSNR dB | SSIM | clean PSNR dB | clean PSNR movers dB | "
+            "moving only dB | moved only dB | inside % | ms/frame |")
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {scene} | {r['row']} | error: {r['error']} |||||||")
+            lines.append(f"| {scene} | {r['row']} | error: {r['error']} ||||||||||")
             continue
-        lines.append(f"| {scene} | {r['row']} | {fmt(r['ate_cm'], '.2f')} | {fmt(r['psnr_db'], '.2f')} | "
-                     f"{fmt(r['ssim'], '.3f')} | {fmt(r['clean_psnr_db'], '.2f')} | {fmt(r['clean_psnr_moving_db'], '.2f')} | "
-                     f"{fmt(r['inside_pct'], '.2f')} | {r['ms_per_frame']:.0f} |")
+        lines.append(f"| {scene} | {r['row']} | {fmt(r['ate_cm'], '.3f')} | {fmt(r['ate_sd_cm'], '.3f')} | "
+                     f"{fmt(r['psnr_db'], '.2f')} | {fmt(r['ssim'], '.3f')} | {fmt(r['clean_psnr_db'], '.2f')} | "
+                     f"{fmt(r['clean_psnr_moving_db'], '.2f')} | {fmt(r['clean_psnr_only_moving_db'], '.2f')} | "
+                     f"{fmt(r['clean_psnr_only_moved_db'], '.2f')} | {fmt(r['inside_pct'], '.2f')} | {r['ms_per_frame']:.0f} |")
     return "\n".join(lines)
 
 
@@ -158,7 +209,17 @@ def main(argv=None) -> int:
     ap.add_argument("--rows", default=",".join(ROWS))
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_ablation"))
     ap.add_argument("--json", type=Path, help="write every row here")
+    ap.add_argument("--variant", action="append", default=[], metavar="NAME=OVERRIDES",
+                    help="an extra row: paper-full plus comma-separated SECTION.KEY=VALUE overrides")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="an override for every row")
     args = ap.parse_args(argv)
+    variants = {}
+    for v in args.variant:
+        name, _, keys = v.partition("=")
+        if not name or not keys or name in ROWS:
+            ap.error(f"--variant wants NAME=SECTION.KEY=VALUE[,...] with a new name, got {v!r}")
+        variants[name] = [k for k in keys.split(",") if k]
     rows = [r for r in args.rows.split(",") if r]
     bad = [r for r in rows if r not in ROWS]
     if bad:
@@ -183,7 +244,10 @@ def main(argv=None) -> int:
     for name, source, gt, synthetic in scenes:
         out = []
         for r in rows:
-            out.append(run_row(r, source, gt, args.work / "runs" / name, synthetic))
+            out.append(run_row(r, source, gt, args.work / "runs" / name, synthetic, args.overrides))
+            print(json.dumps({"scene": name, **out[-1]}), flush=True)
+        for r, keys in variants.items():
+            out.append(run_row(r, source, gt, args.work / "runs" / name, synthetic, args.overrides + keys, "paper-full"))
             print(json.dumps({"scene": name, **out[-1]}), flush=True)
         everything[name] = out
         print(table(name, out), flush=True)
