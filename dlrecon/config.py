@@ -227,6 +227,7 @@ class RefineConfig:
     merge_keyframes: int = param(3, min=1)             # paper §3.3: consecutive matches that merge two ids ("three")
     tau_grad: int = param(3, min=0, max=4)             # paper Eq. 9 (value §4.1), tau_grad: semantic gradient that triggers densification
     iterations: int = param(20, min=0)                 # ours: optimiser steps after the densification (the paper: "optimise", no number)
+    in_loop: bool = False                              # ours (paper: true): merges and densification run per keyframe inside the map stage's loop, before its pruning; false: an offline pass (stage refine) over the finished map
 
 
 EXPORT_FORMATS = ("ply", "semantic-ply", "objects", "mesh", "exr", "colmap", "tum")
@@ -464,6 +465,7 @@ PRESETS: dict[str, list[str]] = {
         "track.min_weight_share=0", "track.prob_dilation=0", "track.vote_confidence=0",
         "map.reseed_after_removal=false", "map.static_max_prob=1.0", "map.min_views=0",
         "map.static_min_opacity=0", "map.far_quantile=1.0", "map.hidden_margin=0",
+        "map.feedback_after_pruning=true", "map.loss_uses_post=true", "refine.in_loop=true",
     ],
     "paper-full": [],
     "paper-no-pixel": ["track.use_probability=false", "map.use_pixel_probability=false"],

@@ -15,6 +15,7 @@ from dlrecon.mapping.artifacts import write_map_artifacts
 from dlrecon.mapping.keyframes import load_inputs
 from dlrecon.mapping.mapper import Mapper
 from dlrecon.progress import progress
+from dlrecon.semantics.refine import LoopRefiner
 from pipelines.runner import StageContext, declare
 
 log = logging.getLogger("dlrecon")
@@ -29,14 +30,18 @@ def run(ctx: StageContext) -> dict:
     log.info("map: %d keyframes at %dx%d (mapping resolution), depth from %s%s", len(inputs.keyframes), mi.width,
              mi.height, inputs.depth_source, "" if inputs.metric else " (poses up to scale)")
     cpp_available()  # build the C++ rasterizer (once, with its own message) before the progress bar starts
-    result = Mapper(inputs, cfg).run(progress)
+    rcfg = ctx.config.refine
+    refiner = LoopRefiner(rcfg.tau_match, rcfg.merge_keyframes, rcfg.tau_grad) if rcfg.enabled and rcfg.in_loop else None
+    result = Mapper(inputs, cfg, refiner=refiner).run(progress)
     frames = FrameSet(ctx.inputs["ingest"])
     summary = write_map_artifacts(ctx.out, result, inputs, frames)
     summary["depth_source"] = inputs.depth_source
+    if refiner is not None:
+        summary.update(refine_merges=refiner.merges, refine_densified=refiner.densified)
     log.info("map: %d Gaussians, %d dynamic objects removed, %.2f s per keyframe", summary["gaussians"],
              len(result.removals), summary["seconds_per_keyframe"])
     return summary
 
 
-STAGE = declare(MapArtifact, reads=(IngestArtifact, PrecomputeArtifact, TrackArtifact), sections=("map",), run=run,
+STAGE = declare(MapArtifact, reads=(IngestArtifact, PrecomputeArtifact, TrackArtifact), sections=("map", "refine"), run=run,
                 summary="Gaussian map with probability and labels, dynamic objects pruned, P_post feedback maps")

@@ -1,5 +1,6 @@
 """Stage `refine`: semantic label refinement of the map (alias merges, densification of fragmented
-dynamic regions); `refine.enabled=false` copies the map through (the ablation)."""
+dynamic regions); `refine.enabled=false` copies the map through (the ablation), and so does
+`refine.in_loop=true` (the map stage refined inside its loop; its merges are written here)."""
 
 from __future__ import annotations
 
@@ -27,6 +28,14 @@ def run(ctx: StageContext) -> dict:
         out.write_merges([])
         log.info("refine: disabled, map copied through")
         return {"enabled": False, "merges": 0}
+    if cfg.in_loop:  # the map stage refined inside its loop: its map is the refined one
+        summary = (source.manifest() or {}).get("summary", {})
+        shutil.copyfile(source.gaussians_file, out.gaussians_file)
+        out.write_merges(summary.get("refine_merges", []))
+        log.info("refine: ran inside the mapping loop (%d label merges), map copied through",
+                 len(summary.get("refine_merges", [])))
+        return {"enabled": True, "in_loop": True, "merges": len(summary.get("refine_merges", [])),
+                "densified": int(summary.get("refine_densified", 0))}
     torch.set_num_threads(mcfg.threads or os.cpu_count() or 1)
     inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], mcfg.resolution_scale,
                          mcfg.depth_source, mcfg.far_quantile, mcfg.far_factor)

@@ -76,7 +76,7 @@ class MapResult:
 
 
 class Mapper:
-    def __init__(self, inputs: MapInputs, cfg: MapConfig, seed: int = 0):
+    def __init__(self, inputs: MapInputs, cfg: MapConfig, seed: int = 0, refiner=None):
         self.inputs = inputs
         self.cfg = cfg
         self.intr = inputs.map_intrinsics
@@ -95,6 +95,7 @@ class Mapper:
         self.points = [sample_points(kf, self.intr, COVIS_POINTS) for kf in inputs.keyframes]
         self.post: dict[int, Tensor] = {}  # keyframe ordinal -> [h, w] P_post at the mapping resolution (feedback)
         self.result = MapResult(self.gmap, {}, [], [], [], [], 0.0, mapper=self)
+        self.refiner = refiner  # semantics.refine.LoopRefiner: the label refinement inside the loop, or None
 
     @classmethod
     def from_map(cls, inputs: MapInputs, cfg: MapConfig, arrays: dict[str, np.ndarray],
@@ -151,6 +152,14 @@ class Mapper:
         m = torch.isin(kf.label, self._confirmed_ids()).float()[None, None]
         k = 2 * REMOVED_GROW_PX + 1
         return torch.nn.functional.max_pool2d(m, k, 1, REMOVED_GROW_PX)[0, 0] > 0
+
+    def relabel(self, frm: int, to: int) -> None:
+        """A label merge for good (refine in the loop): the keyframes' input labels follow the Gaussians'
+        (later seeds, p_i updates and loss masks see one object), and frm's confirmation streak ends."""
+        for kf in self.inputs.keyframes:
+            kf.label.masked_fill_(kf.label == frm, to)
+            kf.label_full[kf.label_full == frm] = to
+        self.dynamic.streak.pop(frm, None)
 
     def _confirmed_ids(self) -> Tensor:
         return torch.tensor(sorted(self.dynamic.confirmed), dtype=torch.int64)
@@ -293,6 +302,8 @@ class Mapper:
             t0 = time.perf_counter()
             self.grow(kf)
             self.optimise(self.window(kf.ordinal), cfg.max_iters, cfg.min_iters, kf.ordinal)
+            if self.refiner is not None:  # merges relabel before k's object probabilities
+                self.refiner.step(self, kf)
             if cfg.feedback_after_pruning:  # the paper's order: P^_k from the map purified at k
                 self.prune_objects(kf)
                 self.result.prob_post[kf.frame] = self.feedback(kf)

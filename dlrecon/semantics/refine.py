@@ -5,6 +5,10 @@
   candidate alias of i; the same pair in `merge_keyframes` consecutive keyframes merges j into i for good.
 - Semantic gradient: S_g(u) = number of 4-neighbours with another rendered label; densification where
   S_g > tau_grad inside the union of the dynamic objects' masks.
+
+Two places run it: `refine_map`, the offline pass over a finished map (stage refine), and `LoopRefiner`,
+one keyframe at a time inside the mapping loop (`refine.in_loop`, the paper's place: a merge made at
+keyframe k relabels the Gaussians before k's object probabilities and pruning).
 """
 
 from __future__ import annotations
@@ -58,11 +62,14 @@ class AliasTracker:
             label = self.merged[label]
         return label
 
-    def update(self, k: int, rendered: np.ndarray, observed: np.ndarray) -> list[tuple[int, int]]:
-        """Feed one keyframe's rendered and input label maps; returns the merges (from j, to i) made now."""
+    def update(self, k: int, rendered: np.ndarray, observed: np.ndarray, frozen=()) -> list[tuple[int, int]]:
+        """Feed one keyframe's rendered and input label maps; returns the merges (from j, to i) made now.
+        Pairs with an id in `frozen` never match (in the mapping loop: the global dynamic set, whose removed
+        objects' masks lie inside whatever the map renders behind them)."""
         observed = np.vectorize(self.resolve, otypes=[np.int64])(observed) if self.merged else observed
         scores = match_scores(rendered, observed)
-        current = {p for p, s in scores.items() if s > self.tau_match and p[0] != p[1]}
+        current = {p for p, s in scores.items() if s > self.tau_match and p[0] != p[1]
+                   and p[0] not in frozen and p[1] not in frozen}
         self.streak = {p: self.streak.get(p, 0) + 1 for p in current}
         merges = []
         for (i, j), n in sorted(self.streak.items()):
@@ -81,6 +88,58 @@ class RefineResult:
     merges: list[dict]  # {"from", "to", "keyframe"}
     densified: int  # Gaussians split in fragmented dynamic regions
     iterations: int
+
+
+def _merge(gmap, frm: int, to: int) -> None:
+    import torch
+
+    lab = gmap.attrs["label"]
+    gmap.attrs["label"] = torch.where(lab == frm, torch.full_like(lab, to), lab)
+
+
+def _fragmented(out, observed: np.ndarray, dynamic_ids, tau_grad: int) -> np.ndarray:
+    """Unique indices of the Gaussians on top at the pixels with S_g > tau_grad inside the dynamic objects' masks."""
+    if not dynamic_ids:
+        return np.zeros(0, np.int64)
+    region = np.isin(observed, sorted(dynamic_ids)) & (semantic_gradient(out.label.numpy()) > tau_grad)
+    top = out.top_index.numpy()[region]
+    return np.unique(top[top >= 0])
+
+
+@dataclass
+class LoopRefiner:
+    """The refinement inside the mapping loop: `step(mapper, kf)` after keyframe k's window optimisation
+    matches k's rendered and input labels (merging confirmed aliases into the map's labels at once) and splits
+    the top Gaussians of k's fragmented pixels inside the masks of the objects in the global dynamic set."""
+
+    tau_match: float
+    merge_keyframes: int
+    tau_grad: int
+    merges: list[dict] = field(default_factory=list)  # {"from", "to", "keyframe"}
+    densified: int = 0
+    tracker: AliasTracker | None = None
+
+    def __post_init__(self):
+        self.tracker = AliasTracker(self.tau_match, self.merge_keyframes)
+
+    def step(self, mapper, kf) -> None:
+        import torch
+
+        gmap = mapper.gmap
+        if not len(gmap):
+            return
+        out = mapper.render(kf, labels=True)
+        observed = kf.label.numpy()
+        confirmed = set(mapper.dynamic.confirmed)
+        for frm, to in self.tracker.update(kf.ordinal, out.label.numpy(), observed, confirmed):
+            _merge(gmap, frm, to)
+            mapper.relabel(frm, to)
+            self.merges.append({"from": frm, "to": to, "keyframe": kf.ordinal})
+        top = _fragmented(out, kf.label.numpy(), confirmed, self.tau_grad)
+        if top.size:
+            mask = torch.zeros(len(gmap), dtype=torch.bool)
+            mask[torch.from_numpy(top)] = True
+            self.densified += gmap.split(mask, generator=mapper.generator)
 
 
 def refine_map(mapper, dynamic_ids: set[int], tau_match: float, merge_keyframes: int, tau_grad: int,
@@ -102,15 +161,11 @@ def refine_map(mapper, dynamic_ids: set[int], tau_match: float, merge_keyframes:
         out = mapper.render(kf, labels=True)
         rendered = out.label.numpy()
         for frm, to in tracker.update(kf.ordinal, rendered, kf.label.numpy()):
-            lab = gmap.attrs["label"]
-            gmap.attrs["label"] = torch.where(lab == frm, torch.full_like(lab, to), lab)
+            _merge(gmap, frm, to)
             merges.append({"from": frm, "to": to, "keyframe": kf.ordinal})
-        if dynamic_ids:
-            region = np.isin(kf.label.numpy(), sorted(dynamic_ids)) & (semantic_gradient(rendered) > tau_grad)
-            top = out.top_index.numpy()[region]
-            top = top[top >= 0]
-            if top.size:
-                densify[torch.from_numpy(np.unique(top))] = True
+        top = _fragmented(out, kf.label.numpy(), dynamic_ids, tau_grad)
+        if top.size:
+            densify[torch.from_numpy(top)] = True
     count = gmap.split(densify, generator=mapper.generator) if bool(densify.any()) else 0
     done = 0
     if iterations and len(gmap):
