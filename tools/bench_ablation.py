@@ -147,12 +147,30 @@ def class_psnrs(run: Path, scene: Path, cache: Path) -> dict[str, float]:
     return out
 
 
+UPSTREAM = ("run.json", "config.yaml", "ingest", "precompute", "track")  # what a row may take from the full row
+SHARED_SECTIONS = ("map.", "refine.")  # rows that change only these take the full row's tracking
+
+
+def shares_track(preset: str, overrides) -> bool:
+    return all(o.startswith(SHARED_SECTIONS) for o in [*PRESETS[preset], *overrides])
+
+
 def run_row(name: str, source: Path, gt: Path, work: Path, synthetic: bool, overrides: list[str] = (),
-            preset: str | None = None) -> dict:
+            extra: list[str] = (), preset: str | None = None, base: Path | None = None) -> dict:
+    """One row; with `base` (the full row's run, same input and tracking config) a row whose switches are all
+    map / refine keys starts from a copy of its ingest, precompute and track (the same files the row would
+    make again), so only map, refine and export run, and ms/frame counts those."""
     run = work / name
     shutil.rmtree(run, ignore_errors=True)
-    t0 = time.perf_counter()
     preset = preset or (f"paper-{name}" if name != "full" else "paper-full")
+    shared = base is not None and (base / "track").is_dir() and shares_track(preset, extra)
+    if shared:
+        run.mkdir(parents=True)
+        for entry in UPSTREAM:
+            src = base / entry
+            (shutil.copytree if src.is_dir() else shutil.copy2)(src, run / entry)
+    t0 = time.perf_counter()
+    overrides = [*overrides, *extra]
     sets = [a for o in overrides for a in ("--set", o)]
     proc = cli("process", str(source), "-o", str(run), "--preset", preset, *sets)
     wall = time.perf_counter() - t0
@@ -162,7 +180,7 @@ def run_row(name: str, source: Path, gt: Path, work: Path, synthetic: bool, over
     result = json.loads((run / "eval.json").read_text()) if ev.returncode == 0 and (run / "eval.json").is_file() else {}
     frames = json.loads((run / "ingest" / "frames.json").read_text())
     count = len(frames.get("frames", frames.get("timestamps", []))) or 1
-    row = {"row": name, "wall_s": wall, "ms_per_frame": 1000 * wall / count, "frames": count,
+    row = {"row": name, "wall_s": wall, "shared_track": shared, "ms_per_frame": 1000 * wall / count, "frames": count,
            "ate_cm": 100 * result["ate_rmse_m"] if "ate_rmse_m" in result else math.nan,
            "ate_sd_cm": 100 * result["ate_std_m"] if "ate_std_m" in result else math.nan,
            "alignment": result.get("alignment", "-"), "overrides": list(overrides)}
@@ -191,7 +209,7 @@ def table(scene: str, rows: list[dict]) -> str:
         lines.append(f"| {scene} | {r['row']} | {fmt(r['ate_cm'], '.3f')} | {fmt(r['ate_sd_cm'], '.3f')} | "
                      f"{fmt(r['psnr_db'], '.2f')} | {fmt(r['ssim'], '.3f')} | {fmt(r['clean_psnr_db'], '.2f')} | "
                      f"{fmt(r['clean_psnr_moving_db'], '.2f')} | {fmt(r['clean_psnr_only_moving_db'], '.2f')} | "
-                     f"{fmt(r['clean_psnr_only_moved_db'], '.2f')} | {fmt(r['inside_pct'], '.2f')} | {r['ms_per_frame']:.0f} |")
+                     f"{fmt(r['clean_psnr_only_moved_db'], '.2f')} | {fmt(r['inside_pct'], '.2f')} | {r['ms_per_frame']:.0f}{'*' if r.get('shared_track') else ''} |")
     return "\n".join(lines)
 
 
@@ -213,6 +231,8 @@ def main(argv=None) -> int:
                     help="an extra row: paper-full plus comma-separated SECTION.KEY=VALUE overrides")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="an override for every row")
+    ap.add_argument("--no-share", action="store_true",
+                    help="every row runs all stages (default: map/refine-only rows reuse the full row's tracking)")
     args = ap.parse_args(argv)
     variants = {}
     for v in args.variant:
@@ -243,11 +263,14 @@ def main(argv=None) -> int:
     everything = {}
     for name, source, gt, synthetic in scenes:
         out = []
-        for r in rows:
-            out.append(run_row(r, source, gt, args.work / "runs" / name, synthetic, args.overrides))
+        work = args.work / "runs" / name
+        base = None
+        for r in (["full"] if "full" in rows else []) + [r for r in rows if r != "full"]:
+            out.append(run_row(r, source, gt, work, synthetic, args.overrides, base=base))
+            base = work / "full" if r == "full" and not args.no_share and "error" not in out[-1] else base
             print(json.dumps({"scene": name, **out[-1]}), flush=True)
         for r, keys in variants.items():
-            out.append(run_row(r, source, gt, args.work / "runs" / name, synthetic, args.overrides + keys, "paper-full"))
+            out.append(run_row(r, source, gt, work, synthetic, args.overrides, keys, "paper-full", base))
             print(json.dumps({"scene": name, **out[-1]}), flush=True)
         everything[name] = out
         print(table(name, out), flush=True)
