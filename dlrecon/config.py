@@ -217,6 +217,7 @@ class MapConfig:
     # the loop's order (issue 23; docs/BENCH_ABLATION.md "The loop's order")
     feedback_after_pruning: bool = False               # (paper: true) P^_k is rendered after keyframe k's pruning, from the purified map; false: before it
     loss_uses_post: bool = False                       # (paper: true) a keyframe's loss weight in later windows is 1 - P_post (its feedback); false: 1 - P_k always
+    refine_in_loop: bool = False                       # (paper: true) the label refinement (refine.tau_match, merge_keyframes, tau_grad) runs per keyframe inside this loop, before its pruning, and stage refine copies the map through; false: stage refine's offline pass. The map stage does not re-run when only those refine keys change
 
 
 @dataclass
@@ -227,7 +228,6 @@ class RefineConfig:
     merge_keyframes: int = param(3, min=1)             # paper §3.3: consecutive matches that merge two ids ("three")
     tau_grad: int = param(3, min=0, max=4)             # paper Eq. 9 (value §4.1), tau_grad: semantic gradient that triggers densification
     iterations: int = param(20, min=0)                 # ours: optimiser steps after the densification (the paper: "optimise", no number)
-    in_loop: bool = False                              # ours (paper: true): merges and densification run per keyframe inside the map stage's loop, before its pruning; false: an offline pass (stage refine) over the finished map
 
 
 EXPORT_FORMATS = ("ply", "semantic-ply", "objects", "mesh", "exr", "colmap", "tum")
@@ -465,7 +465,7 @@ PRESETS: dict[str, list[str]] = {
         "track.min_weight_share=0", "track.prob_dilation=0", "track.vote_confidence=0",
         "map.reseed_after_removal=false", "map.static_max_prob=1.0", "map.min_views=0",
         "map.static_min_opacity=0", "map.far_quantile=1.0", "map.hidden_margin=0",
-        "map.feedback_after_pruning=true", "map.loss_uses_post=true", "refine.in_loop=true",
+        "map.feedback_after_pruning=true", "map.loss_uses_post=true", "map.refine_in_loop=true",
     ],
     "paper-full": [],
     "paper-no-pixel": ["track.use_probability=false", "map.use_pixel_probability=false"],

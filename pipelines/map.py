@@ -31,7 +31,7 @@ def run(ctx: StageContext) -> dict:
              mi.height, inputs.depth_source, "" if inputs.metric else " (poses up to scale)")
     cpp_available()  # build the C++ rasterizer (once, with its own message) before the progress bar starts
     rcfg = ctx.config.refine
-    refiner = LoopRefiner(rcfg.tau_match, rcfg.merge_keyframes, rcfg.tau_grad) if rcfg.enabled and rcfg.in_loop else None
+    refiner = LoopRefiner(rcfg.tau_match, rcfg.merge_keyframes, rcfg.tau_grad) if rcfg.enabled and cfg.refine_in_loop else None
     result = Mapper(inputs, cfg, refiner=refiner).run(progress)
     frames = FrameSet(ctx.inputs["ingest"])
     summary = write_map_artifacts(ctx.out, result, inputs, frames)
@@ -43,5 +43,5 @@ def run(ctx: StageContext) -> dict:
     return summary
 
 
-STAGE = declare(MapArtifact, reads=(IngestArtifact, PrecomputeArtifact, TrackArtifact), sections=("map", "refine"), run=run,
+STAGE = declare(MapArtifact, reads=(IngestArtifact, PrecomputeArtifact, TrackArtifact), sections=("map",), run=run,
                 summary="Gaussian map with probability and labels, dynamic objects pruned, P_post feedback maps")

@@ -1,6 +1,6 @@
 """Stage `refine`: semantic label refinement of the map (alias merges, densification of fragmented
 dynamic regions); `refine.enabled=false` copies the map through (the ablation), and so does
-`refine.in_loop=true` (the map stage refined inside its loop; its merges are written here)."""
+`map.refine_in_loop=true` (the map stage refined inside its loop; its merges are written here)."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ def run(ctx: StageContext) -> dict:
         out.write_merges([])
         log.info("refine: disabled, map copied through")
         return {"enabled": False, "merges": 0}
-    if cfg.in_loop:  # the map stage refined inside its loop: its map is the refined one
+    if mcfg.refine_in_loop:  # the map stage refined inside its loop: its map is the refined one
         summary = (source.manifest() or {}).get("summary", {})
         shutil.copyfile(source.gaussians_file, out.gaussians_file)
         out.write_merges(summary.get("refine_merges", []))

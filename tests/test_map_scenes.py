@@ -127,10 +127,9 @@ def test_moved_box_is_removed_and_the_table_stays(moved_box_scene, tmp_path):
     # refine: on (labels stay those of the map or merges of them) and off (the map copied through)
     stages = ORACLE_STAGES + [refine.STAGE]
     folder = RunFolder(run, stages)
-    for enabled, in_loop in ((True, False), (False, False), (True, True)):
+    for enabled in (True, False):
         cfg = apply_overrides(Config(), ["map.max_iters=4", "map.final_iters=10", "map.seed_stride=1",
-                                         "refine.iterations=3", f"refine.enabled={str(enabled).lower()}",
-                                         f"refine.in_loop={str(in_loop).lower()}"])
+                                         "refine.iterations=3", f"refine.enabled={str(enabled).lower()}"])
         with folder.lock():
             summary = folder.run_stage(refine.STAGE, cfg)["summary"]
         r = np.load(run / "refine" / "gaussians.npz")
@@ -138,10 +137,8 @@ def test_moved_box_is_removed_and_the_table_stays(moved_box_scene, tmp_path):
         assert summary["enabled"] is enabled and isinstance(merges, list)
         assert set(np.unique(r["label"])) <= set(np.unique(g["label"]))
         assert not np.isin(r["label"], [box, person]).any()
-        if not enabled or in_loop:  # the map copied through (in the loop: the map stage refined, its merges kept)
-            assert all(np.array_equal(r[k], g[k]) for k in g.files)
-            assert merges == (json.loads((run / "map" / "manifest.json").read_text())["summary"].get("refine_merges", [])
-                              if in_loop else [])
+        if not enabled:
+            assert merges == [] and all(np.array_equal(r[k], g[k]) for k in g.files)
 
 
 @pytest.mark.slow
@@ -155,17 +152,25 @@ def test_no_pruning_ablation_keeps_the_movers(moved_box_scene, tmp_path):
 
 @pytest.mark.slow
 def test_refine_in_the_loop_and_the_papers_order(moved_box_scene, tmp_path):
-    """refine.in_loop with the paper's loop order: the map stage records its merges and densification, and
+    """map.refine_in_loop with the paper's loop order: the map stage records its merges and densification, and
     the moved box and the walker still leave the map."""
-    m = run_chain(moved_box_scene, tmp_path / "run", ["refine.in_loop=true", "map.feedback_after_pruning=true",
-                                                      "map.loss_uses_post=true", "map.max_iters=2",
-                                                      "map.final_iters=0", "map.resolution_scale=0.25"])
+    overrides = ["map.refine_in_loop=true", "map.feedback_after_pruning=true", "map.loss_uses_post=true",
+                 "map.max_iters=2", "map.final_iters=0", "map.resolution_scale=0.25"]
+    m = run_chain(moved_box_scene, tmp_path / "run", overrides)
     s = m["summary"]
     assert isinstance(s["refine_merges"], list) and s["refine_densified"] >= 0
     assert all(set(x) == {"from", "to", "keyframe"} for x in s["refine_merges"])
     objects = json.loads((moved_box_scene / "objects.json").read_text())
     movers = {int(k) for k, v in objects.items() if v["motion"] != "static"}
     assert movers <= set(s["dynamic_objects"])
+    # stage refine copies the map through and writes the map's merges
+    folder = RunFolder(tmp_path / "run", ORACLE_STAGES + [refine.STAGE])
+    with folder.lock():
+        summary = folder.run_stage(refine.STAGE, apply_overrides(Config(), overrides))["summary"]
+    assert summary["in_loop"] is True and summary["merges"] == len(s["refine_merges"])
+    assert json.loads((tmp_path / "run" / "refine" / "merges.json").read_text()) == s["refine_merges"]
+    g, r = np.load(tmp_path / "run" / "map" / "gaussians.npz"), np.load(tmp_path / "run" / "refine" / "gaussians.npz")
+    assert all(np.array_equal(r[k], g[k]) for k in g.files)
 
 
 def test_process_feedback_reruns_track_on_p_post(static_scene, tmp_path, monkeypatch):

@@ -15,7 +15,7 @@ Per keyframe k (poses stay as tracked):
 The loop's order can be the paper's (issue 23; each off by default, measured in docs/BENCH_ABLATION.md):
 `map.feedback_after_pruning` runs 4 before 3, so P^_k comes from the map purified at k;
 `map.loss_uses_post` weighs a keyframe by 1 - P_post in the windows after its feedback (else 1 - P_k);
-`refine.in_loop` runs the label refinement (semantics.refine.LoopRefiner) between 2 and 3, so its merges
+`map.refine_in_loop` runs the label refinement (semantics.refine.LoopRefiner) between 2 and 3, so its merges
 relabel the Gaussians and keyframes before k's object probabilities.
 
 Then the static map is cleaned (`cleanup`): Gaussians whose p_i stays above static_max_prob and those

@@ -7,7 +7,7 @@
   S_g > tau_grad inside the union of the dynamic objects' masks.
 
 Two places run it: `refine_map`, the offline pass over a finished map (stage refine), and `LoopRefiner`,
-one keyframe at a time inside the mapping loop (`refine.in_loop`, the paper's place: a merge made at
+one keyframe at a time inside the mapping loop (`map.refine_in_loop`, the paper's place: a merge made at
 keyframe k relabels the Gaussians before k's object probabilities and pruning).
 """
 
