@@ -230,6 +230,10 @@ class MapConfig:
     see_through: float = param(0.3, min=0.0)           # (paper: 0) a view's pixels whose depth lies more than this fraction behind the map's opaque surface weigh 0 (0: off; dlrecon/mapping/transient.py)
     see_through_color: float = param(0.1, min=0.0, max=1.0)  # ours: and only where the colour differs by more than this (mean abs, 5x5 box; 0: depth alone)
     threads: int = param(0, min=0)                     # torch + OpenMP threads; 0 = all cores (OMP_WAIT_POLICY=PASSIVE, dlrecon/__init__.py, keeps idle threads from spinning)
+    # the loop's order (issue 23; docs/BENCH_ABLATION.md "The loop's order")
+    feedback_after_pruning: bool = False               # (paper: true) P^_k is rendered after keyframe k's pruning, from the purified map; false: before it
+    loss_uses_post: bool = False                       # (paper: true) a keyframe's loss weight in later windows is 1 - P_post (its feedback); false: 1 - P_k always
+    refine_in_loop: bool = False                       # (paper: true) the label refinement (refine.tau_match, merge_keyframes, tau_grad) runs per keyframe inside this loop, before its pruning, and stage refine copies the map through; false: stage refine's offline pass. The map stage does not re-run when only those refine keys change
 
 
 @dataclass
@@ -479,6 +483,7 @@ PRESETS: dict[str, list[str]] = {
         "map.reseed_after_removal=false", "map.static_max_prob=1.0", "map.min_views=0",
         "map.static_min_opacity=0", "map.far_quantile=1.0", "map.hidden_margin=0",
         "map.free_space_margin=0", "map.see_through=0",
+        "map.feedback_after_pruning=true", "map.loss_uses_post=true", "map.refine_in_loop=true",
     ],
     "paper-full": [],
     "paper-no-pixel": ["track.use_probability=false", "map.use_pixel_probability=false"],

@@ -150,6 +150,29 @@ def test_no_pruning_ablation_keeps_the_movers(moved_box_scene, tmp_path):
     assert points_inside_dynamic(g["means"], moved_box_scene).mean() > 0.02
 
 
+@pytest.mark.slow
+def test_refine_in_the_loop_and_the_papers_order(moved_box_scene, tmp_path):
+    """map.refine_in_loop with the paper's loop order: the map stage records its merges and densification, and
+    the moved box and the walker still leave the map."""
+    overrides = ["map.refine_in_loop=true", "map.feedback_after_pruning=true", "map.loss_uses_post=true",
+                 "map.max_iters=2", "map.final_iters=0", "map.resolution_scale=0.25"]
+    m = run_chain(moved_box_scene, tmp_path / "run", overrides)
+    s = m["summary"]
+    assert isinstance(s["refine_merges"], list) and s["refine_densified"] >= 0
+    assert all(set(x) == {"from", "to", "keyframe"} for x in s["refine_merges"])
+    objects = json.loads((moved_box_scene / "objects.json").read_text())
+    movers = {int(k) for k, v in objects.items() if v["motion"] != "static"}
+    assert movers <= set(s["dynamic_objects"])
+    # stage refine copies the map through and writes the map's merges
+    folder = RunFolder(tmp_path / "run", ORACLE_STAGES + [refine.STAGE])
+    with folder.lock():
+        summary = folder.run_stage(refine.STAGE, apply_overrides(Config(), overrides))["summary"]
+    assert summary["in_loop"] is True and summary["merges"] == len(s["refine_merges"])
+    assert json.loads((tmp_path / "run" / "refine" / "merges.json").read_text()) == s["refine_merges"]
+    g, r = np.load(tmp_path / "run" / "map" / "gaussians.npz"), np.load(tmp_path / "run" / "refine" / "gaussians.npz")
+    assert all(np.array_equal(r[k], g[k]) for k in g.files)
+
+
 def test_process_feedback_reruns_track_on_p_post(static_scene, tmp_path, monkeypatch):
     monkeypatch.setattr(cli, "STAGES", ORACLE_STAGES)
     FEEDBACK_SEEN.clear()

@@ -13,6 +13,11 @@ Per keyframe k (poses stay as tracked):
    written P_post, pixels of objects already in the global dynamic set are 1 (the map removed them
    as dynamic, so it renders nothing dynamic there);
 4. object level: p_o from recency weights; confirmed objects lose all their Gaussians and seed no more.
+The loop's order can be the paper's (issue 23; each off by default, measured in docs/BENCH_ABLATION.md):
+`map.feedback_after_pruning` runs 4 before 3, so P^_k comes from the map purified at k;
+`map.loss_uses_post` weighs a keyframe by 1 - P_post in the windows after its feedback (else 1 - P_k);
+`map.refine_in_loop` runs the label refinement (semantics.refine.LoopRefiner) between 2 and 3, so its merges
+relabel the Gaussians and keyframes before k's object probabilities.
 
 Then the static map is cleaned (`cleanup`): Gaussians whose p_i stays above static_max_prob, those
 fewer than min_views keyframes see, and those static views see through (free space) leave it; the keyframes seed again where that left the map empty
@@ -77,7 +82,7 @@ class MapResult:
 
 
 class Mapper:
-    def __init__(self, inputs: MapInputs, cfg: MapConfig, seed: int = 0):
+    def __init__(self, inputs: MapInputs, cfg: MapConfig, seed: int = 0, refiner=None):
         self.inputs = inputs
         self.cfg = cfg
         self.intr = inputs.map_intrinsics
@@ -94,7 +99,9 @@ class Mapper:
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.points = [sample_points(kf, self.intr, COVIS_POINTS) for kf in inputs.keyframes]
+        self.post: dict[int, Tensor] = {}  # keyframe ordinal -> [h, w] P_post at the mapping resolution (feedback)
         self.result = MapResult(self.gmap, {}, [], [], [], [], 0.0, mapper=self)
+        self.refiner = refiner  # semantics.refine.LoopRefiner: the label refinement inside the loop, or None
 
     @classmethod
     def from_map(cls, inputs: MapInputs, cfg: MapConfig, arrays: dict[str, np.ndarray],
@@ -139,7 +146,8 @@ class Mapper:
         """[h, w] loss weight 1 - P of a keyframe; 0 on the pixels of objects in the global dynamic set, in
         every keyframe (the map removed them: P = 1 there, as in the written P_post). Otherwise an earlier
         view that saw the object standing still (P low) would paint it back onto the Gaussians behind it."""
-        w = (1.0 - kf.prob) if self.cfg.use_pixel_probability else torch.ones_like(kf.prob)
+        prob = self.post.get(kf.ordinal, kf.prob) if self.cfg.loss_uses_post else kf.prob
+        w = (1.0 - prob) if self.cfg.use_pixel_probability else torch.ones_like(kf.prob)
         if self.cfg.use_pruning and self.dynamic.confirmed:
             w = w.masked_fill(self.removed_mask(kf), 0.0)
         return w
@@ -157,6 +165,14 @@ class Mapper:
         out = self.render(kf)
         return see_through(out.color, out.depth, out.alpha, kf.rgb, kf.depth, self.cfg.see_through,
                            self.cfg.see_through_color)
+
+    def relabel(self, frm: int, to: int) -> None:
+        """A label merge for good (refine in the loop): the keyframes' input labels follow the Gaussians'
+        (later seeds, p_i updates and loss masks see one object), and frm's confirmation streak ends."""
+        for kf in self.inputs.keyframes:
+            kf.label.masked_fill_(kf.label == frm, to)
+            kf.label_full[kf.label_full == frm] = to
+        self.dynamic.streak.pop(frm, None)
 
     def _confirmed_ids(self) -> Tensor:
         return torch.tensor(sorted(self.dynamic.confirmed), dtype=torch.int64)
@@ -214,6 +230,7 @@ class Mapper:
         else:
             out, p_map = None, torch.zeros_like(kf.prob)
         post = bayes_fuse(p_map, kf.prob)
+        self.post[kf.ordinal] = post
         if out is not None:
             self._update_gaussian_probs(kf, out, post)
         full_h, full_w = kf.prob_full.shape
@@ -302,8 +319,14 @@ class Mapper:
             t0 = time.perf_counter()
             self.grow(kf)
             self.optimise(self.window(kf.ordinal), cfg.max_iters, cfg.min_iters, kf.ordinal)
-            self.result.prob_post[kf.frame] = self.feedback(kf)
-            self.prune_objects(kf)
+            if self.refiner is not None:  # merges relabel before k's object probabilities
+                self.refiner.step(self, kf)
+            if cfg.feedback_after_pruning:  # the paper's order: P^_k from the map purified at k
+                self.prune_objects(kf)
+                self.result.prob_post[kf.frame] = self.feedback(kf)
+            else:
+                self.result.prob_post[kf.frame] = self.feedback(kf)
+                self.prune_objects(kf)
             self.result.seconds_per_keyframe.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         cleaned = [self.clean()]
