@@ -15,7 +15,7 @@ from dlrecon.io.frames import FrameSet
 from dlrecon.mapping.keyframes import camera_for
 from dlrecon.scenes import points_inside_dynamic, write_scene
 from dlrecon.scenes.oracle import write_oracle_precompute, write_oracle_track
-from pipelines import cli, ingest, refine
+from pipelines import cli, ingest, refine, segment
 from pipelines import map as map_stage
 from pipelines.runner import RunFolder, Stage
 
@@ -31,6 +31,7 @@ ORACLE_STAGES = [
     ingest.STAGE,
     Stage("precompute", ("ingest",), (), lambda ctx: write_oracle_precompute(ctx.inputs["ingest"], ctx.out)),
     Stage("track", ("ingest",), ("track",), _track),
+    segment.STAGE,  # off by default: map reads precompute's (the oracle's) labels
     map_stage.STAGE,
 ]
 
@@ -182,7 +183,7 @@ def test_process_feedback_reruns_track_on_p_post(static_scene, tmp_path, monkeyp
     assert FEEDBACK_SEEN == [(False, False), (True, True)]
     assert "use_feedback: true" in (tmp_path / "run" / "config.yaml").read_text()
     folder = RunFolder(tmp_path / "run", ORACLE_STAGES)
-    assert [s.state for s in folder.states(folder.load_config())] == ["done"] * 4
+    assert [s.state for s in folder.states(folder.load_config())] == ["done"] * len(ORACLE_STAGES)
 
 
 def test_feedback_needs_track(static_scene, tmp_path, capsys, monkeypatch):
