@@ -172,10 +172,11 @@ def _prepare(folder: RunFolder, args: argparse.Namespace, extra: list[str]) -> C
     return config
 
 
-def _warn_unsaved(args: argparse.Namespace, later) -> None:
-    """Options are saved with the stage they govern once it has run: say so when --until left some unsaved."""
-    done = {sec for st in STAGES[: len(STAGES) - len(later)] for sec in st.sections}
-    pending = {sec for st in later for sec in st.sections} - done
+def _warn_unsaved(args: argparse.Namespace, last: int) -> None:
+    """Options are saved with the stage they govern once it has run: say so when --until stopped after
+    STAGES[last] and left some unsaved."""
+    done = {sec for st in STAGES[: last + 1] for sec in st.sections}
+    pending = {sec for st in STAGES[last + 1:] for sec in st.sections} - done
     given = preset_overrides(getattr(args, "preset", None)) + list(args.overrides)
     keys = sorted({o.split("=", 1)[0] for o in given if o.split(".", 1)[0] in pending})
     if keys:
@@ -207,7 +208,7 @@ def cmd_process(args: argparse.Namespace) -> int:
                 folder.run_stage(stage, config)
             folder.save_config(config, stage.sections)
             if stage.name == args.until:
-                _warn_unsaved(args, STAGES[STAGES.index(stage) + 1:])
+                _warn_unsaved(args, STAGES.index(stage))
                 break
         if args.feedback:
             _feedback_rounds(folder, config, args.feedback)

@@ -37,11 +37,11 @@ def run(ctx: StageContext) -> dict:
         return {"enabled": False, "merges": 0}
     if mcfg.refine_in_loop:  # the map stage refined inside its loop: its map is the refined one
         summary = (source.manifest() or {}).get("summary", {})
+        merges = summary.get("refine_merges", [])
         shutil.copyfile(source.gaussians_file, out.gaussians_file)
-        out.write_merges(summary.get("refine_merges", []))
-        log.info("refine: ran inside the mapping loop (%d label merges), map copied through",
-                 len(summary.get("refine_merges", [])))
-        return {"enabled": True, "in_loop": True, "merges": len(summary.get("refine_merges", [])),
+        out.write_merges(merges)
+        log.info("refine: ran inside the mapping loop (%d label merges), map copied through", len(merges))
+        return {"enabled": True, "in_loop": True, "merges": len(merges),
                 "densified": int(summary.get("refine_densified", 0))}
     torch.set_num_threads(mcfg.threads or os.cpu_count() or 1)
     seg = ctx.read(SegmentArtifact)  # the labels the map was made with
