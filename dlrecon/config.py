@@ -170,6 +170,9 @@ class TrackConfig:
     min_frames: int = param(2, min=2)            # frames the track stage needs
     min_texture: float = param(0.001, min=0.0, max=1.0)  # share of pixels with an edge (gradient >= 4 grey levels / px)
     min_motion_px: float = param(0.25, min=0.0)  # largest median flow from the first frame (px at 160 px) below which the camera is static
+    # --- ours (issue 20): rolling shutter in the BA (dlrecon/tracking/rolling.py; docs/BENCH_TRACK.md)
+    rolling_shutter: float = param(0.0, min=0.0, max=1.0)  # sensor readout time as a share of the frame interval, top row first (0: global shutter, the BA as before)
+    rs_passes: int = param(2, min=1)             # BA passes per solve with rolling shutter, the observations' correction recomputed before each
 
 
 @dataclass

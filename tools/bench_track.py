@@ -2,7 +2,7 @@
 
     python tools/bench_track.py [--presets moved_box,crowd,walk] [--seeds 11,12] [--frames 100] [--realism 0,2]
         [--real DIR ...] [--sample] [--cache DIR] [--colmap-frames 50] [--colmap-seconds 300] [--no-colmap]
-        [--no-oracle] [--paper] [--depth]
+        [--no-oracle] [--paper] [--depth] [--set KEY=VALUE ...] [--rs 0.25,0.5 [--rs-unweighted]]
 
 Headline columns run the default monocular path, with nothing from the ground truth reaching tracking:
   (a) dlrecon          `dlrecon process --until precompute` (segmenter graph, no labels from the data set),
@@ -14,7 +14,8 @@ Diagnostics (labelled "oracle"): (d) the data set's own labels instead of the gr
 scenes only), (a0) --paper: the paper's P alone (Sampson only, every pixel voting), --depth: the data set's
 depth as metric prior (SE(3) ATE), (e) --clean: the generator's clean plates (the movers taken out of the
 images, same camera effects), unweighted: the floor that a perfect weighting could reach. The movers' share of
-the pixels is printed per scene.
+the pixels is printed per scene. `--set KEY=VALUE` sets a track key for every dlrecon row; `--rs LIST` adds
+(a) with `track.rolling_shutter` at each value (and (b) with `--rs-unweighted`), in the same run.
 
 Scenes: generator presets x seeds x --realism levels (rendered into --cache once; tune on seeds 1-6, report
 on 11-14), the bundled sample with --sample, and any TUM-layout folder with groundtruth.txt with --real
@@ -40,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import machine_speed  # noqa: E402  (tools/, beside this script)
 
-from dlrecon.config import Config  # noqa: E402
+from dlrecon.config import Config, apply_overrides  # noqa: E402
 from dlrecon.eval.trajectory import ate  # noqa: E402
 from dlrecon.io.frames import FrameSet  # noqa: E402
 from dlrecon.scenes import write_scene  # noqa: E402
@@ -69,8 +70,9 @@ def graph_labels(run: Path, count: int) -> list:
             else None for i in range(count)]
 
 
-def run_dlrecon(fs: FrameSet, labels: list, use_probability: bool, depth: bool, paper: bool = False) -> dict:
-    cfg = Config().track
+def run_dlrecon(fs: FrameSet, labels: list, use_probability: bool, depth: bool, paper: bool = False,
+                overrides: tuple = ()) -> dict:
+    cfg = apply_overrides(Config(), ["track." + o for o in overrides]).track
     cfg.use_probability = use_probability
     if paper:
         cfg.reprojection_cue, cfg.vote_confidence = False, 0.0
@@ -202,7 +204,13 @@ def main(argv=None) -> int:
     ap.add_argument("--depth", action="store_true", help="also (a) and (b) with the dataset depth as metric prior")
     ap.add_argument("--clean", action="store_true",
                     help="also (e), an oracle: the scene's clean plates (no movers, same camera effects), unweighted")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a track key for every dlrecon row (e.g. rolling_shutter=0.5; repeatable)")
+    ap.add_argument("--rs", default="", help="comma-separated readouts: also (a) with track.rolling_shutter at each")
+    ap.add_argument("--rs-unweighted", action="store_true", help="... and (b) with each")
     args = ap.parse_args(argv)
+    sets = tuple(args.set)
+    readouts = [float(x) for x in args.rs.split(",") if x]
 
     scenes = []
     for level in [int(x) for x in args.realism.split(",") if x]:
@@ -234,8 +242,13 @@ def main(argv=None) -> int:
         if share is not None:
             print(f"{name}: movers cover {100 * share[0]:.1f}% of the pixels on average, {100 * share[1]:.1f}% at most",
                   flush=True)
-        methods = [("(a) dlrecon", lambda: run_dlrecon(fs, labels, True, False)),
-                   ("(b) unweighted", lambda: run_dlrecon(fs, labels, False, False))]
+        methods = [("(a) dlrecon", lambda: run_dlrecon(fs, labels, True, False, overrides=sets)),
+                   ("(b) unweighted", lambda: run_dlrecon(fs, labels, False, False, overrides=sets))]
+        for x in readouts:
+            rs = sets + (f"rolling_shutter={x}",)
+            methods.append((f"(a) rs {x:g}", lambda rs=rs: run_dlrecon(fs, labels, True, False, overrides=rs)))
+            if args.rs_unweighted:
+                methods.append((f"(b) rs {x:g}", lambda rs=rs: run_dlrecon(fs, labels, False, False, overrides=rs)))
         if not args.no_colmap:
             methods.append(("(c) pycolmap SfM", lambda: run_colmap(fs, args.colmap_frames, args.colmap_seconds)))
         if generated and not args.no_oracle and fs.label(0) is not None:

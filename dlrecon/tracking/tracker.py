@@ -85,6 +85,7 @@ from dlrecon.tracking.graph import Edge, KeyframeGraph, proximity_pairs
 from dlrecon.tracking.grid import Grid
 from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flow_magnitude
 from dlrecon.tracking.readahead import URGENT, ReadAhead
+from dlrecon.tracking.rolling import keyframe_twists, rs_delta
 
 FOCAL_SPAN = 2.5          # the focal estimate searches [guess / span, guess * span] (a 65 deg guess: lenses of 29-116 deg)
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
@@ -390,8 +391,12 @@ class Tracker:
         if not others or k not in self.sampson:
             return
         edges = [self.graph.edges[(k, j)] for j in others]
+        targets = torch.from_numpy(np.stack([e.target for e in edges]))
+        if self.cfg.rolling_shutter > 0:
+            targets = targets - self._rs_correction(list(range(len(self.poses))), torch.full((len(others),), k),
+                                                    torch.tensor(others), targets)
         err_e, use = rigid_residual(torch.stack(self.poses), torch.stack(self.disps), self.rays, self.camera, k, others,
-                                    torch.from_numpy(np.stack([e.target for e in edges])),
+                                    targets,
                                     torch.from_numpy(np.stack([e.confidence for e in edges])))
         # [P] in units of its own sigma (the Sampson errors' ingest pixels: tracking -> ingest)
         sig = rigid_error(err_e.numpy(), use.numpy(), self.W / self.tw, self.cfg.reprojection_sigma,
@@ -550,14 +555,30 @@ class Tracker:
                     inv[a] = torch.from_numpy(self.priors[m][0])
                     mask[a] = torch.from_numpy(self.priors[m][1])
             prior = DepthPrior(inv, mask, self.cfg.depth_weight)
-        res = bundle_adjust(torch.stack([self.poses[m] for m in members]), torch.stack([self.disps[m] for m in members]),
-                            self.rays, self.camera, ii, jj, targets, weights, fixed, iters=iters,
-                            width=self.cfg.cauchy_width, prior=prior, gauge=gauge)
-        for a, m in enumerate(members):
-            self.poses[m] = res.poses[a]
-            self.disps[m] = res.disps[a]
-        for entry in res.log:
-            self.log.append({"ba": label, "keyframe": keyframe, "keyframes": n, "edges": len(ii), **entry})
+        rolling = self.cfg.rolling_shutter > 0
+        for rs_pass in range(self.cfg.rs_passes if rolling else 1):
+            # rolling shutter: the global-shutter BA fits the targets corrected at the current state (`rolling`)
+            tg = targets - self._rs_correction(members, ii, jj, targets) if rolling else targets
+            res = bundle_adjust(torch.stack([self.poses[m] for m in members]),
+                                torch.stack([self.disps[m] for m in members]), self.rays, self.camera, ii, jj, tg,
+                                weights, fixed, iters=iters, width=self.cfg.cauchy_width, prior=prior, gauge=gauge)
+            for a, m in enumerate(members):
+                self.poses[m] = res.poses[a]
+                self.disps[m] = res.disps[a]
+            for entry in res.log:
+                self.log.append({"ba": label, "keyframe": keyframe, "keyframes": n, "edges": len(ii),
+                                 **({"rs_pass": rs_pass} if rolling else {}), **entry})
+
+    def _rs_correction(self, members: list[int], ii: torch.Tensor, jj: torch.Tensor,
+                       targets: torch.Tensor) -> torch.Tensor:
+        """pi_RS - pi_GS [E, P, 2] of the edges ii -> jj (indices into `members`) at the current poses and depths,
+        the twists from every keyframe's pose (`dlrecon.tracking.rolling`)."""
+        poses = torch.stack(self.poses)
+        xi = keyframe_twists(poses, self.kf_frames)
+        src, dst = torch.tensor(members)[ii], torch.tensor(members)[jj]
+        disps = torch.stack([self.disps[int(m)] for m in src])
+        return rs_delta(poses[src], poses[dst], xi[src], xi[dst], disps, self.rays, targets, self.camera,
+                        self.cfg.rolling_shutter, self.th)
 
     def _window_ba(self, k: int) -> list[int]:
         members = list(range(max(0, k - self.cfg.window + 1), k + 1))
@@ -603,17 +624,38 @@ class Tracker:
             w = torch.from_numpy(np.stack([conf * weight_of[a] for a, _, conf in links]))
             T = init
             if float(w.sum()) >= MIN_FILL_WEIGHT:
-                T, rmse = motion_only(kf_poses[src], torch.stack([self.disps[a] for a in src]), self.rays, self.camera,
-                                      torch.from_numpy(np.stack([tg for _, tg, _ in links])), w, init, iters=8,
-                                      width=self.cfg.cauchy_width)
-                # LM only accepts steps that lower the robust cost, so the fit is never worse than its
-                # interpolated start; only a non-finite result falls back
-                if not (np.isfinite(rmse) and torch.isfinite(T).all()):
-                    T = init
+                targets = torch.from_numpy(np.stack([tg for _, tg, _ in links]))
+                src_disps = torch.stack([self.disps[a] for a in src])
+                rolling = self.cfg.rolling_shutter > 0
+                for _ in range(self.cfg.rs_passes if rolling else 1):
+                    tg = targets - self._rs_fill_correction(t, src, src_disps, T, targets) if rolling else targets
+                    fit, rmse = motion_only(kf_poses[src], src_disps, self.rays, self.camera, tg, w, T, iters=8,
+                                            width=self.cfg.cauchy_width)
+                    # LM only accepts steps that lower the robust cost, so the fit is never worse than its
+                    # interpolated start; only a non-finite result falls back
+                    if not (np.isfinite(rmse) and torch.isfinite(fit).all()):
+                        break
+                    T = fit
             if T is init:
                 fallbacks += 1
             out[t] = se3.inverse(T).numpy()
         return out, fallbacks
+
+    def _rs_fill_correction(self, t: int, src: list[int], src_disps: torch.Tensor, T: torch.Tensor,
+                            targets: torch.Tensor) -> torch.Tensor:
+        """pi_RS - pi_GS [M, P, 2] of non-keyframe t (pose T) seen from keyframes `src`: t's twist is the
+        motion between the keyframes around it (the last keyframe's own twist past the end)."""
+        poses = torch.stack(self.poses)
+        xi = keyframe_twists(poses, self.kf_frames)
+        before = max(k for k, f in enumerate(self.kf_frames) if f <= t)
+        if before + 1 < len(self.kf_frames):
+            gap = self.kf_frames[before + 1] - self.kf_frames[before]
+            xi_t = se3.log(poses[before + 1] @ se3.inverse(poses[before])) / max(gap, 1)
+        else:
+            xi_t = xi[before]
+        M = len(src)
+        return rs_delta(poses[src], T.expand(M, 4, 4), xi[src], xi_t.expand(M, 6), src_disps, self.rays, targets,
+                        self.camera, self.cfg.rolling_shutter, self.th)
 
     def _result(self, poses: np.ndarray, fallbacks: int) -> TrackResult:
         gh, gw = self.grid.gh, self.grid.gw
