@@ -173,6 +173,9 @@ class TrackConfig:
     # --- ours (issue 20): rolling shutter in the BA (dlrecon/tracking/rolling.py; docs/BENCH_TRACK.md)
     rolling_shutter: float = param(0.0, min=0.0, max=1.0)  # sensor readout time as a share of the frame interval, top row first (0: global shutter, the BA as before)
     rs_passes: int = param(2, min=1)             # BA passes per solve with rolling shutter, the observations' correction recomputed before each
+    rs_estimate: bool = False                    # estimate the readout: each of the first `rs_windows` full window BAs runs once per candidate from the same state, the lowest summed robust cost wins (replaces rolling_shutter from then on)
+    rs_candidates: list[float] = param([0.0, 0.25, 0.5, 0.75, 1.0])  # readouts the estimate picks from
+    rs_windows: int = param(3, min=1)            # window BAs whose costs the estimate sums
 
 
 @dataclass

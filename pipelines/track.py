@@ -66,7 +66,8 @@ def run(ctx: StageContext) -> dict:
             "tracking_size": [result.size[0], result.size[1]] if result.size else None,
             "focal": result.focal, "sigma_median_px": float(np.median(result.sigmas)) if result.sigmas else None,
             "seeded_pairs": sum(s["seeded"] for s in result.seeded),
-            "failed_pairs": len(result.seeded), "two_view_restarts": len(result.restarts)}
+            "failed_pairs": len(result.seeded), "two_view_restarts": len(result.restarts),
+            "rolling_shutter": result.rolling}
 
 
 STAGE = declare(TrackArtifact, reads=(IngestArtifact, PrecomputeArtifact), optional=(MapArtifact,),

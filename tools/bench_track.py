@@ -15,7 +15,8 @@ scenes only), (a0) --paper: the paper's P alone (Sampson only, every pixel votin
 depth as metric prior (SE(3) ATE), (e) --clean: the generator's clean plates (the movers taken out of the
 images, same camera effects), unweighted: the floor that a perfect weighting could reach. The movers' share of
 the pixels is printed per scene. `--set KEY=VALUE` sets a track key for every dlrecon row; `--rs LIST` adds
-(a) with `track.rolling_shutter` at each value (and (b) with `--rs-unweighted`), in the same run.
+(a) with `track.rolling_shutter` at each value, `est` for `track.rs_estimate=true` (and (b) with
+`--rs-unweighted`), in the same run; the readout used is printed.
 
 Scenes: generator presets x seeds x --realism levels (rendered into --cache once; tune on seeds 1-6, report
 on 11-14), the bundled sample with --sample, and any TUM-layout folder with groundtruth.txt with --real
@@ -102,7 +103,7 @@ def run_dlrecon(fs: FrameSet, labels: list, use_probability: bool, depth: bool, 
     posed = int(np.isfinite(res.cam_to_world).all((1, 2)).sum())
     return {"ate": err["rmse"], "posed": posed, "frames": fs.count, "ms_cpu": 1000 * cpu / fs.count,
             "size": "x".join(map(str, res.size)), "seeded": sum(x["seeded"] for x in res.seeded),
-            "restarts": len(res.restarts),
+            "restarts": len(res.restarts), "readout": res.rolling.get("readout", 0.0),
             "ms_wall": 1000 * wall / fs.count, "keyframes": len(res.keyframes),
             "p_moving": float(np.mean(p_mov)) if p_mov else float("nan"),
             "p_static": float(np.mean(p_sta)) if p_sta else float("nan")}
@@ -206,11 +207,11 @@ def main(argv=None) -> int:
                     help="also (e), an oracle: the scene's clean plates (no movers, same camera effects), unweighted")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a track key for every dlrecon row (e.g. rolling_shutter=0.5; repeatable)")
-    ap.add_argument("--rs", default="", help="comma-separated readouts: also (a) with track.rolling_shutter at each")
+    ap.add_argument("--rs", default="", help="comma-separated readouts: also (a) with track.rolling_shutter at each ('est': track.rs_estimate=true)")
     ap.add_argument("--rs-unweighted", action="store_true", help="... and (b) with each")
     args = ap.parse_args(argv)
     sets = tuple(args.set)
-    readouts = [float(x) for x in args.rs.split(",") if x]
+    readouts = [x if x == "est" else f"{float(x):g}" for x in args.rs.split(",") if x]
 
     scenes = []
     for level in [int(x) for x in args.realism.split(",") if x]:
@@ -245,10 +246,10 @@ def main(argv=None) -> int:
         methods = [("(a) dlrecon", lambda: run_dlrecon(fs, labels, True, False, overrides=sets)),
                    ("(b) unweighted", lambda: run_dlrecon(fs, labels, False, False, overrides=sets))]
         for x in readouts:
-            rs = sets + (f"rolling_shutter={x}",)
-            methods.append((f"(a) rs {x:g}", lambda rs=rs: run_dlrecon(fs, labels, True, False, overrides=rs)))
+            rs = sets + (("rs_estimate=true",) if x == "est" else (f"rolling_shutter={x}",))
+            methods.append((f"(a) rs {x}", lambda rs=rs: run_dlrecon(fs, labels, True, False, overrides=rs)))
             if args.rs_unweighted:
-                methods.append((f"(b) rs {x:g}", lambda rs=rs: run_dlrecon(fs, labels, False, False, overrides=rs)))
+                methods.append((f"(b) rs {x}", lambda rs=rs: run_dlrecon(fs, labels, False, False, overrides=rs)))
         if not args.no_colmap:
             methods.append(("(c) pycolmap SfM", lambda: run_colmap(fs, args.colmap_frames, args.colmap_seconds)))
         if generated and not args.no_oracle and fs.label(0) is not None:
@@ -268,7 +269,7 @@ def main(argv=None) -> int:
             rows.append((name, path, label, r))
             print(f"{name:16s} {label:22s} ATE {100 * r['ate']:7.2f} cm  posed {r['posed']:3d}/{r['frames']:3d}  "
                   f"{r['ms_cpu']:6.0f} ms/frame CPU {r['ms_wall']:6.0f} wall  kf {r['keyframes']:3d}  {r['size']:>7s}  "
-                  f"seeded {r['seeded']} restarts {r['restarts']}  P mov {r['p_moving']:.2f} static {r['p_static']:.2f}",
+                  f"seeded {r['seeded']} restarts {r['restarts']}  readout {r.get('readout', 0.0):g}  P mov {r['p_moving']:.2f} static {r['p_static']:.2f}",
                   flush=True)
 
     print("\n| scene | path m | method | ATE cm | posed | ms/frame (CPU) | ms/frame (wall) | mean P moving / static |")

@@ -164,6 +164,14 @@ def cauchy_cost(r: torch.Tensor, w: torch.Tensor, width: float) -> torch.Tensor:
     return (w * (0.5 * width * width) * torch.log1p(s2 / (width * width))).sum(dtype=torch.float64)
 
 
+def robust_cost(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, cam: Camera, ii: torch.Tensor,
+                jj: torch.Tensor, targets: torch.Tensor, weights: torch.Tensor, width: float) -> float:
+    """The BA's data term at a state: sum w rho(|u~ - pi(p_ij)|) over the edges (float64, behind-camera pixels 0)."""
+    rep = reproject(poses, disps, rays, ii, jj, cam, jacobians=False)
+    r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
+    return float(cauchy_cost(r, weights * rep.valid, width))
+
+
 def cauchy_weights(r: torch.Tensor, width: float) -> torch.Tensor:
     """IRLS weights rho'(s) / s = 1 / (1 + s^2 / c^2) for residuals r [..., 2]."""
     return 1.0 / (1.0 + (r * r).sum(-1) / (width * width))

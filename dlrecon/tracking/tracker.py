@@ -79,6 +79,7 @@ from dlrecon.tracking.ba import (
     bundle_adjust,
     motion_only,
     rigid_residual,
+    robust_cost,
 )
 from dlrecon.tracking.filler import interpolated_world_to_cam
 from dlrecon.tracking.graph import Edge, KeyframeGraph, proximity_pairs
@@ -122,6 +123,7 @@ class TrackResult:
     restarts: list[int] = field(default_factory=list)  # keyframes whose pose came from the two-view start
     size: Optional[tuple[int, int]] = None      # tracking resolution (width, height)
     sigmas: list[float] = field(default_factory=list)  # per keyframe: the chi-square scale used (ingest pixels)
+    rolling: dict = field(default_factory=dict)  # rolling shutter: the readout modelled, and the estimate's costs
 
 
 def _identity(it: Iterable, total: int, desc: str) -> Iterable:
@@ -192,6 +194,8 @@ class Tracker:
         self.log: list[dict] = []
         self.seed_log: list[dict] = []               # keyframe pairs whose plain flow failed: was the seeded one used
         self.restarts: list[int] = []                # keyframes whose pose came from the two-view start
+        self.readout = cfg.rolling_shutter           # rolling-shutter readout / frame interval the BA models (0: global)
+        self.rolling: dict = {}                       # the readout estimate: candidates and their robust costs
 
     def _estimate_focal(self, ti: Intrinsics) -> Optional[float]:
         """The focal length (tracking pixels) from the first `focal_frames` frames, when ingest only guessed it
@@ -392,7 +396,7 @@ class Tracker:
             return
         edges = [self.graph.edges[(k, j)] for j in others]
         targets = torch.from_numpy(np.stack([e.target for e in edges]))
-        if self.cfg.rolling_shutter > 0:
+        if self.readout > 0:
             targets = targets - self._rs_correction(list(range(len(self.poses))), torch.full((len(others),), k),
                                                     torch.tensor(others), targets)
         err_e, use = rigid_residual(torch.stack(self.poses), torch.stack(self.disps), self.rays, self.camera, k, others,
@@ -532,7 +536,9 @@ class Tracker:
         return T
 
     # ----- bundle adjustment
-    def _solve(self, members: list[int], iters: int, label: str, keyframe: int) -> None:
+    def _solve(self, members: list[int], iters: int, label: str, keyframe: int, score: bool = False) -> float:
+        """One BA over `members` (keyframe ordinals), written back; with `score`, returns the robust cost of the
+        data term at the final state (the rolling-shutter correction computed there), else nan."""
         ii, jj, targets, weights = self.graph.tensors(members, self._weight_of())
         n = len(members)
         fixed = torch.zeros(n, dtype=torch.bool)
@@ -555,7 +561,7 @@ class Tracker:
                     inv[a] = torch.from_numpy(self.priors[m][0])
                     mask[a] = torch.from_numpy(self.priors[m][1])
             prior = DepthPrior(inv, mask, self.cfg.depth_weight)
-        rolling = self.cfg.rolling_shutter > 0
+        rolling = self.readout > 0
         for rs_pass in range(self.cfg.rs_passes if rolling else 1):
             # rolling shutter: the global-shutter BA fits the targets corrected at the current state (`rolling`)
             tg = targets - self._rs_correction(members, ii, jj, targets) if rolling else targets
@@ -568,6 +574,34 @@ class Tracker:
             for entry in res.log:
                 self.log.append({"ba": label, "keyframe": keyframe, "keyframes": n, "edges": len(ii),
                                  **({"rs_pass": rs_pass} if rolling else {}), **entry})
+        if not score:
+            return float("nan")
+        tg = targets - self._rs_correction(members, ii, jj, targets) if rolling else targets
+        return robust_cost(torch.stack([self.poses[m] for m in members]), torch.stack([self.disps[m] for m in members]),
+                           self.rays, self.camera, ii, jj, tg, weights, self.cfg.cauchy_width)
+
+    def _solve_choosing_readout(self, members: list[int], iters: int, label: str, keyframe: int) -> None:
+        """`_solve` once per readout of `rs_candidates`, each from the same state; the robust costs add up over
+        the BAs that estimate it (`rs_windows` windows, or the global BA when the sequence had fewer), and the
+        state of the lowest sum so far is kept. The readout is then that candidate (`self.rolling`)."""
+        start = {m: (self.poses[m], self.disps[m]) for m in members}
+        n_log = len(self.log)
+        costs = self.rolling.setdefault("costs", {float(c): 0.0 for c in self.cfg.rs_candidates})
+        states = {}
+        for c in costs:
+            for m, (T, d) in start.items():
+                self.poses[m], self.disps[m] = T, d
+            self.readout = c
+            costs[c] += self._solve(members, iters, label, keyframe, score=True)
+            states[c] = ({m: (self.poses[m], self.disps[m]) for m in members}, self.log[n_log:])
+            del self.log[n_log:]
+        best = min(costs, key=lambda c: (costs[c], c))
+        for m, (T, d) in states[best][0].items():
+            self.poses[m], self.disps[m] = T, d
+        self.log.extend(states[best][1])
+        self.readout = best
+        self.rolling["readout"] = best
+        self.rolling.setdefault("estimated_at", []).append(keyframe)
 
     def _rs_correction(self, members: list[int], ii: torch.Tensor, jj: torch.Tensor,
                        targets: torch.Tensor) -> torch.Tensor:
@@ -578,11 +612,15 @@ class Tracker:
         src, dst = torch.tensor(members)[ii], torch.tensor(members)[jj]
         disps = torch.stack([self.disps[int(m)] for m in src])
         return rs_delta(poses[src], poses[dst], xi[src], xi[dst], disps, self.rays, targets, self.camera,
-                        self.cfg.rolling_shutter, self.th)
+                        self.readout, self.th)
 
     def _window_ba(self, k: int) -> list[int]:
         members = list(range(max(0, k - self.cfg.window + 1), k + 1))
-        self._solve(members, self.cfg.window_iters, "window", self.kf_frames[k])
+        if self.cfg.rs_estimate and len(members) == self.cfg.window and \
+                len(self.rolling.get("estimated_at", [])) < self.cfg.rs_windows:
+            self._solve_choosing_readout(members, self.cfg.window_iters, "window", self.kf_frames[k])
+        else:
+            self._solve(members, self.cfg.window_iters, "window", self.kf_frames[k])
         return members
 
     def _global_ba(self) -> None:
@@ -602,7 +640,10 @@ class Tracker:
             threads = torch.get_num_threads()
             torch.set_num_threads(max(threads, self.cfg.global_threads or os.cpu_count() or 1))
             try:
-                self._solve(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
+                if self.cfg.rs_estimate and not self.rolling:   # too few keyframes for a window: estimate here
+                    self._solve_choosing_readout(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
+                else:
+                    self._solve(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
             finally:
                 torch.set_num_threads(threads)
 
@@ -626,7 +667,7 @@ class Tracker:
             if float(w.sum()) >= MIN_FILL_WEIGHT:
                 targets = torch.from_numpy(np.stack([tg for _, tg, _ in links]))
                 src_disps = torch.stack([self.disps[a] for a in src])
-                rolling = self.cfg.rolling_shutter > 0
+                rolling = self.readout > 0
                 for _ in range(self.cfg.rs_passes if rolling else 1):
                     tg = targets - self._rs_fill_correction(t, src, src_disps, T, targets) if rolling else targets
                     fit, rmse = motion_only(kf_poses[src], src_disps, self.rays, self.camera, tg, w, T, iters=8,
@@ -655,7 +696,7 @@ class Tracker:
             xi_t = xi[before]
         M = len(src)
         return rs_delta(poses[src], T.expand(M, 4, 4), xi[src], xi_t.expand(M, 6), src_disps, self.rays, targets,
-                        self.camera, self.cfg.rolling_shutter, self.th)
+                        self.camera, self.readout, self.th)
 
     def _result(self, poses: np.ndarray, fallbacks: int) -> TrackResult:
         gh, gw = self.grid.gh, self.grid.gw
@@ -666,4 +707,5 @@ class Tracker:
         return TrackResult(poses, list(self.kf_frames), self.graph.pairs(), self.result_prob, self.result_objects,
                            depth, self.log, self.metric, self.feedback_used, fallbacks, self.intrinsics, self.focal,
                            self.seed_log, self.restarts, (self.tw, self.th),
-                           [self.sigmas.get(k, self.cfg.sigma) for k in range(len(self.kf_frames))])
+                           [self.sigmas.get(k, self.cfg.sigma) for k in range(len(self.kf_frames))],
+                           {**self.rolling, "readout": self.readout})
