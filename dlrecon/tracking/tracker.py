@@ -23,6 +23,12 @@ absorbed; the chi-square sigma is at least `sigma_mad` x each keyframe's robust 
 `use_probability` off, P reaches nothing (BA weights, keyframe choice, the read-ahead's guesses, the filler);
 and without given intrinsics the focal length is estimated from the first frames (`_estimate_focal`).
 
+Rolling shutter (issue 20): with `rolling_shutter` > 0 every BA (window and global), the reprojection cue and the
+non-keyframes' fits model a sensor that reads its rows top first over that share of the frame interval, by
+correcting the flow targets to first order at the current state (`dlrecon.tracking.rolling`; `rs_passes`
+passes per solve); with `rs_estimate` the readout is chosen among `rs_candidates` by the summed robust cost of
+the first `rs_windows` full window BAs, each run once per candidate from the same state.
+
 Threads: DIS flows run on `flow_threads` workers (OpenCV releases the GIL). Once a frame is a keyframe,
 the flows from it to the next frames start at once, and when those say which frame will likely be the
 next keyframe, that frame's edge and pending flows start too, all while the keyframe's BA runs on the main
