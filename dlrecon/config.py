@@ -176,6 +176,7 @@ class TrackConfig:
     rs_estimate: bool = False                    # estimate the readout: each of the first `rs_windows` full window BAs runs once per candidate from the same state, the lowest summed robust cost wins (replaces rolling_shutter from then on)
     rs_candidates: list[float] = param([0.0, 0.25, 0.5, 0.75, 1.0])  # readouts the estimate picks from
     rs_windows: int = param(3, min=1)            # window BAs whose costs the estimate sums
+    rs_min_gain: float = param(0.01, min=0.0, max=1.0)  # a readout > 0 is taken only when its summed cost is at least this share below readout 0's (kitti_seq2, global shutter: 0.16 %; static s13 realism 2, readout 0.5: 2.8 %)
 
 
 @dataclass

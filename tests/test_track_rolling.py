@@ -115,12 +115,14 @@ def test_readout_zero_never_touches_the_ba(monkeypatch):
     assert base.rolling == {"readout": 0.0}
 
 
-def test_the_readout_estimate_picks_the_lowest_summed_cost_and_keeps_that_state(monkeypatch):
+@pytest.mark.parametrize("min_gain", [0.0, 1.0])
+def test_the_readout_estimate_picks_the_lowest_summed_cost_unless_its_gain_is_small(min_gain):
     run = Tracker(TrackConfig(pixels=W * H, global_threads=1, rs_estimate=True, window=3, rs_windows=2,
-                              rs_candidates=[0.0, 0.5]), _inputs(12, 6)).run()
+                              rs_candidates=[0.0, 0.5, 1.0], rs_min_gain=min_gain), _inputs(12, 6)).run()
     costs = run.rolling["costs"]
-    assert set(costs) == {0.0, 0.5} and len(run.rolling["estimated_at"]) == 2
-    assert run.rolling["readout"] == min(costs, key=costs.get)
+    assert set(costs) == {0.0, 0.5, 1.0} and len(run.rolling["estimated_at"]) == 2
+    # min_gain 1: nothing beats readout 0 by all of its cost; 0: the lowest sum, whichever it is
+    assert run.rolling["readout"] == (0.0 if min_gain == 1.0 else min(costs, key=costs.get))
     assert np.isfinite(run.cam_to_world).all()
 
 

@@ -104,6 +104,7 @@ def run_dlrecon(fs: FrameSet, labels: list, use_probability: bool, depth: bool, 
     return {"ate": err["rmse"], "posed": posed, "frames": fs.count, "ms_cpu": 1000 * cpu / fs.count,
             "size": "x".join(map(str, res.size)), "seeded": sum(x["seeded"] for x in res.seeded),
             "restarts": len(res.restarts), "readout": res.rolling.get("readout", 0.0),
+            "rs_costs": res.rolling.get("costs"),
             "ms_wall": 1000 * wall / fs.count, "keyframes": len(res.keyframes),
             "p_moving": float(np.mean(p_mov)) if p_mov else float("nan"),
             "p_static": float(np.mean(p_sta)) if p_sta else float("nan")}
@@ -267,6 +268,10 @@ def main(argv=None) -> int:
         for label, fn in methods:
             r = fn()
             rows.append((name, path, label, r))
+            if r.get("rs_costs"):
+                c0 = r["rs_costs"].get(0.0)
+                print(f"{name:16s} {label:22s} readout estimate, summed cost relative to readout 0: " + "  ".join(
+                    f"{c:g}: {v / c0:.4f}" if c0 else f"{c:g}: {v:.1f}" for c, v in r["rs_costs"].items()), flush=True)
             print(f"{name:16s} {label:22s} ATE {100 * r['ate']:7.2f} cm  posed {r['posed']:3d}/{r['frames']:3d}  "
                   f"{r['ms_cpu']:6.0f} ms/frame CPU {r['ms_wall']:6.0f} wall  kf {r['keyframes']:3d}  {r['size']:>7s}  "
                   f"seeded {r['seeded']} restarts {r['restarts']}  readout {r.get('readout', 0.0):g}  P mov {r['p_moving']:.2f} static {r['p_static']:.2f}",

@@ -589,7 +589,8 @@ class Tracker:
     def _solve_choosing_readout(self, members: list[int], iters: int, label: str, keyframe: int) -> None:
         """`_solve` once per readout of `rs_candidates`, each from the same state; the robust costs add up over
         the BAs that estimate it (`rs_windows` windows, or the global BA when the sequence had fewer), and the
-        state of the lowest sum so far is kept. The readout is then that candidate (`self.rolling`)."""
+        state of the lowest sum so far is kept, unless it is less than `rs_min_gain` (relative) below readout 0's:
+        then readout 0's. The readout is then that candidate (`self.rolling`)."""
         start = {m: (self.poses[m], self.disps[m]) for m in members}
         n_log = len(self.log)
         costs = self.rolling.setdefault("costs", {float(c): 0.0 for c in self.cfg.rs_candidates})
@@ -602,6 +603,8 @@ class Tracker:
             states[c] = ({m: (self.poses[m], self.disps[m]) for m in members}, self.log[n_log:])
             del self.log[n_log:]
         best = min(costs, key=lambda c: (costs[c], c))
+        if 0.0 in costs and costs[best] > (1.0 - self.cfg.rs_min_gain) * costs[0.0]:
+            best = 0.0   # a gain this small is noise: kitti_seq2 (global shutter) "found" 0.25 for 0.16 % of cost
         for m, (T, d) in states[best][0].items():
             self.poses[m], self.disps[m] = T, d
         self.log.extend(states[best][1])
