@@ -64,6 +64,13 @@ class PosedParams:
     # as the rigid cue's (moving pixels only; graph.GraphSegmenter.segment)
     assoc_long_side: int = 160   # working size of the association's flow and overlaps (keyframes lie further apart
     # than frames: a larger size finds their flow better)
+    contact: bool = False        # a second cue, where the first one's moving regions take the depth of the surface
+    # under them (`contact_depth`): the BA fits a mover's depth to its own flow, mostly behind the wall beside it
+    contact_share: float = 0.3   # ... regions of the first segmentation with more moving pixels than this share
+    contact_behind: float = np.inf  # ... and regions whose median depth is over this x their ring's (a visible
+    # surface behind everything around it: a mover the BA explained by a depth behind the wall; inf: off)
+    contact_gap: int = 2         # px at the working size under a part's lowest pixels where its contact is read
+    contact_max_share: float = 0.25  # parts larger than this share of the image keep their depth (walls, floors)
 
 
 def _clean_depth(depth: np.ndarray, quantile: float, factor: float) -> Optional[np.ndarray]:
@@ -88,6 +95,58 @@ def upsample_depth(depth: np.ndarray, gray: np.ndarray, p: PosedParams) -> tuple
     lo = cv2.resize(cv2.erode(logd, kernel), (w, h), interpolation=cv2.INTER_NEAREST)
     hi = cv2.resize(cv2.dilate(logd, kernel), (w, h), interpolation=cv2.INTER_NEAREST)
     return np.exp(guided), np.exp(lo), np.exp(hi)
+
+
+def contact_depth(mask: np.ndarray, depth: np.ndarray, gap: int = 2, max_share: float = 0.25) -> np.ndarray:
+    """float32 [h, w]: `depth` [h, w] with each connected part of `mask` (bool [h, w]: pixels the first cue calls
+    moving, `PosedParams.contact`) clamped from behind to its contact depth: the median depth `gap` px under
+    the part's lowest pixel in each of its columns, where that pixel lies outside the mask (the surface it stands on).
+
+    The BA fits a mover's depth to its own flow: on walk s2 it puts the walker at 2-4.6x his true depth, 1.0-1.7x
+    behind the wall beside him, while its depth of the floor under his feet is 1.1-1.6x his true depth. A
+    part larger than `max_share` of the image, or with nothing under it, keeps its depth."""
+    h, w = mask.shape
+    out = depth.astype(np.float32).copy()
+    n, comp = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    g = max(1, int(gap))
+    for k in range(1, n):
+        m = comp == k
+        if m.sum() > max_share * h * w:
+            continue
+        cols = np.flatnonzero(m.any(0))
+        low = (h - 1) - np.argmax(m[::-1, cols], axis=0)  # each column's lowest pixel of the part
+        y = low + g
+        keep = y < h
+        y, x = y[keep], cols[keep]
+        keep = ~mask[y, x]
+        if not keep.any():
+            continue
+        contact = float(np.median(depth[y[keep], x[keep]]))
+        out[m] = np.minimum(out[m], contact)
+    return out
+
+
+def behind_ring(labels: np.ndarray, depth: np.ndarray, factor: float, max_share: float = 0.25,
+                ring_px: int = 3) -> np.ndarray:
+    """bool [n]: which regions 0..n-1 of `labels` (int [h, w], -1 none) have a median `depth` over `factor` x the
+    median depth of the pixels within `ring_px` outside them (regions over `max_share` of the image: never)."""
+    n = int(labels.max()) + 1
+    out = np.zeros(max(n, 0), bool)
+    if not np.isfinite(factor) or n <= 0:
+        return out
+    h, w = labels.shape
+    kernel = np.ones((2 * ring_px + 1, 2 * ring_px + 1), np.uint8)
+    area = np.bincount(labels.ravel() + 1, minlength=n + 1)[1:]
+    for k in np.flatnonzero((area > 0) & (area <= max_share * h * w)):
+        ys, xs = np.nonzero(labels == k)
+        y0, y1 = max(ys.min() - ring_px, 0), min(ys.max() + ring_px + 1, h)
+        x0, x1 = max(xs.min() - ring_px, 0), min(xs.max() + ring_px + 1, w)
+        m = labels[y0:y1, x0:x1] == k
+        ring = cv2.dilate(m.astype(np.uint8), kernel).astype(bool) & ~m
+        if ring.any():
+            d = depth[y0:y1, x0:x1]
+            out[k] = float(np.median(d[m])) > factor * float(np.median(d[ring]))
+    return out
 
 
 def rigid_flow(depth: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -190,7 +249,27 @@ class PosedSegmenter:
             if 0 <= j < self.count and j != frame:
                 T = np.linalg.inv(self.poses[j]) @ world_from_k
                 neighbours.append((cv2.cvtColor(self._small(self.rgb(j)), cv2.COLOR_RGB2GRAY), T))
-        cue = rigid_cue(gray, neighbours, depths, Ks, self.p, self._flow)
+        flows: dict = {}
+
+        def flow(a, b):  # each pair's flow once, though the cue may be computed twice
+            key = (id(a), id(b))
+            if key not in flows:
+                flows[key] = self._flow(a, b)
+            return flows[key]
+
+        cue = rigid_cue(gray, neighbours, depths, Ks, self.p, flow)
+        if cue is not None and self.p.contact:
+            labels, share = self.graph.segment(self._small(rgb), depths[0], frame, (cue[0], cue[1] if self.p.cut else None))
+            if share is not None and len(share):
+                flagged = (share > self.p.contact_share) | behind_ring(labels, depths[0], self.p.contact_behind,
+                                                                       self.p.contact_max_share)
+                mover = np.concatenate([[False], flagged])[labels + 1]
+                near = contact_depth(mover, depths[0], self.p.contact_gap, self.p.contact_max_share)
+                moved = near < depths[0]  # there the BA's depth (and its grid's extremes) no longer explain the flow
+                if moved.any():
+                    depths = (near, np.where(moved, np.minimum(depths[1], near), depths[1]),
+                              np.where(moved, near, depths[2]))
+                    cue = rigid_cue(gray, neighbours, depths, Ks, self.p, flow)
         if cue is not None and self.p.carry > 0:
             if self._last is not None and self._last[0].shape == gray.shape:
                 back = warp(self._last[1][..., None], self._flow(gray, self._last[0]))[..., 0]
