@@ -180,6 +180,9 @@ class SegmentConfig:
     offsets: list[int] = param([-4, -2, 2, 4])    # neighbour frames of the motion cue, relative to the keyframe
     min_px: float = param(1.5, min=0.0)          # smallest residual threshold, px at 320 px
     relative: float = param(3.0, min=0.0)        # ... or this x the neighbour's median residual, when larger
+    tau_sim: float = param(0.5, min=0.0, max=1.0)  # the pass's association: fused score to inherit an id (keyframes lie further apart than precompute's frames)
+    contact: bool = True                         # moving regions of a first cue take the depth of the surface under them, then the cue again (posed.contact_depth)
+    contact_behind: float = param(float("inf"), min=1.0)  # ... and regions this many times behind their ring (inf: off)
 
 
 @dataclass

@@ -9,7 +9,7 @@ import logging
 from dlrecon.io.artifacts import IngestArtifact, PrecomputeArtifact, SegmentArtifact, TrackArtifact
 from dlrecon.io.frames import FrameSet
 from dlrecon.progress import progress
-from dlrecon.semantics.posed import PosedParams, segment_keyframes, track_intrinsics
+from dlrecon.semantics.posed import posed_params, segment_keyframes, track_intrinsics
 from dlrecon.semantics.preview import preview_strip
 from pipelines.runner import StageContext, declare
 
@@ -25,9 +25,8 @@ def run(ctx: StageContext) -> dict:
     frames = FrameSet(ctx.inputs["ingest"])
     track = ctx.read(TrackArtifact)
     traj = track.trajectory()
-    params = PosedParams(offsets=tuple(cfg.offsets), min_px=cfg.min_px, relative=cfg.relative)
     ids, objects, timing = segment_keyframes(frames, traj, track.depth, track_intrinsics(track, frames).K,
-                                             ctx.config.precompute, params, progress)
+                                             ctx.config.precompute, posed_params(cfg), progress)
     art.make_folders(depth=False)
     art.write_record(True, sorted(ids))
     for f, m in ids.items():

@@ -17,7 +17,14 @@ from dlrecon.io.frames import FrameSet
 from dlrecon.mapping.keyframes import load_inputs
 from dlrecon.scenes import write_scene
 from dlrecon.semantics.graph import GraphParams
-from dlrecon.semantics.posed import PosedParams, PosedSegmenter, rigid_flow, segment_keyframes
+from dlrecon.semantics.posed import (
+    PosedParams,
+    PosedSegmenter,
+    behind_ring,
+    contact_depth,
+    rigid_flow,
+    segment_keyframes,
+)
 from pipelines import ingest, segment
 from pipelines.runner import RunFolder, Stage
 
@@ -125,6 +132,61 @@ def test_keyframes_keep_one_id_for_the_walker():
         held.append(int(vals[counts.argmax()]))
     assert len(set(held)) == 1 and held[0] != 0, held
     assert objects[str(held[0])]["frames"] == len(keyframes)
+
+
+def test_contact_depth_takes_the_surface_under_a_part():
+    depth = np.full((40, 40), 4.0, np.float32)
+    depth[30:] = 3.0                       # a floor, nearer
+    part = np.zeros((40, 40), bool)
+    part[10:28, 15:25] = True
+    depth[part] = 8.0                      # the BA's depth of a mover: behind the wall
+    low = np.zeros((40, 40), bool)
+    low[34:, 2:8] = True                   # a part on the image's lower edge: nothing under it
+    depth[low] = 9.0
+    out = contact_depth(part | low, depth, gap=2)
+    np.testing.assert_allclose(out[part], 4.0)  # the wall's depth 2 px under its lowest row (row 29)
+    np.testing.assert_allclose(out[low], 9.0)
+    np.testing.assert_allclose(out[~(part | low)], depth[~(part | low)])
+    # clamped from behind only: a part nearer than its contact keeps its depth
+    depth[part] = 2.0
+    np.testing.assert_allclose(contact_depth(part, depth, gap=2)[part], 2.0)
+    # a part over max_share of the image (a wall) keeps its depth
+    depth[part] = 8.0
+    np.testing.assert_allclose(contact_depth(part, depth, gap=2, max_share=0.05)[part], 8.0)
+
+
+def test_behind_ring_finds_a_surface_behind_everything_around_it():
+    labels = np.zeros((40, 40), np.int32)
+    labels[10:20, 10:20] = 1
+    labels[25:35, 25:35] = 2
+    depth = np.full((40, 40), 4.0, np.float32)
+    depth[labels == 1] = 8.0               # behind its ring
+    depth[labels == 2] = 2.0               # in front of it
+    assert behind_ring(labels, depth, 1.4, max_share=0.5, gap=1, ring_px=2).tolist() == [False, True, False]
+    assert not behind_ring(labels, depth, np.inf).any()
+
+
+def test_a_walker_the_ba_explained_by_a_depth_behind_the_wall_is_found_by_its_contact():
+    """The walker walks with the camera, at half the wall's image speed: the BA's depth of twice the wall's explains
+    his flow exactly (motion along the epipolar lines). The plain cue misses him; the wall under his feet gives him
+    a depth at which he moves. (He wears other colours than the wall: the upsampled BA depth changes too smoothly
+    at his outline for its jump to cut him out.)"""
+    frames = [frame(t, speed=-1) for t in range(9)]
+    frames = [(np.where(m[..., None], 255 - img, img).astype(np.uint8), m) for img, m in frames]
+    walker = frames[4][1]
+    depth = np.full((H, W), Z, np.float32)
+    depth[walker] = 2 * Z
+    ba_depth = cv2.resize(depth, (W // 8, H // 8), interpolation=cv2.INTER_AREA)
+    core = cv2.erode(walker.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    far = ~cv2.dilate(walker.astype(np.uint8), np.ones((21, 21), np.uint8)).astype(bool)
+    plain = _segmenter(frames, PosedParams(contact=False)).motion(4, ba_depth)[0][0]
+    assert np.mean(plain[core] > 1.0) < 0.2
+    seg = _segmenter(frames, PosedParams(contact=True, contact_behind=1.4))
+    soft = seg.motion(4, ba_depth)[0][0]
+    assert np.mean(soft[core] > 1.0) > 0.8 and np.mean(soft[far] > 1.0) < 0.02
+    p = seg.packed(4, ba_depth)
+    k = np.bincount(p.labels[walker]).argmax()
+    assert k > 0 and iou(p.labels == k, walker) > 0.7 and p.moving[k - 1] > 0.5
 
 
 # ----- the stage between track and map

@@ -181,9 +181,10 @@ def tracked_run(scene: Path, runs: Path, frames: int) -> Path:
 def after_track(root: Path, runs: Path, frames: list, movers: dict, world: str, K: np.ndarray, n: int,
                 gt_depth: bool) -> list[dict]:
     """The --after-track variants of one scene (module docstring): rows as main's."""
+    from dlrecon.config import SegmentConfig
     from dlrecon.io.artifacts import PrecomputeArtifact, TrackArtifact
     from dlrecon.io.frames import FrameSet
-    from dlrecon.semantics.posed import segment_keyframes, track_intrinsics
+    from dlrecon.semantics.posed import posed_params, segment_keyframes, track_intrinsics
 
     run = tracked_run(root, runs, n)
     fs, track, pre = FrameSet(run / "ingest"), TrackArtifact(run / "track"), PrecomputeArtifact(run / "precompute")
@@ -191,7 +192,8 @@ def after_track(root: Path, runs: Path, frames: list, movers: dict, world: str, 
     kfs = [int(f) for f in traj.keyframes]
     gts = [frames[f][2] for f in kfs]
     t = time.perf_counter()
-    ids, _, timing = segment_keyframes(fs, traj, track.depth, track_intrinsics(track, fs).K, PrecomputeConfig())
+    ids, _, timing = segment_keyframes(fs, traj, track.depth, track_intrinsics(track, fs).K, PrecomputeConfig(),
+                                       posed_params(SegmentConfig()))
     wall = time.perf_counter() - t
     variants = {"precompute (mono)": [pre.labels(f) for f in kfs], "segment (BA rigid cue)": [ids[f] for f in kfs]}
     if gt_depth:

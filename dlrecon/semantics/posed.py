@@ -64,13 +64,23 @@ class PosedParams:
     # as the rigid cue's (moving pixels only; graph.GraphSegmenter.segment)
     assoc_long_side: int = 160   # working size of the association's flow and overlaps (keyframes lie further apart
     # than frames: a larger size finds their flow better)
+    tau_sim: float = 0.5         # fused score to inherit an id in the pass's association (precompute's tau_sim is
+    # 0.7 for consecutive frames; keyframes lie 2-4 frames apart, their masks overlap less: on the tuning seeds 0.5
+    # took persons' dominant id 0.37 -> 0.48 and switches 23 -> 11 per 100 keyframes, IoU 0.38 -> 0.36)
     contact: bool = False        # a second cue, where the first one's moving regions take the depth of the surface
     # under them (`contact_depth`): the BA fits a mover's depth to its own flow, mostly behind the wall beside it
     contact_share: float = 0.3   # ... regions of the first segmentation with more moving pixels than this share
     contact_behind: float = np.inf  # ... and regions whose median depth is over this x their ring's (a visible
     # surface behind everything around it: a mover the BA explained by a depth behind the wall; inf: off)
-    contact_gap: int = 2         # px at the working size under a part's lowest pixels where its contact is read
+    contact_gap: int = 6         # px at the working size under a part's lowest pixels where its contact is read, and
+    # where its ring starts (past the smoothing of the BA's 8 px grid at the outline)
     contact_max_share: float = 0.25  # parts larger than this share of the image keep their depth (walls, floors)
+
+
+def posed_params(cfg) -> PosedParams:
+    """The pass's parameters from the config's `segment` section (dlrecon.config.SegmentConfig)."""
+    return PosedParams(offsets=tuple(cfg.offsets), min_px=cfg.min_px, relative=cfg.relative, tau_sim=cfg.tau_sim,
+                       contact=cfg.contact, contact_behind=cfg.contact_behind)
 
 
 def _clean_depth(depth: np.ndarray, quantile: float, factor: float) -> Optional[np.ndarray]:
@@ -126,23 +136,27 @@ def contact_depth(mask: np.ndarray, depth: np.ndarray, gap: int = 2, max_share: 
     return out
 
 
-def behind_ring(labels: np.ndarray, depth: np.ndarray, factor: float, max_share: float = 0.25,
-                ring_px: int = 3) -> np.ndarray:
+def behind_ring(labels: np.ndarray, depth: np.ndarray, factor: float, max_share: float = 0.25, gap: int = 6,
+                ring_px: int = 6) -> np.ndarray:
     """bool [n]: which regions 0..n-1 of `labels` (int [h, w], -1 none) have a median `depth` over `factor` x the
-    median depth of the pixels within `ring_px` outside them (regions over `max_share` of the image: never)."""
+    median depth of their ring, the pixels `gap` to `gap + ring_px` px outside them (regions over `max_share` of
+    the image: never)."""
     n = int(labels.max()) + 1
     out = np.zeros(max(n, 0), bool)
     if not np.isfinite(factor) or n <= 0:
         return out
     h, w = labels.shape
-    kernel = np.ones((2 * ring_px + 1, 2 * ring_px + 1), np.uint8)
+    inner = np.ones((2 * gap + 1, 2 * gap + 1), np.uint8)
+    outer = np.ones((2 * (gap + ring_px) + 1,) * 2, np.uint8)
+    reach = gap + ring_px
     area = np.bincount(labels.ravel() + 1, minlength=n + 1)[1:]
     for k in np.flatnonzero((area > 0) & (area <= max_share * h * w)):
         ys, xs = np.nonzero(labels == k)
-        y0, y1 = max(ys.min() - ring_px, 0), min(ys.max() + ring_px + 1, h)
-        x0, x1 = max(xs.min() - ring_px, 0), min(xs.max() + ring_px + 1, w)
+        y0, y1 = max(ys.min() - reach, 0), min(ys.max() + reach + 1, h)
+        x0, x1 = max(xs.min() - reach, 0), min(xs.max() + reach + 1, w)
         m = labels[y0:y1, x0:x1] == k
-        ring = cv2.dilate(m.astype(np.uint8), kernel).astype(bool) & ~m
+        m8 = m.astype(np.uint8)
+        ring = cv2.dilate(m8, outer).astype(bool) & ~cv2.dilate(m8, inner).astype(bool)
         if ring.any():
             d = depth[y0:y1, x0:x1]
             out[k] = float(np.median(d[m])) > factor * float(np.median(d[ring]))
@@ -262,7 +276,7 @@ class PosedSegmenter:
             labels, share = self.graph.segment(self._small(rgb), depths[0], frame, (cue[0], cue[1] if self.p.cut else None))
             if share is not None and len(share):
                 flagged = (share > self.p.contact_share) | behind_ring(labels, depths[0], self.p.contact_behind,
-                                                                       self.p.contact_max_share)
+                                                                       self.p.contact_max_share, self.p.contact_gap)
                 mover = np.concatenate([[False], flagged])[labels + 1]
                 near = contact_depth(mover, depths[0], self.p.contact_gap, self.p.contact_max_share)
                 moved = near < depths[0]  # there the BA's depth (and its grid's extremes) no longer explain the flow
@@ -303,7 +317,7 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
                         max_share=pre.max_share, motion_depth_jump=params.moving_depth_jump)
     seg = PosedSegmenter(frames.rgb, trajectory.poses, K, frames.count, params, graph)
     emb = make_embedder(pre)
-    assoc = Associator(AssociationParams(tau_sim=pre.tau_sim, iou_weight=pre.iou_weight, tau_reid=pre.tau_reid,
+    assoc = Associator(AssociationParams(tau_sim=params.tau_sim, iou_weight=pre.iou_weight, tau_reid=pre.tau_reid,
                                          group_after=pre.group_after, motion_group_after=pre.motion_group_after,
                                          long_side=params.assoc_long_side))
     ids: dict[int, np.ndarray] = {}
