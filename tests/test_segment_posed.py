@@ -181,7 +181,7 @@ def test_a_walker_the_ba_explained_by_a_depth_behind_the_wall_is_found_by_its_co
     far = ~cv2.dilate(walker.astype(np.uint8), np.ones((21, 21), np.uint8)).astype(bool)
     plain = _segmenter(frames, PosedParams(contact=False)).motion(4, ba_depth)[0][0]
     assert np.mean(plain[core] > 1.0) < 0.2
-    seg = _segmenter(frames, PosedParams(contact=True, contact_behind=1.4))
+    seg = _segmenter(frames, PosedParams(contact=True, contact_behind=1.4, contact_gap=6))  # past the smooth step
     soft = seg.motion(4, ba_depth)[0][0]
     assert np.mean(soft[core] > 1.0) > 0.8 and np.mean(soft[far] > 1.0) < 0.02
     p = seg.packed(4, ba_depth)

@@ -72,8 +72,9 @@ class PosedParams:
     contact_share: float = 0.3   # ... regions of the first segmentation with more moving pixels than this share
     contact_behind: float = np.inf  # ... and regions whose median depth is over this x their ring's (a visible
     # surface behind everything around it: a mover the BA explained by a depth behind the wall; inf: off)
-    contact_gap: int = 6         # px at the working size under a part's lowest pixels where its contact is read, and
-    # where its ring starts (past the smoothing of the BA's 8 px grid at the outline)
+    contact_gap: int = 2         # px at the working size under a part's lowest pixels where its contact is read, and
+    # where its ring starts (6 in tests/test_segment_posed.py, past a smooth depth step: on the tuning seeds 6 gave
+    # persons 0.37 / 0.52 / 15.5 switches / leak 0.095 against 2's 0.36 / 0.48 / 11.2 / 0.067)
     contact_max_share: float = 0.25  # parts larger than this share of the image keep their depth (walls, floors)
 
 
