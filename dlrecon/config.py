@@ -182,7 +182,7 @@ class SegmentConfig:
     relative: float = param(3.0, min=0.0)        # ... or this x the neighbour's median residual, when larger
     tau_sim: float = param(0.5, min=0.0, max=1.0)  # the pass's association: fused score to inherit an id (keyframes lie further apart than precompute's frames)
     contact: bool = True                         # moving regions of a first cue take the depth of the surface under them, then the cue again (posed.contact_depth)
-    contact_behind: float = param(float("inf"), min=1.0)  # ... and regions this many times behind their ring (inf: off)
+    contact_behind: float = param(0.0, min=0.0)  # ... and regions this many times behind their ring (0: off)
 
 
 @dataclass

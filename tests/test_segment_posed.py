@@ -163,7 +163,7 @@ def test_behind_ring_finds_a_surface_behind_everything_around_it():
     depth[labels == 1] = 8.0               # behind its ring
     depth[labels == 2] = 2.0               # in front of it
     assert behind_ring(labels, depth, 1.4, max_share=0.5, gap=1, ring_px=2).tolist() == [False, True, False]
-    assert not behind_ring(labels, depth, np.inf).any()
+    assert not behind_ring(labels, depth, 0.0).any()  # off
 
 
 def test_a_walker_the_ba_explained_by_a_depth_behind_the_wall_is_found_by_its_contact():

@@ -70,8 +70,8 @@ class PosedParams:
     contact: bool = False        # a second cue, where the first one's moving regions take the depth of the surface
     # under them (`contact_depth`): the BA fits a mover's depth to its own flow, mostly behind the wall beside it
     contact_share: float = 0.3   # ... regions of the first segmentation with more moving pixels than this share
-    contact_behind: float = np.inf  # ... and regions whose median depth is over this x their ring's (a visible
-    # surface behind everything around it: a mover the BA explained by a depth behind the wall; inf: off)
+    contact_behind: float = 0.0  # ... and regions whose median depth is over this x their ring's (a visible
+    # surface behind everything around it: a mover the BA explained by a depth behind the wall; 0: off)
     contact_gap: int = 2         # px at the working size under a part's lowest pixels where its contact is read, and
     # where its ring starts (6 in tests/test_segment_posed.py, past a smooth depth step: on the tuning seeds 6 gave
     # persons 0.37 / 0.52 / 15.5 switches / leak 0.095 against 2's 0.36 / 0.48 / 11.2 / 0.067)
@@ -141,10 +141,10 @@ def behind_ring(labels: np.ndarray, depth: np.ndarray, factor: float, max_share:
                 ring_px: int = 6) -> np.ndarray:
     """bool [n]: which regions 0..n-1 of `labels` (int [h, w], -1 none) have a median `depth` over `factor` x the
     median depth of their ring, the pixels `gap` to `gap + ring_px` px outside them (regions over `max_share` of
-    the image: never)."""
+    the image: never; `factor` 0: none)."""
     n = int(labels.max()) + 1
     out = np.zeros(max(n, 0), bool)
-    if not np.isfinite(factor) or n <= 0:
+    if factor <= 0 or n <= 0:
         return out
     h, w = labels.shape
     inner = np.ones((2 * gap + 1, 2 * gap + 1), np.uint8)
