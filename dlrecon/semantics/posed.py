@@ -16,11 +16,16 @@ poses for every frame and a dense BA depth per keyframe; this pass segments each
    depth leaves unexplained); the cue is the mean over the neighbours that saw the pixel. The BA fitted each
    mover's depth to its flow along the epipolar lines of the BA's own edges, so one neighbour could explain a
    mover by a wrong depth; several neighbours at different gaps, before and after, cannot all be.
+   With `contact` (the segment stage's default), that is a first cue: the keyframe is segmented with it, the
+   regions it calls moving take the depth of the surface under them (`contact_depth`: the BA's depth of the floor
+   under a walker's feet is 1.1-1.6x his true depth, his own fitted depth 2-4.6x it, walk s2), and the cue is computed again
+   on that depth (the same flows); the segmentation below then also gets that depth.
 3. Segmentation: the graph segmenter (dlrecon/semantics/graph.py) on colour + that depth, with the cue as its
    motion (a feature, a cut along the moving pixels, moving regions kept from still ones, co-moving neighbours
    merged); depth edges forbid merges there.
 4. Ids: the keyframes in order through the same temporal association as precompute (flow-warped overlap and
-   appearance), so ids are stable over the keyframes; they are this pass's own, not precompute's.
+   appearance; its own id bar `tau_sim`, keyframes lying further apart than frames), so ids are stable over the
+   keyframes; they are this pass's own, not precompute's.
 """
 
 from __future__ import annotations
