@@ -258,3 +258,13 @@ def test_the_segment_stage_gives_the_map_its_labels_when_enabled(tmp_path, track
     assert set(inputs.classes) == {int(o) for o in objects}
     # a change to the segment section makes the stage stale (and with it the map, which reads it)
     assert folder.state("segment", apply_overrides(Config(), ["segment.enabled=true", "segment.min_px=2"])).state == "stale"
+
+
+def test_the_segment_section_sets_the_pass():
+    from dlrecon.config import SegmentConfig
+    from dlrecon.semantics.posed import posed_params
+
+    p = posed_params(SegmentConfig())
+    assert p.contact and p.tau_sim == 0.5 and p.contact_behind == 0.0  # the stage's defaults (docs/BENCH_PRECOMPUTE.md)
+    p = posed_params(SegmentConfig(contact=False, tau_sim=0.7, contact_behind=1.4, offsets=[-2, 2]))
+    assert (p.contact, p.tau_sim, p.contact_behind, p.offsets) == (False, 0.7, 1.4, (-2, 2))
