@@ -229,6 +229,11 @@ class MapConfig:
     free_space_margin: float = param(0.2, min=0.0)     # (paper: 0) Gaussians that static keyframes see through (their depth > (1 + this) x the centre's) in >= 2 views and in more than agree go (0: keep; dlrecon/mapping/cleanup.py:free_space)
     see_through: float = param(0.3, min=0.0)           # (paper: 0) a view's pixels whose depth lies more than this fraction behind the map's opaque surface weigh 0 (0: off; dlrecon/mapping/transient.py)
     see_through_color: float = param(0.1, min=0.0, max=1.0)  # ours: and only where the colour differs by more than this (mean abs, 5x5 box; 0: depth alone)
+    # coarse to fine and exposure (issue 22, ours; docs/BENCH_MAP.md "Coarse to fine"): both off by default
+    fine_scale: float = param(0.0, min=0.0, max=1.0)   # ours: after the final pass, fine_iters more at this share of the working resolution, densifying (0 or <= resolution_scale: off); the refine stage then optimises at it too
+    fine_iters: int = param(30, min=0)                 # ours: iterations of that fine pass (window_size random keyframes each)
+    exposure: bool = False                             # ours: an affine colour per keyframe (gain and offset per channel, keyframe 0 fixed at identity) is optimised with the map; the map's colours are keyframe 0's exposure
+    lr_exposure: float = param(0.005, min=0.0)         # ours: Adam step of those gains and offsets
     threads: int = param(0, min=0)                     # torch + OpenMP threads; 0 = all cores (OMP_WAIT_POLICY=PASSIVE, dlrecon/__init__.py, keeps idle threads from spinning)
     # the loop's order (issue 23; docs/BENCH_ABLATION.md "The loop's order")
     feedback_after_pruning: bool = False               # (paper: true) P^_k is rendered after keyframe k's pruning, from the purified map; false: before it

@@ -33,10 +33,19 @@ def run(ctx: StageContext) -> dict:
     cpp_available()  # build the C++ rasterizer (once, with its own message) before the progress bar starts
     rcfg = ctx.config.refine
     refiner = LoopRefiner(rcfg.tau_match, rcfg.merge_keyframes, rcfg.tau_grad) if rcfg.enabled and cfg.refine_in_loop else None
-    result = Mapper(inputs, cfg, refiner=refiner).run(progress)
+    fine = None
+    if cfg.fine_scale > cfg.resolution_scale:  # coarse to fine: the fine pass's keyframes (Mapper.fine_pass)
+        fine = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], cfg.fine_scale,
+                           cfg.depth_source, cfg.far_quantile, cfg.far_factor, seg if seg.has_labels else None)
+    mapper = Mapper(inputs, cfg, refiner=refiner, fine=fine)
+    result = mapper.run(progress)
     frames = FrameSet(ctx.inputs["ingest"])
-    summary = write_map_artifacts(ctx.out, result, inputs, frames)
+    summary = write_map_artifacts(ctx.out, result, mapper.inputs, frames)
     summary["depth_source"] = inputs.depth_source
+    if fine is not None:
+        summary["fine_pass_s"] = round(result.stats.get("fine_seconds", 0.0), 2)
+    if cfg.exposure:  # the refine stage continues with them
+        summary["exposure"] = mapper.exposure_table()
     if refiner is not None:
         summary.update(refine_merges=refiner.merges, refine_densified=refiner.densified)
     log.info("map: %d Gaussians, %d dynamic objects removed, %.2f s per keyframe", summary["gaussians"],

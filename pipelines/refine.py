@@ -45,13 +45,16 @@ def run(ctx: StageContext) -> dict:
                 "densified": int(summary.get("refine_densified", 0))}
     torch.set_num_threads(mcfg.threads or os.cpu_count() or 1)
     seg = ctx.read(SegmentArtifact)  # the labels the map was made with
-    inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], mcfg.resolution_scale,
+    scale = mcfg.fine_scale if mcfg.fine_scale > mcfg.resolution_scale else mcfg.resolution_scale  # the map's last
+    inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], scale,
                          mcfg.depth_source, mcfg.far_quantile, mcfg.far_factor, seg if seg.has_labels else None)
     removed = source.dynamic_objects()
     dynamic = {int(r["id"]) for r in removed}
     # the removed objects keep their loss mask, as in the map stage: refine must not repaint where they stood
     mapper = Mapper.from_map(inputs, mcfg, np.load(source.gaussians_file),
                              {int(r["id"]): int(r["confirmed_keyframe"]) for r in removed})
+    if mcfg.exposure:  # the map's per-keyframe affines, so refine's steps do not bake exposure into the colours
+        mapper.set_exposure((source.manifest() or {}).get("summary", {}).get("exposure", {}))
     result = refine_map(mapper, dynamic, cfg.tau_match, cfg.merge_keyframes, cfg.tau_grad, cfg.iterations)
     cleaned = mapper.clean()  # refine's steps move centres: the static export's bounds still hold
     mapper.gmap.save(out.gaussians_file)

@@ -21,8 +21,11 @@ relabel the Gaussians and keyframes before k's object probabilities.
 
 Then the static map is cleaned (`cleanup`): Gaussians whose p_i stays above static_max_prob, those
 fewer than min_views keyframes see, and those static views see through (free space) leave it; the keyframes seed again where that left the map empty
-(pixels with P_k above static_max_prob excepted); a final pass over all keyframes; the clean-up again,
-and the Gaussians fainter than static_min_opacity go.
+(pixels with P_k above static_max_prob excepted); a final pass over all keyframes; with `map.fine_scale`, a fine
+pass at that resolution (coarse to fine: the windows and the final pass at resolution_scale, then fine_iters at the
+finer keyframes, densifying); the clean-up again, and the Gaussians fainter than static_min_opacity go.
+`map.exposure`: every rendered colour is mapped by its keyframe's affine (gain and offset per channel, optimised
+with the map, keyframe 0 fixed), so the map's colours are keyframe 0's exposure.
 What leaves the static map as dynamic (confirmed objects and high-p_i Gaussians) is kept in
 `MapResult.dynamic` (map/gaussians_dynamic.npz). Colours are projected onto [0, 1] after every step.
 """
@@ -82,8 +85,9 @@ class MapResult:
 
 
 class Mapper:
-    def __init__(self, inputs: MapInputs, cfg: MapConfig, seed: int = 0, refiner=None):
+    def __init__(self, inputs: MapInputs, cfg: MapConfig, seed: int = 0, refiner=None, fine: MapInputs | None = None):
         self.inputs = inputs
+        self.fine = fine  # the same keyframes at map.fine_scale, for the fine pass (None: no fine pass)
         self.cfg = cfg
         self.intr = inputs.map_intrinsics
         depths = torch.cat([kf.depth[kf.depth > 0] for kf in inputs.keyframes[:1]])
@@ -102,6 +106,8 @@ class Mapper:
         self.post: dict[int, Tensor] = {}  # keyframe ordinal -> [h, w] P_post at the mapping resolution (feedback)
         self.result = MapResult(self.gmap, {}, [], [], [], [], 0.0, mapper=self)
         self.refiner = refiner  # semantics.refine.LoopRefiner: the label refinement inside the loop, or None
+        self.exposure: dict[int, Tensor] = {}  # keyframe ordinal -> [2, 3] gain and offset per channel (map.exposure)
+        self._exposure_opt: torch.optim.Adam | None = None
 
     @classmethod
     def from_map(cls, inputs: MapInputs, cfg: MapConfig, arrays: dict[str, np.ndarray],
@@ -112,6 +118,36 @@ class Mapper:
         m.gmap.add(**{k: torch.from_numpy(np.asarray(arrays[k])) for k in list(PARAMS) + list(ATTRS)})
         m.dynamic.confirmed = dict(confirmed or {})
         return m
+
+    # ----- exposure (map.exposure): an affine colour per keyframe
+    def exposed(self, kf: Keyframe, color: Tensor) -> Tensor:
+        """The rendered colour as keyframe kf's camera saw it: gain * colour + offset per channel (identity
+        without map.exposure and for keyframe 0, the map's reference exposure)."""
+        if not self.cfg.exposure or kf.ordinal == 0:
+            return color
+        if kf.ordinal not in self.exposure:
+            ab = torch.tensor([[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]], requires_grad=True)
+            self.exposure[kf.ordinal] = ab
+            if self._exposure_opt is None:
+                self._exposure_opt = torch.optim.Adam([ab], lr=self.cfg.lr_exposure)
+            else:
+                self._exposure_opt.add_param_group({"params": [ab]})
+        ab = self.exposure[kf.ordinal]
+        return color * ab[0] + ab[1]
+
+    def exposure_table(self) -> dict[str, list[list[float]]]:
+        """{keyframe ordinal: [[gain r, g, b], [offset r, g, b]]} of the keyframes with an affine."""
+        return {str(k): ab.detach().numpy().round(5).tolist() for k, ab in sorted(self.exposure.items())}
+
+    def set_exposure(self, table: dict) -> None:
+        """Continue with saved affines (`exposure_table`), e.g. in the refine stage."""
+        for k, ab in (table or {}).items():
+            t = torch.tensor(ab, dtype=torch.float32).reshape(2, 3).requires_grad_(True)
+            self.exposure[int(k)] = t
+            if self._exposure_opt is None:
+                self._exposure_opt = torch.optim.Adam([t], lr=self.cfg.lr_exposure)
+            else:
+                self._exposure_opt.add_param_group({"params": [t]})
 
     # ----- rendering
     def render(self, kf: Keyframe, intr=None, extras: bool = False, labels: bool = False, grad: bool = False):
@@ -163,13 +199,13 @@ class Mapper:
         """[h, w] bool: pixels of kf whose depth lies behind the map's opaque surface and whose colour disagrees
         with it (`transient.see_through`, map.see_through / map.see_through_color)."""
         out = self.render(kf)
-        return see_through(out.color, out.depth, out.alpha, kf.rgb, kf.depth, self.cfg.see_through,
+        return see_through(self.exposed(kf, out.color).detach(), out.depth, out.alpha, kf.rgb, kf.depth, self.cfg.see_through,
                            self.cfg.see_through_color)
 
     def relabel(self, frm: int, to: int) -> None:
         """A label merge for good (refine in the loop): the keyframes' input labels follow the Gaussians'
         (later seeds, p_i updates and loss masks see one object), and frm's confirmation streak ends."""
-        for kf in self.inputs.keyframes:
+        for kf in self.inputs.keyframes + (self.fine.keyframes if self.fine is not None else []):
             kf.label.masked_fill_(kf.label == frm, to)
             kf.label_full[kf.label_full == frm] = to
         self.dynamic.streak.pop(frm, None)
@@ -195,11 +231,13 @@ class Mapper:
             if resample:  # final pass: a random batch of all keyframes
                 views = self.rng.choice(len(window), min(cfg.window_size, len(window)), replace=False)
             self.gmap.optimizer.zero_grad(set_to_none=True)
+            if self._exposure_opt is not None:
+                self._exposure_opt.zero_grad(set_to_none=True)
             total = 0.0
             for v in views:
                 kf = window[v]
                 out = self.render(kf, grad=True)
-                loss = mapping_loss(out.color, out.depth, kf.rgb, kf.depth, weights[v],
+                loss = mapping_loss(self.exposed(kf, out.color), out.depth, kf.rgb, kf.depth, weights[v],
                                     cfg.lambda_c, cfg.lambda_ssim) / len(views)
                 loss.backward()
                 stats.add(out.means2d.grad, out.visible, self.intr.width, self.intr.height)
@@ -208,6 +246,8 @@ class Mapper:
             reg.backward()
             total += float(reg.detach())
             self.gmap.optimizer.step()
+            if self._exposure_opt is not None:
+                self._exposure_opt.step()
             with torch.no_grad():  # a bounded colour space: stored colours stay valid for every export
                 self.gmap.params["colors"].clamp_(0.0, 1.0)
             self.result.losses.append({"keyframe": tag, "iter": it, "loss": total})
@@ -311,6 +351,22 @@ class Mapper:
             views.append((kf.c2w, r.depth, r.alpha, r.top_index))
         return hidden(self.gmap.params["means"], views, self.intr, margin)
 
+    def fine_pass(self) -> int:
+        """Coarse to fine: the mapper moves to the finer keyframes (`self.fine`, map.fine_scale) for good and runs
+        fine_iters iterations over all of them (window_size random keyframes each), densifying in the first two
+        thirds, then the opacity prune. What follows (the clean-up, renders, refine) works at that resolution."""
+        cfg = self.cfg
+        self.inputs, self.intr, self.fine = self.fine, self.fine.map_intrinsics, None
+        if self.post:  # the feedback maps at the new size (map.loss_uses_post reads them)
+            h, w = self.intr.height, self.intr.width
+            self.post = {k: torch.nn.functional.interpolate(p[None, None], size=(h, w), mode="bilinear",
+                                                            align_corners=False)[0, 0] for k, p in self.post.items()}
+        its = self.optimise(self.inputs.keyframes, cfg.fine_iters, cfg.fine_iters, "fine",
+                            densify_until=(2 * cfg.fine_iters) // 3, resample=True)
+        if len(self.gmap):
+            self.gmap.remove(self.gmap.opacities < cfg.min_opacity)
+        return its
+
     # ----- the whole run
     def run(self, progress: Callable[[Iterable, int, str], Iterable] = lambda it, total, desc: it) -> MapResult:
         cfg = self.cfg
@@ -338,11 +394,15 @@ class Mapper:
                           resample=True)
             if len(self.gmap):  # a last opacity prune; nothing is densified after it
                 self.gmap.remove(self.gmap.opacities < cfg.min_opacity)
+        if self.fine is not None and cfg.fine_iters and len(kfs):
+            t1 = time.perf_counter()
+            self.fine_pass()
+            self.result.stats["fine_seconds"] = time.perf_counter() - t1
         cleaned.append(self.clean())
         if len(self.gmap) and cfg.static_min_opacity > 0:  # nothing optimises after this: only the faint ones go
             cleaned[-1]["faint"] = self.gmap.remove(self.gmap.opacities < cfg.static_min_opacity)
         self.result.final_seconds = time.perf_counter() - t0
-        self.result.stats = {"gaussians": len(self.gmap), "scene_scale": self.scene_scale,
+        self.result.stats = {**self.result.stats, "gaussians": len(self.gmap), "scene_scale": self.scene_scale,
                              "dynamic_split": sum(c["dynamic"] for c in cleaned),
                              "floaters_removed": sum(c["floaters"] for c in cleaned),
                              "hidden_removed": sum(c.get("hidden", 0) for c in cleaned),
