@@ -4,6 +4,7 @@ import math
 
 import cv2
 import numpy as np
+import pytest
 import torch
 
 from dlrecon.config import Config, apply_overrides
@@ -84,6 +85,7 @@ def test_fine_pass_is_off_by_default():
     assert "fine" not in {x["keyframe"] for x in m.result.losses} and "fine_seconds" not in m.result.stats
 
 
+@pytest.mark.slow  # 300 steps on two views: about 30 s on a loaded 2-core machine
 def test_exposure_affine_recovers_a_known_gain_and_offset():
     """View 1 is view 0 with gain 0.7 and offset 0.1: its affine finds them and the map keeps view 0's colours;
     without map.exposure the map's colours average the two exposures."""
@@ -117,5 +119,4 @@ def test_saved_exposure_continues():
     kf = m.inputs.keyframes[1]
     out = m.exposed(kf, torch.ones(2, 2, 3))
     torch.testing.assert_close(out[0, 0], torch.tensor([0.6, 0.8, 1.0]))
-    assert m.exposed(m.inputs.keyframes[0], torch.ones(2, 2, 3)) is not None  # keyframe 0: identity
-    torch.testing.assert_close(m.exposed(m.inputs.keyframes[0], torch.ones(2, 2, 3)), torch.ones(2, 2, 3))
+    torch.testing.assert_close(m.exposed(m.inputs.keyframes[0], torch.ones(2, 2, 3)), torch.ones(2, 2, 3))  # reference
