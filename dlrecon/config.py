@@ -234,6 +234,8 @@ class MapConfig:
     feedback_after_pruning: bool = False               # (paper: true) P^_k is rendered after keyframe k's pruning, from the purified map; false: before it
     loss_uses_post: bool = False                       # (paper: true) a keyframe's loss weight in later windows is 1 - P_post (its feedback); false: 1 - P_k always
     refine_in_loop: bool = False                       # (paper: true) the label refinement (refine.tau_match, merge_keyframes, tau_grad) runs per keyframe inside this loop, before its pruning, and stage refine copies the map through; false: stage refine's offline pass. The map stage does not re-run when only those refine keys change
+    # ours (issue 23; docs/BENCH_ABLATION.md "2026-12-18"): which pixels a confirmed object still owns
+    confirmed_area_factor: float = param(4.0, min=0.0)  # (paper: 0) a confirmed id is masked from the loss and skipped by seeding only in views where its area is at most this x its largest area over its confirming streak; an id the segmenter hands to a larger region (the floor under a moved box) is a new object there (0: every view, as in the paper)
 
 
 @dataclass

@@ -51,7 +51,8 @@ def run(ctx: StageContext) -> dict:
     dynamic = {int(r["id"]) for r in removed}
     # the removed objects keep their loss mask, as in the map stage: refine must not repaint where they stood
     mapper = Mapper.from_map(inputs, mcfg, np.load(source.gaussians_file),
-                             {int(r["id"]): int(r["confirmed_keyframe"]) for r in removed})
+                             {int(r["id"]): int(r["confirmed_keyframe"]) for r in removed},
+                             areas={int(r["id"]): r.get("area_px") for r in removed})
     result = refine_map(mapper, dynamic, cfg.tau_match, cfg.merge_keyframes, cfg.tau_grad, cfg.iterations)
     cleaned = mapper.clean()  # refine's steps move centres: the static export's bounds still hold
     mapper.gmap.save(out.gaussians_file)

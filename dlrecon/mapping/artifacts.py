@@ -42,7 +42,7 @@ def write_map_artifacts(out: Path, result: MapResult, inputs: MapInputs, frames:
         art.write_gaussian_rows(art.DYNAMIC, result.dynamic)
     art.write_dynamic_objects([
         {"id": r.id, "class": r.cls, "confirmed_keyframe": r.confirmed_keyframe, "confirmed_frame": r.confirmed_frame,
-         "gaussians_removed": r.gaussians_removed} for r in result.removals])
+         "gaussians_removed": r.gaussians_removed, "area_px": r.area_px} for r in result.removals])
     (out / art.PROB_POST).mkdir()
     for f, post in result.prob_post.items():
         art.write_post(f, post)

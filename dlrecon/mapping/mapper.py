@@ -13,6 +13,9 @@ Per keyframe k (poses stay as tracked):
    written P_post, pixels of objects already in the global dynamic set are 1 (the map removed them
    as dynamic, so it renders nothing dynamic there);
 4. object level: p_o from recency weights; confirmed objects lose all their Gaussians and seed no more.
+   "Confirmed object" in a view means its id there covers at most map.confirmed_area_factor x its area over
+   the confirming streak (ours, issue 23): a segmenter that later gives the id to a larger region (the floor
+   a moved box stood on) names something new, which is weighted, seeded and fed back like any other pixel.
 The loop's order can be the paper's (issue 23; each off by default, measured in docs/BENCH_ABLATION.md):
 `map.feedback_after_pruning` runs 4 before 3, so P^_k comes from the map purified at k;
 `map.loss_uses_post` weighs a keyframe by 1 - P_post in the windows after its feedback (else 1 - P_k);
@@ -44,7 +47,14 @@ from dlrecon.gaussians import rasterize
 from dlrecon.gaussians.densify import DensifyRule, GradientStats, densify_and_prune
 from dlrecon.gaussians.losses import iso_loss, mapping_loss
 from dlrecon.gaussians.model import ATTRS, PARAMS, GaussianMap
-from dlrecon.probability.object_level import DynamicObjectSet, bayes_fuse, object_probabilities, power_scale
+from dlrecon.probability.object_level import (
+    DynamicObjectSet,
+    bayes_fuse,
+    consistent_ids,
+    label_areas,
+    object_probabilities,
+    power_scale,
+)
 
 from .cleanup import floaters, free_space, hidden
 from .keyframes import Keyframe, MapInputs, camera_for
@@ -65,6 +75,7 @@ class Removal:
     confirmed_keyframe: int  # keyframe ordinal
     confirmed_frame: int
     gaussians_removed: int
+    area_px: int | None = None  # largest pixel area (mapping resolution) over the confirming streak
 
 
 @dataclass
@@ -102,15 +113,19 @@ class Mapper:
         self.post: dict[int, Tensor] = {}  # keyframe ordinal -> [h, w] P_post at the mapping resolution (feedback)
         self.result = MapResult(self.gmap, {}, [], [], [], [], 0.0, mapper=self)
         self.refiner = refiner  # semantics.refine.LoopRefiner: the label refinement inside the loop, or None
+        self._areas: dict[int, dict[int, int]] = {}  # keyframe ordinal -> label id -> pixels (mapping resolution)
 
     @classmethod
     def from_map(cls, inputs: MapInputs, cfg: MapConfig, arrays: dict[str, np.ndarray],
-                 confirmed: dict[int, int] | None = None, seed: int = 0) -> "Mapper":
+                 confirmed: dict[int, int] | None = None, seed: int = 0,
+                 areas: dict[int, int] | None = None) -> "Mapper":
         """A mapper that continues a saved map (npz layout, `GaussianMap.arrays`) with its global dynamic set
-        ({object id: keyframe of confirmation}): the removed objects keep their zero loss weight."""
+        ({object id: keyframe of confirmation}; areas: {object id: area at confirmation}, see `owned_ids`):
+        the removed objects keep their zero loss weight."""
         m = cls(inputs, cfg, seed)
         m.gmap.add(**{k: torch.from_numpy(np.asarray(arrays[k])) for k in list(PARAMS) + list(ATTRS)})
         m.dynamic.confirmed = dict(confirmed or {})
+        m.dynamic.areas = {int(o): int(a) for o, a in (areas or {}).items() if a is not None}
         return m
 
     # ----- rendering
@@ -128,7 +143,7 @@ class Mapper:
         if len(self.gmap):
             out = self.render(kf)
             alpha, depth = out.alpha, out.depth
-        skip = set(self.dynamic.confirmed) if self.cfg.use_pruning else set()
+        skip = set(self.owned_ids(kf)) if self.cfg.use_pruning else set()
         mask = seed_mask(kf, alpha, depth, self.cfg.seed_stride, self.cfg.seed_alpha, self.cfg.seed_depth_ratio, skip,
                          max_prob)
         new = seed_gaussians(kf, self.intr, mask, self.cfg.seed_stride, self.cfg.init_opacity)
@@ -155,7 +170,7 @@ class Mapper:
     def removed_mask(self, kf: Keyframe) -> Tensor:
         """[h, w] bool: pixels of kf labelled with an object of the global dynamic set, grown by
         REMOVED_GROW_PX (the boundary pixels mix the object's colour in)."""
-        m = torch.isin(kf.label, self._confirmed_ids()).float()[None, None]
+        m = torch.isin(kf.label, torch.tensor(self.owned_ids(kf), dtype=torch.int64)).float()[None, None]
         k = 2 * REMOVED_GROW_PX + 1
         return torch.nn.functional.max_pool2d(m, k, 1, REMOVED_GROW_PX)[0, 0] > 0
 
@@ -173,9 +188,21 @@ class Mapper:
             kf.label.masked_fill_(kf.label == frm, to)
             kf.label_full[kf.label_full == frm] = to
         self.dynamic.streak.pop(frm, None)
+        self._areas.clear()
 
-    def _confirmed_ids(self) -> Tensor:
-        return torch.tensor(sorted(self.dynamic.confirmed), dtype=torch.int64)
+    def areas(self, kf: Keyframe) -> dict[int, int]:
+        """Pixel area of every label id in kf (mapping resolution), cached per keyframe."""
+        if kf.ordinal not in self._areas:
+            self._areas[kf.ordinal] = label_areas(kf.label)
+        return self._areas[kf.ordinal]
+
+    def owned_ids(self, kf: Keyframe) -> list[int]:
+        """The ids of the global dynamic set that name the removed object in kf: all of them, but for an id
+        whose area in kf exceeds map.confirmed_area_factor x its area when confirmed (a region the segmenter
+        gave that id later; `object_level.consistent_ids`)."""
+        if not self.dynamic.confirmed:
+            return []
+        return consistent_ids(self.dynamic.confirmed, self.dynamic.areas, self.areas(kf), self.cfg.confirmed_area_factor)
 
     def optimise(self, window: list[Keyframe], max_iters: int, min_iters: int, tag, densify_until: int | None = None,
                  resample: bool = False) -> int:
@@ -223,7 +250,7 @@ class Mapper:
     def feedback(self, kf: Keyframe) -> np.ndarray:
         """P_post at the working resolution ([H, W]); also updates p_i of the Gaussians seen at kf."""
         cfg = self.cfg
-        confirmed = sorted(self.dynamic.confirmed) if cfg.use_pruning else []
+        confirmed = self.owned_ids(kf) if cfg.use_pruning else []
         if len(self.gmap):
             out = self.render(kf, extras=True)
             p_map = power_scale(out.extras[..., 0], cfg.gamma)
@@ -268,12 +295,14 @@ class Mapper:
         if not self.cfg.use_pruning:
             return
         confirmed = self.dynamic.update(kf.ordinal, p_o)
+        streak = self.inputs.keyframes[max(0, kf.ordinal - self.cfg.confirm_keyframes + 1): kf.ordinal + 1]
         for o in confirmed:
+            self.dynamic.areas[o] = max(self.areas(s).get(o, 0) for s in streak)
             rows = self.gmap.extract(self.gmap.attrs["label"] == o)
             self.result.dynamic.append(rows)
             removed = len(rows["means"])
             cls = self.inputs.classes.get(o, "unknown")
-            self.result.removals.append(Removal(o, cls, kf.ordinal, kf.frame, removed))
+            self.result.removals.append(Removal(o, cls, kf.ordinal, kf.frame, removed, self.dynamic.areas[o]))
             log.info("map: object %d (%s) confirmed dynamic at keyframe %d (frame %d); %d Gaussians removed",
                      o, cls, kf.ordinal, kf.frame, removed)
         if confirmed and self.cfg.reseed_after_removal:

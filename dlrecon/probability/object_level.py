@@ -4,11 +4,15 @@
 - object probability  p_o = sum_i w_i p_i / sum_i w_i  over the Gaussians labelled o
 - confirmation: p_o > tau_prune for `confirm` consecutive keyframes puts o in the global dynamic set
 - feedback: P' = P^ ** gamma, P_post = P' P / (P' P + (1 - P')(1 - P))
+- ours (issue 23): a confirmed id stays "the removed object" in a view only while its area there is at most
+  `area_factor` x its area when it was confirmed; a segmenter that hands the id to a larger region later
+  (the floor the box stood on) names a new object, which the map masks and skips no more (`consistent_ids`)
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Iterable
 
 import numpy as np
 import torch
@@ -34,6 +38,25 @@ def object_probabilities(prob: Tensor, label: Tensor, created_kf: Tensor, k: int
     num = torch.zeros(len(ids), dtype=torch.float64).index_add_(0, inv, w[keep] * prob[keep].double())
     den = torch.zeros(len(ids), dtype=torch.float64).index_add_(0, inv, w[keep])
     return {int(i): float(n / d) for i, n, d in zip(ids, num, den) if d > 0}
+
+
+def label_areas(label: Tensor) -> dict[int, int]:
+    """Pixel count of every label id != 0 in a [h, w] integer label image."""
+    counts = torch.bincount(label.reshape(-1).long().clamp(min=0))
+    return {int(i): int(counts[i]) for i in torch.nonzero(counts).squeeze(1).tolist() if i != 0}
+
+
+def consistent_ids(confirmed: Iterable[int], ref_areas: dict[int, int], areas: dict[int, int],
+                   factor: float) -> list[int]:
+    """The confirmed ids that still name the removed object in a view whose label areas are `areas`: those
+    whose area there is at most `factor` x their area at confirmation (`ref_areas`). An id without a recorded
+    area, or factor 0, always does (the rule off)."""
+    out = []
+    for o in sorted(confirmed):
+        ref = ref_areas.get(o)
+        if factor <= 0 or ref is None or areas.get(o, 0) <= factor * ref:
+            out.append(o)
+    return out
 
 
 def power_scale(rendered: np.ndarray | Tensor, gamma: float):
@@ -63,6 +86,7 @@ class DynamicObjectSet:
     confirm: int
     streak: dict[int, int] = field(default_factory=dict)
     confirmed: dict[int, int] = field(default_factory=dict)  # id -> keyframe ordinal of confirmation
+    areas: dict[int, int] = field(default_factory=dict)  # ours: id -> its largest pixel area over the confirming streak
 
     def update(self, k: int, p_o: dict[int, float]) -> list[int]:
         new = []
