@@ -73,3 +73,30 @@ def test_confirmation_records_the_largest_area_over_its_streak():
         m.prune_objects(kf)
     assert m.result.removals[0].id == 7 and m.result.removals[0].confirmed_keyframe == 2
     assert m.dynamic.areas[7] == 100 == m.result.removals[0].area_px
+
+
+def test_no_streak_advances_in_an_untrusted_keyframe_nor_for_an_unseen_object():
+    from dlrecon.probability.object_level import DynamicObjectSet
+
+    s = DynamicObjectSet(tau_prune=0.8, confirm=2)
+    assert s.update(0, {7: 0.9, 9: 0.9}, counts=False) == [] and s.streak == {}  # nothing counted
+    assert s.update(1, {7: 0.9, 9: 0.9}, seen={7}) == [] and s.streak == {7: 1}  # 9: not in view, no evidence
+    assert s.update(2, {7: 0.9, 9: 0.9}, counts=False) == [] and s.streak == {7: 1}  # held, not reset
+    assert s.update(3, {7: 0.9, 9: 0.9}, seen={7, 9}) == [7] and s.streak[9] == 1
+    assert s.update(4, {7: 0.9, 9: 0.1}) == [] and s.streak[9] == 0  # the paper's rule otherwise: a low p_o resets
+
+
+def test_a_mostly_dynamic_keyframe_confirms_nothing():
+    """map.streak_max_dynamic: a keyframe whose P_k calls more than that share dynamic advances no streak."""
+    for limit, expect in ((1.0, [7]), (0.5, [])):
+        kfs = [_keyframe(i, slice(10, 20)) for i in range(3)]
+        for kf in kfs:
+            kf.prob[:20] = 0.9  # two thirds of the view "dynamic" (a flow failure on a static wall)
+        cfg = apply_overrides(Config(), ["map.seed_stride=1", "map.reseed_after_removal=false",
+                                         f"map.streak_max_dynamic={limit}"]).map
+        m = Mapper(MapInputs(kfs, INTR, INTR, "ingest", True), cfg)
+        for kf in kfs:
+            m.grow(kf)
+            m.gmap.attrs["prob"][:] = torch.where(m.gmap.attrs["label"] == 7, 0.99, 0.05)
+            m.prune_objects(kf)
+        assert [r.id for r in m.result.removals] == expect

@@ -294,7 +294,9 @@ class Mapper:
         self.result.object_probs.append({"keyframe": kf.ordinal, "frame": kf.frame, "p": {str(o): round(p, 4) for o, p in p_o.items()}})
         if not self.cfg.use_pruning:
             return
-        confirmed = self.dynamic.update(kf.ordinal, p_o)
+        cfg = self.cfg
+        counts = cfg.streak_max_dynamic >= 1.0 or float((kf.prob > 0.5).float().mean()) <= cfg.streak_max_dynamic
+        confirmed = self.dynamic.update(kf.ordinal, p_o, counts, set(self.areas(kf)) if cfg.streak_needs_view else None)
         streak = self.inputs.keyframes[max(0, kf.ordinal - self.cfg.confirm_keyframes + 1): kf.ordinal + 1]
         for o in confirmed:
             self.dynamic.areas[o] = max(self.areas(s).get(o, 0) for s in streak)

@@ -88,13 +88,17 @@ class DynamicObjectSet:
     confirmed: dict[int, int] = field(default_factory=dict)  # id -> keyframe ordinal of confirmation
     areas: dict[int, int] = field(default_factory=dict)  # ours: id -> its largest pixel area over the confirming streak
 
-    def update(self, k: int, p_o: dict[int, float]) -> list[int]:
+    def update(self, k: int, p_o: dict[int, float], counts: bool = True, seen: set[int] | None = None) -> list[int]:
+        """counts=False (ours): this keyframe's evidence is not trusted, every streak stays as it was;
+        seen (ours): the ids this keyframe sees; the others' streaks stay as they were (no fresh evidence)."""
         new = []
         for o in list(self.streak):
             if o not in p_o:
                 self.streak.pop(o)
+        if not counts:
+            return new
         for o, p in p_o.items():
-            if o in self.confirmed:
+            if o in self.confirmed or (seen is not None and o not in seen):
                 continue
             self.streak[o] = self.streak.get(o, 0) + 1 if p > self.tau_prune else 0
             if self.streak[o] >= self.confirm:
