@@ -40,6 +40,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -147,6 +148,38 @@ def class_psnrs(run: Path, scene: Path, cache: Path) -> dict[str, float]:
     return out
 
 
+def removed_static(run: Path, scene: Path) -> int | float:
+    """How many of the objects the map removed (map/dynamic_objects.json) are static in the scene's ground truth:
+    most of the pixels their id covers, over every frame the map's labels give, lie on no moving or moved object.
+    A diagnostic that reads ground truth after the run; NaN without labels."""
+    from dlrecon.io.artifacts import PrecomputeArtifact, SegmentArtifact
+
+    removed = json.loads((run / "map" / "dynamic_objects.json").read_text()) if (run / "map" / "dynamic_objects.json").is_file() else []
+    table = json.loads((scene / "objects.json").read_text()) if (scene / "objects.json").is_file() else {}
+    if not removed or not (scene / "labels").is_dir():
+        return 0 if not removed else math.nan
+    seg = SegmentArtifact(run / "segment")
+    ours = seg if seg.has_labels else PrecomputeArtifact(run / "precompute")
+    moving = np.array(sorted(int(k) for k, v in table.items() if v.get("motion", "static") != "static"), np.int64)
+    stems = [line.split()[1].rsplit("/", 1)[-1].rsplit(".", 1)[0] for line in (scene / "rgb.txt").read_text().splitlines()
+             if line.strip() and not line.startswith("#")]
+    ids = np.array([int(r["id"]) for r in removed], np.int64)
+    on_mover, total = np.zeros(len(ids)), np.zeros(len(ids))
+    for i, stem in enumerate(stems):
+        lab = ours.labels(i)
+        if lab is None:
+            continue
+        gt = cv2.imread(str(scene / "labels" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        if gt.shape != lab.shape:
+            gt = cv2.resize(gt, lab.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        dyn = np.isin(gt, moving)
+        for j, o in enumerate(ids):
+            m = lab == o
+            total[j] += m.sum()
+            on_mover[j] += (m & dyn).sum()
+    return int(((total > 0) & (on_mover <= 0.5 * total)).sum())
+
+
 UPSTREAM = ("run.json", "config.yaml", "ingest", "precompute", "track")  # what a row may take from the full row
 SHARED_SECTIONS = ("map.", "refine.")  # rows that change only these take the full row's tracking
 
@@ -191,6 +224,7 @@ def run_row(name: str, source: Path, gt: Path, work: Path, synthetic: bool, over
     row["inside_pct"] = 100 * inside_share(run, gt, result.get("alignment", "sim3")) if synthetic else math.nan
     summary = json.loads((run / "map" / "manifest.json").read_text()).get("summary", {})
     row["removed"] = summary.get("dynamic_objects", "-")
+    row["removed_static"] = removed_static(run, gt) if synthetic else math.nan
     return row
 
 
@@ -198,18 +232,23 @@ def fmt(v, spec: str) -> str:
     return "-" if isinstance(v, float) and math.isnan(v) else format(v, spec)
 
 
+def removed_cell(r: dict) -> str:
+    n = len(r["removed"]) if isinstance(r.get("removed"), list) else r.get("removed", "-")
+    return f"{n} ({fmt(r.get('removed_static', math.nan), 'd') if isinstance(r.get('removed_static'), int) else '-'})"
+
+
 def table(scene: str, rows: list[dict]) -> str:
     head = ("| scene | row | ATE cm | ATE S.D. cm | PSNR dB | SSIM | clean PSNR dB | clean PSNR movers dB | "
-            "moving only dB | moved only dB | inside % | ms/frame |")
-    lines = [head, "|" + "---|" * 12]
+            "moving only dB | moved only dB | inside % | removed (static) | ms/frame |")
+    lines = [head, "|" + "---|" * 13]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {scene} | {r['row']} | error: {r['error']} ||||||||||")
+            lines.append(f"| {scene} | {r['row']} | error: {r['error']} |||||||||||")
             continue
         lines.append(f"| {scene} | {r['row']} | {fmt(r['ate_cm'], '.3f')} | {fmt(r['ate_sd_cm'], '.3f')} | "
                      f"{fmt(r['psnr_db'], '.2f')} | {fmt(r['ssim'], '.3f')} | {fmt(r['clean_psnr_db'], '.2f')} | "
                      f"{fmt(r['clean_psnr_moving_db'], '.2f')} | {fmt(r['clean_psnr_only_moving_db'], '.2f')} | "
-                     f"{fmt(r['clean_psnr_only_moved_db'], '.2f')} | {fmt(r['inside_pct'], '.2f')} | {r['ms_per_frame']:.0f}{'*' if r.get('shared_track') else ''} |")
+                     f"{fmt(r['clean_psnr_only_moved_db'], '.2f')} | {fmt(r['inside_pct'], '.2f')} | {removed_cell(r)} | {r['ms_per_frame']:.0f}{'*' if r.get('shared_track') else ''} |")
     return "\n".join(lines)
 
 
