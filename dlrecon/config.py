@@ -236,8 +236,8 @@ class MapConfig:
     refine_in_loop: bool = False                       # (paper: true) the label refinement (refine.tau_match, merge_keyframes, tau_grad) runs per keyframe inside this loop, before its pruning, and stage refine copies the map through; false: stage refine's offline pass. The map stage does not re-run when only those refine keys change
     # ours (issue 23; docs/BENCH_ABLATION.md "2026-12-18"): which pixels a confirmed object still owns
     confirmed_area_factor: float = param(4.0, min=0.0)  # (paper: 0) a confirmed id is masked from the loss and skipped by seeding only in views where its area is at most this x its largest area over its confirming streak; an id the segmenter hands to a larger region (the floor under a moved box) is a new object there (0: every view, as in the paper)
-    streak_max_dynamic: float = param(1.0, min=0.0, max=1.0)  # (paper: 1.0) a keyframe whose P_k calls more than this share of its pixels dynamic (P > 0.5) advances no confirmation streak: its P_k is not trusted (1.0: off)
-    streak_needs_view: bool = False                    # (paper: false) an object's confirmation streak advances only in keyframes whose labels show it (fresh evidence); the others hold it
+    streak_max_dynamic: float = param(1.0, min=0.0, max=1.0)  # ours, off: a keyframe whose P_k calls more than this share of its pixels dynamic (P > 0.5) advances no confirmation streak: its P_k is not trusted (1.0: off; measured, no gain: docs/BENCH_ABLATION.md)
+    streak_needs_view: bool = False                    # ours, off: an object's confirmation streak advances only in keyframes whose labels show it (fresh evidence); the others hold it
 
 
 @dataclass
@@ -488,6 +488,7 @@ PRESETS: dict[str, list[str]] = {
         "map.static_min_opacity=0", "map.far_quantile=1.0", "map.hidden_margin=0",
         "map.free_space_margin=0", "map.see_through=0",
         "map.feedback_after_pruning=true", "map.loss_uses_post=true", "map.refine_in_loop=true",
+        "map.confirmed_area_factor=0",
     ],
     "paper-full": [],
     "paper-no-pixel": ["track.use_probability=false", "map.use_pixel_probability=false"],
