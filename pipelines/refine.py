@@ -45,7 +45,7 @@ def run(ctx: StageContext) -> dict:
                 "densified": int(summary.get("refine_densified", 0))}
     torch.set_num_threads(mcfg.threads or os.cpu_count() or 1)
     seg = ctx.read(SegmentArtifact)  # the labels the map was made with
-    scale = mcfg.fine_scale if mcfg.fine_scale > mcfg.resolution_scale else mcfg.resolution_scale  # the map's last
+    scale = max(mcfg.fine_scale, mcfg.resolution_scale)  # the resolution the map ended at (the fine pass's when on)
     inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], scale,
                          mcfg.depth_source, mcfg.far_quantile, mcfg.far_factor, seg if seg.has_labels else None)
     removed = source.dynamic_objects()

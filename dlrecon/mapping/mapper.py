@@ -141,14 +141,18 @@ class Mapper:
         if not self.cfg.exposure or kf.ordinal == 0:
             return color
         if kf.ordinal not in self.exposure:
-            ab = torch.tensor([[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]], requires_grad=True)
-            self.exposure[kf.ordinal] = ab
-            if self._exposure_opt is None:
-                self._exposure_opt = torch.optim.Adam([ab], lr=self.cfg.lr_exposure)
-            else:
-                self._exposure_opt.add_param_group({"params": [ab]})
+            self._add_exposure(kf.ordinal, torch.tensor([[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]]))
         ab = self.exposure[kf.ordinal]
         return color * ab[0] + ab[1]
+
+    def _add_exposure(self, k: int, ab: Tensor) -> None:
+        """Keyframe k's affine [2, 3] (gain row, offset row), optimised from now on."""
+        ab = ab.float().reshape(2, 3).requires_grad_(True)
+        self.exposure[k] = ab
+        if self._exposure_opt is None:
+            self._exposure_opt = torch.optim.Adam([ab], lr=self.cfg.lr_exposure)
+        else:
+            self._exposure_opt.add_param_group({"params": [ab]})
 
     def exposure_table(self) -> dict[str, list[list[float]]]:
         """{keyframe ordinal: [[gain r, g, b], [offset r, g, b]]} of the keyframes with an affine."""
@@ -157,12 +161,7 @@ class Mapper:
     def set_exposure(self, table: dict) -> None:
         """Continue with saved affines (`exposure_table`), e.g. in the refine stage."""
         for k, ab in (table or {}).items():
-            t = torch.tensor(ab, dtype=torch.float32).reshape(2, 3).requires_grad_(True)
-            self.exposure[int(k)] = t
-            if self._exposure_opt is None:
-                self._exposure_opt = torch.optim.Adam([t], lr=self.cfg.lr_exposure)
-            else:
-                self._exposure_opt.add_param_group({"params": [t]})
+            self._add_exposure(int(k), torch.tensor(ab, dtype=torch.float32))
 
     # ----- rendering
     def render(self, kf: Keyframe, intr=None, extras: bool = False, labels: bool = False, grad: bool = False):

@@ -166,10 +166,9 @@ def cauchy_cost(r: torch.Tensor, w: torch.Tensor, width: float) -> torch.Tensor:
 
 def robust_cost(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, cam: Camera, ii: torch.Tensor,
                 jj: torch.Tensor, targets: torch.Tensor, weights: torch.Tensor, width: float) -> float:
-    """The BA's data term at a state: sum w rho(|u~ - pi(p_ij)|) over the edges (float64, behind-camera pixels 0)."""
-    rep = reproject(poses, disps, rays, ii, jj, cam, jacobians=False)
-    r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
-    return float(cauchy_cost(r, weights * rep.valid, width))
+    """The BA's data term at a state: sum w rho(|u~ - pi(p_ij)|) over the edges (float64, behind-camera pixels 0):
+    `_total_cost` without prior or gauge, by the torch twin."""
+    return _total_cost(poses, disps, rays, ii, jj, cam, targets, weights, width, None, None)[0]
 
 
 def cauchy_weights(r: torch.Tensor, width: float) -> torch.Tensor:

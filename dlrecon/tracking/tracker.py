@@ -660,6 +660,7 @@ class Tracker:
     def _fill(self) -> tuple[np.ndarray, int]:
         stamps = torch.from_numpy(np.asarray(self.inputs.timestamps, np.float64))
         kf_poses = torch.stack(self.poses)
+        kf_twists = keyframe_twists(kf_poses, self.kf_frames) if self.readout > 0 else None
         kf_index = {f: k for k, f in enumerate(self.kf_frames)}
         weight_of = self._weight_of()
         out = np.zeros((self.inputs.count, 4, 4))
@@ -678,7 +679,8 @@ class Tracker:
                 src_disps = torch.stack([self.disps[a] for a in src])
                 rolling = self.readout > 0
                 for _ in range(self.cfg.rs_passes if rolling else 1):
-                    tg = targets - self._rs_fill_correction(t, src, src_disps, T, targets) if rolling else targets
+                    tg = targets - self._rs_fill_correction(t, src, src_disps, T, targets, kf_poses, kf_twists) \
+                        if rolling else targets
                     fit, rmse = motion_only(kf_poses[src], src_disps, self.rays, self.camera, tg, w, T, iters=8,
                                             width=self.cfg.cauchy_width)
                     # LM only accepts steps that lower the robust cost, so the fit is never worse than its
@@ -692,11 +694,10 @@ class Tracker:
         return out, fallbacks
 
     def _rs_fill_correction(self, t: int, src: list[int], src_disps: torch.Tensor, T: torch.Tensor,
-                            targets: torch.Tensor) -> torch.Tensor:
-        """pi_RS - pi_GS [M, P, 2] of non-keyframe t (pose T) seen from keyframes `src`: t's twist is the
-        motion between the keyframes around it (the last keyframe's own twist past the end)."""
-        poses = torch.stack(self.poses)
-        xi = keyframe_twists(poses, self.kf_frames)
+                            targets: torch.Tensor, poses: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
+        """pi_RS - pi_GS [M, P, 2] of non-keyframe t (pose T) seen from keyframes `src` (every keyframe's pose
+        `poses` and twist `xi`, `keyframe_twists`): t's twist is the motion between the keyframes around it (the
+        last keyframe's own twist past the end)."""
         before = max(k for k, f in enumerate(self.kf_frames) if f <= t)
         if before + 1 < len(self.kf_frames):
             gap = self.kf_frames[before + 1] - self.kf_frames[before]
