@@ -163,7 +163,7 @@ def phases() -> None:
     order = torch.argsort(pr.depths, stable=True)
     args = (pr.means2d, pr.conics, pr.opacities, feats, order)
     none = torch.empty(0, dtype=torch.int64)
-    out = ext.forward(*args, none, cam.width, cam.height, 1)
+    out = ext.forward(*args, none, cam.width, cam.height, True, 1)
     grad = torch.rand(cam.height, cam.width, feats.shape[1])
 
     def full(lab):
@@ -176,9 +176,11 @@ def phases() -> None:
         ("projection fwd", lambda: _project_cpp(*params[:4], cam)),
         ("projection fwd+bwd", proj_fb),
         ("depth argsort", lambda: torch.argsort(pr.depths, stable=True)),
-        ("raster fwd", lambda: ext.forward(*args, none, cam.width, cam.height, 1)),
-        ("raster fwd, labels", lambda: ext.forward(*args, labels, cam.width, cam.height, 1)),
-        ("raster bwd", lambda: ext.backward(*args[:4], *out[7:12], out[1], out[2], grad, cam.width, cam.height, 1)),
+        ("raster fwd", lambda: ext.forward(*args, none, cam.width, cam.height, True, 1)),
+        ("raster fwd, light", lambda: ext.forward(*args, none, cam.width, cam.height, False, 1)),
+        ("raster fwd, labels", lambda: ext.forward(*args, labels, cam.width, cam.height, True, 1)),
+        ("raster bwd", lambda: ext.backward(*args[:4], *out[7:12], out[1], out[2], out[12], grad, cam.width,
+                                            cam.height, 1)),
         ("rasterize fwd+bwd", lambda: full(None)),
         ("rasterize fwd+bwd, labels", lambda: full(labels)),
     ]

@@ -13,6 +13,9 @@ them front to back, with one of three backends chosen at call time:
 
 Depth, accumulated alpha and the extra channels are blended as extra feature
 channels (depth d_i, a constant 1, extras), so one kernel gives all of them.
+`light=True` renders colour and depth only (no alpha channel, top index or contributor
+count): what the optimiser reads, about a fifth less work in the kernels; colour, depth,
+their gradients and `visible` are the same bits as the full render's.
 """
 
 from __future__ import annotations
@@ -34,11 +37,11 @@ class RasterOutput:
 
     color: Tensor  # [H, W, 3] blended colour over the background
     depth: Tensor  # [H, W] sum_i d_i a_i T_i (camera z, not normalised by alpha)
-    alpha: Tensor  # [H, W] sum_i a_i T_i
+    alpha: Tensor | None  # [H, W] sum_i a_i T_i (None with light)
     extras: Tensor | None  # [H, W, C] blended extra channels (no background)
     label: Tensor | None  # [H, W] int64 label with the largest summed a_i T_i, 0 where none (labels given)
-    top_index: Tensor | None  # [H, W] int64 index of the most-contributing Gaussian, -1 where none
-    contributors: Tensor | None  # [H, W] int32 number of Gaussians blended at each pixel
+    top_index: Tensor | None  # [H, W] int64 index of the most-contributing Gaussian, -1 where none (None with light)
+    contributors: Tensor | None  # [H, W] int32 number of Gaussians blended at each pixel (None with light)
     means2d: Tensor  # [N, 2] screen-space means (pixels); .grad holds dL/dmeans2d after backward
     radii: Tensor  # [N] int64 3-sigma screen radius (pixels), 0 if behind the near plane
     visible: Tensor  # [N] bool, Gaussian contributed to at least one pixel
@@ -87,14 +90,15 @@ class _RasterizeCpp(torch.autograd.Function):
     """C++ forward and hand-written backward of the 2D blending."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, features, order, labels, width, height):
+    def forward(ctx, means2d, conics, opacities, features, order, labels, width, height, full):
         ext = _backend.load_extension()
         nt = torch.get_num_threads()
-        (feat, trans, last, ncon, top, label, visible, boxes, tile_start, tile_gauss, gauss_start, gauss_pair) = (
-            ext.forward(means2d, conics, opacities, features, order, labels, width, height, nt)
+        (feat, trans, last, ncon, top, label, visible, boxes, tile_start, tile_gauss, gauss_start, gauss_pair, hit) = (
+            ext.forward(means2d, conics, opacities, features, order, labels, width, height, full, nt)
         )
         ctx.save_for_backward(
-            means2d, conics, opacities, features, boxes, tile_start, tile_gauss, gauss_start, gauss_pair, trans, last
+            means2d, conics, opacities, features, boxes, tile_start, tile_gauss, gauss_start, gauss_pair, trans, last,
+            hit,
         )
         ctx.size = (width, height)
         ctx.mark_non_differentiable(trans, ncon, top, label, visible)
@@ -107,21 +111,23 @@ class _RasterizeCpp(torch.autograd.Function):
         g_means, g_conics, g_opac, g_feat = ext.backward(
             *ctx.saved_tensors, grad_feat.contiguous(), width, height, torch.get_num_threads()
         )
-        return g_means, g_conics, g_opac, g_feat, None, None, None, None
+        return g_means, g_conics, g_opac, g_feat, None, None, None, None, None
 
 
-def _blend_2d(means2d, conics, opacities, features, depths, width, height, labels, backend):
-    """Dispatch the 2D blending to the C++ kernel or the twin; same outputs either way."""
+def _blend_2d(means2d, conics, opacities, features, depths, width, height, labels, backend, full=True):
+    """Dispatch the 2D blending to the C++ kernel or the twin; same outputs either way (full=False: no
+    contributor count or top index, None for both)."""
     if backend == "torch":
         out = rasterize_2d_reference(means2d, conics, opacities, features, depths, width, height, labels)
-        return out["features"], out["contributors"], out["top_index"], out.get("label"), out["visible"]
+        ncon, top = (out["contributors"], out["top_index"]) if full else (None, None)
+        return out["features"], ncon, top, out.get("label"), out["visible"]
     order = _backend.load_extension().depth_order(depths.detach())  # = torch.argsort(depths, stable=True)
     lab = labels.long().contiguous() if labels is not None else torch.empty(0, dtype=torch.int64)
     feat, _, ncon, top, label, visible = _RasterizeCpp.apply(
         means2d.contiguous(), conics.contiguous(), opacities.contiguous(), features.contiguous(), order, lab,
-        width, height,
+        width, height, full,
     )
-    return feat, ncon, top, (label if labels is not None else None), visible
+    return feat, (ncon if full else None), (top if full else None), (label if labels is not None else None), visible
 
 
 def _check(t: Tensor | None, name: str, shape: tuple, n: int | None = None) -> None:
@@ -144,6 +150,7 @@ def rasterize(
     labels: Tensor | None = None,  # [N] int
     background: Tensor | None = None,  # [3]
     backend: str = "auto",
+    light: bool = False,  # colour and depth only (alpha, top_index, contributors None); no extras, labels, background
 ) -> RasterOutput:
     """Render one view of the Gaussians; differentiable in every float input and in cam.viewmat.
 
@@ -160,6 +167,8 @@ def rasterize(
     _check(background, "background", (3,))
     if backend not in ("auto", "cpp", "torch", "gsplat"):
         raise ValueError(f"backend must be auto, cpp, torch or gsplat, got {backend!r}")
+    if light and (extras is not None or labels is not None or background is not None):
+        raise ValueError("a light render has no extras, labels or background (it blends colour and depth only)")
     if backend == "auto":
         if means.is_cuda and labels is None and _backend.gsplat_available():  # gsplat has no label vote
             backend = "gsplat"
@@ -176,15 +185,19 @@ def rasterize(
     if means2d.requires_grad:
         means2d.retain_grad()
     n_extra = 0 if extras is None else extras.shape[1]
-    features = torch.cat(
-        [colors, proj.depths[:, None], torch.ones_like(proj.depths[:, None])]
-        + ([extras.to(colors)] if extras is not None else []),
-        dim=1,
-    )  # [N, 5 + C]
+    if light:  # the colour's and depth's blending does not depend on the other channels
+        features = torch.cat([colors, proj.depths[:, None]], dim=1)  # [N, 4]
+    else:
+        features = torch.cat(
+            [colors, proj.depths[:, None], torch.ones_like(proj.depths[:, None])]
+            + ([extras.to(colors)] if extras is not None else []),
+            dim=1,
+        )  # [N, 5 + C]
     feat, ncon, top, label, visible = _blend_2d(
-        means2d, proj.conics, proj.opacities, features, proj.depths, cam.width, cam.height, labels, backend
+        means2d, proj.conics, proj.opacities, features, proj.depths, cam.width, cam.height, labels, backend,
+        full=not light,
     )
-    alpha = feat[..., 4]
+    alpha = None if light else feat[..., 4]
     color = feat[..., :3]
     if background is not None:
         color = color + (1.0 - alpha)[..., None] * background.to(color)

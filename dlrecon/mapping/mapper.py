@@ -164,13 +164,15 @@ class Mapper:
             self._add_exposure(int(k), torch.tensor(ab, dtype=torch.float32))
 
     # ----- rendering
-    def render(self, kf: Keyframe, intr=None, extras: bool = False, labels: bool = False, grad: bool = False):
+    def render(self, kf: Keyframe, intr=None, extras: bool = False, labels: bool = False, grad: bool = False,
+               light: bool = False):
+        """The map at kf (`rasterize`; light: colour and depth only, what the optimiser reads)."""
         g = self.gmap.params
         cam = camera_for(kf.c2w, intr or self.intr)
         with torch.set_grad_enabled(grad):
             return rasterize(g["means"], g["log_scales"], g["quats"], g["opacity_logits"], g["colors"], cam,
                              extras=self.gmap.attrs["prob"][:, None] if extras else None,
-                             labels=self.gmap.attrs["label"] if labels else None)
+                             labels=self.gmap.attrs["label"] if labels else None, light=light)
 
     # ----- steps
     def grow(self, kf: Keyframe, max_prob: float | None = None) -> int:
@@ -262,7 +264,7 @@ class Mapper:
             total = 0.0
             for v in views:
                 kf = window[v]
-                out = self.render(kf, grad=True)
+                out = self.render(kf, grad=True, light=True)
                 loss = mapping_loss(self.exposed(kf, out.color), out.depth, kf.rgb, kf.depth, weights[v],
                                     cfg.lambda_c, cfg.lambda_ssim) / len(views)
                 loss.backward()

@@ -141,6 +141,14 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means_t, torch::Tensor ls
     std::array<double, 12> gv{};  // dL/dviewmat[:3, :4], row major
 #pragma omp for schedule(static)
     for (int64_t g = 0; g < n; ++g) {
+      // no incoming gradient (a Gaussian the view does not show): every outgoing one is zero, skip the chain
+      if (gm2[2 * g] == T(0) && gm2[2 * g + 1] == T(0) && gcon[3 * g] == T(0) && gcon[3 * g + 1] == T(0) &&
+          gcon[3 * g + 2] == T(0) && gdep[g] == T(0) && gop[g] == T(0)) {
+        for (int j = 0; j < 3; ++j) g_means[3 * g + j] = T(0), g_ls[3 * g + j] = T(0);
+        for (int j = 0; j < 4; ++j) g_quats[4 * g + j] = T(0);
+        g_logits[g] = T(0);
+        continue;
+      }
       Local<T> L;
       const T* m = means + 3 * g;
       project_one(m, ls + 3 * g, quats + 4 * g, W, in, L);

@@ -276,8 +276,9 @@ inline void add_vote(FwdTile<scalar_t>& st, int p, int64_t lab, scalar_t w) {
 }
 
 // Columns [ws, ws + L) of one tile row of one Gaussian, pixels outside [la, lb] masked (all
-// tile-local). Branch-free so that it vectorises; returns how many pixels stopped.
-template <typename scalar_t, int KT, int L>
+// tile-local). Branch-free so that it vectorises; returns how many pixels stopped. FULL: also the
+// contributor count and the most-contributing Gaussian (the optimiser's renders need neither).
+template <typename scalar_t, int KT, int L, bool FULL>
 __attribute__((always_inline)) inline int forward_row(FwdTile<scalar_t>& st, int row, int ws, int la, int lb, int px0, scalar_t mx, scalar_t dy,
                        scalar_t a, scalar_t b, scalar_t c, scalar_t o, const scalar_t* f, int k_rt, int32_t j,
                        int32_t g, int& any) {
@@ -309,13 +310,15 @@ __attribute__((always_inline)) inline int forward_row(FwdTile<scalar_t>& st, int
     T[i] = Tp * (scalar_t(1) - alpha * cf);
     done[i] |= stop;
     last[i] = pick(ci, j, last[i]);
-    ncon[i] += ci;
-    const scalar_t tw = topw[i];
-    const bool better = w > tw;
-    const scalar_t bf = better ? scalar_t(1) : scalar_t(0);
-    const int32_t bi = better;
-    topw[i] = pick(bf, w, tw);
-    top[i] = pick(bi, g, top[i]);
+    if (FULL) {
+      ncon[i] += ci;
+      const scalar_t tw = topw[i];
+      const bool better = w > tw;
+      const scalar_t bf = better ? scalar_t(1) : scalar_t(0);
+      const int32_t bi = better;
+      topw[i] = pick(bf, w, tw);
+      top[i] = pick(bi, g, top[i]);
+    }
     stops += stop;
     an |= con;
   }
@@ -330,7 +333,8 @@ __attribute__((always_inline)) inline int forward_row(FwdTile<scalar_t>& st, int
 }
 
 // One tile of the forward; KT > 0 fixes the channel count at compile time (KT == 0: runtime k).
-template <typename scalar_t, int KT, int VOTE>
+// FULL: see forward_row (label votes need it).
+template <typename scalar_t, int KT, int VOTE, bool FULL>
 void forward_tile(FwdTile<scalar_t>& st, const Bins& bins, int64_t tile, const scalar_t* means2d,
                   const scalar_t* conics, const scalar_t* opac, const scalar_t* feat, const int64_t* labels, int64_t lmin, int lspan, int k_rt,
                   int width, int height, uint8_t* hit) {
@@ -385,9 +389,9 @@ void forward_tile(FwdTile<scalar_t>& st, const Bins& bins, int64_t tile, const s
       const int la = xa - px0, lb = xb - px0, row = (y - py0) * TILE;
       if (lb - la < 8) {
         const int ws = std::min(la, TILE - 8);
-        alive -= forward_row<scalar_t, KT, 8>(st, row, ws, la, lb, px0, mx, dy, a, b, c, o, f, k, j, g, any);
+        alive -= forward_row<scalar_t, KT, 8, FULL>(st, row, ws, la, lb, px0, mx, dy, a, b, c, o, f, k, j, g, any);
       } else {
-        alive -= forward_row<scalar_t, KT, TILE>(st, row, 0, la, lb, px0, mx, dy, a, b, c, o, f, k, j, g, any);
+        alive -= forward_row<scalar_t, KT, TILE, FULL>(st, row, 0, la, lb, px0, mx, dy, a, b, c, o, f, k, j, g, any);
       }
       if (VOTE == VOTE_DENSE_MODE) {  // lanes outside the span add zero
         scalar_t* __restrict__ V = st.vdense.data() + (size_t)(row + (lb - la < 8 ? std::min(la, TILE - 8) : 0)) * lspan +
@@ -409,7 +413,7 @@ void forward_tile(FwdTile<scalar_t>& st, const Bins& bins, int64_t tile, const s
 template <typename scalar_t>
 std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor conics_t, torch::Tensor opac_t,
                                         torch::Tensor feat_t, torch::Tensor order_t, torch::Tensor labels_t,
-                                        int width, int height, int num_threads) {
+                                        int width, int height, bool full, int num_threads) {
   const int64_t n = means2d_t.size(0);
   const int k = (int)feat_t.size(1);
   const scalar_t* means2d = means2d_t.data_ptr<scalar_t>();
@@ -434,8 +438,8 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
   auto out_feat_t = torch::empty({height, width, k}, fopt);
   auto out_t_t = torch::empty({height, width}, fopt);
   auto last_t = torch::empty({height, width}, torch::dtype(torch::kInt32));
-  auto ncon_t = torch::empty({height, width}, torch::dtype(torch::kInt32));
-  auto top_t = torch::empty({height, width}, torch::dtype(torch::kInt64));
+  auto ncon_t = torch::empty({full ? height : 0, full ? width : 0}, torch::dtype(torch::kInt32));
+  auto top_t = torch::empty({full ? height : 0, full ? width : 0}, torch::dtype(torch::kInt64));
   auto label_t = torch::empty({vote ? height : 0, vote ? width : 0}, torch::dtype(torch::kInt64));
   auto hit_t = torch::zeros({pairs}, torch::dtype(torch::kUInt8));
   scalar_t* out_feat = out_feat_t.data_ptr<scalar_t>();
@@ -459,13 +463,15 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
     }
 #pragma omp for schedule(dynamic, 2)
     for (int64_t tile = 0; tile < ntiles; ++tile) {
-#define DLRECON_FWD_V(KT, V)                                                                                \
-  forward_tile<scalar_t, KT, V>(*st, bins, tile, means2d, conics, opac, feat, labels, lmin, lspan, k, width, height, \
-                                hit)
+#define DLRECON_FWD_V(KT, V, F)                                                                                \
+  forward_tile<scalar_t, KT, V, F>(*st, bins, tile, means2d, conics, opac, feat, labels, lmin, lspan, k, width, height, \
+                                   hit)
 #define DLRECON_FWD(KT)                                                                               \
-  (mode == VOTE_NONE ? DLRECON_FWD_V(KT, VOTE_NONE)                                                   \
-                     : (mode == VOTE_DENSE_MODE ? DLRECON_FWD_V(KT, VOTE_DENSE_MODE) : DLRECON_FWD_V(KT, VOTE_PAIRS)))
+  (!full ? DLRECON_FWD_V(KT, VOTE_NONE, false)                                                        \
+   : mode == VOTE_NONE ? DLRECON_FWD_V(KT, VOTE_NONE, true)                                           \
+   : (mode == VOTE_DENSE_MODE ? DLRECON_FWD_V(KT, VOTE_DENSE_MODE, true) : DLRECON_FWD_V(KT, VOTE_PAIRS, true)))
       switch (k) {
+        case 4: DLRECON_FWD(4); break;
         case 5: DLRECON_FWD(5); break;
         case 6: DLRECON_FWD(6); break;
         case 7: DLRECON_FWD(7); break;
@@ -482,8 +488,10 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
           for (int ch = 0; ch < k; ++ch) out_feat[q * k + ch] = st->acc[ch * TILE_PIX + p];
           out_T[q] = st->T[p];
           out_last[q] = st->last[p];
-          out_ncon[q] = st->ncon[p];
-          out_top[q] = st->top[p];
+          if (full) {
+            out_ncon[q] = st->ncon[p];
+            out_top[q] = st->top[p];
+          }
           if (vote) {
             // Label with the largest summed weight; ties go to the smaller label; 0 if none.
             int64_t best = 0;
@@ -529,7 +537,7 @@ std::vector<torch::Tensor> forward_impl(torch::Tensor means2d_t, torch::Tensor c
           // binning state for backward
           to_tensor(boxes_flat, torch::kInt32), to_tensor(bins.tile_start, torch::kInt64),
           to_tensor(bins.tile_gauss, torch::kInt32), to_tensor(bins.gauss_start, torch::kInt64),
-          to_tensor(bins.gauss_pair, torch::kInt64)};
+          to_tensor(bins.gauss_pair, torch::kInt64), hit_t};
 }
 
 // Per-thread tile state of the backward, [channel][pixel].
@@ -626,8 +634,8 @@ template <typename scalar_t, int KT>
 void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scalar_t* means2d, const scalar_t* conics,
                    const scalar_t* opac, const scalar_t* feat, const Box* boxes, const int64_t* tile_start,
                    const int32_t* tile_gauss, const scalar_t* final_T, const int32_t* last_in,
-                   const scalar_t* grad_feat, int k_rt, int width, int height, const int64_t* rank,
-                   scalar_t* slots) {
+                   const scalar_t* grad_feat, const uint8_t* hit, int k_rt, int width, int height,
+                   const int64_t* rank, scalar_t* slots) {
   const int k = KT > 0 ? KT : k_rt;
   const int G = 6 + k;
   const int px0 = (int)(tile % tiles_x) * TILE, py0 = (int)(tile / tiles_x) * TILE;
@@ -664,6 +672,8 @@ void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scala
       __builtin_prefetch(opac + h);
       __builtin_prefetch(feat + (int64_t)h * k);
     }
+    // a pair that blended no pixel in the forward has no gradient (and leaves T and last_alpha as they are)
+    if (!hit[s]) continue;
     const int32_t g = tile_gauss[s];
     int x0, x1, y0, y1;
     if (!clip(boxes[g], px0, py0, width, height, x0, x1, y0, y1)) continue;
@@ -671,7 +681,12 @@ void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scala
     const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2], o = opac[g];
     const scalar_t* f = feat + (int64_t)g * k;
     const double r = -2.0 * (double)power_floor<scalar_t>(o), det = (double)a * c - (double)b * b;
-    std::fill(gacc, gacc + (size_t)G * TILE, scalar_t(0));
+    // the tile columns the row windows below can touch (a window of 8 starts at min(la, TILE - 8) >= c0 and
+    // ends before c1); only they are zeroed and summed: the other columns would add zeros
+    const bool wide = x1 - x0 >= 8;
+    const int c0 = wide ? 0 : std::min(x0 - px0, TILE - 8), c1 = wide ? TILE : std::min(TILE, x1 - px0 + 8);
+    for (int e = 0; e < G; ++e)
+      for (int i = c0; i < c1; ++i) gacc[e * TILE + i] = scalar_t(0);
     int any = 0;
     for (int y = y0; y <= y1; ++y) {
       const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
@@ -689,7 +704,7 @@ void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scala
       scalar_t* sl = slots + (size_t)rank[s] * G;
       for (int e = 0; e < G; ++e) {
         scalar_t sum = 0;
-        for (int i = 0; i < TILE; ++i) sum += gacc[e * TILE + i];
+        for (int i = c0; i < c1; ++i) sum += gacc[e * TILE + i];
         sl[e] = sum;
       }
     }
@@ -701,7 +716,8 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
                                          torch::Tensor feat_t, torch::Tensor boxes_t, torch::Tensor tile_start_t,
                                          torch::Tensor tile_gauss_t, torch::Tensor gauss_start_t,
                                          torch::Tensor gauss_pair_t, torch::Tensor final_T_t, torch::Tensor last_t,
-                                         torch::Tensor grad_feat_t, int width, int height, int num_threads) {
+                                         torch::Tensor grad_feat_t, torch::Tensor hit_t, int width, int height,
+                                         int num_threads) {
   const int64_t n = means2d_t.size(0);
   const int k = (int)feat_t.size(1);
   const int G = 6 + k;  // slot layout: mean x, mean y, conic a, b, c, opacity, features
@@ -717,6 +733,7 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
   const scalar_t* final_T = final_T_t.data_ptr<scalar_t>();
   const int32_t* last_in = last_t.data_ptr<int32_t>();
   const scalar_t* grad_feat = grad_feat_t.data_ptr<scalar_t>();
+  const uint8_t* hit = hit_t.data_ptr<uint8_t>();
   const int tiles_x = (width + TILE - 1) / TILE, tiles_y = (height + TILE - 1) / TILE;
   const int64_t ntiles = (int64_t)tiles_x * tiles_y;
   const int64_t pairs = tile_start[ntiles];
@@ -738,8 +755,9 @@ std::vector<torch::Tensor> backward_impl(torch::Tensor means2d_t, torch::Tensor 
     for (int64_t tile = 0; tile < ntiles; ++tile) {
 #define DLRECON_BWD(KT)                                                                                          \
   backward_tile<scalar_t, KT>(*st, tile, tiles_x, means2d, conics, opac, feat, boxes, tile_start, tile_gauss,  \
-                              final_T, last_in, grad_feat, k, width, height, rank.data(), slots.data())
+                              final_T, last_in, grad_feat, hit, k, width, height, rank.data(), slots.data())
       switch (k) {
+        case 4: DLRECON_BWD(4); break;
         case 5: DLRECON_BWD(5); break;
         case 6: DLRECON_BWD(6); break;
         case 7: DLRECON_BWD(7); break;
@@ -839,15 +857,16 @@ torch::Tensor depth_order(torch::Tensor depths) {
 
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities,
                                              torch::Tensor features, torch::Tensor order, torch::Tensor labels,
-                                             int64_t width, int64_t height, int64_t num_threads) {
+                                             int64_t width, int64_t height, bool full, int64_t num_threads) {
   check_inputs(means2d, conics, opacities, features);
   TORCH_CHECK(order.scalar_type() == torch::kInt64 && order.numel() == means2d.size(0), "order must be [N] int64");
   TORCH_CHECK(labels.numel() == 0 || (labels.scalar_type() == torch::kInt64 && labels.numel() == means2d.size(0)),
               "labels must be empty or [N] int64");
+  TORCH_CHECK(full || labels.numel() == 0, "label votes need the full forward");
   std::vector<torch::Tensor> out;
   AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "rasterize_forward", [&] {
     out = forward_impl<scalar_t>(means2d, conics, opacities, features, order.contiguous(), labels.contiguous(),
-                                 (int)width, (int)height, (int)num_threads);
+                                 (int)width, (int)height, full, (int)num_threads);
   });
   return out;
 }
@@ -856,15 +875,16 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
                                               torch::Tensor features, torch::Tensor boxes, torch::Tensor tile_start,
                                               torch::Tensor tile_gauss, torch::Tensor gauss_start,
                                               torch::Tensor gauss_pair, torch::Tensor final_T, torch::Tensor last,
-                                              torch::Tensor grad_features, int64_t width, int64_t height,
-                                              int64_t num_threads) {
+                                              torch::Tensor hit, torch::Tensor grad_features, int64_t width,
+                                              int64_t height, int64_t num_threads) {
   check_inputs(means2d, conics, opacities, features);
   TORCH_CHECK(grad_features.sizes() == torch::IntArrayRef({height, width, features.size(1)}),
               "grad_features must be [H, W, K]");
+  TORCH_CHECK(hit.scalar_type() == torch::kUInt8 && hit.numel() == tile_gauss.numel(), "hit must be [pairs] uint8");
   std::vector<torch::Tensor> out;
   AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "rasterize_backward", [&] {
     out = backward_impl<scalar_t>(means2d, conics, opacities, features, boxes, tile_start, tile_gauss, gauss_start,
-                                  gauss_pair, final_T.contiguous(), last, grad_features.contiguous(), (int)width,
+                                  gauss_pair, final_T.contiguous(), last, grad_features.contiguous(), hit, (int)width,
                                   (int)height, (int)num_threads);
   });
   return out;
