@@ -211,12 +211,13 @@ class Mapper:
         k = 2 * REMOVED_GROW_PX + 1
         return torch.nn.functional.max_pool2d(m, k, 1, REMOVED_GROW_PX)[0, 0] > 0
 
-    def see_through(self, kf: Keyframe) -> Tensor:
+    def see_through(self, kf: Keyframe, out=None) -> Tensor:
         """[h, w] bool: pixels of kf whose depth lies behind the map's opaque surface and whose colour disagrees
-        with it (`transient.see_through`, map.see_through / map.see_through_color)."""
-        out = self.render(kf)
-        return see_through(self.exposed(kf, out.color).detach(), out.depth, out.alpha, kf.rgb, kf.depth, self.cfg.see_through,
-                           self.cfg.see_through_color)
+        with it (`transient.see_through`, map.see_through / map.see_through_color). out: the map's full render at
+        kf (rendered here when None)."""
+        out = self.render(kf) if out is None else out
+        return see_through(self.exposed(kf, out.color).detach(), out.depth.detach(), out.alpha.detach(), kf.rgb,
+                           kf.depth, self.cfg.see_through, self.cfg.see_through_color)
 
     def relabel(self, frm: int, to: int) -> None:
         """A label merge for good (refine in the loop): the keyframes' input labels follow the Gaussians'
@@ -249,8 +250,12 @@ class Mapper:
         recent: list[float] = []
         densify_until = max_iters if densify_until is None else densify_until
         weights = [self._weight(kf) for kf in window]  # the dynamic set does not change within a window
-        if cfg.see_through > 0 and len(self.gmap):  # what a view sees through the map weighs 0 (transient.py)
+        # what a view sees through the map weighs 0 (transient.py). Without resampling, iteration 1 renders every view
+        # of the map as it is now, so its (full) renders give those masks: no separate render per view
+        see_through_pending = cfg.see_through > 0 and len(self.gmap) > 0
+        if see_through_pending and resample:
             weights = [w.masked_fill(self.see_through(kf), 0.0) for kf, w in zip(window, weights)]
+            see_through_pending = False
         it = 0
         for it in range(1, max_iters + 1):
             if not len(self.gmap):
@@ -264,12 +269,15 @@ class Mapper:
             total = 0.0
             for v in views:
                 kf = window[v]
-                out = self.render(kf, grad=True, light=True)
+                out = self.render(kf, grad=True, light=not see_through_pending)
+                if see_through_pending:
+                    weights[v] = weights[v].masked_fill(self.see_through(kf, out), 0.0)
                 loss = mapping_loss(self.exposed(kf, out.color), out.depth, kf.rgb, kf.depth, weights[v],
                                     cfg.lambda_c, cfg.lambda_ssim) / len(views)
                 loss.backward()
                 stats.add(out.means2d.grad, out.visible, self.intr.width, self.intr.height)
                 total += float(loss.detach())
+            see_through_pending = False
             reg = cfg.lambda_reg * iso_loss(self.gmap.params["log_scales"])
             reg.backward()
             total += float(reg.detach())
