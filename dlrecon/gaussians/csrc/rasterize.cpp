@@ -135,16 +135,18 @@ inline bool clip(const Box& b, int px0, int py0, int width, int height, int& x0,
 
 // The columns [xa, xb] of row y (within [x0, x1]) where power >= pmin: the exact chord of the
 // ellipse a dx^2 + 2 b dx dy + c dy^2 <= -2 pmin, widened by 1e-3 px against rounding.
-// False when the row misses the ellipse.
-inline bool row_span(double mx, double dy, double a, double b, double det, double r, int x0, int x1, int& xa,
-                     int& xb) {
+// False when the row misses the ellipse. inv_a = 1 / a, taken once per Gaussian: two divisions a row were a
+// tenth of the backward's time. Its rounding moves the chord by ~1e-14 px; a pixel that close to the widened
+// chord fails the exact alpha test anyway, so the rendered bits do not change.
+inline bool row_span(double mx, double dy, double a, double inv_a, double b, double det, double r, int x0, int x1,
+                     int& xa, int& xb) {
   if (!(a > 0)) {  // not an ellipse (cannot happen for a positive definite conic): keep the whole row
     xa = x0, xb = x1;
     return true;
   }
   const double disc = r * a - det * dy * dy;
   if (!(disc >= 0)) return false;
-  const double h = std::sqrt(disc) / a, m = -b * dy / a;  // dx in [m - h, m + h]
+  const double h = std::sqrt(disc) * inv_a, m = -b * dy * inv_a;  // dx in [m - h, m + h]
   // dx = mx - (x + 0.5)  =>  x in [mx - 0.5 - (m + h), mx - 0.5 - (m - h)]
   xa = std::max(x0, (int)std::ceil(mx - 0.5 - m - h - 1e-3));
   xb = std::min(x1, (int)std::floor(mx - 0.5 - m + h + 1e-3));
@@ -378,12 +380,13 @@ void forward_tile(FwdTile<scalar_t>& st, const Bins& bins, int64_t tile, const s
     const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2], o = opac[g];
     const scalar_t* f = feat + (int64_t)g * k;
     const double r = -2.0 * (double)power_floor<scalar_t>(o), det = (double)a * c - (double)b * b;
+    const double inv_a = 1.0 / (double)a;
     const int32_t j = (int32_t)(s - s0);
     int any = 0;
     for (int y = y0; y <= y1; ++y) {
       const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
       int xa, xb;
-      if (!row_span(mx, dy, a, b, det, r, x0, x1, xa, xb)) continue;
+      if (!row_span(mx, dy, a, inv_a, b, det, r, x0, x1, xa, xb)) continue;
       // A fixed window of 8 (or all 16) tile columns holding [xa, xb]: fixed trip counts vectorise
       // fully, lanes outside the span are masked.
       const int la = xa - px0, lb = xb - px0, row = (y - py0) * TILE;
@@ -681,6 +684,7 @@ void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scala
     const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2], o = opac[g];
     const scalar_t* f = feat + (int64_t)g * k;
     const double r = -2.0 * (double)power_floor<scalar_t>(o), det = (double)a * c - (double)b * b;
+    const double inv_a = 1.0 / (double)a;
     // the tile columns the row windows below can touch (a window of 8 starts at min(la, TILE - 8) >= c0 and
     // ends before c1); only they are zeroed and summed: the other columns would add zeros
     const bool wide = x1 - x0 >= 8;
@@ -691,7 +695,7 @@ void backward_tile(BwdTile<scalar_t>& st, int64_t tile, int tiles_x, const scala
     for (int y = y0; y <= y1; ++y) {
       const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
       int xa, xb;
-      if (!row_span(mx, dy, a, b, det, r, x0, x1, xa, xb)) continue;
+      if (!row_span(mx, dy, a, inv_a, b, det, r, x0, x1, xa, xb)) continue;
       const int la = xa - px0, lb = xb - px0, row = (y - py0) * TILE;
       if (lb - la < 8) {
         const int ws = std::min(la, TILE - 8);
