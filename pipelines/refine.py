@@ -53,7 +53,8 @@ def run(ctx: StageContext) -> dict:
     # the removed objects keep their loss mask, as in the map stage: refine must not repaint where they stood
     mapper = Mapper.from_map(inputs, mcfg, np.load(source.gaussians_file),
                              {int(r["id"]): int(r["confirmed_keyframe"]) for r in removed},
-                             areas={int(r["id"]): r.get("area_share") for r in removed})
+                             areas={int(r["id"]): r.get("area_share") for r in removed},
+                             colours={int(r["id"]): r.get("colour_lab") for r in removed})
     if mcfg.exposure:  # the map's per-keyframe affines, so refine's steps do not bake exposure into the colours
         mapper.set_exposure((source.manifest() or {}).get("summary", {}).get("exposure", {}))
     result = refine_map(mapper, dynamic, cfg.tau_match, cfg.merge_keyframes, cfg.tau_grad, cfg.iterations)

@@ -42,7 +42,9 @@ def write_map_artifacts(out: Path, result: MapResult, inputs: MapInputs, frames:
         art.write_gaussian_rows(art.DYNAMIC, result.dynamic)
     art.write_dynamic_objects([
         {"id": r.id, "class": r.cls, "confirmed_keyframe": r.confirmed_keyframe, "confirmed_frame": r.confirmed_frame,
-         "gaussians_removed": r.gaussians_removed, "area_share": r.area_share} for r in result.removals])
+         "gaussians_removed": r.gaussians_removed, "area_share": r.area_share,
+         "colour_lab": None if r.colour_lab is None else [[round(v, 4) for v in part] for part in r.colour_lab]}
+        for r in result.removals])
     (out / art.PROB_POST).mkdir()
     for f, post in result.prob_post.items():
         art.write_post(f, post)

@@ -15,7 +15,9 @@ Per keyframe k (poses stay as tracked):
 4. object level: p_o from recency weights; confirmed objects lose all their Gaussians and seed no more.
    "Confirmed object" in a view means its id there covers at most map.confirmed_area_factor x its area over
    the confirming streak (ours, issue 23): a segmenter that later gives the id to a larger region (the floor
-   a moved box stood on) names something new, which is weighted, seeded and fed back like any other pixel.
+   a moved box stood on) names something new, which is weighted, seeded and fed back like any other pixel;
+   but for its pixels whose colour matches the object's at confirmation (map.confirmed_colour_dist, ours: the
+   box at rest inside that region), when those are no larger than the object was (`object_level.owned_mask`).
 The loop's order can be the paper's (issue 23; each off by default, measured in docs/BENCH_ABLATION.md):
 `map.feedback_after_pruning` runs 4 before 3, so P^_k comes from the map purified at k;
 `map.loss_uses_post` weighs a keyframe by 1 - P_post in the windows after its feedback (else 1 - P_k);
@@ -53,9 +55,11 @@ from dlrecon.gaussians.model import ATTRS, PARAMS, GaussianMap
 from dlrecon.probability.object_level import (
     DynamicObjectSet,
     bayes_fuse,
+    colour_model,
     consistent_ids,
     label_areas,
     object_probabilities,
+    owned_mask,
     power_scale,
 )
 
@@ -79,6 +83,7 @@ class Removal:
     confirmed_frame: int
     gaussians_removed: int
     area_share: float | None = None  # largest share of a keyframe's pixels over the confirming streak
+    colour_lab: tuple | None = None  # ([3] mean, [9] covariance) of its Lab colour over that streak (`colour_model`)
 
 
 @dataclass
@@ -124,14 +129,15 @@ class Mapper:
     @classmethod
     def from_map(cls, inputs: MapInputs, cfg: MapConfig, arrays: dict[str, np.ndarray],
                  confirmed: dict[int, int] | None = None, seed: int = 0,
-                 areas: dict[int, float] | None = None) -> "Mapper":
+                 areas: dict[int, float] | None = None, colours: dict[int, tuple] | None = None) -> "Mapper":
         """A mapper that continues a saved map (npz layout, `GaussianMap.arrays`) with its global dynamic set
-        ({object id: keyframe of confirmation}; areas: {object id: area at confirmation}, see `owned_ids`):
-        the removed objects keep their zero loss weight."""
+        ({object id: keyframe of confirmation}; areas: {object id: area at confirmation}, see `owned`;
+        colours: {object id: colour at confirmation}): the removed objects keep their zero loss weight."""
         m = cls(inputs, cfg, seed)
         m.gmap.add(**{k: torch.from_numpy(np.asarray(arrays[k])) for k in list(PARAMS) + list(ATTRS)})
         m.dynamic.confirmed = dict(confirmed or {})
         m.dynamic.areas = {int(o): float(a) for o, a in (areas or {}).items() if a is not None}
+        m.dynamic.colours = {int(o): tuple(c) for o, c in (colours or {}).items() if c is not None}
         return m
 
     # ----- exposure (map.exposure): an affine colour per keyframe
@@ -178,9 +184,10 @@ class Mapper:
         if len(self.gmap):
             out = self.render(kf)
             alpha, depth = out.alpha, out.depth
-        skip = set(self.owned_ids(kf)) if self.cfg.use_pruning else set()
-        mask = seed_mask(kf, alpha, depth, self.cfg.seed_stride, self.cfg.seed_alpha, self.cfg.seed_depth_ratio, skip,
+        mask = seed_mask(kf, alpha, depth, self.cfg.seed_stride, self.cfg.seed_alpha, self.cfg.seed_depth_ratio, set(),
                          max_prob)
+        if self.cfg.use_pruning and self.dynamic.confirmed:  # the removed objects' pixels seed nothing
+            mask &= ~self.owned(kf)
         new = seed_gaussians(kf, self.intr, mask, self.cfg.seed_stride, self.cfg.init_opacity)
         self.gmap.add(**new)
         return int(mask.sum())
@@ -205,7 +212,7 @@ class Mapper:
     def removed_mask(self, kf: Keyframe) -> Tensor:
         """[h, w] bool: pixels of kf labelled with an object of the global dynamic set, grown by
         REMOVED_GROW_PX (the boundary pixels mix the object's colour in)."""
-        m = torch.isin(kf.label, torch.tensor(self.owned_ids(kf), dtype=torch.int64)).float()[None, None]
+        m = self.owned(kf).float()[None, None]
         k = 2 * REMOVED_GROW_PX + 1
         return torch.nn.functional.max_pool2d(m, k, 1, REMOVED_GROW_PX)[0, 0] > 0
 
@@ -232,12 +239,36 @@ class Mapper:
         return self._areas[kf.ordinal]
 
     def owned_ids(self, kf: Keyframe) -> list[int]:
-        """The ids of the global dynamic set that name the removed object in kf: all of them, but for an id
+        """The ids of the global dynamic set that own all their pixels in kf: all of them, but for an id whose
+        area in kf exceeds map.confirmed_area_factor x its area when confirmed (`object_level.consistent_ids`)."""
+        d = self.dynamic
+        return consistent_ids(d.confirmed, d.areas, self.areas(kf), self.cfg.confirmed_area_factor) if d.confirmed else []
+
+    def owned(self, kf: Keyframe) -> Tensor:
+        """[h, w] bool: kf's pixels that the objects of the global dynamic set own: all of an id's, but for an id
         whose area in kf exceeds map.confirmed_area_factor x its area when confirmed (a region the segmenter
-        gave that id later; `object_level.consistent_ids`)."""
-        if not self.dynamic.confirmed:
-            return []
-        return consistent_ids(self.dynamic.confirmed, self.dynamic.areas, self.areas(kf), self.cfg.confirmed_area_factor)
+        gave that id later), only those matching its colour then (map.confirmed_colour_dist;
+        `object_level.owned_mask`)."""
+        d = self.dynamic
+        if not d.confirmed:
+            return torch.zeros_like(kf.label, dtype=torch.bool)
+        return owned_mask(kf.label, kf.rgb, d.confirmed, d.areas, self.areas(kf), self.cfg.confirmed_area_factor,
+                          d.colours, self.cfg.confirmed_colour_dist)
+
+    def owned_full(self, kf: Keyframe) -> np.ndarray:
+        """[H, W] bool: `owned` at the working resolution: the pixels of the ids owned in full, and of the grown ids
+        where their colour-matched part (found at the mapping resolution) lies."""
+        d = self.dynamic
+        keep = self.owned_ids(kf)
+        out = np.isin(kf.label_full, keep)
+        grown = [o for o in d.confirmed if o not in keep]
+        if grown and self.cfg.confirmed_colour_dist > 0:
+            part = (self.owned(kf) & ~torch.isin(kf.label, torch.tensor(keep, dtype=torch.int64))).numpy()
+            if part.any():
+                full_h, full_w = kf.label_full.shape
+                up = cv2.resize(part.astype(np.uint8), (full_w, full_h), interpolation=cv2.INTER_NEAREST) > 0
+                out |= up & np.isin(kf.label_full, grown)
+        return out
 
     def optimise(self, window: list[Keyframe], max_iters: int, min_iters: int, tag, densify_until: int | None = None,
                  resample: bool = False) -> int:
@@ -289,7 +320,6 @@ class Mapper:
     def feedback(self, kf: Keyframe) -> np.ndarray:
         """P_post at the working resolution ([H, W]); also updates p_i of the Gaussians seen at kf."""
         cfg = self.cfg
-        confirmed = self.owned_ids(kf) if cfg.use_pruning else []
         if len(self.gmap):
             out = self.render(kf, extras=True)
             p_map = power_scale(out.extras[..., 0], cfg.gamma)
@@ -302,8 +332,8 @@ class Mapper:
         full_h, full_w = kf.prob_full.shape
         p_full = cv2.resize(p_map.numpy().astype(np.float32), (full_w, full_h), interpolation=cv2.INTER_LINEAR)
         post_full = bayes_fuse(p_full, kf.prob_full).astype(np.float32)
-        if confirmed:
-            post_full[np.isin(kf.label_full, confirmed)] = 1.0
+        if cfg.use_pruning and self.dynamic.confirmed:
+            post_full[self.owned_full(kf)] = 1.0
         return post_full
 
     def _update_gaussian_probs(self, kf: Keyframe, out, post: Tensor) -> None:
@@ -339,11 +369,13 @@ class Mapper:
         streak = self.inputs.keyframes[max(0, kf.ordinal - self.cfg.confirm_keyframes + 1): kf.ordinal + 1]
         for o in confirmed:
             self.dynamic.areas[o] = max(self.areas(s).get(o, 0) for s in streak)
+            self.dynamic.colours[o] = colour_model(torch.cat([s.rgb[s.label == o] for s in streak]))
             rows = self.gmap.extract(self.gmap.attrs["label"] == o)
             self.result.dynamic.append(rows)
             removed = len(rows["means"])
             cls = self.inputs.classes.get(o, "unknown")
-            self.result.removals.append(Removal(o, cls, kf.ordinal, kf.frame, removed, self.dynamic.areas[o]))
+            self.result.removals.append(Removal(o, cls, kf.ordinal, kf.frame, removed, self.dynamic.areas[o],
+                                                self.dynamic.colours[o]))
             log.info("map: object %d (%s) confirmed dynamic at keyframe %d (frame %d); %d Gaussians removed",
                      o, cls, kf.ordinal, kf.frame, removed)
         if confirmed and self.cfg.reseed_after_removal:

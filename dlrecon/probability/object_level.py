@@ -7,6 +7,11 @@
 - ours (issue 23): a confirmed id stays "the removed object" in a view only while its area there is at most
   `area_factor` x its area when it was confirmed; a segmenter that hands the id to a larger region later
   (the floor the box stood on) names a new object, which the map masks and skips no more (`consistent_ids`)
+- ours (issue 23): in such a view the part of that region whose colour matches the object's colour at
+  confirmation (Lab mean and covariance over its confirming streak, `colour_model`) stays the object, if that
+  part is itself no larger than `area_factor` x its area at confirmation (the box at rest inside the floor's
+  region; a region that matches everywhere, a static surface confirmed by mistake whose id grows onto the rest
+  of that surface, owns nothing) (`owned_mask`)
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Iterable
 
+import cv2
 import numpy as np
 import torch
 from torch import Tensor
@@ -61,6 +67,60 @@ def consistent_ids(confirmed: Iterable[int], ref_areas: dict[int, float], areas:
     return out
 
 
+COLOUR_FLOOR = 2.0  # ours: the smallest standard deviation (Lab units) of a colour model's channels
+
+
+def to_lab(rgb: Tensor | np.ndarray) -> np.ndarray:
+    """[..., 3] RGB in [0, 1] -> [..., 3] float32 CIE Lab (L 0..100)."""
+    a = rgb.numpy() if isinstance(rgb, Tensor) else np.asarray(rgb)
+    shape = a.shape
+    lab = cv2.cvtColor(np.clip(a, 0, 1).astype(np.float32).reshape(-1, 1, 3), cv2.COLOR_RGB2Lab)
+    return lab.reshape(shape)
+
+
+def colour_model(rgb: Tensor | np.ndarray) -> tuple[list[float], list[float]] | None:
+    """An object's colour: ([3] mean, [9] covariance, row-major) in Lab of its pixels ([N, 3] RGB in [0, 1]),
+    each channel's variance at least COLOUR_FLOOR ** 2; None for fewer than 3 pixels."""
+    lab = to_lab(rgb).reshape(-1, 3).astype(np.float64)
+    if len(lab) < 3:
+        return None
+    cov = np.cov(lab.T) + COLOUR_FLOOR ** 2 * np.eye(3)
+    return lab.mean(0).tolist(), cov.reshape(-1).tolist()
+
+
+def colour_distance(rgb: Tensor | np.ndarray, model: tuple) -> np.ndarray:
+    """[...] Mahalanobis distance of each pixel's Lab colour ([..., 3] RGB in [0, 1]) to a `colour_model`."""
+    lab = to_lab(rgb).astype(np.float64)
+    d = lab - np.asarray(model[0])
+    icov = np.linalg.inv(np.asarray(model[1]).reshape(3, 3))
+    return np.sqrt(np.maximum(np.einsum("...i,ij,...j->...", d, icov, d), 0.0))
+
+
+def owned_mask(label: Tensor, rgb: Tensor, confirmed: Iterable[int], ref_areas: dict[int, float],
+               areas: dict[int, float], factor: float, models: dict[int, tuple], max_dist: float) -> Tensor:
+    """[h, w] bool: the pixels of a view (label [h, w], rgb [h, w, 3]) that the removed objects still own. An id
+    `consistent_ids` keeps owns all its pixels; an id whose area grew past `factor` x its area at confirmation
+    owns those of its pixels whose colour lies within `max_dist` (Mahalanobis) of its colour at confirmation,
+    if they are at most `factor` x that area; else none (nor any without a model, or with max_dist 0)."""
+    confirmed = sorted(confirmed)
+    keep = consistent_ids(confirmed, ref_areas, areas, factor)
+    mask = torch.isin(label, torch.tensor(keep, dtype=torch.int64))
+    if max_dist <= 0:
+        return mask
+    n = max(label.numel(), 1)
+    for o in confirmed:
+        if o in keep or models.get(o) is None:
+            continue
+        region = label == o
+        if not bool(region.any()):
+            continue
+        match = torch.zeros_like(region)
+        match[region] = torch.from_numpy(colour_distance(rgb[region], models[o]) <= max_dist)
+        if float(match.sum()) / n <= factor * ref_areas[o]:
+            mask |= match
+    return mask
+
+
 def power_scale(rendered: np.ndarray | Tensor, gamma: float):
     """P' = P^ ** gamma (rendered probability clipped to [0, 1] first)."""
     if isinstance(rendered, Tensor):
@@ -89,6 +149,7 @@ class DynamicObjectSet:
     streak: dict[int, int] = field(default_factory=dict)
     confirmed: dict[int, int] = field(default_factory=dict)  # id -> keyframe ordinal of confirmation
     areas: dict[int, float] = field(default_factory=dict)  # ours: id -> its largest share of a view over the confirming streak
+    colours: dict[int, tuple] = field(default_factory=dict)  # ours: id -> `colour_model` of its pixels over that streak
 
     def update(self, k: int, p_o: dict[int, float], counts: bool = True, seen: set[int] | None = None) -> list[int]:
         """counts=False (ours): this keyframe's evidence is not trusted, every streak stays as it was;
