@@ -8,7 +8,7 @@ from dlrecon.config import Config, apply_overrides
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.mapping.keyframes import Keyframe, MapInputs
 from dlrecon.mapping.mapper import Mapper
-from dlrecon.probability.object_level import consistent_ids, label_areas
+from dlrecon.probability.object_level import colour_distance, colour_model, consistent_ids, label_areas, to_lab
 
 INTR = Intrinsics(50.0, 50.0, 19.5, 14.5, 40, 30)
 
@@ -102,3 +102,82 @@ def test_a_mostly_dynamic_keyframe_confirms_nothing():
             m.gmap.attrs["prob"][:] = torch.where(m.gmap.attrs["label"] == 7, 0.99, 0.05)
             m.prune_objects(kf)
         assert [r.id for r in m.result.removals] == expect
+
+
+RED, GREY = (0.8, 0.1, 0.1), (0.5, 0.5, 0.5)
+
+
+def _coloured(ordinal: int, rows: slice, cols: slice, box: tuple[slice, slice] | None) -> Keyframe:
+    """A grey floor at 2 m; label 7 on rows x cols; a red box (label 7 too) on `box` when given."""
+    kf = _keyframe(ordinal, slice(0, 0))
+    kf.label[rows, cols] = 7
+    kf.rgb[:] = torch.tensor(GREY)
+    if box is not None:
+        kf.rgb[box] = torch.tensor(RED)
+        kf.label[box] = 7
+    kf.rgb += 0.02 * torch.rand(kf.rgb.shape, generator=torch.Generator().manual_seed(ordinal))  # sensor noise
+    kf.label_full[:] = kf.label.numpy()
+    return kf
+
+
+def _colour_mapper(kfs, dist: float, colour=RED):
+    cfg = apply_overrides(Config(), [f"map.confirmed_colour_dist={dist}", "map.seed_stride=1",
+                                     "map.reseed_after_removal=false"]).map
+    m = Mapper(MapInputs(kfs, INTR, INTR, "ingest", True), cfg)
+    for kf in kfs[:3]:  # the red box, 10 x 10 px, confirmed over three keyframes
+        m.grow(kf)
+        m.gmap.attrs["prob"][:] = torch.where(m.gmap.attrs["label"] == 7, 0.99, 0.05)
+        m.prune_objects(kf)
+    assert m.result.removals[0].id == 7 and m.dynamic.areas[7] == 100 / 1200
+    assert np.allclose(m.result.removals[0].colour_lab[0], to_lab(np.array([colour]) + 0.01)[0], atol=3)  # the noise adds 0.01 on average
+    return m
+
+
+def test_a_grown_region_owns_only_its_pixels_of_the_objects_colour():
+    box = (slice(20, 30), slice(5, 15))  # the box at rest, inside a floor region under the same id
+    kfs = [_coloured(i, slice(10, 20), slice(15, 25), (slice(10, 20), slice(15, 25))) for i in range(3)]
+    kfs.append(_coloured(3, slice(0, 30), slice(0, 40), box))  # id 7: floor and box, 12x the box's area
+    kfs.append(_coloured(4, slice(0, 30), slice(0, 40), None))  # id 7 on floor only: nothing matches
+    m = _colour_mapper(kfs, 3.0)
+    want = torch.zeros(30, 40, dtype=torch.bool)
+    want[box] = True
+    assert torch.equal(m.owned(kfs[3]), want)  # the box, and not one floor pixel
+    assert not m.owned(kfs[4]).any()  # a grown id with no matching pixels owns nothing
+    w = m._weight(kfs[3])
+    assert (w[box] == 0).all() and (w[:15, 20:] > 0.9).all()  # the box is masked from the loss, the floor fits
+    assert np.array_equal(m.feedback(kfs[3]) == 1.0, want.numpy())  # written P_post: 1 on the box only
+    m.gmap.remove(torch.ones(len(m.gmap), dtype=torch.bool))  # an empty map: every pixel may seed
+    assert m.grow(kfs[3]) == 30 * 40 - 100  # the box at rest seeds nothing, the floor seeds
+    # off (0, the default): the whole grown region is new, the box at rest included
+    m0 = _colour_mapper([_coloured(i, slice(10, 20), slice(15, 25), (slice(10, 20), slice(15, 25))) for i in range(3)]
+                        + [_coloured(3, slice(0, 30), slice(0, 40), box)], 0.0)
+    assert not m0.owned(m0.inputs.keyframes[3]).any()
+
+
+def test_a_grown_region_that_matches_everywhere_owns_nothing():
+    """A static surface confirmed by mistake whose id later covers the rest of that surface: the matching part
+    is far larger than the object was, so it is not the object (the hall's floor must stay un-owned)."""
+    kfs = [_coloured(i, slice(10, 20), slice(15, 25), None) for i in range(3)]  # a grey patch, confirmed
+    kfs.append(_coloured(3, slice(0, 30), slice(0, 40), None))  # the same id on the whole grey floor
+    m = _colour_mapper(kfs, 3.0, GREY)
+    assert not m.owned(kfs[3]).any()
+    assert m.owned(kfs[0]).sum() == 100  # where it has its own size it is still the object, all of it
+
+
+def test_the_colour_model_reaches_the_refine_stage_through_dynamic_objects():
+    kfs = [_coloured(i, slice(10, 20), slice(15, 25), (slice(10, 20), slice(15, 25))) for i in range(3)]
+    kfs.append(_coloured(3, slice(0, 30), slice(0, 40), (slice(20, 30), slice(5, 15))))
+    m = _colour_mapper(kfs, 3.0)
+    r = m.result.removals[0]
+    m2 = Mapper.from_map(m.inputs, m.cfg, m.gmap.arrays(), {7: r.confirmed_keyframe}, areas={7: r.area_share},
+                         colours={7: r.colour_lab})
+    assert torch.equal(m2.owned(kfs[3]), m.owned(kfs[3])) and int(m2.owned(kfs[3]).sum()) == 100
+
+
+def test_colour_distance_is_small_on_the_model_and_large_off_it():
+    rng = np.random.default_rng(0)
+    red = np.clip(np.array(RED) + 0.02 * rng.standard_normal((200, 3)), 0, 1)
+    model = colour_model(red)
+    assert np.percentile(colour_distance(red, model), 90) < 3.0
+    assert colour_distance(np.array([GREY]), model)[0] > 10.0
+    assert colour_model(red[:2]) is None  # too few pixels for a covariance
