@@ -180,4 +180,4 @@ def test_colour_distance_is_small_on_the_model_and_large_off_it():
     model = colour_model(red)
     assert np.percentile(colour_distance(red, model), 90) < 3.0
     assert colour_distance(np.array([GREY]), model)[0] > 10.0
-    assert colour_model(red[:2]) is None  # too few pixels for a covariance
+    assert colour_model(red[:2]) is None and colour_model(red[:0]) is None  # too few pixels for a covariance

@@ -74,6 +74,8 @@ def to_lab(rgb: Tensor | np.ndarray) -> np.ndarray:
     """[..., 3] RGB in [0, 1] -> [..., 3] float32 CIE Lab (L 0..100)."""
     a = rgb.numpy() if isinstance(rgb, Tensor) else np.asarray(rgb)
     shape = a.shape
+    if not a.size:
+        return np.zeros(shape, np.float32)
     lab = cv2.cvtColor(np.clip(a, 0, 1).astype(np.float32).reshape(-1, 1, 3), cv2.COLOR_RGB2Lab)
     return lab.reshape(shape)
 
