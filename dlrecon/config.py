@@ -252,6 +252,7 @@ class MapConfig:
     # ours (issue 23; docs/BENCH_ABLATION.md "2026-12-18"): which pixels a confirmed object still owns
     confirmed_area_factor: float = param(4.0, min=0.0)  # (paper: 0) a confirmed id is masked from the loss and skipped by seeding only in views where its area is at most this x its largest area over its confirming streak; an id the segmenter hands to a larger region (the floor under a moved box) is a new object there (0: every view, as in the paper)
     confirmed_colour_dist: float = param(0.0, min=0.0)  # ours: in a view where a confirmed id's area grew past that factor, its pixels within this Mahalanobis distance of the object's Lab colour over its confirming streak stay the object's (the box at rest inside the floor's region), if they are at most that factor x its area; 0: none (the whole grown region is new)
+    confirmed_colour_everywhere: bool = False          # ours: with confirmed_colour_dist, a confirmed object owns only its pixels of its colour in every view (a segment that spills onto the background behind a walker leaves that background to the map)
     streak_max_dynamic: float = param(1.0, min=0.0, max=1.0)  # ours, off: a keyframe whose P_k calls more than this share of its pixels dynamic (P > 0.5) advances no confirmation streak: its P_k is not trusted (1.0: off; measured, no gain: docs/BENCH_ABLATION.md)
     streak_needs_view: bool = False                    # ours, off: an object's confirmation streak advances only in keyframes whose labels show it (fresh evidence); the others hold it
 

@@ -61,6 +61,7 @@ from dlrecon.probability.object_level import (
     object_probabilities,
     owned_mask,
     power_scale,
+    whole_ids,
 )
 
 from .cleanup import floaters, free_space, hidden
@@ -253,13 +254,14 @@ class Mapper:
         if not d.confirmed:
             return torch.zeros_like(kf.label, dtype=torch.bool)
         return owned_mask(kf.label, kf.rgb, d.confirmed, d.areas, self.areas(kf), self.cfg.confirmed_area_factor,
-                          d.colours, self.cfg.confirmed_colour_dist)
+                          d.colours, self.cfg.confirmed_colour_dist, self.cfg.confirmed_colour_everywhere)
 
     def owned_full(self, kf: Keyframe) -> np.ndarray:
         """[H, W] bool: `owned` at the working resolution: the pixels of the ids owned in full, and of the grown ids
         where their colour-matched part (found at the mapping resolution) lies."""
-        d = self.dynamic
-        keep = self.owned_ids(kf)
+        d, cfg = self.dynamic, self.cfg
+        keep = whole_ids(d.confirmed, d.areas, self.areas(kf), cfg.confirmed_area_factor, d.colours,
+                         cfg.confirmed_colour_dist, cfg.confirmed_colour_everywhere) if d.confirmed else []
         out = np.isin(kf.label_full, keep)
         grown = [o for o in d.confirmed if o not in keep]
         if grown and self.cfg.confirmed_colour_dist > 0:

@@ -98,14 +98,26 @@ def colour_distance(rgb: Tensor | np.ndarray, model: tuple) -> np.ndarray:
     return np.sqrt(np.maximum(np.einsum("...i,ij,...j->...", d, icov, d), 0.0))
 
 
+def whole_ids(confirmed: Iterable[int], ref_areas: dict[int, float], areas: dict[int, float], factor: float,
+              models: dict[int, tuple], max_dist: float, everywhere: bool = False) -> list[int]:
+    """The confirmed ids that own all their pixels in a view (`owned_mask`): the consistent ones, less those with
+    a colour model when `everywhere` (and max_dist > 0)."""
+    keep = consistent_ids(confirmed, ref_areas, areas, factor)
+    if everywhere and max_dist > 0:
+        keep = [o for o in keep if models.get(o) is None]
+    return keep
+
+
 def owned_mask(label: Tensor, rgb: Tensor, confirmed: Iterable[int], ref_areas: dict[int, float],
-               areas: dict[int, float], factor: float, models: dict[int, tuple], max_dist: float) -> Tensor:
+               areas: dict[int, float], factor: float, models: dict[int, tuple], max_dist: float,
+               everywhere: bool = False) -> Tensor:
     """[h, w] bool: the pixels of a view (label [h, w], rgb [h, w, 3]) that the removed objects still own. An id
     `consistent_ids` keeps owns all its pixels; an id whose area grew past `factor` x its area at confirmation
     owns those of its pixels whose colour lies within `max_dist` (Mahalanobis) of its colour at confirmation,
-    if they are at most `factor` x that area; else none (nor any without a model, or with max_dist 0)."""
+    if they are at most `factor` x that area; else none (nor any without a model, or with max_dist 0).
+    everywhere: an id with a model owns only its matching pixels in every view (the grown ones as above)."""
     confirmed = sorted(confirmed)
-    keep = consistent_ids(confirmed, ref_areas, areas, factor)
+    keep = whole_ids(confirmed, ref_areas, areas, factor, models, max_dist, everywhere)
     mask = torch.isin(label, torch.tensor(keep, dtype=torch.int64))
     if max_dist <= 0:
         return mask
