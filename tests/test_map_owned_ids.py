@@ -181,3 +181,16 @@ def test_colour_distance_is_small_on_the_model_and_large_off_it():
     assert np.percentile(colour_distance(red, model), 90) < 3.0
     assert colour_distance(np.array([GREY]), model)[0] > 10.0
     assert colour_model(red[:2]) is None and colour_model(red[:0]) is None  # too few pixels for a covariance
+
+
+def test_everywhere_a_confirmed_object_leaves_the_background_its_segment_spills_onto():
+    """map.confirmed_colour_everywhere: an id at its own size (not grown) that also covers some floor (a walker's
+    segment spilling onto the background behind it) owns only its pixels of the object's colour."""
+    kfs = [_coloured(i, slice(10, 20), slice(15, 25), (slice(10, 20), slice(15, 25))) for i in range(3)]
+    kfs.append(_coloured(3, slice(10, 20), slice(10, 25), (slice(10, 20), slice(18, 25))))  # 150 px: 70 red, 80 floor
+    for everywhere, want in ((False, 150), (True, 70)):
+        m = _colour_mapper(kfs, 3.0)
+        m.cfg.confirmed_colour_everywhere = everywhere
+        owned = m.owned(kfs[3])
+        assert int(owned.sum()) == want and bool(owned[10:20, 18:25].all())
+        assert int((m.feedback(kfs[3]) == 1.0).sum()) == want  # the written P_post follows
