@@ -126,6 +126,7 @@ class Mapper:
         self.exposure: dict[int, Tensor] = {}  # keyframe ordinal -> [2, 3] gain and offset per channel (map.exposure)
         self._exposure_opt: torch.optim.Adam | None = None
         self._areas: dict[int, dict[int, float]] = {}  # keyframe ordinal -> label id -> share of the view
+        self._owned: dict[tuple, Tensor] = {}  # (keyframe ordinal, h, w, dynamic set size) -> `owned`
 
     @classmethod
     def from_map(cls, inputs: MapInputs, cfg: MapConfig, arrays: dict[str, np.ndarray],
@@ -232,6 +233,7 @@ class Mapper:
             kf.label_full[kf.label_full == frm] = to
         self.dynamic.streak.pop(frm, None)
         self._areas.clear()
+        self._owned.clear()
 
     def areas(self, kf: Keyframe) -> dict[int, float]:
         """Share of kf's pixels of every label id (`label_areas`), cached per keyframe."""
@@ -253,8 +255,13 @@ class Mapper:
         d = self.dynamic
         if not d.confirmed:
             return torch.zeros_like(kf.label, dtype=torch.bool)
-        return owned_mask(kf.label, kf.rgb, d.confirmed, d.areas, self.areas(kf), self.cfg.confirmed_area_factor,
-                          d.colours, self.cfg.confirmed_colour_dist, self.cfg.confirmed_colour_everywhere)
+        key = (kf.ordinal, *kf.label.shape, len(d.confirmed))  # the dynamic set only grows; relabel clears it
+        if key not in self._owned:
+            self._owned = {k: v for k, v in self._owned.items() if k[3] == key[3]}
+            self._owned[key] = owned_mask(kf.label, kf.rgb, d.confirmed, d.areas, self.areas(kf),
+                                          self.cfg.confirmed_area_factor, d.colours, self.cfg.confirmed_colour_dist,
+                                          self.cfg.confirmed_colour_everywhere)
+        return self._owned[key]
 
     def owned_full(self, kf: Keyframe) -> np.ndarray:
         """[H, W] bool: `owned` at the working resolution: the pixels of the ids owned in full, and of the grown ids

@@ -119,20 +119,25 @@ def owned_mask(label: Tensor, rgb: Tensor, confirmed: Iterable[int], ref_areas: 
     confirmed = sorted(confirmed)
     keep = whole_ids(confirmed, ref_areas, areas, factor, models, max_dist, everywhere)
     mask = torch.isin(label, torch.tensor(keep, dtype=torch.int64))
-    if max_dist <= 0:
+    test = [o for o in confirmed if o not in keep and models.get(o) is not None and areas.get(o, 0) > 0]
+    if max_dist <= 0 or not test:
         return mask
-    n = max(label.numel(), 1)
-    for o in confirmed:
-        if o in keep or models.get(o) is None:
-            continue
-        region = label == o
-        if not bool(region.any()):
-            continue
-        match = torch.zeros_like(region)
-        match[region] = torch.from_numpy(colour_distance(rgb[region], models[o]) <= max_dist)
-        if float(match.sum()) / n <= factor * ref_areas[o]:
-            mask |= match
-    return mask
+    lab = label.numpy()
+    lut = np.full(max(int(lab.max()), max(test)) + 1, -1, np.int64)  # label id -> its row in `test`
+    lut[test] = np.arange(len(test))
+    row = lut[np.clip(lab, 0, None)]
+    sel = row >= 0
+    rsel = row[sel]
+    mean = np.array([models[o][0] for o in test])
+    icov = np.linalg.inv(np.array([np.asarray(models[o][1]).reshape(3, 3) for o in test]))
+    d = to_lab(rgb.numpy()[sel]).astype(np.float64) - mean[rsel]
+    close = np.einsum("ni,nij,nj->n", d, icov[rsel], d) <= max_dist ** 2
+    counts = np.bincount(rsel[close], minlength=len(test))
+    limit = np.array([factor * ref_areas[o] if factor > 0 and ref_areas.get(o) is not None else np.inf for o in test])
+    ok = counts / max(label.numel(), 1) <= limit
+    match = np.zeros(lab.shape, bool)
+    match[sel] = close & ok[rsel]
+    return mask | torch.from_numpy(match)
 
 
 def power_scale(rendered: np.ndarray | Tensor, gamma: float):
