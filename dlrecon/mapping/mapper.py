@@ -17,7 +17,8 @@ Per keyframe k (poses stay as tracked):
    the confirming streak (ours, issue 23): a segmenter that later gives the id to a larger region (the floor
    a moved box stood on) names something new, which is weighted, seeded and fed back like any other pixel;
    but for its pixels whose colour matches the object's at confirmation (map.confirmed_colour_dist, ours: the
-   box at rest inside that region), when those are no larger than the object was (`object_level.owned_mask`).
+   box at rest inside that region), when those are no larger than the object was (`object_level.owned_mask`);
+   with map.confirmed_colour_everywhere (ours) every confirmed object owns only its pixels of its colour.
 The loop's order can be the paper's (issue 23; each off by default, measured in docs/BENCH_ABLATION.md):
 `map.feedback_after_pruning` runs 4 before 3, so P^_k comes from the map purified at k;
 `map.loss_uses_post` weighs a keyframe by 1 - P_post in the windows after its feedback (else 1 - P_k);
