@@ -7,6 +7,11 @@
 - ours (issue 23): a confirmed id stays "the removed object" in a view only while its area there is at most
   `area_factor` x its area when it was confirmed; a segmenter that hands the id to a larger region later
   (the floor the box stood on) names a new object, which the map masks and skips no more (`consistent_ids`)
+- ours (issue 23): in such a view the part of that region whose colour matches the object's colour at
+  confirmation (Lab mean and covariance over its confirming streak, `colour_model`) stays the object, if that
+  part is itself no larger than `area_factor` x its area at confirmation (the box at rest inside the floor's
+  region; a region that matches everywhere, a static surface confirmed by mistake whose id grows onto the rest
+  of that surface, owns nothing) (`owned_mask`)
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Iterable
 
+import cv2
 import numpy as np
 import torch
 from torch import Tensor
@@ -61,6 +67,79 @@ def consistent_ids(confirmed: Iterable[int], ref_areas: dict[int, float], areas:
     return out
 
 
+COLOUR_FLOOR = 2.0  # ours: the smallest standard deviation (Lab units) of a colour model's channels
+
+
+def to_lab(rgb: Tensor | np.ndarray) -> np.ndarray:
+    """[..., 3] RGB in [0, 1] -> [..., 3] float32 CIE Lab (L 0..100)."""
+    a = rgb.numpy() if isinstance(rgb, Tensor) else np.asarray(rgb)
+    shape = a.shape
+    if not a.size:
+        return np.zeros(shape, np.float32)
+    lab = cv2.cvtColor(np.clip(a, 0, 1).astype(np.float32).reshape(-1, 1, 3), cv2.COLOR_RGB2Lab)
+    return lab.reshape(shape)
+
+
+def colour_model(rgb: Tensor | np.ndarray) -> tuple[list[float], list[float]] | None:
+    """An object's colour: ([3] mean, [9] covariance, row-major) in Lab of its pixels ([N, 3] RGB in [0, 1]),
+    each channel's variance at least COLOUR_FLOOR ** 2; None for fewer than 3 pixels."""
+    lab = to_lab(rgb).reshape(-1, 3).astype(np.float64)
+    if len(lab) < 3:
+        return None
+    cov = np.cov(lab.T) + COLOUR_FLOOR ** 2 * np.eye(3)
+    return lab.mean(0).tolist(), cov.reshape(-1).tolist()
+
+
+def colour_distance(rgb: Tensor | np.ndarray, model: tuple) -> np.ndarray:
+    """[...] Mahalanobis distance of each pixel's Lab colour ([..., 3] RGB in [0, 1]) to a `colour_model`."""
+    lab = to_lab(rgb).astype(np.float64)
+    d = lab - np.asarray(model[0])
+    icov = np.linalg.inv(np.asarray(model[1]).reshape(3, 3))
+    return np.sqrt(np.maximum(np.einsum("...i,ij,...j->...", d, icov, d), 0.0))
+
+
+def whole_ids(confirmed: Iterable[int], ref_areas: dict[int, float], areas: dict[int, float], factor: float,
+              models: dict[int, tuple], max_dist: float, everywhere: bool = False) -> list[int]:
+    """The confirmed ids that own all their pixels in a view (`owned_mask`): the consistent ones, less those with
+    a colour model when `everywhere` (and max_dist > 0)."""
+    keep = consistent_ids(confirmed, ref_areas, areas, factor)
+    if everywhere and max_dist > 0:
+        keep = [o for o in keep if models.get(o) is None]
+    return keep
+
+
+def owned_mask(label: Tensor, rgb: Tensor, confirmed: Iterable[int], ref_areas: dict[int, float],
+               areas: dict[int, float], factor: float, models: dict[int, tuple], max_dist: float,
+               everywhere: bool = False) -> Tensor:
+    """[h, w] bool: the pixels of a view (label [h, w], rgb [h, w, 3]) that the removed objects still own. An id
+    `consistent_ids` keeps owns all its pixels; an id whose area grew past `factor` x its area at confirmation
+    owns those of its pixels whose colour lies within `max_dist` (Mahalanobis) of its colour at confirmation,
+    if they are at most `factor` x that area; else none (nor any without a model, or with max_dist 0).
+    everywhere: an id with a model owns only its matching pixels in every view (the grown ones as above)."""
+    confirmed = sorted(confirmed)
+    keep = whole_ids(confirmed, ref_areas, areas, factor, models, max_dist, everywhere)
+    mask = torch.isin(label, torch.tensor(keep, dtype=torch.int64))
+    test = [o for o in confirmed if o not in keep and models.get(o) is not None and areas.get(o, 0) > 0]
+    if max_dist <= 0 or not test:
+        return mask
+    lab = label.numpy()
+    lut = np.full(max(int(lab.max()), max(test)) + 1, -1, np.int64)  # label id -> its row in `test`
+    lut[test] = np.arange(len(test))
+    row = lut[np.clip(lab, 0, None)]
+    sel = row >= 0
+    rsel = row[sel]
+    mean = np.array([models[o][0] for o in test])
+    icov = np.linalg.inv(np.array([np.asarray(models[o][1]).reshape(3, 3) for o in test]))
+    d = to_lab(rgb.numpy()[sel]).astype(np.float64) - mean[rsel]
+    close = np.einsum("ni,nij,nj->n", d, icov[rsel], d) <= max_dist ** 2
+    counts = np.bincount(rsel[close], minlength=len(test))
+    limit = np.array([factor * ref_areas[o] if factor > 0 and ref_areas.get(o) is not None else np.inf for o in test])
+    ok = counts / max(label.numel(), 1) <= limit
+    match = np.zeros(lab.shape, bool)
+    match[sel] = close & ok[rsel]
+    return mask | torch.from_numpy(match)
+
+
 def power_scale(rendered: np.ndarray | Tensor, gamma: float):
     """P' = P^ ** gamma (rendered probability clipped to [0, 1] first)."""
     if isinstance(rendered, Tensor):
@@ -89,6 +168,7 @@ class DynamicObjectSet:
     streak: dict[int, int] = field(default_factory=dict)
     confirmed: dict[int, int] = field(default_factory=dict)  # id -> keyframe ordinal of confirmation
     areas: dict[int, float] = field(default_factory=dict)  # ours: id -> its largest share of a view over the confirming streak
+    colours: dict[int, tuple] = field(default_factory=dict)  # ours: id -> `colour_model` of its pixels over that streak
 
     def update(self, k: int, p_o: dict[int, float], counts: bool = True, seen: set[int] | None = None) -> list[int]:
         """counts=False (ours): this keyframe's evidence is not trusted, every streak stays as it was;
