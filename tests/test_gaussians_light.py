@@ -3,12 +3,11 @@ projection backward without the viewmat gradient (issue 22: the map stage's spee
 
 import pytest
 import torch
+from test_rasterizer import make_camera, random_scene
 
 from dlrecon.gaussians import Camera, rasterize
 from dlrecon.gaussians import backend as gbackend
 from dlrecon.gaussians.rasterize import _project_cpp
-
-from test_rasterizer import make_camera, random_scene
 
 pytestmark = pytest.mark.skipif(not gbackend.cpp_available(), reason="C++ rasterizer not built")
 

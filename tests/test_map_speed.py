@@ -5,14 +5,13 @@ import dataclasses
 
 import pytest
 import torch
+from test_map_transient import INTR, _kf
 
 from dlrecon.config import Config, apply_overrides
 from dlrecon.gaussians import backend as gbackend
 from dlrecon.mapping.keyframes import MapInputs
 from dlrecon.mapping.mapper import Mapper
 from dlrecon.mapping.seeding import seed_gaussians, seed_mask
-
-from test_map_transient import INTR, _kf
 
 pytestmark = pytest.mark.skipif(not gbackend.cpp_available(), reason="C++ rasterizer not built")
 
