@@ -10,9 +10,10 @@ source pixel u of keyframe i (row v_i, inverse depth d) seen at u~ in j (row v~)
 
 instead of the global-shutter pi_GS = pi(T_j T_i^-1 [r, d]). The BA's kernels model pi_GS only, so each pass
 gives them the targets u~ - (pi_RS - pi_GS) at the current state, then the state moves and the correction is
-computed again (`rs_delta`). The twists come from the keyframes' own poses (`keyframe_twists`): the central
-difference of the neighbouring keyframes, one-sided at the ends. Readout 0 is the plain global shutter, and the
-callers skip everything here.
+computed again (`rs_delta`). The twists come from the keyframes' own poses (`keyframe_twists`): the slope at
+the keyframe's instant of the quadratic through it and its two neighbours (uneven gaps weighted as they should be;
+a chord over the neighbours is not that slope when the speed changes and the gaps differ). Readout 0 is the plain
+global shutter, and the callers skip everything here.
 """
 
 from __future__ import annotations
@@ -29,17 +30,32 @@ def row_time(v: torch.Tensor, readout: float, height: int) -> torch.Tensor:
 
 
 def keyframe_twists(poses: torch.Tensor, frames: list[int]) -> torch.Tensor:
-    """Twist per frame [K, 6] of each keyframe (world-to-camera poses [K, 4, 4] at frame indices `frames`):
-    log(T_b T_a^-1) / (f_b - f_a) over its neighbours a = k - 1, b = k + 1 (k itself at either end); zeros for a
-    single keyframe."""
+    """Twist per frame [K, 6] of each keyframe (world-to-camera poses [K, 4, 4] at frame indices `frames`): the
+    slope at f_k of the quadratic (in the log of the relative motions) through keyframes k - 1, k, k + 1,
+
+        xi_k = h_a / (h_b (h_a + h_b)) log(T_b T_k^-1) + h_b / (h_a (h_a + h_b)) log(T_k T_a^-1),
+
+    h_a = f_k - f_a, h_b = f_b - f_k; at either end the one-sided slope of the same quadratic through the three
+    nearest keyframes, and the plain difference with only two keyframes; zeros for one. Equal gaps give the
+    central difference. The chord log(T_b T_a^-1) / (f_b - f_a) is not the slope at f_k when the gaps differ
+    and the speed changes (a slow stretch keyframed 7 frames apart beside a fast one keyframed 2 apart): its
+    too-fast twist overstates the shutter and bent the readout estimate to half the truth (docs/BENCH_TRACK.md)."""
     K = len(frames)
     out = torch.zeros(K, 6, dtype=poses.dtype)
     if K < 2:
         return out
-    idx = torch.arange(K)
-    a, b = (idx - 1).clamp(min=0), (idx + 1).clamp(max=K - 1)
     f = torch.tensor(frames, dtype=poses.dtype)
-    return se3.log(poses[b] @ se3.inverse(poses[a])) / (f[b] - f[a]).clamp(min=1.0)[:, None]
+    h = (f[1:] - f[:-1]).clamp(min=1.0)                                               # [K-1] gaps
+    slope = se3.log(poses[1:] @ se3.inverse(poses[:-1])) / h[:, None]                  # [K-1] per gap
+    if K == 2:
+        return slope.expand(2, 6).clone()
+    ha, hb = h[:-1, None], h[1:, None]                                                 # around keyframes 1..K-2
+    out[1:-1] = (ha * slope[1:] + hb * slope[:-1]) / (ha + hb)
+    curv0 = (slope[1] - slope[0]) / (h[0] + h[1])                                      # half the second derivative
+    curv1 = (slope[-1] - slope[-2]) / (h[-2] + h[-1])
+    out[0] = slope[0] - h[0] * curv0
+    out[-1] = slope[-1] + h[-1] * curv1
+    return out
 
 
 def _twist_act(xi: torch.Tensor, s: torch.Tensor, p: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -80,3 +96,20 @@ def rs_delta(T_src: torch.Tensor, T_dst: torch.Tensor, xi_src: torch.Tensor, xi_
     delta = uv_rs - uv_gs
     ok = ok_gs & ok_rs & torch.isfinite(delta).all(-1) & (disps > 0)
     return torch.where(ok[..., None], delta, torch.zeros_like(delta))
+
+
+def parabola_vertex(costs: dict[float, float], best: float) -> float:
+    """The minimum of the parabola through the candidate `best` of `costs` (value -> cost) and its neighbours on
+    either side, kept between them; `best` itself at either end of the candidates or where the three do not
+    bend upwards."""
+    xs = sorted(costs)
+    i = xs.index(best)
+    if i == 0 or i == len(xs) - 1:
+        return float(best)
+    a, b, c = xs[i - 1], xs[i], xs[i + 1]
+    fa, fb, fc = costs[a], costs[b], costs[c]
+    den = (b - a) * (fb - fc) - (b - c) * (fb - fa)
+    if not den < 0 and not den > 0:
+        return float(best)
+    x = b - 0.5 * ((b - a) ** 2 * (fb - fc) - (b - c) ** 2 * (fb - fa)) / den
+    return float(min(max(x, a), c))

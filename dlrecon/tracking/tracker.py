@@ -92,7 +92,7 @@ from dlrecon.tracking.graph import Edge, KeyframeGraph, proximity_pairs
 from dlrecon.tracking.grid import Grid
 from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flow_magnitude
 from dlrecon.tracking.readahead import URGENT, ReadAhead
-from dlrecon.tracking.rolling import keyframe_twists, rs_delta
+from dlrecon.tracking.rolling import keyframe_twists, parabola_vertex, rs_delta
 
 FOCAL_SPAN = 2.5          # the focal estimate searches [guess / span, guess * span] (a 65 deg guess: lenses of 29-116 deg)
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
@@ -608,8 +608,10 @@ class Tracker:
         for m, (T, d) in states[best][0].items():
             self.poses[m], self.disps[m] = T, d
         self.log.extend(states[best][1])
-        self.readout = best
-        self.rolling["readout"] = best
+        # between the candidates: the vertex of the parabola through the best and its two neighbours (the state
+        # stays the best candidate's; the next BAs solve at the refined readout)
+        self.readout = parabola_vertex(costs, best) if best > 0 else 0.0
+        self.rolling["readout"] = self.readout
         self.rolling.setdefault("estimated_at", []).append(keyframe)
 
     def _rs_correction(self, members: list[int], ii: torch.Tensor, jj: torch.Tensor,
