@@ -113,3 +113,14 @@ def parabola_vertex(costs: dict[float, float], best: float) -> float:
         return float(best)
     x = b - 0.5 * ((b - a) ** 2 * (fb - fc) - (b - c) ** 2 * (fb - fa)) / den
     return float(min(max(x, a), c))
+
+
+def choose_readout(costs: dict[float, float], min_gain: float) -> tuple[float, float]:
+    """(candidate, readout) from the summed robust costs per candidate readout: the lowest cost's candidate, or 0
+    where that is less than `min_gain` (relative) below readout 0's (a gain this small is noise: kitti_seq2, a
+    global shutter, "found" 0.15-0.25 for 0.1-0.16 % of cost); the readout is the candidate refined between its
+    neighbours by `parabola_vertex` (0 stays 0)."""
+    best = min(costs, key=lambda c: (costs[c], c))
+    if 0.0 in costs and costs[best] > (1.0 - min_gain) * costs[0.0]:
+        best = 0.0
+    return float(best), (parabola_vertex(costs, best) if best > 0 else 0.0)

@@ -92,7 +92,7 @@ from dlrecon.tracking.graph import Edge, KeyframeGraph, proximity_pairs
 from dlrecon.tracking.grid import Grid
 from dlrecon.tracking.keyframes import KeyframeSelector, confident_fraction, flow_magnitude
 from dlrecon.tracking.readahead import URGENT, ReadAhead
-from dlrecon.tracking.rolling import keyframe_twists, parabola_vertex, rs_delta
+from dlrecon.tracking.rolling import choose_readout, keyframe_twists, rs_delta
 
 FOCAL_SPAN = 2.5          # the focal estimate searches [guess / span, guess * span] (a 65 deg guess: lenses of 29-116 deg)
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
@@ -590,7 +590,7 @@ class Tracker:
         """`_solve` once per readout of `rs_candidates`, each from the same state; the robust costs add up over
         the BAs that estimate it (`rs_windows` windows, or the global BA when the sequence had fewer), and the
         state of the lowest sum so far is kept, unless it is less than `rs_min_gain` (relative) below readout 0's:
-        then readout 0's. The readout is then that candidate (`self.rolling`)."""
+        then readout 0's. The readout is then that candidate refined by a parabola (`choose_readout`; `self.rolling`)."""
         start = {m: (self.poses[m], self.disps[m]) for m in members}
         n_log = len(self.log)
         costs = self.rolling.setdefault("costs", {float(c): 0.0 for c in self.cfg.rs_candidates})
@@ -602,15 +602,10 @@ class Tracker:
             costs[c] += self._solve(members, iters, label, keyframe, score=True)
             states[c] = ({m: (self.poses[m], self.disps[m]) for m in members}, self.log[n_log:])
             del self.log[n_log:]
-        best = min(costs, key=lambda c: (costs[c], c))
-        if 0.0 in costs and costs[best] > (1.0 - self.cfg.rs_min_gain) * costs[0.0]:
-            best = 0.0   # a gain this small is noise: kitti_seq2 (global shutter) "found" 0.25 for 0.16 % of cost
-        for m, (T, d) in states[best][0].items():
+        best, self.readout = choose_readout(costs, self.cfg.rs_min_gain)
+        for m, (T, d) in states[best][0].items():   # the best candidate's state; the next BAs solve at the readout
             self.poses[m], self.disps[m] = T, d
         self.log.extend(states[best][1])
-        # between the candidates: the vertex of the parabola through the best and its two neighbours (the state
-        # stays the best candidate's; the next BAs solve at the refined readout)
-        self.readout = parabola_vertex(costs, best) if best > 0 else 0.0
         self.rolling["readout"] = self.readout
         self.rolling.setdefault("estimated_at", []).append(keyframe)
 
