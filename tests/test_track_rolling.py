@@ -9,7 +9,7 @@ from dlrecon.config import TrackConfig
 from dlrecon.geometry import se3
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.tracking import rolling, tracker
-from dlrecon.tracking.ba import Camera, motion_only
+from dlrecon.tracking.ba import Camera, bundle_adjust, motion_only, robust_cost
 from dlrecon.tracking.rolling import keyframe_twists, row_time, rs_delta
 from dlrecon.tracking.tracker import Tracker, TrackInputs
 
@@ -121,8 +121,10 @@ def test_the_readout_estimate_picks_the_lowest_summed_cost_unless_its_gain_is_sm
                               rs_candidates=[0.0, 0.5, 1.0], rs_min_gain=min_gain), _inputs(12, 6)).run()
     costs = run.rolling["costs"]
     assert set(costs) == {0.0, 0.5, 1.0} and len(run.rolling["estimated_at"]) == 2
-    # min_gain 1: nothing beats readout 0 by all of its cost; 0: the lowest sum, whichever it is
-    assert run.rolling["readout"] == (0.0 if min_gain == 1.0 else min(costs, key=costs.get))
+    # min_gain 1: nothing beats readout 0 by all of its cost; 0: the lowest sum, whichever it is, refined
+    best, readout = rolling.choose_readout(costs, min_gain)
+    assert best == (0.0 if min_gain == 1.0 else min(costs, key=costs.get))
+    assert run.rolling["readout"] == readout and (readout == 0.0 if min_gain == 1.0 else True)
     assert np.isfinite(run.cam_to_world).all()
 
 
@@ -133,3 +135,104 @@ def test_a_readout_outside_the_frame_interval_is_an_error(value):
 
     with pytest.raises(DlreconError):
         apply_overrides(Config(), [f"track.rolling_shutter={value}"])
+
+
+# ----- the readout estimate on an exact window (no images): uneven keyframe gaps on a path that speeds up
+
+WIN_FRAMES = [0, 1, 2, 6, 7, 8]
+ACCEL = 0.03          # the path parameter f + ACCEL f^2: the camera speeds up by a third over the window
+
+
+def _path_pose(f):
+    """World-to-camera poses [..., 4, 4] at frames f (tensor): the twist XI along the accelerating time."""
+    return se3.exp((f + ACCEL * f * f)[..., None] * XI)
+
+
+def _chord_twists(poses, frames):
+    """The old twist: the chord log(T_b T_a^-1) / (f_b - f_a) over the neighbouring keyframes."""
+    idx = torch.arange(len(frames))
+    a, b = (idx - 1).clamp(min=0), (idx + 1).clamp(max=len(frames) - 1)
+    f = torch.tensor(frames, dtype=poses.dtype)
+    return se3.log(poses[b] @ se3.inverse(poses[a])) / (f[b] - f[a])[:, None]
+
+
+def _window_observations(readout):
+    """Exact rolling-shutter flow targets of every keyframe pair within 2 of each other in WIN_FRAMES."""
+    uv, rays = _grid(10)
+    rng = np.random.default_rng(5)
+    disps = torch.from_numpy(rng.uniform(0.25, 0.6, (len(WIN_FRAMES), len(rays))))
+    edges = [(a, b) for a in range(len(WIN_FRAMES)) for b in range(len(WIN_FRAMES)) if a != b and abs(a - b) <= 2]
+    targets = []
+    for a, b in edges:
+        Ti = _path_pose(WIN_FRAMES[a] + row_time(uv[:, 1], readout, H))                 # [P, 4, 4] per row
+        Xc = rays / disps[a][:, None]
+        X = (se3.inverse(Ti)[:, :3, :3] @ Xc[..., None])[..., 0] + se3.inverse(Ti)[:, :3, 3]
+        v = uv[:, 1].clone()
+        for _ in range(10):        # the target row sets the target's instant
+            Tj = _path_pose(WIN_FRAMES[b] + row_time(v, readout, H))
+            p = (Tj[:, :3, :3] @ X[..., None])[..., 0] + Tj[:, :3, 3]
+            t = torch.stack([CAM.fx * p[:, 0] / p[:, 2] + CAM.cx, CAM.fy * p[:, 1] / p[:, 2] + CAM.cy], -1)
+            v = t[:, 1]
+        targets.append(t)
+    ii, jj = torch.tensor([e[0] for e in edges]), torch.tensor([e[1] for e in edges])
+    return rays, disps, ii, jj, torch.stack(targets)
+
+
+def _readout_profile(readout, twists=keyframe_twists, candidates=(0.0, 0.25, 0.5, 0.75, 1.0)):
+    """The estimate's criterion on the exact window: the robust cost after a BA at each candidate readout (the
+    tracker's passes: correction at the current state, then the global-shutter BA), from the same start."""
+    rays, disps, ii, jj, targets = _window_observations(readout)
+    T0 = _path_pose(torch.tensor(WIN_FRAMES, dtype=torch.float64))
+    weights = ((targets[..., 0] > 0) & (targets[..., 0] < W) & (targets[..., 1] > 0) & (targets[..., 1] < H)).double()
+    fixed = torch.zeros(len(WIN_FRAMES), dtype=torch.bool)
+    fixed[:2] = True                                   # as the tracker's windows: the first two poses held
+    start = disps * torch.from_numpy(np.random.default_rng(6).uniform(0.95, 1.05, disps.shape))
+    costs = {}
+    for c in candidates:
+        T, d = T0.clone(), start.clone()
+        for _ in range(3 if c > 0 else 1):
+            xi = twists(T, WIN_FRAMES)
+            tg = targets - rs_delta(T[ii], T[jj], xi[ii], xi[jj], d[ii], rays, targets, CAM, c, H) if c > 0 else targets
+            res = bundle_adjust(T, d, rays, CAM, ii, jj, tg, weights, fixed, iters=10, width=0.5)
+            T, d = res.poses, res.disps.double()
+        xi = twists(T, WIN_FRAMES)
+        tg = targets - rs_delta(T[ii], T[jj], xi[ii], xi[jj], d[ii], rays, targets, CAM, c, H) if c > 0 else targets
+        costs[c] = robust_cost(T, d, rays, CAM, ii, jj, tg, weights, 0.5)
+    return costs
+
+
+def test_keyframe_twists_of_an_accelerating_path_with_uneven_gaps_are_its_twist():
+    """The slope of the quadratic through the neighbours is exact on this path; the chord over them is not
+    (frames 2 and 6 sit between gaps of 1 and 4 frames)."""
+    f = torch.tensor(WIN_FRAMES, dtype=torch.float64)
+    poses = _path_pose(f)
+    true = (1 + 2 * ACCEL * f)[:, None] * XI
+    assert torch.allclose(keyframe_twists(poses, WIN_FRAMES), true, atol=1e-9)
+    chord = _chord_twists(poses, WIN_FRAMES)
+    assert float((chord[2] - true[2]).norm()) > 0.05 * float(true[2].norm())
+
+
+@pytest.mark.parametrize("truth", [0.35, 0.6, 0.0])
+def test_the_readout_estimate_recovers_the_readout_of_an_exact_window(truth):
+    """Cost after solve per candidate, then `choose_readout`: within 0.1 of a readout between the candidates,
+    exactly 0 on a global-shutter window."""
+    costs = _readout_profile(truth)
+    best, readout = rolling.choose_readout(costs, 0.01)
+    assert abs(readout - truth) < 0.1, (costs, readout)
+    if truth == 0.0:
+        assert best == 0.0 and readout == 0.0
+
+
+def test_the_chord_twists_were_what_hid_the_readout():
+    """The same window with the old chord twists: their error costs more than the shutter explains, and the
+    estimate reads a readout of 0.6 as none at all."""
+    costs = _readout_profile(0.6, twists=_chord_twists)
+    assert rolling.choose_readout(costs, 0.01)[1] < 0.3, costs
+
+
+def test_choose_readout_refines_between_candidates_and_keeps_small_gains_at_zero():
+    parabola = {c: (c - 0.4) ** 2 + 1.0 for c in (0.0, 0.25, 0.5, 0.75, 1.0)}
+    assert rolling.choose_readout(parabola, 0.0) == (0.5, pytest.approx(0.4))
+    assert rolling.choose_readout(parabola, 0.2) == (0.0, 0.0)      # 1.01 is not 20 % below 1.16
+    edge = {0.0: 3.0, 0.5: 2.0, 1.0: 1.0}
+    assert rolling.choose_readout(edge, 0.0) == (1.0, 1.0)          # at the end of the candidates: itself
