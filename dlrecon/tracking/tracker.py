@@ -27,7 +27,8 @@ Rolling shutter (issue 20): with `rolling_shutter` > 0 every BA (window and glob
 non-keyframes' fits model a sensor that reads its rows top first over that share of the frame interval, by
 correcting the flow targets to first order at the current state (`dlrecon.tracking.rolling`; `rs_passes`
 passes per solve); with `rs_estimate` the readout is chosen among `rs_candidates` by the summed robust cost of
-the first `rs_windows` full window BAs, each run once per candidate from the same state.
+the first `rs_windows` full window BAs, each run once per candidate from the same state, and refined between
+the candidates by a parabola (`rolling.choose_readout`).
 
 Threads: DIS flows run on `flow_threads` workers (OpenCV releases the GIL). Once a frame is a keyframe,
 the flows from it to the next frames start at once, and when those say which frame will likely be the
