@@ -101,15 +101,16 @@ def _inputs(count, shift_per_frame=3):
 
 
 def test_readout_zero_never_touches_the_ba(monkeypatch):
-    """rolling_shutter 0 (the default): the correction is never computed, and the passes key changes nothing."""
-    base = Tracker(TrackConfig(pixels=W * H, global_threads=1), _inputs(8)).run()
+    """rolling_shutter 0 without the estimate: the correction is never computed, and the passes key changes
+    nothing."""
+    base = Tracker(TrackConfig(pixels=W * H, global_threads=1, rs_estimate=False), _inputs(8)).run()
 
     def boom(*a, **k):
         raise AssertionError("rs_delta called with readout 0")
 
     monkeypatch.setattr(tracker, "rs_delta", boom)
     monkeypatch.setattr(rolling, "rs_delta", boom)
-    again = Tracker(TrackConfig(pixels=W * H, global_threads=1, rs_passes=3), _inputs(8)).run()
+    again = Tracker(TrackConfig(pixels=W * H, global_threads=1, rs_estimate=False, rs_passes=3), _inputs(8)).run()
     assert np.array_equal(base.cam_to_world, again.cam_to_world)
     assert base.residuals == again.residuals
     assert base.rolling == {"readout": 0.0}
@@ -130,7 +131,7 @@ def test_the_readout_estimate_picks_the_lowest_summed_cost_unless_its_gain_is_sm
 
 @pytest.mark.parametrize("value", [-0.1, 1.5])
 def test_a_readout_outside_the_frame_interval_is_an_error(value):
-    from dlrecon.config import Config, apply_overrides
+    from dlrecon.config import Config, apply_overrides, preset_overrides
     from dlrecon.errors import DlreconError
 
     with pytest.raises(DlreconError):
@@ -236,3 +237,16 @@ def test_choose_readout_refines_between_candidates_and_keeps_small_gains_at_zero
     assert rolling.choose_readout(parabola, 0.2) == (0.0, 0.0)      # 1.01 is not 20 % below 1.16
     edge = {0.0: 3.0, 0.5: 2.0, 1.0: 1.0}
     assert rolling.choose_readout(edge, 0.0) == (1.0, 1.0)          # at the end of the candidates: itself
+
+
+def test_the_estimate_is_the_default_and_leaves_a_global_shutter_run_bit_for_bit():
+    """rs_estimate is on by default (the paper preset turns it off); where it keeps readout 0 every pose is the
+    one of the run without it."""
+    from dlrecon.config import Config, apply_overrides, preset_overrides
+
+    assert TrackConfig().rs_estimate and not apply_overrides(Config(), preset_overrides("paper")).track.rs_estimate
+    cfg = dict(pixels=W * H, global_threads=1)
+    off = Tracker(TrackConfig(rs_estimate=False, **cfg), _inputs(20, 3)).run()
+    on = Tracker(TrackConfig(**cfg), _inputs(20, 3)).run()
+    assert on.rolling["readout"] == 0.0 and len(on.rolling["estimated_at"]) >= 1
+    assert np.array_equal(off.cam_to_world, on.cam_to_world)
