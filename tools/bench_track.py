@@ -15,8 +15,9 @@ scenes only), (a0) --paper: the paper's P alone (Sampson only, every pixel votin
 depth as metric prior (SE(3) ATE), (e) --clean: the generator's clean plates (the movers taken out of the
 images, same camera effects), unweighted: the floor that a perfect weighting could reach. The movers' share of
 the pixels is printed per scene. `--set KEY=VALUE` sets a track key for every dlrecon row; `--rs LIST` adds
-(a) with `track.rolling_shutter` at each value, `est` for `track.rs_estimate=true` (and (b) with
-`--rs-unweighted`), in the same run; the readout used is printed.
+(a) with `track.rolling_shutter` at each value and the estimate off (a fixed readout), `est` for
+`track.rs_estimate=true` (the default), `off` for the estimate off at readout 0 (the global shutter), and (b)
+with each with `--rs-unweighted`, in the same run; the readout used is printed.
 
 Scenes: generator presets x seeds x --realism levels (rendered into --cache once; tune on seeds 1-6, report
 on 11-14), the bundled sample with --sample, and any TUM-layout folder with groundtruth.txt with --real
@@ -208,11 +209,11 @@ def main(argv=None) -> int:
                     help="also (e), an oracle: the scene's clean plates (no movers, same camera effects), unweighted")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a track key for every dlrecon row (e.g. rolling_shutter=0.5; repeatable)")
-    ap.add_argument("--rs", default="", help="comma-separated readouts: also (a) with track.rolling_shutter at each ('est': track.rs_estimate=true)")
+    ap.add_argument("--rs", default="", help="comma-separated readouts: also (a) with track.rolling_shutter at each, estimate off ('est': track.rs_estimate=true; 'off': the estimate off at readout 0)")
     ap.add_argument("--rs-unweighted", action="store_true", help="... and (b) with each")
     args = ap.parse_args(argv)
     sets = tuple(args.set)
-    readouts = [x if x == "est" else f"{float(x):g}" for x in args.rs.split(",") if x]
+    readouts = [x if x in ("est", "off") else f"{float(x):g}" for x in args.rs.split(",") if x]
 
     scenes = []
     for level in [int(x) for x in args.realism.split(",") if x]:
@@ -247,7 +248,8 @@ def main(argv=None) -> int:
         methods = [("(a) dlrecon", lambda: run_dlrecon(fs, labels, True, False, overrides=sets)),
                    ("(b) unweighted", lambda: run_dlrecon(fs, labels, False, False, overrides=sets))]
         for x in readouts:
-            rs = sets + (("rs_estimate=true",) if x == "est" else (f"rolling_shutter={x}",))
+            rs = sets + (("rs_estimate=true",) if x == "est" else ("rs_estimate=false",) if x == "off"
+                         else ("rs_estimate=false", f"rolling_shutter={x}"))
             methods.append((f"(a) rs {x}", lambda rs=rs: run_dlrecon(fs, labels, True, False, overrides=rs)))
             if args.rs_unweighted:
                 methods.append((f"(b) rs {x}", lambda rs=rs: run_dlrecon(fs, labels, False, False, overrides=rs)))
