@@ -131,7 +131,7 @@ def test_the_readout_estimate_picks_the_lowest_summed_cost_unless_its_gain_is_sm
 
 @pytest.mark.parametrize("value", [-0.1, 1.5])
 def test_a_readout_outside_the_frame_interval_is_an_error(value):
-    from dlrecon.config import Config, apply_overrides, preset_overrides
+    from dlrecon.config import Config, apply_overrides
     from dlrecon.errors import DlreconError
 
     with pytest.raises(DlreconError):
