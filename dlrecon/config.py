@@ -173,7 +173,7 @@ class TrackConfig:
     # --- ours (issue 20): rolling shutter in the BA (dlrecon/tracking/rolling.py; docs/BENCH_TRACK.md)
     rolling_shutter: float = param(0.0, min=0.0, max=1.0)  # sensor readout time as a share of the frame interval, top row first (0: global shutter, the BA as before)
     rs_passes: int = param(2, min=1)             # BA passes per solve with rolling shutter, the observations' correction recomputed before each
-    rs_estimate: bool = True                     # ours (paper: none, a global shutter): estimate the readout (docs/BENCH_TRACK.md, 2026-12-18 morning): each of the first `rs_windows` full window BAs runs once per candidate from the same state, the lowest summed robust cost wins, refined between its neighbours by a parabola (replaces rolling_shutter from then on)
+    rs_estimate: bool = True                     # ours (paper: false; it models a global shutter): estimate the readout (docs/BENCH_TRACK.md, 2026-12-18 morning): each of the first `rs_windows` full window BAs runs once per candidate from the same state, the lowest summed robust cost wins, refined between its neighbours by a parabola (replaces rolling_shutter from then on)
     rs_candidates: list[float] = param([0.0, 0.25, 0.5, 0.75, 1.0])  # readouts the estimate picks from
     rs_windows: int = param(3, min=1)            # window BAs whose costs the estimate sums
     rs_min_gain: float = param(0.01, min=0.0, max=1.0)  # a readout > 0 is taken only when its summed cost is at least this share below readout 0's (kitti_seq2, global shutter: 0.1 %; static s13 realism 2, readout 0.5: 5.6 %)
