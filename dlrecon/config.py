@@ -164,6 +164,7 @@ class TrackConfig:
     focal_min_k1: float = param(0.05, min=0.0)   # ours: ... |k1| at least this and at least 4 of its Gauss-Newton sigmas (exact 40 deg tracks: k1 0 fits -0.02 +- 0.006; -0.12 left in the frames makes the pinhole f 11-13% off)
     prob_opening: float = param(0.0, min=0.0)    # ours: before that growth, a grey opening of this radius (tracking pixels) removes P speckle narrower than an object (0: none, as in the paper)
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # ours (paper: 0): flow confidence a pixel needs to vote for its object's p_o (0: all vote)
+    mixed_share: float = param(0.2, min=0.0, max=0.5)  # ours (paper: 0): an object whose voters are split, between this share and 1 - it of them with P~ > 0.5, keeps its pixels' own P~ instead of p_o (a segment holding a walker and the floor; 0: every object gets p_o); docs/BENCH_TRACK.md, "Mixed segments"
     unlabelled_blocks: int = param(0, min=0)  # ours, off: pixels no segment claims (id 0, or no labels at all) are aggregated over square blocks, this many along the short side (1: squares of the short side), instead of keeping per-pixel P~ (0: per pixel, as in the paper); docs/BENCH_TRACK.md: helps kitti_seq2 without labels, hurts a synthetic crowd
     # --- ours (issue 19): input that cannot give a camera path stops track with a one-line reason
     # (dlrecon/tracking/degenerate.py; docs/RELIABILITY.md; the thresholds against measured inputs: docs/BENCH_TRACK.md)
@@ -498,7 +499,7 @@ PRESETS: dict[str, list[str]] = {
     "paper": [
         "precompute.motion=off",
         "track.sigma=1.0", "track.sigma_mad=0", "track.reprojection_cue=false", "track.weight_power=1",
-        "track.min_weight_share=0", "track.prob_dilation=0", "track.vote_confidence=0",
+        "track.min_weight_share=0", "track.prob_dilation=0", "track.vote_confidence=0", "track.mixed_share=0",
         "map.reseed_after_removal=false", "map.static_max_prob=1.0", "map.min_views=0",
         "map.static_min_opacity=0", "map.far_quantile=1.0", "map.hidden_margin=0",
         "map.free_space_margin=0", "map.see_through=0",

@@ -63,6 +63,32 @@ def test_aggregation_writes_p_o_over_each_mask_and_keeps_unlabelled_pixels():
     np.testing.assert_array_equal(same, prob) and not none
 
 
+def test_a_segment_split_by_motion_keeps_each_pixels_own_probability():
+    # one label over a walker (P~ 0.9, a quarter of it) and the floor he crosses (P~ 0.1); a second label all moving
+    prob = np.full((6, 12), 0.1, np.float32)
+    prob[:, :2] = 0.9
+    prob[:, 8:] = 0.95
+    labels = np.ones((6, 12), np.uint16)
+    labels[:, 8:] = 2
+    conf = np.ones_like(prob)
+    merged, per = aggregate_objects(prob, labels, conf, 0.5)
+    assert np.allclose(merged[labels == 1], per[1]) and per[1] < 0.5  # the walker called still
+    split, per_split = aggregate_objects(prob, labels, conf, 0.5, mixed_share=0.2)
+    np.testing.assert_array_equal(split[labels == 1], prob[labels == 1])  # a quarter moving: mixed
+    assert np.allclose(split[labels == 2], per_split[2]) and per_split == per  # all moving: one object, p_o
+    # only confident pixels count: the walker's flow unreliable, the segment is the floor's alone
+    conf[:, :2] = 0.0
+    _, per_floor = aggregate_objects(prob, labels, conf, 0.5)
+    floor, _ = aggregate_objects(prob, labels, conf, 0.5, mixed_share=0.2)
+    assert np.allclose(floor[labels == 1], per_floor[1])
+    # a mover over under a fifth of the segment: the segment stays one object
+    few = prob.copy()
+    few[:, :2] = 0.1
+    few[:1, :2] = 0.9
+    out, per_few = aggregate_objects(few, labels, np.ones_like(prob), 0.5, mixed_share=0.2)
+    assert np.allclose(out[labels == 1], per_few[1])
+
+
 def _textured(seed, shape=(120, 160)):
     rng = np.random.default_rng(seed)
     img = cv2.GaussianBlur(rng.integers(0, 255, shape).astype(np.uint8), (0, 0), 1.5)

@@ -80,13 +80,18 @@ def block_labels(labels: np.ndarray | None, shape: tuple[int, int], blocks: int)
 
 
 def aggregate_objects(prob: np.ndarray, labels: np.ndarray | LabelGroups | None, confidence: np.ndarray | None = None,
-                      min_confidence: float = 0.5, min_share: float = 0.1) -> tuple[np.ndarray, dict[int, float]]:
+                      min_confidence: float = 0.5, min_share: float = 0.1,
+                      mixed_share: float = 0.0) -> tuple[np.ndarray, dict[int, float]]:
     """P_k [H, W] from P~ [H, W] and instance labels [H, W] (0 = none) or their `LabelGroups`: each
     object's mask gets its p_o.
 
     With `confidence` [H, W] (flow confidence in [0, 1]), p_o is read from the object's pixels whose
     confidence exceeds `min_confidence`, unless fewer than `min_share` of its pixels qualify (then from
-    all of them). Returns (P_k float32, {object id: p_o}). Without labels, P_k = P~.
+    all of them). With `mixed_share` > 0, an object whose voters are split (between `mixed_share` and
+    1 - `mixed_share` of them with P~ over 0.5) is not one object to the motion: a segment that holds a
+    walker and the floor he crosses. Its pixels keep their own P~ (its p_o is still reported): written over
+    the whole mask, p_o would call the floor moving or the walker still, whichever holds more of it.
+    Returns (P_k float32, {object id: p_o}). Without labels, P_k = P~.
     """
     out = np.asarray(prob, np.float32).copy()
     if labels is None:
@@ -110,6 +115,8 @@ def aggregate_objects(prob: np.ndarray, labels: np.ndarray | LabelGroups | None,
                 votes = confident
         p_o = object_probability(flat_p[votes])
         per_object[int(oid)] = p_o
+        if mixed_share > 0 and mixed_share <= float(np.mean(flat_p[votes] > 0.5)) <= 1 - mixed_share:
+            continue
         flat_p[members] = p_o
     return flat_p.reshape(prob.shape), per_object
 
@@ -141,18 +148,18 @@ def noise_sigma(error: np.ndarray, confidence: np.ndarray, sigma: float, sigma_m
 
 
 def keyframe_probability(error: np.ndarray, confidence: np.ndarray, sigma: float, size: tuple[int, int],
-                         labels: LabelGroups | np.ndarray | None = None,
-                         vote_confidence: float = 0.5) -> tuple[np.ndarray, dict[int, float]]:
+                         labels: LabelGroups | np.ndarray | None = None, vote_confidence: float = 0.5,
+                         mixed_share: float = 0.0) -> tuple[np.ndarray, dict[int, float]]:
     """P_k at the ingest resolution size = (W, H) from a per-pixel error [h, w] (ingest pixels) and the flow
     confidence [h, w]: P~ = `chi2_probability`(error, sigma), resized bilinearly to W x H, then aggregated
     per object of `labels` [H, W] (`aggregate_objects`; with `vote_confidence` > 0 only pixels whose resized
-    confidence exceeds it vote). Returns (P_k float32 [H, W], {object id: p_o})."""
+    confidence exceeds it vote; `mixed_share` as there). Returns (P_k float32 [H, W], {object id: p_o})."""
     p_tilde = chi2_probability(error, sigma)
     p_full = cv2.resize(p_tilde, size, interpolation=cv2.INTER_LINEAR)
     conf_full = None
     if labels is not None and vote_confidence > 0:
         conf_full = cv2.resize(confidence.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
-    return aggregate_objects(np.clip(p_full, 0.0, 1.0), labels, conf_full, vote_confidence)
+    return aggregate_objects(np.clip(p_full, 0.0, 1.0), labels, conf_full, vote_confidence, mixed_share=mixed_share)
 
 
 def rigid_error(residuals: np.ndarray, use: np.ndarray, scale: float, reprojection_sigma: float,

@@ -370,7 +370,7 @@ class Tracker:
         the grid from it, or from the map's P_post with `use_feedback`."""
         frame = self.kf_frames[k]
         p_k, per_object = keyframe_probability(err, conf, self.sigmas.get(k, self.cfg.sigma), (self.W, self.H),
-                                               self._labels_of(frame), self.cfg.vote_confidence)
+                                               self._labels_of(frame), self.cfg.vote_confidence, self.cfg.mixed_share)
         self.result_prob[frame] = p_k
         self.result_objects[frame] = per_object
         used = p_k
