@@ -165,6 +165,11 @@ class TrackConfig:
     prob_opening: float = param(0.0, min=0.0)    # ours: before that growth, a grey opening of this radius (tracking pixels) removes P speckle narrower than an object (0: none, as in the paper)
     vote_confidence: float = param(0.5, min=0.0, max=1.0)  # ours (paper: 0): flow confidence a pixel needs to vote for its object's p_o (0: all vote)
     unlabelled_blocks: int = param(0, min=0)  # ours, off: pixels no segment claims (id 0, or no labels at all) are aggregated over square blocks, this many along the short side (1: squares of the short side), instead of keeping per-pixel P~ (0: per pixel, as in the paper); docs/BENCH_TRACK.md: helps kitti_seq2 without labels, hurts a synthetic crowd
+    # --- ours (issue 23): the aperture problem (docs/BENCH_ABLATION.md): on a 1-D or periodic texture DIS flow is
+    # right across the stripes and arbitrary along them, yet passes the forward-backward check; P_k's errors keep
+    # only the part of the residual the keyframe's texture pins down (dlrecon/probability/pixel.py, texture_directions)
+    aperture_ratio: float = param(0.05, min=0.0)   # structure-tensor lambda_min / lambda_max at which a texture counts as fully 2-D (below: the along-stripe share of the Sampson and rigid errors shrinks with it; 0: off, as in the paper)
+    aperture_window: float = param(2.0, min=0.1)   # Gaussian window (sigma, tracking pixels) of that structure tensor (about DIS's 8 px patch)
     # --- ours (issue 19): input that cannot give a camera path stops track with a one-line reason
     # (dlrecon/tracking/degenerate.py; docs/RELIABILITY.md; the thresholds against measured inputs: docs/BENCH_TRACK.md)
     min_frames: int = param(2, min=2)            # frames the track stage needs

@@ -114,13 +114,69 @@ def aggregate_objects(prob: np.ndarray, labels: np.ndarray | LabelGroups | None,
     return flat_p.reshape(prob.shape), per_object
 
 
+def texture_directions(gray: np.ndarray, window: float, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where the flow of grey image [h, w] is pinned down (the aperture problem): from the structure tensor
+    J = G_window * (grad I grad I^T), its dominant gradient direction g [h, w, 2] (unit) and how well the
+    direction across it (along the texture) is constrained, q [h, w] = min(1, (lambda_min / lambda_max) / ratio).
+    q ~ 0 on a 1-D or periodic texture (stripes, an edge): DIS's flow there is right across the stripes and
+    arbitrary along them, and passes the forward-backward check all the same. Untextured pixels (lambda_max
+    ~ 0) get q = 1: nothing is known there either way, and they are left as they were."""
+    g = np.asarray(gray, np.float32)
+    ix = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8
+    iy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8
+    jxx = cv2.GaussianBlur(ix * ix, (0, 0), window)
+    jyy = cv2.GaussianBlur(iy * iy, (0, 0), window)
+    jxy = cv2.GaussianBlur(ix * iy, (0, 0), window)
+    half = 0.5 * (jxx + jyy)
+    disc = np.sqrt(np.maximum(half * half - (jxx * jyy - jxy * jxy), 0.0))
+    lmax, lmin = half + disc, half - disc
+    theta = 0.5 * np.arctan2(2 * jxy, jxx - jyy)
+    direction = np.stack([np.cos(theta), np.sin(theta)], -1)
+    q = np.where(lmax > 1e-3, np.minimum(1.0, lmin / np.maximum(lmax, 1e-12) / ratio), 1.0)
+    return direction.astype(np.float32), q.astype(np.float32)
+
+
+def aperture_factor(F: np.ndarray, shape: tuple[int, int], direction: np.ndarray, q: np.ndarray,
+                    floor: float = 1e-4) -> np.ndarray:
+    """How much of a pixel's distance to its epipolar line the flow can be trusted with, [h, w] in [0, 1].
+
+    The flow's end x2 is known to precision M = g g^T + q t t^T (g, q from `texture_directions`, t across g);
+    the smallest M-distance from x2 to the epipolar line n^T y = c is d^2 / (n^T M^-1 n), so the line's
+    distance d (the Sampson error) is scaled by sqrt(1 / ((n.g)^2 + (n.t)^2 / q)): 1 on a 2-D texture or
+    where the stripes cross the epipolar line's normal, ~0 where the flow may slide along the stripes onto
+    the line. `floor` bounds q from below."""
+    h, w = shape
+    ys, xs = np.mgrid[0:h, 0:w]
+    a = F[0, 0] * xs + F[0, 1] * ys + F[0, 2]      # F x1: the epipolar line in image 2, normal (a, b)
+    b = F[1, 0] * xs + F[1, 1] * ys + F[1, 2]
+    norm = np.sqrt(np.maximum(a * a + b * b, 1e-30))
+    ng = (a * direction[..., 0] + b * direction[..., 1]) / norm
+    nt2 = np.maximum(0.0, 1.0 - ng * ng)
+    return np.sqrt(1.0 / (ng * ng + nt2 / np.maximum(q, floor)))
+
+
+def aperture_metric(direction: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The precision M = g g^T + q t t^T of a flow end (`texture_directions`) as [h, w, 3] (Mxx, Mxy, Myy);
+    its mean over a BA grid cell is the cell's."""
+    gx, gy = direction[..., 0], direction[..., 1]
+    rest = 1.0 - q
+    return np.stack([q + rest * gx * gx, rest * gx * gy, q + rest * gy * gy], -1).astype(np.float32)
+
+
 def flow_sampson_error(flow: np.ndarray, confidence: np.ndarray, samples: int, threshold: float, seed: int,
-                  scale: float = 1.0) -> np.ndarray:
+                  scale: float = 1.0, texture: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Per-pixel Sampson error [h, w] of flow [h, w, 2] under its robust fundamental matrix (fit to the
     pixels of confidence [h, w] with `samples` correspondences and inlier distance `threshold`, flow pixels),
-    times `scale` (flow -> ingest pixels, where sigma is defined); zeros where no F is found."""
+    times `scale` (flow -> ingest pixels, where sigma is defined); zeros where no F is found. With `texture`
+    (the flow source's `texture_directions`), times its `aperture_factor`: only the part of the error the
+    texture pins down is kept."""
     F = fundamental_from_flow(flow, confidence, samples, threshold, seed=seed)
-    return np.zeros(flow.shape[:2]) if F is None else dense_sampson(F, flow) * scale
+    if F is None:
+        return np.zeros(flow.shape[:2])
+    err = dense_sampson(F, flow) * scale
+    if texture is not None:
+        err = err * aperture_factor(F, flow.shape[:2], *texture)
+    return err
 
 
 def noise_sigma(error: np.ndarray, confidence: np.ndarray, sigma: float, sigma_mad: float,

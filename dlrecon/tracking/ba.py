@@ -119,7 +119,8 @@ def add_jacobians(out: Reprojection, cam: Camera, jacobians: bool | str = True) 
 def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, cam: Camera, source: int,
                    others: list[int], targets: torch.Tensor, confidence: torch.Tensor,
                    min_confidence: float = 0.5, depth_iters: int = 3,
-                   min_disp: float = 1e-6, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+                   min_disp: float = 1e-6, backend: str = "auto",
+                   metric: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """How far the flow of keyframe `source`'s grid pixels strays from the best rigid-motion prediction.
 
     poses [K, 4, 4] (world-to-camera), disps [K, P]; for each keyframe j in `others`, targets[n] [P, 2] is
@@ -131,6 +132,9 @@ def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor,
     `min_confidence`; err is 0 where not use). With one edge the error is about the distance to the
     epipolar line; with several, one depth has to explain them all, so motion along the lines shows too.
     backend: as in `bundle_adjust` (the C++ kernel takes float64 depths; other dtypes use the torch code).
+    With `metric` [P, 3] (each pixel's flow precision (Mxx, Mxy, Myy), `dlrecon.probability.pixel.aperture_metric`;
+    torch code) the depth re-fit and err measure the residual r as sqrt(r^T M r): a 1-D texture's flow, arbitrary
+    along its stripes, neither moves the depth nor counts as motion there.
     """
     P = disps.shape[1]
     if not others:
@@ -138,22 +142,30 @@ def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor,
     ii = torch.full((len(others),), source, dtype=torch.long)
     jj = torch.tensor(others, dtype=torch.long)
     f64 = torch.float64
-    if (backend == "cpp" or (backend == "auto" and EXTENSION.available())) and disps.dtype == f64:
+    if metric is None and (backend == "cpp" or (backend == "auto" and EXTENSION.available())) and disps.dtype == f64:
         T_ji = poses[jj] @ se3.inverse(poses[ii])
         return EXTENSION.load().rigid_residual(_rt(T_ji), disps[source].contiguous(), rays.to(f64).contiguous(),
                                                targets.to(f64).contiguous(), confidence.to(f64).contiguous(),
                                                min_confidence, depth_iters, min_disp, cam.fx, cam.fy, cam.cx, cam.cy)
+    def apply(v: torch.Tensor) -> torch.Tensor:   # M v per pixel, v [E, P, 2]
+        if metric is None:
+            return v
+        m = metric.to(v.dtype)
+        return torch.stack([m[:, 0] * v[..., 0] + m[:, 1] * v[..., 1], m[:, 1] * v[..., 0] + m[:, 2] * v[..., 1]], -1)
+
     d = disps.clone()
     for _ in range(depth_iters):
         rep = reproject(poses, d, rays, ii, jj, cam, jacobians="depth")
         use = (rep.valid & (confidence > min_confidence)).to(d.dtype)              # [E, P]
         r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
-        h = (use * (rep.Jd * rep.Jd).sum(-1)).sum(0)                                # [P]
-        g = (use * (rep.Jd * r).sum(-1)).sum(0)
+        mj = apply(rep.Jd)
+        h = (use * (rep.Jd * mj).sum(-1)).sum(0)                                    # [P]
+        g = (use * (mj * r).sum(-1)).sum(0)
         step = torch.where(h > 1e-12, g / h.clamp(min=1e-12), torch.zeros_like(g))
         d[source] = (d[source] + step).clamp(min=min_disp)
     rep = reproject(poses, d, rays, ii, jj, cam, jacobians=False)
-    err = (targets - rep.uv).norm(dim=-1)                                       # [E, P]
+    res = targets - rep.uv
+    err = (res * apply(res)).sum(-1).clamp(min=0).sqrt()                        # [E, P]
     use = rep.valid & (confidence > min_confidence) & torch.isfinite(err)
     return torch.where(use, err, torch.zeros_like(err)), use
 

@@ -68,6 +68,7 @@ from dlrecon.geometry.focal import focal_from_tracks, track_views
 from dlrecon.io.frames import working_size
 from dlrecon.probability.pixel import (
     LabelGroups,
+    aperture_metric,
     block_labels,
     dilate_probability,
     flow_sampson_error,
@@ -76,6 +77,7 @@ from dlrecon.probability.pixel import (
     larger_error,
     noise_sigma,
     rigid_error,
+    texture_directions,
 )
 from dlrecon.tracking.ba import (
     Camera,
@@ -194,6 +196,7 @@ class Tracker:
         self.pending: list[tuple[int, np.ndarray]] = []  # (frame, grey image) since the last keyframe
         self.sigmas: dict[int, float] = {}            # keyframe ordinal -> chi-square scale of its errors (`noise_sigma`)
         self.sampson: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # keyframe ordinal -> (Sampson error, confidence) [th, tw]
+        self.aperture_cells: dict[int, np.ndarray] = {}  # keyframe ordinal -> its texture's flow precision on the grid [P, 3]
         self.result_prob: dict[int, np.ndarray] = {}
         self.result_objects: dict[int, dict[int, float]] = {}
         self.feedback_used: list[int] = []
@@ -352,12 +355,23 @@ class Tracker:
 
     def _probability(self, k: int, flow: np.ndarray, conf: np.ndarray) -> None:
         """P_k of keyframe k from its flow [h, w, 2] to the previous keyframe; the BA weight map on the grid."""
-        self._set_sampson(k, self._sampson_error(self.kf_frames[k], flow, conf), conf)
+        self._set_sampson(k, self._sampson_error(self.kf_frames[k], flow, conf, self._texture(k)), conf)
 
-    def _sampson_error(self, frame: int, flow: np.ndarray, conf: np.ndarray) -> np.ndarray:
-        """Per-pixel Sampson error [th, tw] (ingest pixels) of a flow under its robust fundamental matrix."""
+    def _texture(self, k: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """With `aperture_ratio` > 0, keyframe k's `texture_directions` (its grid precision is kept for the
+        reprojection cue); None otherwise."""
+        if self.cfg.aperture_ratio <= 0:
+            return None
+        texture = texture_directions(self.kf_gray[k], self.cfg.aperture_window, self.cfg.aperture_ratio)
+        self.aperture_cells[k] = self.grid.pool(aperture_metric(*texture))
+        return texture
+
+    def _sampson_error(self, frame: int, flow: np.ndarray, conf: np.ndarray,
+                       texture: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Per-pixel Sampson error [th, tw] (ingest pixels) of a flow under its robust fundamental matrix
+        (aperture-aware with the flow source's `texture`)."""
         return flow_sampson_error(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, frame,
-                             self.W / self.tw)
+                             self.W / self.tw, texture)
 
     def _set_sampson(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
         self.sampson[k] = (err, conf)
@@ -405,9 +419,11 @@ class Tracker:
         if self.readout > 0:
             targets = targets - self._rs_correction(list(range(len(self.poses))), torch.full((len(others),), k),
                                                     torch.tensor(others), targets)
+        cells = self.aperture_cells.get(k)
         err_e, use = rigid_residual(torch.stack(self.poses), torch.stack(self.disps), self.rays, self.camera, k, others,
                                     targets,
-                                    torch.from_numpy(np.stack([e.confidence for e in edges])))
+                                    torch.from_numpy(np.stack([e.confidence for e in edges])),
+                                    metric=None if cells is None else torch.from_numpy(cells))
         # [P] in units of its own sigma (the Sampson errors' ingest pixels: tracking -> ingest)
         sig = rigid_error(err_e.numpy(), use.numpy(), self.W / self.tw, self.cfg.reprojection_sigma,
                           self.cfg.reprojection_mad)
@@ -450,7 +466,7 @@ class Tracker:
         self._older = []
         # k's fundamental matrix runs on a worker while k's pose is fitted (which reads only older keyframes' P),
         # queued before the next frames' flows to k, which then run during k's BA
-        sampson = self.pool.submit(self._sampson_error, frame, back, conf_b, priority=URGENT)
+        sampson = self.pool.submit(self._sampson_error, frame, back, conf_b, self._texture(k), priority=URGENT)
         self.reads.start(frame, gray, k)
         if k == 1:
             self._probability(0, f, conf)
