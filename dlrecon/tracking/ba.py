@@ -165,7 +165,7 @@ def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor,
         d[source] = (d[source] + step).clamp(min=min_disp)
     rep = reproject(poses, d, rays, ii, jj, cam, jacobians=False)
     res = targets - rep.uv
-    err = (res * apply(res)).sum(-1).clamp(min=0).sqrt()                        # [E, P]
+    err = res.norm(dim=-1) if metric is None else (res * apply(res)).sum(-1).clamp(min=0).sqrt()   # [E, P]
     use = rep.valid & (confidence > min_confidence) & torch.isfinite(err)
     return torch.where(use, err, torch.zeros_like(err)), use
 
