@@ -12,7 +12,10 @@ occluded pixels and the whole object is called dynamic. The forward-backward che
 The tracker's P_k maths, as functions of their arguments (the tracker only decides when each runs):
 `flow_sampson_error` (flow -> per-pixel error), `noise_sigma` (the chi-square scale of a keyframe's errors),
 `keyframe_probability` (error -> P~ -> P_k at the ingest resolution), `rigid_error` and `larger_error`
-(the reprojection cue folded into the error), `dilate_probability` and `guarded_weight` (P -> BA weight).
+(the reprojection cue folded into the error), `dilate_probability` and `guarded_weight` (P -> BA weight),
+`texture_directions`, `aperture_factor` and `aperture_metric` (the aperture problem: what of a flow's
+residual its source's texture pins down; on the hall's striped wall DIS slid 6.7 px along the stripes, median,
+against 0.1 px across them, and passed its forward-backward check on 43 % of the wall).
 """
 
 from __future__ import annotations

@@ -39,7 +39,9 @@ global BA uses every core (`global_threads`).
 
 The P_k maths (Sampson error, noise sigma, chi-square, object aggregation, the reprojection cue, the BA
 weight's dilation and guard) are pure functions in `dlrecon.probability.pixel`; the tracker says when each
-runs and on what.
+runs and on what. The aperture problem (issue 23): with `aperture_ratio` > 0 both of P_k's errors keep only
+the part of the flow's residual that keyframe k's texture pins down (its structure tensor: on stripes, the
+component across them), so a striped wall whose flow slides along its stripes is not called dynamic.
 
 Poses inside are world-to-camera (the BA's convention); the result is camera-to-world, world = the
 first keyframe's camera, in metres when the depth prior was used, else with |t| of the second keyframe = 1.
