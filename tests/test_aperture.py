@@ -9,6 +9,7 @@ from dlrecon.geometry import se3
 from dlrecon.probability.pixel import (
     aperture_factor,
     aperture_metric,
+    aperture_sampson_error,
     flow_sampson_error,
     keyframe_probability,
     texture_directions,
@@ -73,6 +74,18 @@ def test_a_slide_along_the_stripes_is_not_motion_a_moving_patch_still_is():
     assert per_object[1] < 0.15 and per_object[2] > 0.8
     _, before = keyframe_probability(plain, conf, 1.0, (W, H), labels)
     assert before[1] > 0.9                                       # the defect this guards against
+
+
+def test_uninformed_pixels_neither_vote_nor_set_the_noise_sigma():
+    flow = _pair()
+    fit = np.ones((H, W), np.float32)
+    fit[STRIPES] = fit[PATCH] = 0.0
+    texture = texture_directions(_image(), 2.0, 0.05)
+    err, vote = aperture_sampson_error(flow, fit, 4000, 0.5, 0, 1.0, texture)
+    np.testing.assert_array_equal(err, flow_sampson_error(flow, fit, 4000, 0.5, seed=0, texture=texture))
+    inner = (slice(20, 100), slice(105, 140))
+    assert (vote[inner] == 0).all()                              # the stripes' shrunk errors do not vote
+    assert (vote[PATCH] == fit[PATCH]).all() and (vote[:, :10] == 1).all()   # 2-D texture: as given
 
 
 def test_aperture_factor_keeps_stripes_that_cross_the_epipolar_normal():

@@ -182,6 +182,21 @@ def flow_sampson_error(flow: np.ndarray, confidence: np.ndarray, samples: int, t
     return err
 
 
+def aperture_sampson_error(flow: np.ndarray, confidence: np.ndarray, samples: int, threshold: float, seed: int,
+                           scale: float, texture: tuple[np.ndarray, np.ndarray],
+                           min_factor: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """(`flow_sampson_error` with `texture`, the confidence [h, w] with 0 where the `aperture_factor` is under
+    `min_factor`). A pixel whose texture hides most of its epipolar distance says little either way: it
+    neither votes for its object's p_o nor enters the noise sigma's median (its shrunk error would lower that
+    sigma and so raise every other pixel's P~); an object with too few informed pixels is read from all of
+    them (`aggregate_objects`' `min_share`), which on a striped wall are the shrunk errors."""
+    F = fundamental_from_flow(flow, confidence, samples, threshold, seed=seed)
+    if F is None:
+        return np.zeros(flow.shape[:2]), confidence
+    factor = aperture_factor(F, flow.shape[:2], *texture)
+    return dense_sampson(F, flow) * scale * factor, np.where(factor >= min_factor, confidence, 0.0).astype(np.float32)
+
+
 def noise_sigma(error: np.ndarray, confidence: np.ndarray, sigma: float, sigma_mad: float,
                 min_pixels: int = 100) -> float:
     """The chi-square scale of one keyframe's errors [h, w] (pixels): `sigma`, or `sigma_mad` x the robust

@@ -71,6 +71,7 @@ from dlrecon.io.frames import working_size
 from dlrecon.probability.pixel import (
     LabelGroups,
     aperture_metric,
+    aperture_sampson_error,
     block_labels,
     dilate_probability,
     flow_sampson_error,
@@ -357,7 +358,7 @@ class Tracker:
 
     def _probability(self, k: int, flow: np.ndarray, conf: np.ndarray) -> None:
         """P_k of keyframe k from its flow [h, w, 2] to the previous keyframe; the BA weight map on the grid."""
-        self._set_sampson(k, self._sampson_error(self.kf_frames[k], flow, conf, self._texture(k)), conf)
+        self._set_sampson(k, *self._sampson_error(self.kf_frames[k], flow, conf, self._texture(k)))
 
     def _texture(self, k: int) -> tuple[np.ndarray, np.ndarray] | None:
         """With `aperture_ratio` > 0, keyframe k's `texture_directions` (its grid precision is kept for the
@@ -372,8 +373,11 @@ class Tracker:
                        texture: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Per-pixel Sampson error [th, tw] (ingest pixels) of a flow under its robust fundamental matrix
         (aperture-aware with the flow source's `texture`)."""
-        return flow_sampson_error(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, frame,
-                             self.W / self.tw, texture)
+        if texture is None:
+            return flow_sampson_error(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, frame,
+                                      self.W / self.tw), conf
+        return aperture_sampson_error(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, frame,
+                                      self.W / self.tw, texture)
 
     def _set_sampson(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
         self.sampson[k] = (err, conf)
@@ -473,7 +477,7 @@ class Tracker:
         if k == 1:
             self._probability(0, f, conf)
         self._initialise(k, prior)
-        self._set_sampson(k, sampson.result(), conf_b)
+        self._set_sampson(k, *sampson.result())
         members = self._window_ba(k)
         if self.cfg.reprojection_cue:  # the newest members have new edges and the most changed depths and poses
             for m in members[-self.cfg.refresh_members:]:
