@@ -370,9 +370,10 @@ class Tracker:
         return texture
 
     def _sampson_error(self, frame: int, flow: np.ndarray, conf: np.ndarray,
-                       texture: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-        """Per-pixel Sampson error [th, tw] (ingest pixels) of a flow under its robust fundamental matrix
-        (aperture-aware with the flow source's `texture`)."""
+                       texture: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(per-pixel Sampson error [th, tw] (ingest pixels) of a flow under its robust fundamental matrix, the
+        confidence P_k's vote and noise sigma read); with the flow source's `texture`, both aperture-aware
+        (`aperture_sampson_error`), else the confidence as given."""
         if texture is None:
             return flow_sampson_error(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, frame,
                                       self.W / self.tw), conf
