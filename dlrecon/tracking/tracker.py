@@ -40,7 +40,9 @@ global BA uses every core (`global_threads`).
 
 The P_k maths (Sampson error, noise sigma, chi-square, object aggregation, the reprojection cue, the BA
 weight's dilation and guard) are pure functions in `dlrecon.probability.pixel`; the tracker says when each
-runs and on what.
+runs and on what. The aperture problem (issue 23): with `aperture_ratio` > 0 both of P_k's errors keep only
+the part of the flow's residual that keyframe k's texture pins down (its structure tensor: on stripes, the
+component across them), so a striped wall whose flow slides along its stripes is not called dynamic.
 
 Poses inside are world-to-camera (the BA's convention); the result is camera-to-world, world = the
 first keyframe's camera, in metres when the depth prior was used, else with |t| of the second keyframe = 1.
@@ -69,6 +71,8 @@ from dlrecon.geometry.focal import focal_from_tracks, track_views
 from dlrecon.io.frames import working_size
 from dlrecon.probability.pixel import (
     LabelGroups,
+    aperture_metric,
+    aperture_sampson_error,
     block_labels,
     dilate_probability,
     flow_sampson_error,
@@ -77,6 +81,7 @@ from dlrecon.probability.pixel import (
     larger_error,
     noise_sigma,
     rigid_error,
+    texture_directions,
 )
 from dlrecon.tracking.ba import (
     Camera,
@@ -195,6 +200,7 @@ class Tracker:
         self.pending: list[tuple[int, np.ndarray]] = []  # (frame, grey image) since the last keyframe
         self.sigmas: dict[int, float] = {}            # keyframe ordinal -> chi-square scale of its errors (`noise_sigma`)
         self.sampson: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # keyframe ordinal -> (Sampson error, confidence) [th, tw]
+        self.aperture_cells: dict[int, np.ndarray] = {}  # keyframe ordinal -> its texture's flow precision on the grid [P, 3]
         self.result_prob: dict[int, np.ndarray] = {}
         self.result_objects: dict[int, dict[int, float]] = {}
         self.feedback_used: list[int] = []
@@ -353,12 +359,27 @@ class Tracker:
 
     def _probability(self, k: int, flow: np.ndarray, conf: np.ndarray) -> None:
         """P_k of keyframe k from its flow [h, w, 2] to the previous keyframe; the BA weight map on the grid."""
-        self._set_sampson(k, self._sampson_error(self.kf_frames[k], flow, conf), conf)
+        self._set_sampson(k, *self._sampson_error(self.kf_frames[k], flow, conf, self._texture(k)))
 
-    def _sampson_error(self, frame: int, flow: np.ndarray, conf: np.ndarray) -> np.ndarray:
-        """Per-pixel Sampson error [th, tw] (ingest pixels) of a flow under its robust fundamental matrix."""
-        return flow_sampson_error(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, frame,
-                             self.W / self.tw)
+    def _texture(self, k: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """With `aperture_ratio` > 0, keyframe k's `texture_directions` (its grid precision is kept for the
+        reprojection cue); None otherwise."""
+        if self.cfg.aperture_ratio <= 0:
+            return None
+        texture = texture_directions(self.kf_gray[k], self.cfg.aperture_window, self.cfg.aperture_ratio)
+        self.aperture_cells[k] = self.grid.pool(aperture_metric(*texture))
+        return texture
+
+    def _sampson_error(self, frame: int, flow: np.ndarray, conf: np.ndarray,
+                       texture: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(per-pixel Sampson error [th, tw] (ingest pixels) of a flow under its robust fundamental matrix, the
+        confidence P_k's vote and noise sigma read); with the flow source's `texture`, both aperture-aware
+        (`aperture_sampson_error`), else the confidence as given."""
+        if texture is None:
+            return flow_sampson_error(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, frame,
+                                      self.W / self.tw), conf
+        return aperture_sampson_error(flow, conf, self.cfg.fundamental_samples, self.cfg.fundamental_threshold, frame,
+                                      self.W / self.tw, texture)
 
     def _set_sampson(self, k: int, err: np.ndarray, conf: np.ndarray) -> None:
         self.sampson[k] = (err, conf)
@@ -406,9 +427,11 @@ class Tracker:
         if self.readout > 0:
             targets = targets - self._rs_correction(list(range(len(self.poses))), torch.full((len(others),), k),
                                                     torch.tensor(others), targets)
+        cells = self.aperture_cells.get(k)
         err_e, use = rigid_residual(torch.stack(self.poses), torch.stack(self.disps), self.rays, self.camera, k, others,
                                     targets,
-                                    torch.from_numpy(np.stack([e.confidence for e in edges])))
+                                    torch.from_numpy(np.stack([e.confidence for e in edges])),
+                                    metric=None if cells is None else torch.from_numpy(cells))
         # [P] in units of its own sigma (the Sampson errors' ingest pixels: tracking -> ingest)
         sig = rigid_error(err_e.numpy(), use.numpy(), self.W / self.tw, self.cfg.reprojection_sigma,
                           self.cfg.reprojection_mad)
@@ -451,12 +474,12 @@ class Tracker:
         self._older = []
         # k's fundamental matrix runs on a worker while k's pose is fitted (which reads only older keyframes' P),
         # queued before the next frames' flows to k, which then run during k's BA
-        sampson = self.pool.submit(self._sampson_error, frame, back, conf_b, priority=URGENT)
+        sampson = self.pool.submit(self._sampson_error, frame, back, conf_b, self._texture(k), priority=URGENT)
         self.reads.start(frame, gray, k)
         if k == 1:
             self._probability(0, f, conf)
         self._initialise(k, prior)
-        self._set_sampson(k, sampson.result(), conf_b)
+        self._set_sampson(k, *sampson.result())
         members = self._window_ba(k)
         if self.cfg.reprojection_cue:  # the newest members have new edges and the most changed depths and poses
             for m in members[-self.cfg.refresh_members:]:
