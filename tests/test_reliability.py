@@ -297,11 +297,16 @@ def _artifacts(run: Path) -> dict:
 def _kill_when(proc: subprocess.Popen, run: Path, stage: str, files: int, timeout: float = 600) -> bool:
     """SIGKILL proc's process group once stage's temporary folder holds `files` files (or, for a stage too quick
     to catch, once it is complete); False if proc ended first."""
+    def written(folder: Path) -> int:  # the stage may rename its folder into place while this counts
+        try:
+            return sum(1 for p in folder.rglob("*") if p.is_file())
+        except FileNotFoundError:
+            return 0
+
     deadline = time.time() + timeout
     while time.time() < deadline and proc.poll() is None:
         tmps = list(run.glob(f".dlrecon-tmp-{stage}-*")) if run.exists() else []
-        if (tmps and sum(1 for p in tmps[0].rglob("*") if p.is_file()) >= files) or \
-                (run / stage / "manifest.json").exists():
+        if (tmps and written(tmps[0]) >= files) or (run / stage / "manifest.json").exists():
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
             return True
