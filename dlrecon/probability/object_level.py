@@ -122,21 +122,14 @@ def owned_mask(label: Tensor, rgb: Tensor, confirmed: Iterable[int], ref_areas: 
     test = [o for o in confirmed if o not in keep and models.get(o) is not None and areas.get(o, 0) > 0]
     if max_dist <= 0 or not test:
         return mask
-    lab = label.numpy()
-    lut = np.full(max(int(lab.max()), max(test)) + 1, -1, np.int64)  # label id -> its row in `test`
-    lut[test] = np.arange(len(test))
-    row = lut[np.clip(lab, 0, None)]
-    sel = row >= 0
-    rsel = row[sel]
-    mean = np.array([models[o][0] for o in test])
-    icov = np.linalg.inv(np.array([np.asarray(models[o][1]).reshape(3, 3) for o in test]))
-    d = to_lab(rgb.numpy()[sel]).astype(np.float64) - mean[rsel]
-    close = np.einsum("ni,nij,nj->n", d, icov[rsel], d) <= max_dist ** 2
-    counts = np.bincount(rsel[close], minlength=len(test))
-    limit = np.array([factor * ref_areas[o] if factor > 0 and ref_areas.get(o) is not None else np.inf for o in test])
-    ok = counts / max(label.numel(), 1) <= limit
+    lab, colours = label.numpy(), rgb.numpy()
     match = np.zeros(lab.shape, bool)
-    match[sel] = close & ok[rsel]
+    for o in test:
+        own = lab == o
+        close = colour_distance(colours[own], models[o]) <= max_dist
+        limit = factor * ref_areas[o] if factor > 0 and ref_areas.get(o) is not None else np.inf
+        if close.sum() / max(label.numel(), 1) <= limit:
+            match[own] = close
     return mask | torch.from_numpy(match)
 
 

@@ -180,13 +180,10 @@ def flow_sampson_error(flow: np.ndarray, confidence: np.ndarray, samples: int, t
     times `scale` (flow -> ingest pixels, where sigma is defined); zeros where no F is found. With `texture`
     (the flow source's `texture_directions`), times its `aperture_factor`: only the part of the error the
     texture pins down is kept."""
-    F = fundamental_from_flow(flow, confidence, samples, threshold, seed=seed)
-    if F is None:
-        return np.zeros(flow.shape[:2])
-    err = dense_sampson(F, flow) * scale
     if texture is not None:
-        err = err * aperture_factor(F, flow.shape[:2], *texture)
-    return err
+        return aperture_sampson_error(flow, confidence, samples, threshold, seed, scale, texture)[0]
+    F = fundamental_from_flow(flow, confidence, samples, threshold, seed=seed)
+    return np.zeros(flow.shape[:2]) if F is None else dense_sampson(F, flow) * scale
 
 
 def aperture_sampson_error(flow: np.ndarray, confidence: np.ndarray, samples: int, threshold: float, seed: int,
