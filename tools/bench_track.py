@@ -3,6 +3,7 @@
     python tools/bench_track.py [--presets moved_box,crowd,walk] [--seeds 11,12] [--frames 100] [--realism 0,2]
         [--real DIR ...] [--sample] [--cache DIR] [--colmap-frames 50] [--colmap-seconds 300] [--no-colmap]
         [--no-oracle] [--paper] [--depth] [--set KEY=VALUE ...] [--rs 0.25,0.5 [--rs-unweighted]]
+        [--variant KEY=VALUE[,KEY=VALUE] ...]
 
 Headline columns run the default monocular path, with nothing from the ground truth reaching tracking:
   (a) dlrecon          `dlrecon process --until precompute` (segmenter graph, no labels from the data set),
@@ -17,7 +18,8 @@ images, same camera effects), unweighted: the floor that a perfect weighting cou
 the pixels is printed per scene. `--set KEY=VALUE` sets a track key for every dlrecon row; `--rs LIST` adds
 (a) with `track.rolling_shutter` at each value and the estimate off (a fixed readout), `est` for
 `track.rs_estimate=true` (the default), `off` for the estimate off at readout 0 (the global shutter), and (b)
-with each with `--rs-unweighted`, in the same run; the readout used is printed.
+with each with `--rs-unweighted`, in the same run; the readout used is printed. `--variant KEYS` adds (a) with
+those track keys on top of `--set` (e.g. `--variant rs_sampson=true`), in the same run.
 
 Scenes: generator presets x seeds x --realism levels (rendered into --cache once; tune on seeds 1-6, report
 on 11-14), the bundled sample with --sample, and any TUM-layout folder with groundtruth.txt with --real
@@ -211,6 +213,8 @@ def main(argv=None) -> int:
                     help="a track key for every dlrecon row (e.g. rolling_shutter=0.5; repeatable)")
     ap.add_argument("--rs", default="", help="comma-separated readouts: also (a) with track.rolling_shutter at each, estimate off ('est': track.rs_estimate=true; 'off': the estimate off at readout 0)")
     ap.add_argument("--rs-unweighted", action="store_true", help="... and (b) with each")
+    ap.add_argument("--variant", action="append", default=[], metavar="KEY=VALUE[,KEY=VALUE]",
+                    help="also (a) with these track keys on top of --set (an ablation beside the default; repeatable)")
     args = ap.parse_args(argv)
     sets = tuple(args.set)
     readouts = [x if x in ("est", "off") else f"{float(x):g}" for x in args.rs.split(",") if x]
@@ -253,6 +257,9 @@ def main(argv=None) -> int:
             methods.append((f"(a) rs {x}", lambda rs=rs: run_dlrecon(fs, labels, True, False, overrides=rs)))
             if args.rs_unweighted:
                 methods.append((f"(b) rs {x}", lambda rs=rs: run_dlrecon(fs, labels, False, False, overrides=rs)))
+        for v in args.variant:
+            keys = sets + tuple(x for x in v.split(",") if x)
+            methods.append((f"(a) {v}", lambda keys=keys: run_dlrecon(fs, labels, True, False, overrides=keys)))
         if not args.no_colmap:
             methods.append(("(c) pycolmap SfM", lambda: run_colmap(fs, args.colmap_frames, args.colmap_seconds)))
         if generated and not args.no_oracle and fs.label(0) is not None:
