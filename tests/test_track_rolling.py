@@ -250,3 +250,27 @@ def test_the_estimate_is_the_default_and_leaves_a_global_shutter_run_bit_for_bit
     on = Tracker(TrackConfig(**cfg), _inputs(20, 3)).run()
     assert on.rolling["readout"] == 0.0 and len(on.rolling["estimated_at"]) >= 1
     assert np.array_equal(off.cam_to_world, on.cam_to_world)
+
+
+def test_a_rolling_shutter_pair_bends_the_flow_but_not_its_sampson_error():
+    """Why the weighting lost at realism 2 is not the Sampson cue (docs/BENCH_TRACK.md, 2026-12-18, wr2): a static
+    scene seen by a rolling-shutter pair (readout 0.5, the twist turning between the views) has its flow bent by
+    1.3 px on average against the global-shutter pair, 3.3 px at the top and bottom rows, yet an F fitted to the
+    bent flow absorbs the bend to first order (rotation bends it by a homography, translation along the epipolar
+    lines): the Sampson error stays under 0.35 px and P~ at sigma 1.5 under 0.01, in every row band."""
+    from dlrecon.probability.pixel import chi2_probability, flow_sampson_error
+
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    uv = torch.from_numpy(np.stack([u.ravel(), v.ravel()], 1))
+    rays = CAM.rays(uv)
+    disps = torch.from_numpy(0.3 + 0.2 * np.sin(u.ravel() / 30.0) * np.cos(v.ravel() / 25.0))   # a smooth room
+    T_i = torch.eye(4, dtype=torch.float64)
+    T_j = se3.exp(2 * XI) @ T_i
+    bent = _rs_observations(T_i, T_j, XI, XJ, rays, disps, 0.5, iters=6)
+    bend = (bent - _rs_observations(T_i, T_j, XI, XJ, rays, disps, 0.0, iters=1)).norm(dim=-1).numpy()
+    assert bend.mean() > 1.0 and bend.max() > 3.0
+    flow = (bent - uv).numpy().reshape(H, W, 2).astype(np.float32)
+    err = flow_sampson_error(flow, np.ones((H, W), np.float32), 4000, 0.5, 0)
+    assert err.max() < 0.35
+    p = chi2_probability(err, 1.5)
+    assert max(float(p[band].mean()) for band in np.array_split(np.arange(H), 3)) < 0.01
