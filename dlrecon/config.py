@@ -248,6 +248,7 @@ class MapConfig:
     # coarse to fine and exposure (issue 22, ours; docs/BENCH_MAP.md "Coarse to fine"): both off by default
     fine_scale: float = param(0.0, min=0.0, max=1.0)   # ours: after the final pass, fine_iters more at this share of the working resolution, densifying (0 or <= resolution_scale: off); the refine stage then optimises at it too
     fine_iters: int = param(30, min=0)                 # ours: iterations of that fine pass (window_size random keyframes each)
+    densify_max_prob: float = param(1.0, min=0.0, max=1.0)  # ours (issue 22): the final and fine passes (after the clean-up) grow no Gaussian whose centre lands, in a view of the round, on a pixel with P_k above this, a removed object's or a see-through one (loss weight below 1 - this; 1: off)
     exposure: bool = False                             # ours: an affine colour per keyframe (gain and offset per channel, keyframe 0 fixed at identity) is optimised with the map; the map's colours are keyframe 0's exposure
     lr_exposure: float = param(0.005, min=0.0)         # ours: Adam step of those gains and offsets
     threads: int = param(0, min=0)                     # torch + OpenMP threads; 0 = all cores (OMP_WAIT_POLICY=PASSIVE, dlrecon/__init__.py, keeps idle threads from spinning)

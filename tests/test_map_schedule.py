@@ -8,6 +8,8 @@ import pytest
 import torch
 
 from dlrecon.config import Config, apply_overrides
+from dlrecon.gaussians.densify import DensifyRule, GradientStats, densify_and_prune
+from dlrecon.gaussians.model import GaussianMap
 from dlrecon.geometry.camera import Intrinsics
 from dlrecon.mapping.keyframes import Keyframe, MapInputs
 from dlrecon.mapping.mapper import Mapper
@@ -120,3 +122,56 @@ def test_saved_exposure_continues():
     out = m.exposed(kf, torch.ones(2, 2, 3))
     torch.testing.assert_close(out[0, 0], torch.tensor([0.6, 0.8, 1.0]))
     torch.testing.assert_close(m.exposed(m.inputs.keyframes[0], torch.ones(2, 2, 3)), torch.ones(2, 2, 3))  # reference
+
+
+def test_blocked_gaussians_are_not_densified():
+    """Two Gaussians with the same large screen-space gradient: the one a render blocked is neither cloned nor
+    split, the other is."""
+    gmap = GaussianMap({k: 0.01 for k in ("means", "log_scales", "quats", "opacity_logits", "colors")})
+    gmap.add(means=torch.tensor([[0.0, 0.0, 2.0], [0.5, 0.0, 2.0]]), log_scales=torch.full((2, 3), -6.0),
+             quats=torch.tensor([[1.0, 0, 0, 0]] * 2), opacity_logits=torch.zeros(2), colors=torch.full((2, 3), 0.5),
+             prob=torch.zeros(2), label=torch.zeros(2, dtype=torch.int32), created_kf=torch.zeros(2, dtype=torch.int32))
+    stats = GradientStats(2)
+    stats.add(torch.ones(2, 2), torch.tensor([True, True]), W, H, blocked=torch.tensor([False, True]))
+    rule = DensifyRule(grad_threshold=1e-4, dense_extent=0.01, min_opacity=0.005, max_scale=1.0, max_gaussians=100)
+    counts = densify_and_prune(gmap, stats, rule)
+    assert counts["cloned"] == 1 and counts["split"] == 0 and len(gmap) == 3
+    assert int((gmap.params["means"][:, 0] > 0.25).sum()) == 1  # the blocked one, alone
+
+
+def _striped_half_moving(p_left: float) -> MapInputs:
+    """The two working-resolution views of the wall, with P_k = p_left where the wall's x < 0 (the left part)."""
+    inputs = _keyframes(1.0)
+    u = torch.arange(W).float()
+    for kf in inputs.keyframes:
+        x = (u - INTR.cx) / INTR.fx * 2.0 + kf.c2w[0, 3]
+        kf.prob[:, x < 0] = p_left
+    return inputs
+
+
+def _grown_left_right(densify_max_prob: float) -> tuple[tuple[int, int], tuple[int, int]]:
+    """(left, right) Gaussian counts (centres at x < -0.05 / > 0.1) before and after a resampled pass of 30
+    iterations, densifying in its first 20, with map.densify_max_prob."""
+    inputs = _striped_half_moving(0.4)
+    cfg = apply_overrides(Config(), [f"map.densify_max_prob={densify_max_prob}", "map.see_through=0"]).map
+    m = Mapper(inputs, cfg)
+    for kf in inputs.keyframes:
+        m.gmap.add(**seed_gaussians(kf, INTR, seed_mask(kf, None, None, 3, 0.5, 0.9, set()), 3, 0.5))
+
+    def counts() -> tuple[int, int]:
+        x = m.gmap.params["means"][:, 0]
+        return int((x < -0.05).sum()), int((x > 0.1).sum())
+
+    before = counts()
+    m.optimise(inputs.keyframes, 30, 30, "fine", densify_until=20, resample=True)
+    return before, counts()
+
+
+def test_passes_after_the_clean_up_densify_off_moving_pixels():
+    """With map.densify_max_prob=0.3, no Gaussian on the part of the wall whose P_k (0.4) exceeds it grows; the
+    static part densifies as without the gate (1.0, the default), which grows both parts."""
+    (left0, right0), (left_off, right_off) = _grown_left_right(1.0)
+    _, (left_on, right_on) = _grown_left_right(0.3)
+    assert left_off > left0 and right_off > right0, (left0, left_off, right0, right_off)  # both parts need detail
+    assert left_on <= left0, (left0, left_on)  # pruned at most, never grown
+    assert right_on > right0, (right0, right_on)

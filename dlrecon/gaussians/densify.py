@@ -23,7 +23,8 @@ class DensifyRule:
 
 
 class GradientStats:
-    """Accumulates the screen-space mean gradient per Gaussian over renders."""
+    """Accumulates the screen-space mean gradient per Gaussian over renders, and which Gaussians a render
+    blocked from densification (`blocked`: their centre lay on a pixel that render excludes)."""
 
     def __init__(self, n: int):
         self.reset(n)
@@ -31,11 +32,15 @@ class GradientStats:
     def reset(self, n: int) -> None:
         self.grad = torch.zeros(n)
         self.count = torch.zeros(n)
+        self.blocked = torch.zeros(n, dtype=torch.bool)
 
-    def add(self, means2d_grad: Tensor, visible: Tensor, width: int, height: int) -> None:
-        """means2d_grad [N, 2] pixels; visible [N] bool. Scaled like gsplat to 3DGS's NDC units."""
+    def add(self, means2d_grad: Tensor, visible: Tensor, width: int, height: int, blocked: Tensor | None = None) -> None:
+        """means2d_grad [N, 2] pixels; visible [N] bool; blocked [N] bool or None: Gaussians this render keeps
+        from the next densification round. Scaled like gsplat to 3DGS's NDC units."""
         if means2d_grad is None or self.grad.shape[0] != visible.shape[0]:
             return
+        if blocked is not None:
+            self.blocked |= blocked & visible
         g = means2d_grad.detach().clone()
         g[:, 0] *= width / 2.0
         g[:, 1] *= height / 2.0
@@ -49,11 +54,11 @@ class GradientStats:
 
 def densify_and_prune(gmap: GaussianMap, stats: GradientStats, rule: DensifyRule,
                       generator: torch.Generator | None = None) -> dict[str, int]:
-    """One round of clone / split / prune; returns the counts."""
+    """One round of clone / split / prune (no Gaussian `stats.blocked` grows); returns the counts."""
     out = {"cloned": 0, "split": 0, "pruned": 0}
     n = len(gmap)
     if n and stats.grad.shape[0] == n:
-        high = (stats.mean() > rule.grad_threshold) & (stats.count > 0)
+        high = (stats.mean() > rule.grad_threshold) & (stats.count > 0) & ~stats.blocked
         room = max(0, rule.max_gaussians - n)
         if int(high.sum()) > room:  # keep the largest gradients when near the cap
             idx = torch.nonzero(high).squeeze(1)

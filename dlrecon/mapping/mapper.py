@@ -293,6 +293,7 @@ class Mapper:
         weights = [self._weight(kf) for kf in window]  # the dynamic set does not change within a window
         # what a view sees through the map weighs 0 (transient.py). Without resampling, iteration 1 renders every view
         # of the map as it is now, so its (full) renders give those masks: no separate render per view
+        gate = resample and cfg.densify_max_prob < 1.0  # the passes after the clean-up densify off moving pixels
         see_through_pending = cfg.see_through > 0 and len(self.gmap) > 0
         if see_through_pending and resample:
             weights = [w.masked_fill(self.see_through(kf), 0.0) for kf, w in zip(window, weights)]
@@ -316,7 +317,8 @@ class Mapper:
                 loss = mapping_loss(self.exposed(kf, out.color), out.depth, kf.rgb, kf.depth, weights[v],
                                     cfg.lambda_c, cfg.lambda_ssim) / len(views)
                 loss.backward()
-                stats.add(out.means2d.grad, out.visible, self.intr.width, self.intr.height)
+                blocked = self._on_moving(out.means2d, weights[v]) if gate else None
+                stats.add(out.means2d.grad, out.visible, self.intr.width, self.intr.height, blocked)
                 total += float(loss.detach())
             see_through_pending = False
             reg = cfg.lambda_reg * iso_loss(self.gmap.params["log_scales"])
@@ -336,6 +338,17 @@ class Mapper:
                 if r.var() / max(r.mean() ** 2, 1e-12) < cfg.tau_var:
                     break
         return it
+
+    def _on_moving(self, means2d: Tensor, weight: Tensor) -> Tensor:
+        """[N] bool: Gaussians whose centre (means2d [N, 2], pixels) lands on a pixel of the view whose loss weight
+        ([h, w], `_weight` and the see-through mask) is below 1 - map.densify_max_prob: P_k above it, a removed
+        object's or a see-through pixel. Centres outside the image: False."""
+        h, w = weight.shape
+        uv = torch.floor(means2d.detach() + 0.5).long()
+        u, v = uv[:, 0], uv[:, 1]
+        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        low = weight[v.clamp(0, h - 1), u.clamp(0, w - 1)] < 1.0 - self.cfg.densify_max_prob
+        return inside & low
 
     def feedback(self, kf: Keyframe) -> np.ndarray:
         """P_post at the working resolution ([H, W]); also updates p_i of the Gaussians seen at kf."""
