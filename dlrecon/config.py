@@ -225,7 +225,7 @@ class MapConfig:
     min_iters: int = param(5, min=1)                   # per window, before the tau_var stop may fire
     max_iters: int = param(20, min=1)                  # per window: iteration cap
     var_history: int = param(5, min=2)                 # recent losses whose relative variance is tested against tau_var
-    final_iters: int = param(60, min=0)                # final pass over all keyframes (window_size random keyframes each)
+    final_iters: int = param(0, min=0)                 # final pass over all keyframes at the map's resolution (window_size random keyframes each); 0: the fine pass at 320x240 takes its place (docs/BENCH_MAP.md, helper `fine`; the old schedule: 60 here, fine_scale 0)
     densify_every: int = param(10, min=1)              # iterations between densify/prune rounds
     densify_grad: float = param(0.0002, min=0.0)       # 3DGS screen-space gradient threshold
     min_opacity: float = param(0.005, min=0.0, max=1.0)
@@ -245,10 +245,10 @@ class MapConfig:
     free_space_margin: float = param(0.2, min=0.0)     # (paper: 0) Gaussians that static keyframes see through (their depth > (1 + this) x the centre's) in >= 2 views and in more than agree go (0: keep; dlrecon/mapping/cleanup.py:free_space)
     see_through: float = param(0.3, min=0.0)           # (paper: 0) a view's pixels whose depth lies more than this fraction behind the map's opaque surface weigh 0 (0: off; dlrecon/mapping/transient.py)
     see_through_color: float = param(0.1, min=0.0, max=1.0)  # ours: and only where the colour differs by more than this (mean abs, 5x5 box; 0: depth alone)
-    # coarse to fine and exposure (issue 22, ours; docs/BENCH_MAP.md "Coarse to fine"): both off by default
-    fine_scale: float = param(0.0, min=0.0, max=1.0)   # ours: after the final pass, fine_iters more at this share of the working resolution, densifying (0 or <= resolution_scale: off); the refine stage then optimises at it too
+    # coarse to fine and exposure (issue 22, ours; docs/BENCH_MAP.md "Coarse to fine" and "The final pass at the working resolution"): the fine pass on, exposure off
+    fine_scale: float = param(1.0, min=0.0, max=1.0)   # ours: after the final pass, fine_iters more at this share of the working resolution, densifying (0 or <= resolution_scale: off); the refine stage then optimises at it too
     fine_iters: int = param(30, min=0)                 # ours: iterations of that fine pass (window_size random keyframes each)
-    densify_max_prob: float = param(1.0, min=0.0, max=1.0)  # ours (issue 22): the final and fine passes (after the clean-up) grow no Gaussian whose centre lands, in a view of the round, on a pixel with P_k above this, a removed object's or a see-through one (loss weight below 1 - this; 1: off)
+    densify_max_prob: float = param(0.5, min=0.0, max=1.0)  # ours (issue 22): the final and fine passes (after the clean-up) grow no Gaussian whose centre lands, in a view of the round, on a pixel with P_k above this, a removed object's or a see-through one (loss weight below 1 - this; 1: off)
     exposure: bool = False                             # ours: an affine colour per keyframe (gain and offset per channel, keyframe 0 fixed at identity) is optimised with the map; the map's colours are keyframe 0's exposure
     lr_exposure: float = param(0.005, min=0.0)         # ours: Adam step of those gains and offsets
     threads: int = param(0, min=0)                     # torch + OpenMP threads; 0 = all cores (OMP_WAIT_POLICY=PASSIVE, dlrecon/__init__.py, keeps idle threads from spinning)

@@ -80,9 +80,9 @@ def test_fine_pass_ends_at_the_working_resolution_and_fits_it_better():
     assert p_fine > p_coarse + 1.0, (p_coarse, p_fine)  # the stripes are 2 px wide: only the fine pass can hold them
 
 
-def test_fine_pass_is_off_by_default():
+def test_default_schedule_is_the_gated_fine_pass_and_needs_the_fine_keyframes():
     cfg = Config().map
-    assert cfg.fine_scale == 0.0 and not cfg.exposure
+    assert (cfg.fine_scale, cfg.final_iters, cfg.densify_max_prob) == (1.0, 0, 0.5) and not cfg.exposure
     m, _ = _run([], fine=False)
     assert "fine" not in {x["keyframe"] for x in m.result.losses} and "fine_seconds" not in m.result.stats
 
