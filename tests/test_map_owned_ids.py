@@ -194,3 +194,31 @@ def test_everywhere_a_confirmed_object_leaves_the_background_its_segment_spills_
         owned = m.owned(kfs[3])
         assert int(owned.sum()) == want and bool(owned[10:20, 18:25].all())
         assert int((m.feedback(kfs[3]) == 1.0).sum()) == want  # the written P_post follows
+
+
+def _two_blobs(ordinal: int, near: tuple[slice, slice], far: tuple[slice, slice] | None) -> Keyframe:
+    """id 7 on the whole grey floor (12x the box's area), red where the box rests (`near`) and on a far-off red
+    patch (`far`) that is not the object."""
+    kf = _coloured(ordinal, slice(0, 30), slice(0, 40), near)
+    if far is not None:
+        kf.rgb[far] = torch.tensor(RED) + 0.01
+    return kf
+
+
+def test_the_spatial_tie_owns_only_the_matching_piece_at_the_objects_last_owned_pixels():
+    """map.confirmed_colour_tie: of a grown id's colour-matched pixels only the connected piece that overlaps the
+    object's last owned pixels (keyframe 2's box, grown by 0.05 x 40 = 2 px) stays the object; the same colour
+    far away is floor the map must fit. The tie then follows the box from the view that owned it."""
+    near, far = (slice(11, 21), slice(16, 26)), (slice(22, 30), slice(0, 6))  # the box moved 1 px; 48 px far off
+    kfs = [_coloured(i, slice(10, 20), slice(15, 25), (slice(10, 20), slice(15, 25))) for i in range(3)]
+    kfs += [_two_blobs(3, near, far), _two_blobs(4, near, None), _two_blobs(5, (slice(0, 5), slice(30, 40)), None)]
+    want = torch.zeros(30, 40, dtype=torch.bool)
+    want[near] = True
+    m = _colour_mapper(kfs, 3.0)
+    assert int(m.owned(kfs[3]).sum()) == 100 + 48  # no tie: both red pieces (under 4x the box's area) are owned
+    m = _colour_mapper(kfs, 3.0)
+    m.cfg.confirmed_colour_tie = 0.05
+    assert torch.equal(m.owned(kfs[3]), want)  # the piece at the box, not the far patch
+    assert np.array_equal(m.feedback(kfs[3]) == 1.0, want.numpy())  # the written P_post follows the same mask
+    assert torch.equal(m.owned(kfs[4]), want)  # tied to keyframe 3's owned piece
+    assert not m.owned(kfs[5]).any()  # a red patch 5 px beyond the grown box (2 px) is not the box

@@ -18,7 +18,9 @@ Per keyframe k (poses stay as tracked):
    a moved box stood on) names something new, which is weighted, seeded and fed back like any other pixel;
    but for its pixels whose colour matches the object's at confirmation (map.confirmed_colour_dist, ours: the
    box at rest inside that region), when those are no larger than the object was (`object_level.owned_mask`);
-   with map.confirmed_colour_everywhere (ours) every confirmed object owns only its pixels of its colour.
+   with map.confirmed_colour_everywhere (ours) every confirmed object owns only its pixels of its colour;
+   with map.confirmed_colour_tie (ours) those pixels count only in the pieces that touch the object's last owned
+   pixels, grown by its motion (a broad colour model matches far-off surfaces too).
 The loop's order can be the paper's (issue 23; each off by default, measured in docs/BENCH_ABLATION.md):
 `map.feedback_after_pruning` runs 4 before 3, so P^_k comes from the map purified at k;
 `map.loss_uses_post` weighs a keyframe by 1 - P_post in the windows after its feedback (else 1 - P_k);
@@ -262,10 +264,32 @@ class Mapper:
         key = (kf.ordinal, *kf.label.shape, len(d.confirmed))  # the dynamic set only grows; relabel clears it
         if key not in self._owned:
             self._owned = {k: v for k, v in self._owned.items() if k[3] == key[3]}
+            anchors = None
+            if self.cfg.confirmed_colour_tie > 0 and self.cfg.confirmed_colour_dist > 0:
+                for earlier in self.inputs.keyframes[: kf.ordinal]:  # in order: each needs only the ones before it
+                    self.owned(earlier)
+                anchors = self._anchors(kf)
             self._owned[key] = owned_mask(kf.label, kf.rgb, d.confirmed, d.areas, self.areas(kf),
                                           self.cfg.confirmed_area_factor, d.colours, self.cfg.confirmed_colour_dist,
-                                          self.cfg.confirmed_colour_everywhere)
+                                          self.cfg.confirmed_colour_everywhere, anchors)
         return self._owned[key]
+
+    def _anchors(self, kf: Keyframe) -> dict[int, np.ndarray]:
+        """{id: [h, w] bool} the spatial tie of `owned` (map.confirmed_colour_tie): each confirmed id's owned
+        pixels in the last keyframe before kf where it owned any, dilated by that share of the view's width."""
+        h, w = kf.label.shape
+        r = max(1, round(self.cfg.confirmed_colour_tie * w))
+        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        out: dict[int, np.ndarray] = {}
+        todo = set(self.dynamic.confirmed)
+        for earlier in reversed(self.inputs.keyframes[: kf.ordinal]):
+            if not todo or earlier.label.shape != (h, w):
+                break
+            own, lab = self.owned(earlier).numpy(), earlier.label.numpy()
+            for o in [o for o in todo if (own & (lab == o)).any()]:
+                out[o] = cv2.dilate((own & (lab == o)).astype(np.uint8), disk) > 0
+                todo.discard(o)
+        return out
 
     def owned_full(self, kf: Keyframe) -> np.ndarray:
         """[H, W] bool: `owned` at the working resolution: the pixels of the ids owned in full, and of the grown ids

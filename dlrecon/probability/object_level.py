@@ -12,6 +12,9 @@
   part is itself no larger than `area_factor` x its area at confirmation (the box at rest inside the floor's
   region; a region that matches everywhere, a static surface confirmed by mistake whose id grows onto the rest
   of that surface, owns nothing) (`owned_mask`)
+- ours (issue 23): with a spatial tie, of that colour-matched part only the connected pieces that overlap the
+  object's last owned pixels (an earlier view's, grown by its motion) stay the object: a broad colour model
+  (a walker's dark clothes) also matches far-off surfaces (the dark floor) that are not the object (`tied_parts`)
 """
 
 from __future__ import annotations
@@ -108,14 +111,26 @@ def whole_ids(confirmed: Iterable[int], ref_areas: dict[int, float], areas: dict
     return keep
 
 
+def tied_parts(match: np.ndarray, anchor: np.ndarray | None) -> np.ndarray:
+    """[h, w] bool: the 8-connected pieces of `match` ([h, w] bool) that overlap `anchor` ([h, w] bool; None:
+    nothing is tied, the result is empty)."""
+    if anchor is None or not match.any():
+        return np.zeros_like(match)
+    _, comp = cv2.connectedComponents(match.astype(np.uint8), connectivity=8)
+    hit = np.unique(comp[anchor & match])
+    return np.isin(comp, hit[hit > 0])
+
+
 def owned_mask(label: Tensor, rgb: Tensor, confirmed: Iterable[int], ref_areas: dict[int, float],
                areas: dict[int, float], factor: float, models: dict[int, tuple], max_dist: float,
-               everywhere: bool = False) -> Tensor:
+               everywhere: bool = False, anchors: dict[int, np.ndarray] | None = None) -> Tensor:
     """[h, w] bool: the pixels of a view (label [h, w], rgb [h, w, 3]) that the removed objects still own. An id
     `consistent_ids` keeps owns all its pixels; an id whose area grew past `factor` x its area at confirmation
     owns those of its pixels whose colour lies within `max_dist` (Mahalanobis) of its colour at confirmation,
     if they are at most `factor` x that area; else none (nor any without a model, or with max_dist 0).
-    everywhere: an id with a model owns only its matching pixels in every view (the grown ones as above)."""
+    everywhere: an id with a model owns only its matching pixels in every view (the grown ones as above).
+    anchors (the spatial tie; None: off): {id: [h, w] bool}; an id's matching pixels count only in the pieces
+    that overlap its anchor (`tied_parts`), and an id without one owns none of them."""
     confirmed = sorted(confirmed)
     keep = whole_ids(confirmed, ref_areas, areas, factor, models, max_dist, everywhere)
     mask = torch.isin(label, torch.tensor(keep, dtype=torch.int64))
@@ -126,10 +141,13 @@ def owned_mask(label: Tensor, rgb: Tensor, confirmed: Iterable[int], ref_areas: 
     match = np.zeros(lab.shape, bool)
     for o in test:
         own = lab == o
-        close = colour_distance(colours[own], models[o]) <= max_dist
+        close = np.zeros(lab.shape, bool)
+        close[own] = colour_distance(colours[own], models[o]) <= max_dist
+        if anchors is not None:
+            close = tied_parts(close, anchors.get(o))
         limit = factor * ref_areas[o] if factor > 0 and ref_areas.get(o) is not None else np.inf
         if close.sum() / max(label.numel(), 1) <= limit:
-            match[own] = close
+            match |= close
     return mask | torch.from_numpy(match)
 
 
