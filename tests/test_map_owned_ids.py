@@ -222,3 +222,7 @@ def test_the_spatial_tie_owns_only_the_matching_piece_at_the_objects_last_owned_
     assert np.array_equal(m.feedback(kfs[3]) == 1.0, want.numpy())  # the written P_post follows the same mask
     assert torch.equal(m.owned(kfs[4]), want)  # tied to keyframe 3's owned piece
     assert not m.owned(kfs[5]).any()  # a red patch 5 px beyond the grown box (2 px) is not the box
+    r = m.result.removals[0]  # the refine stage's mapper (from the written map) ties the same pieces
+    m2 = Mapper.from_map(m.inputs, m.cfg, m.gmap.arrays(), {7: r.confirmed_keyframe}, areas={7: r.area_share},
+                         colours={7: r.colour_lab})
+    assert torch.equal(m2.owned(kfs[3]), want) and not m2.owned(kfs[5]).any()

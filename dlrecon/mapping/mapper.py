@@ -257,7 +257,8 @@ class Mapper:
         """[h, w] bool: kf's pixels that the objects of the global dynamic set own: all of an id's, but for an id
         whose area in kf exceeds map.confirmed_area_factor x its area when confirmed (a region the segmenter
         gave that id later), only those matching its colour then (map.confirmed_colour_dist;
-        `object_level.owned_mask`)."""
+        `object_level.owned_mask`), and with map.confirmed_colour_tie only in the pieces that overlap its last
+        owned pixels (`_anchors`; the earlier keyframes' masks are made first, in order)."""
         d = self.dynamic
         if not d.confirmed:
             return torch.zeros_like(kf.label, dtype=torch.bool)
