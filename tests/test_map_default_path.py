@@ -56,7 +56,7 @@ def test_static_scene_default_path_psnr(tmp_path):
     assert res["clean_psnr_db"] >= PINNED_STATIC_DB, res
 
 
-# measured 13.9 dB (2026-12-17, 160x120, 30 frames, seed 3, precompute.max_share=1.0, the default; 16.9 dB with
-# the earlier 0.3, whose ATE was 0.96 m against 0.32 m now): the monocular tracker on so short and small a clip is
-# far from its 320x240 figures, so this pins the chain against collapse, not the ceiling (docs/BENCH_MAP.md)
-PINNED_STATIC_DB = 12.5
+# measured 17.83 dB (2026-12-18, 160x120, 30 frames, seed 3, the default schedule: the gated fine pass; 17.53 dB
+# with the earlier coarse final pass, ATE 1.7 cm both; 13.9 dB on 2026-12-17, when this clip tracked at 0.32 m): a
+# short, small clip far from the 320x240 figures, so this pins the chain against a collapse, 1 dB under the measure
+PINNED_STATIC_DB = 16.8

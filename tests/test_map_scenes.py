@@ -144,7 +144,9 @@ def test_moved_box_is_removed_and_the_table_stays(moved_box_scene, tmp_path):
 
 @pytest.mark.slow
 def test_no_pruning_ablation_keeps_the_movers(moved_box_scene, tmp_path):
-    m = run_chain(moved_box_scene, tmp_path / "run", ["map.use_pruning=false", "map.max_iters=2",
+    # the coarse schedule alone (fine_scale 0): the gated fine pass refits the movers' pixels at 4x this resolution
+    # and takes the share inside them to ~1 %, which is not the switch under test
+    m = run_chain(moved_box_scene, tmp_path / "run", ["map.use_pruning=false", "map.max_iters=2", "map.fine_scale=0",
                                                       "map.final_iters=0", "map.resolution_scale=0.25"])
     assert m["summary"]["dynamic_objects"] == []
     g = np.load(tmp_path / "run" / "map" / "gaussians.npz")
