@@ -196,6 +196,7 @@ class SegmentConfig:
     tau_sim: float = param(0.5, min=0.0, max=1.0)  # the pass's association: fused score to inherit an id (keyframes lie further apart than precompute's frames)
     contact: bool = True                         # moving regions of a first cue take the depth of the surface under them, then the cue again (posed.contact_depth)
     contact_behind: float = param(0.0, min=0.0)  # ... and regions this many times behind their ring (0: off)
+    permanence: bool = False                     # small regions once seen moving keep their own segment, carried by flow both ways over the keyframes (semantics/permanence.py; opt-in: docs/BENCH_PRECOMPUTE.md)
 
 
 @dataclass

@@ -179,7 +179,7 @@ def tracked_run(scene: Path, runs: Path, frames: int) -> Path:
 
 
 def after_track(root: Path, runs: Path, frames: list, movers: dict, world: str, K: np.ndarray, n: int,
-                gt_depth: bool) -> list[dict]:
+                gt_depth: bool, permanence: bool = False) -> list[dict]:
     """The --after-track variants of one scene (module docstring): rows as main's."""
     from dlrecon.config import SegmentConfig
     from dlrecon.io.artifacts import PrecomputeArtifact, TrackArtifact
@@ -196,6 +196,14 @@ def after_track(root: Path, runs: Path, frames: list, movers: dict, world: str, 
                                        posed_params(SegmentConfig()))
     wall = time.perf_counter() - t
     variants = {"precompute (mono)": [pre.labels(f) for f in kfs], "segment (BA rigid cue)": [ids[f] for f in kfs]}
+    if permanence:  # the pass again with segment.permanence on: its ablation is the row above, in the same run
+        t = time.perf_counter()
+        kept, _, kept_timing = segment_keyframes(fs, traj, track.depth, track_intrinsics(track, fs).K,
+                                                 PrecomputeConfig(), posed_params(SegmentConfig(permanence=True)))
+        print(f"  segment + permanence: {1000 * (time.perf_counter() - t) / len(kfs):.0f} ms/keyframe "
+              f"({kept_timing['permanence_ms_per_keyframe']:.0f} of it permanence) against {1000 * wall / len(kfs):.0f} "
+              f"without, in the same run")
+        variants["segment + permanence"] = [kept[f] for f in kfs]
     if gt_depth:
         cfg = PrecomputeConfig()
         source = types.SimpleNamespace(count=len(frames), intrinsics=types.SimpleNamespace(K=K),
@@ -247,6 +255,8 @@ def main() -> int:
                          "model with yolov8n-seg's output shapes (needs the onnx test dependency)")
     ap.add_argument("--after-track", type=Path, metavar="RUNS",
                     help="the keyframe variants after track (module docstring), run folders under RUNS")
+    ap.add_argument("--permanence", action="store_true",
+                    help="with --after-track, also the pass with segment.permanence=true (kept objects)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     # as the stage's worker processes do, so that the timings here are theirs
@@ -280,7 +290,7 @@ def main() -> int:
             print(f"  {name:24s} segment {median_ms(lambda f: pack(seg(f[0]), f[0].shape[:2]), frames):6.1f} ms/frame")
         if args.after_track:
             rows += after_track(root, args.after_track, frames, movers, world, K, args.frames,
-                                not args.no_depth_diagnostic)
+                                not args.no_depth_diagnostic, args.permanence)
             continue
         source = types.SimpleNamespace(count=len(frames), intrinsics=types.SimpleNamespace(K=K),
                                        rgb=lambda i: frames[i][0])

@@ -45,8 +45,9 @@ from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.artifacts import TrackArtifact
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.batch import _count, _id_counts, make_embedder
-from dlrecon.semantics.graph import GraphParams, GraphSegmenter
+from dlrecon.semantics.graph import GraphParams, GraphSegmenter, _lab
 from dlrecon.semantics.instances import Packed
+from dlrecon.semantics.permanence import PermanenceParams, both_ways, cut_out
 
 
 @dataclass
@@ -81,12 +82,14 @@ class PosedParams:
     # where its ring starts (6 in tests/test_segment_posed.py, past a smooth depth step: on the tuning seeds 6 gave
     # persons 0.37 / 0.52 / 15.5 switches / leak 0.095 against 2's 0.36 / 0.48 / 11.2 / 0.067)
     contact_max_share: float = 0.25  # parts larger than this share of the image keep their depth (walls, floors)
+    permanence: bool = False     # small regions once seen moving keep a segment of their own, carried by flow over the
+    # keyframes both ways (dlrecon/semantics/permanence.py: a carried box after it is put down)
 
 
 def posed_params(cfg) -> PosedParams:
     """The pass's parameters from the config's `segment` section (dlrecon.config.SegmentConfig)."""
     return PosedParams(offsets=tuple(cfg.offsets), min_px=cfg.min_px, relative=cfg.relative, tau_sim=cfg.tau_sim,
-                       contact=cfg.contact, contact_behind=cfg.contact_behind)
+                       contact=cfg.contact, contact_behind=cfg.contact_behind, permanence=cfg.permanence)
 
 
 def _clean_depth(depth: np.ndarray, quantile: float, factor: float) -> Optional[np.ndarray]:
@@ -297,6 +300,21 @@ class PosedSegmenter:
             self._last = (gray, cue[0])
         return cue, depths[0]
 
+    def keep_objects(self, keyframes: list[int], packs: list[Packed]) -> list[Packed]:
+        """The keyframes' packed regions with the kept objects of `permanence.both_ways` cut out as segments of
+        their own, at the working size."""
+        grays, labs, regions = [], [], []
+        for f, p in zip(keyframes, packs):
+            small = self._small(self.rgb(f))
+            h, w = small.shape[:2]
+            grays.append(cv2.cvtColor(small, cv2.COLOR_RGB2GRAY))
+            labs.append(_lab(small))
+            regions.append(cv2.resize(p.labels, (w, h), interpolation=cv2.INTER_NEAREST)
+                           if p.labels.shape != (h, w) else p.labels)
+        moving = [np.asarray([0.0] + list(p.moving)) for p in packs]
+        masks = both_ways(grays, labs, regions, moving, PermanenceParams(), self._flow)
+        return [cut_out(p, m) for p, m in zip(packs, masks)]
+
     def packed(self, frame: int, depth: np.ndarray) -> Packed:
         """The keyframe's regions (the graph segmenter's packed label map at the frame's size)."""
         t = time.perf_counter()
@@ -329,13 +347,17 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
     ids: dict[int, np.ndarray] = {}
     assoc_s = []
     keyframes = [int(f) for f in trajectory.keyframes]
+    packs = []
     for f in progress(keyframes, len(keyframes), "segment"):
         depth = ba_depth(f)
+        packs.append(seg.graph.packed(frames.rgb(f), None, f) if depth is None else seg.packed(f, depth))
+    keep_s = 0.0
+    if params.permanence:
+        t = time.perf_counter()
+        packs = seg.keep_objects(keyframes, packs)
+        keep_s = time.perf_counter() - t
+    for f, p in zip(keyframes, packs):
         rgb = frames.rgb(f)
-        if depth is None:
-            p = seg.graph.packed(rgb, None, f)
-        else:
-            p = seg.packed(f, depth)
         t = time.perf_counter()
         e = emb(rgb, p.labels, len(p))
         lut = assoc.step(f, rgb, p.labels, p.classes, e, p.moving)
@@ -349,7 +371,8 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
         ids[f] = rename[ids[f]]
         _count(table, f, *_id_counts(ids[f]), lambda oid: assoc.tracks[oid].cls)
     timing = {"segment_ms_per_keyframe": round(1000 * float(np.mean(seg.seconds)), 1) if seg.seconds else 0.0,
-              "associate_ms_per_keyframe": round(1000 * float(np.mean(assoc_s)), 1) if assoc_s else 0.0}
+              "associate_ms_per_keyframe": round(1000 * float(np.mean(assoc_s)), 1) if assoc_s else 0.0,
+              "permanence_ms_per_keyframe": round(1000 * keep_s / max(len(keyframes), 1), 1)}
     return ids, {str(k): table[k] for k in sorted(table)}, timing
 
 

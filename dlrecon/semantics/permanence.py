@@ -1,0 +1,179 @@
+"""Object permanence: an object once seen moving keeps a segment of its own after it stops (issue 21).
+
+A carried box has a motion cue only while it is carried. Standing on a table or the floor it is a few hundred
+pixels of colour that the graph segmentation merges into the surface it touches (docs/BENCH_PRECOMPUTE.md: the
+box's best segment is, in most keyframes, a wall or floor region of 20,000-70,000 px). Here a small region seen
+moving becomes a kept object:
+
+1. Its mask is carried to the next frame by optical flow (a backward lookup with the flow from the new frame to
+   the last). While the object is carried the flow follows it; once it is put down it is static and the flow is
+   the camera's own motion, so the mask stays on it.
+2. Along its outline, in a band of `band_px`, a pixel belongs to it when its colour is nearer the object's mean
+   than the mean of the ring outside; where the two are alike (a box on a table of its colour), the carried mask
+   decides.
+3. While the cue sees it moving, the moving region it overlaps most within `reach_px` (and the moving regions
+   mostly inside that reach) replace the carried mask: the flow of a small object carried fast lags behind it.
+4. The kept masks are cut out of the frame's regions as segments of their own; the regions they were cut from
+   keep the rest. The association then gives a kept object the same id frame after frame (its mask overlaps
+   its flow-warped previous self).
+
+Run over the frames in both directions (`kept_masks` on the reversed sequence), the box is also cut out before it
+was first seen moving: a static object at rest before it is carried is as rigid as after.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from dlrecon.flow.dis import warp
+from dlrecon.semantics.instances import Packed
+
+Flow = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass
+class PermanenceParams:
+    max_share: float = 0.05    # regions seen moving and smaller than this share of the image become kept objects
+    min_px: int = 30           # ... with at least this many pixels at the working size; a smaller kept mask is dropped
+    moving_share: float = 0.5  # share of a region's pixels seen moving for it to count as moving
+    band_px: int = 2           # colour refinement band along a carried mask's outline, px at the working size
+    colour_margin: float = 10.0 # Lab units: in the band, colour decides only where it is this much nearer one side
+    reach_px: int = 8          # a region seen moving within this many px of a carried mask renews it (the flow lags a
+    # small object carried fast: 12 px between keyframes)
+    partial: float = 0.7       # a moving region smaller than this share of the carried mask is united with it
+    same_iou: float = 0.3      # two kept masks overlapping at this IoU are one object (the older stays; forward and
+    # backward ones are united)
+
+
+def _disk(r: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.count_nonzero(a | b)
+    return np.count_nonzero(a & b) / union if union else 0.0
+
+
+def refine(mask: np.ndarray, lab: np.ndarray, band_px: int, margin: float) -> np.ndarray:
+    """bool [h, w]: `mask` (bool [h, w]) with each pixel of its outline band (`band_px` either side) given to the
+    nearer colour (lab float32 [h, w, 3]) of the two: the mask's inner mean or the mean of the ring outside the
+    band; where neither is `margin` nearer, the mask keeps its own say."""
+    if band_px <= 0 or not mask.any():
+        return mask
+    m8 = mask.astype(np.uint8)
+    inner = cv2.erode(m8, _disk(band_px)).astype(bool)
+    outer = cv2.dilate(m8, _disk(band_px)).astype(bool)
+    ring = cv2.dilate(m8, _disk(2 * band_px + 2)).astype(bool) & ~outer
+    if not inner.any() or not ring.any():
+        return mask
+    smooth = cv2.GaussianBlur(lab, (0, 0), 1.0)  # a pixel's colour, not its texture's noise
+    d_in = np.linalg.norm(smooth - lab[inner].mean(0), axis=2)
+    d_out = np.linalg.norm(smooth - lab[ring].mean(0), axis=2)
+    band = outer & ~inner
+    decided = np.abs(d_in - d_out) > margin
+    out = mask.copy()
+    out[band & decided] = (d_in < d_out)[band & decided]
+    return out
+
+
+def kept_masks(grays: list[np.ndarray], labs: list[np.ndarray], regions: list[np.ndarray], moving: list[np.ndarray],
+               p: PermanenceParams, flow: Flow) -> list[dict[int, np.ndarray]]:
+    """Per frame, in the order given, the kept objects' masks {object: bool [h, w]} (the module docstring, 1-3).
+
+    grays uint8 [h, w] and labs float32 [h, w, 3] per frame at the working size; regions uint16 [h, w] (the
+    segmenter's packed labels there, 0 = background, k = region k); moving float [n + 1] the share of each region's
+    pixels seen moving (moving[0] = 0); flow(a, b) float32 [h, w, 2] from grey image a to b."""
+    out: list[dict[int, np.ndarray]] = []
+    objects: dict[int, np.ndarray] = {}
+    next_k = 0
+    prev = None
+    for gray, lab, reg, mov in zip(grays, labs, regions, moving):
+        h, w = gray.shape
+        n = len(mov) - 1
+        area = np.bincount(reg.ravel(), minlength=n + 1)[: n + 1]
+        is_moving = (np.asarray(mov) > p.moving_share) & (area >= p.min_px) & (area <= p.max_share * h * w)
+        is_moving[0] = False
+        kept: dict[int, np.ndarray] = {}
+        claimed = np.zeros(n + 1, bool)
+        if prev is not None and objects:
+            back = flow(gray, prev)  # this frame -> the last one: each pixel looks up where it was
+            for k, m in objects.items():
+                carried = np.nan_to_num(warp(m.astype(np.float32)[..., None], back)[..., 0]) > 0.5
+                near = cv2.dilate(carried.astype(np.uint8), _disk(p.reach_px)).astype(bool)
+                inside = np.bincount(reg[near].ravel(), minlength=n + 1)[: n + 1]
+                fresh_ids = is_moving & ~claimed & (inside > 0)
+                if fresh_ids.any():  # seen moving now: the region it overlaps most, and those mostly inside its reach
+                    best = int(np.argmax(np.where(fresh_ids, inside, -1)))
+                    fresh_ids &= inside > 0.5 * area
+                    fresh_ids[best] = True
+                    claimed |= fresh_ids
+                    m = fresh_ids[reg]
+                    if np.count_nonzero(m) < p.partial * np.count_nonzero(carried):  # seen moving in part only
+                        m |= refine(carried, lab, p.band_px, p.colour_margin)  # (it starts or stops moving)
+                else:
+                    m = refine(carried, lab, p.band_px, p.colour_margin)
+                if p.min_px <= np.count_nonzero(m) <= p.max_share * h * w and \
+                        not any(_iou(m, have) >= p.same_iou for have in kept.values()):
+                    kept[k] = m
+        for r in np.flatnonzero(is_moving & ~claimed).tolist():
+            rm = reg == r
+            if any(np.count_nonzero(rm & m) > 0.5 * area[r] for m in kept.values()):
+                continue
+            kept[next_k] = rm
+            next_k += 1
+        objects = kept
+        out.append(kept)
+        prev = gray
+    return out
+
+
+def both_ways(grays: list[np.ndarray], labs: list[np.ndarray], regions: list[np.ndarray], moving: list[np.ndarray],
+              p: PermanenceParams, flow: Flow) -> list[list[np.ndarray]]:
+    """Per frame, the kept masks [bool [h, w]] of `kept_masks` run forward and backward over the frames: a
+    backward mask overlapping a forward one at `same_iou` is united with it, the rest are added."""
+    fwd = kept_masks(grays, labs, regions, moving, p, flow)
+    bwd = kept_masks(grays[::-1], labs[::-1], regions[::-1], moving[::-1], p, flow)[::-1]
+    out = []
+    for f, b in zip(fwd, bwd):
+        masks = list(f.values())
+        for m in b.values():
+            for i, have in enumerate(masks):
+                if _iou(m, have) >= p.same_iou:
+                    masks[i] = have | m
+                    break
+            else:
+                masks.append(m)
+        out.append(masks)
+    return out
+
+
+def cut_out(packed: Packed, masks: list[np.ndarray]) -> Packed:
+    """`packed` (labels uint16 [H, W]) with each mask (bool [h, w] at any size, upsampled) painted in as a
+    segment of its own (a later mask wins an overlap); the regions cut keep their other pixels, a region left
+    without pixels is dropped. A new segment's moving share is the pixel mean of the regions it was cut from."""
+    if not masks:
+        return packed
+    H, W = packed.labels.shape
+    n = len(packed)
+    labels = packed.labels.astype(np.int64)
+    share_px = np.asarray([0.0] + list(packed.moving), np.float64)[labels]
+    new_moving = []
+    for i, m in enumerate(masks):
+        if m.shape != (H, W):
+            m = cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+        if m.any():
+            labels[m] = n + 1 + i
+        new_moving.append(float(share_px[m].mean()) if m.any() else 0.0)
+    classes = list(packed.classes) + ["unknown"] * len(masks)
+    scores = list(packed.scores) + [1.0] * len(masks)
+    moving = list(packed.moving) + new_moving
+    counts = np.bincount(labels.ravel(), minlength=n + len(masks) + 1)
+    present = np.flatnonzero(counts[1:]) + 1
+    lut = np.zeros(len(counts), np.uint16)
+    lut[present] = np.arange(1, len(present) + 1)
+    keep = (present - 1).tolist()
+    return Packed(lut[labels], [classes[k] for k in keep], [scores[k] for k in keep], [moving[k] for k in keep])
