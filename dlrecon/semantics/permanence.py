@@ -44,6 +44,7 @@ class PermanenceParams:
     colour_margin: float = 10.0 # Lab units: in the band, colour decides only where it is this much nearer one side
     reach_px: int = 8          # a region seen moving within this many px of a carried mask renews it (the flow lags a
     # small object carried fast: 12 px between keyframes)
+    grow: float = 2.0          # ... unless those regions hold more than this many times the carried mask's pixels
     partial: float = 0.7       # a moving region smaller than this share of the carried mask is united with it
     same_iou: float = 0.3      # two kept masks overlapping at this IoU are one object (the older stays; forward and
     # backward ones are united)
@@ -105,11 +106,13 @@ def kept_masks(grays: list[np.ndarray], labs: list[np.ndarray], regions: list[np
                 carried = np.nan_to_num(warp(m.astype(np.float32)[..., None], back)[..., 0]) > 0.5
                 near = cv2.dilate(carried.astype(np.uint8), _disk(p.reach_px)).astype(bool)
                 inside = np.bincount(reg[near].ravel(), minlength=n + 1)[: n + 1]
-                fresh_ids = is_moving & ~claimed & (inside > 0)
-                if fresh_ids.any():  # seen moving now: the region it overlaps most, and those mostly inside its reach
-                    best = int(np.argmax(np.where(fresh_ids, inside, -1)))
-                    fresh_ids &= inside > 0.5 * area
-                    fresh_ids[best] = True
+                near_ids = is_moving & ~claimed & (inside > 0)
+                fresh_ids = near_ids & (inside > 0.5 * area)
+                if near_ids.any():
+                    fresh_ids[int(np.argmax(np.where(near_ids, inside, -1)))] = True
+                if fresh_ids.any() and area[fresh_ids].sum() <= p.grow * np.count_nonzero(carried):
+                    # seen moving now: the region it overlaps most and those mostly inside its reach, unless they
+                    # are much larger than it (a walker passing by the box he put down)
                     claimed |= fresh_ids
                     m = fresh_ids[reg]
                     if np.count_nonzero(m) < p.partial * np.count_nonzero(carried):  # seen moving in part only

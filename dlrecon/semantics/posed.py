@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import cv2
@@ -84,6 +84,7 @@ class PosedParams:
     contact_max_share: float = 0.25  # parts larger than this share of the image keep their depth (walls, floors)
     permanence: bool = False     # small regions once seen moving keep a segment of their own, carried by flow over the
     # keyframes both ways (dlrecon/semantics/permanence.py: a carried box after it is put down)
+    keep: PermanenceParams = field(default_factory=PermanenceParams)  # ... its settings
 
 
 def posed_params(cfg) -> PosedParams:
@@ -312,7 +313,7 @@ class PosedSegmenter:
             regions.append(cv2.resize(p.labels, (w, h), interpolation=cv2.INTER_NEAREST)
                            if p.labels.shape != (h, w) else p.labels)
         moving = [np.asarray([0.0] + list(p.moving)) for p in packs]
-        masks = both_ways(grays, labs, regions, moving, PermanenceParams(), self._flow)
+        masks = both_ways(grays, labs, regions, moving, self.p.keep, self._flow)
         return [cut_out(p, m) for p, m in zip(packs, masks)]
 
     def packed(self, frame: int, depth: np.ndarray) -> Packed:
