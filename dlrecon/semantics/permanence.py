@@ -61,23 +61,27 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
 
 def refine(mask: np.ndarray, lab: np.ndarray, band_px: int, margin: float) -> np.ndarray:
     """bool [h, w]: `mask` (bool [h, w]) with each pixel of its outline band (`band_px` either side) given to the
-    nearer colour (lab float32 [h, w, 3]) of the two: the mask's inner mean or the mean of the ring outside the
-    band; where neither is `margin` nearer, the mask keeps its own say."""
-    if band_px <= 0 or not mask.any():
+    nearer colour (lab float32 [h, w, 3], smoothed: a pixel's colour, not its texture's noise) of the two: the
+    mask's inner mean or the mean of the ring outside the band; where neither is `margin` nearer, the mask keeps
+    its own say. Works on the mask's bounding box."""
+    ys, xs = np.nonzero(mask)
+    if band_px <= 0 or not len(ys):
         return mask
-    m8 = mask.astype(np.uint8)
+    h, w = mask.shape
+    r = 2 * band_px + 3
+    y0, y1, x0, x1 = max(ys.min() - r, 0), min(ys.max() + r + 1, h), max(xs.min() - r, 0), min(xs.max() + r + 1, w)
+    m8 = mask[y0:y1, x0:x1].astype(np.uint8)
     inner = cv2.erode(m8, _disk(band_px)).astype(bool)
     outer = cv2.dilate(m8, _disk(band_px)).astype(bool)
     ring = cv2.dilate(m8, _disk(2 * band_px + 2)).astype(bool) & ~outer
     if not inner.any() or not ring.any():
         return mask
-    smooth = cv2.GaussianBlur(lab, (0, 0), 1.0)  # a pixel's colour, not its texture's noise
-    d_in = np.linalg.norm(smooth - lab[inner].mean(0), axis=2)
-    d_out = np.linalg.norm(smooth - lab[ring].mean(0), axis=2)
-    band = outer & ~inner
-    decided = np.abs(d_in - d_out) > margin
+    crop = lab[y0:y1, x0:x1]
+    d_in = np.linalg.norm(crop - crop[inner].mean(0), axis=2)
+    d_out = np.linalg.norm(crop - crop[ring].mean(0), axis=2)
+    decide = outer & ~inner & (np.abs(d_in - d_out) > margin)
     out = mask.copy()
-    out[band & decided] = (d_in < d_out)[band & decided]
+    out[y0:y1, x0:x1][decide] = (d_in < d_out)[decide]
     return out
 
 
@@ -94,12 +98,14 @@ def kept_masks(grays: list[np.ndarray], labs: list[np.ndarray], regions: list[np
     prev = None
     for gray, lab, reg, mov in zip(grays, labs, regions, moving):
         h, w = gray.shape
+        lab = cv2.GaussianBlur(lab, (0, 0), 1.0)  # (for `refine`)
         n = len(mov) - 1
         area = np.bincount(reg.ravel(), minlength=n + 1)[: n + 1]
         is_moving = (np.asarray(mov) > p.moving_share) & (area >= p.min_px) & (area <= p.max_share * h * w)
         is_moving[0] = False
         kept: dict[int, np.ndarray] = {}
         claimed = np.zeros(n + 1, bool)
+        renewed: set[int] = set()  # kept objects seen moving in this frame
         if prev is not None and objects:
             back = flow(gray, prev)  # this frame -> the last one: each pixel looks up where it was
             for k, m in objects.items():
@@ -114,6 +120,7 @@ def kept_masks(grays: list[np.ndarray], labs: list[np.ndarray], regions: list[np
                     # seen moving now: the region it overlaps most and those mostly inside its reach, unless they
                     # are much larger than it (a walker passing by the box he put down)
                     claimed |= fresh_ids
+                    renewed.add(k)
                     m = fresh_ids[reg]
                     if np.count_nonzero(m) < p.partial * np.count_nonzero(carried):  # seen moving in part only
                         m |= refine(carried, lab, p.band_px, p.colour_margin)  # (it starts or stops moving)
@@ -124,6 +131,12 @@ def kept_masks(grays: list[np.ndarray], labs: list[np.ndarray], regions: list[np
                     kept[k] = m
         for r in np.flatnonzero(is_moving & ~claimed).tolist():
             rm = reg == r
+            # seen again more fully (it grew past `grow` in one frame): the region takes the carried mask's place
+            again = [k for k, m in kept.items() if k not in renewed and _iou(rm, m) >= p.same_iou]
+            if again:
+                kept[again[0]] = rm
+                renewed.add(again[0])
+                continue
             if any(np.count_nonzero(rm & m) > 0.5 * area[r] for m in kept.values()):
                 continue
             kept[next_k] = rm
