@@ -79,9 +79,9 @@ def test_a_kept_mask_follows_the_flow_and_a_fresh_moving_region_renews_it():
     shift = np.zeros((h, w, 2), np.float32)
     shift[..., 0] = -3.0  # every pixel was 3 px further left in the frame before: the scene moves 3 px right
 
-    out = kept_masks(grays, labs, [reg0, still, still], [np.array([0, 0, 1.0]), np.array([0, 0.0])] +
-                     [np.array([0, 0.0])], PermanenceParams(min_px=10, max_share=0.1), lambda a, b: shift)
-    assert [len(o) for o in out] == [1, 1, 1]
+    out, seen = kept_masks(grays, labs, [reg0, still, still], [np.array([0, 0, 1.0]), np.array([0, 0.0])] +
+                           [np.array([0, 0.0])], PermanenceParams(min_px=10, max_share=0.1), lambda a, b: shift)
+    assert [len(o) for o in out] == [1, 1, 1] and seen == [{0}, set(), set()]
     want = np.zeros((h, w), bool)
     want[10:20, 13:23] = True
     assert iou(out[1][0], want) > 0.9
@@ -91,12 +91,12 @@ def test_a_kept_mask_follows_the_flow_and_a_fresh_moving_region_renews_it():
     # a moving region over the carried mask replaces it
     fresh = np.ones((h, w), np.uint16)
     fresh[10:22, 12:24] = 2
-    out = kept_masks(grays[:2], labs[:2], [reg0, fresh], [np.array([0, 0, 1.0])] * 2, PermanenceParams(min_px=10, max_share=0.1),
-                     lambda a, b: shift)
-    assert np.array_equal(out[1][0], fresh == 2)
+    out, seen = kept_masks(grays[:2], labs[:2], [reg0, fresh], [np.array([0, 0, 1.0])] * 2,
+                           PermanenceParams(min_px=10, max_share=0.1), lambda a, b: shift)
+    assert np.array_equal(out[1][0], fresh == 2) and seen[1] == {0}
     # large moving regions (a wall the cue got wrong) are not kept
     big = kept_masks(grays[:1], labs[:1], [reg0], [np.array([0, 1.0, 1.0])], PermanenceParams(min_px=10, max_share=0.1),
-                     lambda a, b: shift)[0]
+                     lambda a, b: shift)[0][0]
     assert list(big) == [0] and np.array_equal(big[0], reg0 == 2)
 
 

@@ -86,13 +86,15 @@ def refine(mask: np.ndarray, lab: np.ndarray, band_px: int, margin: float) -> np
 
 
 def kept_masks(grays: list[np.ndarray], labs: list[np.ndarray], regions: list[np.ndarray], moving: list[np.ndarray],
-               p: PermanenceParams, flow: Flow) -> list[dict[int, np.ndarray]]:
-    """Per frame, in the order given, the kept objects' masks {object: bool [h, w]} (the module docstring, 1-3).
+               p: PermanenceParams, flow: Flow) -> tuple[list[dict[int, np.ndarray]], list[set[int]]]:
+    """(per frame, in the order given, the kept objects' masks {object: bool [h, w]} (the module docstring, 1-3);
+    per frame, the objects among them seen moving there: their masks are the segmenter's own moving regions).
 
     grays uint8 [h, w] and labs float32 [h, w, 3] per frame at the working size; regions uint16 [h, w] (the
     segmenter's packed labels there, 0 = background, k = region k); moving float [n + 1] the share of each region's
     pixels seen moving (moving[0] = 0); flow(a, b) float32 [h, w, 2] from grey image a to b."""
     out: list[dict[int, np.ndarray]] = []
+    seen: list[set[int]] = []
     objects: dict[int, np.ndarray] = {}
     next_k = 0
     prev = None
@@ -129,6 +131,7 @@ def kept_masks(grays: list[np.ndarray], labs: list[np.ndarray], regions: list[np
                 if p.min_px <= np.count_nonzero(m) <= p.max_share * h * w and \
                         not any(_iou(m, have) >= p.same_iou for have in kept.values()):
                     kept[k] = m
+        first_new = next_k
         for r in np.flatnonzero(is_moving & ~claimed).tolist():
             rm = reg == r
             # seen again more fully (it grew past `grow` in one frame): the region takes the carried mask's place
@@ -143,27 +146,32 @@ def kept_masks(grays: list[np.ndarray], labs: list[np.ndarray], regions: list[np
             next_k += 1
         objects = kept
         out.append(kept)
+        seen.append(renewed | set(range(first_new, next_k)))
         prev = gray
-    return out
+    return out, seen
 
 
 def both_ways(grays: list[np.ndarray], labs: list[np.ndarray], regions: list[np.ndarray], moving: list[np.ndarray],
               p: PermanenceParams, flow: Flow) -> list[list[np.ndarray]]:
-    """Per frame, the kept masks [bool [h, w]] of `kept_masks` run forward and backward over the frames: a
+    """Per frame, the masks [bool [h, w]] to cut out: those of `kept_masks` run forward and backward over the
+    frames where their object is not seen moving (where it is, the segmenter's regions already hold it), less the
+    pixels of the regions seen moving there (a walker in front of the box he put down keeps his pixels). A
     backward mask overlapping a forward one at `same_iou` is united with it, the rest are added."""
-    fwd = kept_masks(grays, labs, regions, moving, p, flow)
-    bwd = kept_masks(grays[::-1], labs[::-1], regions[::-1], moving[::-1], p, flow)[::-1]
+    fwd, fwd_seen = kept_masks(grays, labs, regions, moving, p, flow)
+    bwd, bwd_seen = kept_masks(grays[::-1], labs[::-1], regions[::-1], moving[::-1], p, flow)
+    bwd, bwd_seen = bwd[::-1], bwd_seen[::-1]
     out = []
-    for f, b in zip(fwd, bwd):
-        masks = list(f.values())
-        for m in b.values():
+    for f, fs, b, bs, reg, mov in zip(fwd, fwd_seen, bwd, bwd_seen, regions, moving):
+        in_motion = (np.asarray(mov) > p.moving_share)[reg]
+        masks = [m & ~in_motion for k, m in f.items() if k not in fs]
+        for m in (m & ~in_motion for k, m in b.items() if k not in bs):
             for i, have in enumerate(masks):
                 if _iou(m, have) >= p.same_iou:
                     masks[i] = have | m
                     break
             else:
                 masks.append(m)
-        out.append(masks)
+        out.append([m for m in masks if np.count_nonzero(m) >= p.min_px])
     return out
 
 
