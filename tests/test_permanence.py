@@ -9,7 +9,7 @@ from test_segmentation_motion import texture
 
 from dlrecon.config import Config, PrecomputeConfig, apply_overrides
 from dlrecon.semantics.instances import Packed
-from dlrecon.semantics.permanence import PermanenceParams, cut_out, kept_masks, matched_shift, refine
+from dlrecon.semantics.permanence import PermanenceParams, cut_out, kept_masks, refine
 from dlrecon.semantics.posed import PosedParams, posed_params, segment_keyframes
 
 SURFACE = texture(H, W + 160, seed=3)
@@ -131,18 +131,3 @@ def test_the_segment_section_sets_permanence():
     assert posed_params(cfg.segment).permanence is False
     apply_overrides(cfg, ["segment.permanence=true"])
     assert posed_params(cfg.segment).permanence is True
-
-
-def test_matched_shift_finds_a_rigid_patch_the_flow_left_behind():
-    rng = np.random.default_rng(0)
-    prev = rng.integers(0, 255, (60, 80), dtype=np.uint8)
-    gray = prev.copy()
-    gray[20:32, 40:52] = prev[20:32, 30:42]  # the patch at x 30-42 moved 10 px right
-    mask = np.zeros((60, 80), bool)
-    mask[20:32, 30:42] = True
-    want = np.zeros_like(mask)
-    want[20:32, 40:52] = True
-    assert np.array_equal(matched_shift(prev, gray, mask, mask, search=12), want)  # the flow: no motion
-    edge = np.zeros_like(mask)
-    edge[0:5, 0:5] = True
-    assert np.array_equal(matched_shift(prev, gray, edge, edge, search=12), edge)  # the search leaves the image

@@ -46,8 +46,6 @@ class PermanenceParams:
     # small object carried fast: 12 px between keyframes)
     grow: float = 2.0          # ... unless those regions hold more than this many times the carried mask's pixels
     partial: float = 0.7       # a moving region smaller than this share of the carried mask is united with it
-    search_px: int = 0         # a carried mask is moved to where its pixels match best within this many px (0: the
-    # flow alone; `matched_shift`)
     same_iou: float = 0.3      # two kept masks overlapping at this IoU are one object (the older stays; forward and
     # backward ones are united)
 
@@ -87,31 +85,6 @@ def refine(mask: np.ndarray, lab: np.ndarray, band_px: int, margin: float) -> np
     return out
 
 
-def matched_shift(prev: np.ndarray, gray: np.ndarray, mask: np.ndarray, carried: np.ndarray, search: int) -> np.ndarray:
-    """bool [h, w]: `mask` (bool [h, w] in grey image `prev`) moved to where its pixels match `gray` best (masked
-    sum of squared differences), searched within `search` px of where the flow carried it (`carried`); `carried`
-    itself where the mask's box leaves the image. A rigid object moves as one: its pixels are found together where
-    the flow of a small, fast one lags (a box set down between two keyframes)."""
-    ys, xs = np.nonzero(mask)
-    cy, cx = np.nonzero(carried)
-    if not len(ys) or not len(cy):
-        return carried
-    h, w = mask.shape
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    dy, dx = int(round(cy.mean() - ys.mean())), int(round(cx.mean() - xs.mean()))  # the flow's shift
-    sy0, sx0 = y0 + dy - search, x0 + dx - search
-    sy1, sx1 = y1 + dy + search, x1 + dx + search
-    if sy0 < 0 or sx0 < 0 or sy1 > h or sx1 > w:
-        return carried
-    tmpl = prev[y0:y1, x0:x1].astype(np.float32)
-    weight = mask[y0:y1, x0:x1].astype(np.float32)
-    cost = cv2.matchTemplate(gray[sy0:sy1, sx0:sx1].astype(np.float32), tmpl, cv2.TM_SQDIFF, mask=weight)
-    oy, ox = np.unravel_index(int(np.argmin(cost)), cost.shape)
-    out = np.zeros_like(mask)
-    out[sy0 + oy:sy0 + oy + (y1 - y0), sx0 + ox:sx0 + ox + (x1 - x0)] = mask[y0:y1, x0:x1]
-    return out
-
-
 def kept_masks(grays: list[np.ndarray], labs: list[np.ndarray], regions: list[np.ndarray], moving: list[np.ndarray],
                p: PermanenceParams, flow: Flow) -> tuple[list[dict[int, np.ndarray]], list[set[int]]]:
     """(per frame, in the order given, the kept objects' masks {object: bool [h, w]} (the module docstring, 1-3);
@@ -139,8 +112,6 @@ def kept_masks(grays: list[np.ndarray], labs: list[np.ndarray], regions: list[np
             back = flow(gray, prev)  # this frame -> the last one: each pixel looks up where it was
             for k, m in objects.items():
                 carried = np.nan_to_num(warp(m.astype(np.float32)[..., None], back)[..., 0]) > 0.5
-                if p.search_px > 0:
-                    carried = matched_shift(prev, gray, m, carried, p.search_px)
                 near = cv2.dilate(carried.astype(np.uint8), _disk(p.reach_px)).astype(bool)
                 inside = np.bincount(reg[near].ravel(), minlength=n + 1)[: n + 1]
                 near_ids = is_moving & ~claimed & (inside > 0)
