@@ -12,13 +12,18 @@ moving becomes a kept object:
    than the mean of the ring outside; where the two are alike (a box on a table of its colour), the carried mask
    decides.
 3. While the cue sees it moving, the moving region it overlaps most within `reach_px` (and the moving regions
-   mostly inside that reach) replace the carried mask: the flow of a small object carried fast lags behind it.
-4. The kept masks are cut out of the frame's regions as segments of their own; the regions they were cut from
-   keep the rest. The association then gives a kept object the same id frame after frame (its mask overlaps
-   its flow-warped previous self).
+   mostly inside that reach) replace the carried mask, unless they hold more than `grow` times its pixels (a
+   walker passing the box he put down): the flow of a small object carried fast lags behind it. A moving region
+   overlapping a carried mask at `same_iou` takes its place (seen again more fully).
+4. The kept masks are cut out of the frame's regions as segments of their own where their object is not seen
+   moving (there the segmenter's moving regions hold it already), less the pixels of the regions seen moving (a
+   walker in front of the box keeps his); the regions they were cut from keep the rest. The association then
+   gives a kept object the same id frame after frame (its mask overlaps its flow-warped previous self).
 
 Run over the frames in both directions (`kept_masks` on the reversed sequence), the box is also cut out before it
-was first seen moving: a static object at rest before it is carried is as rigid as after.
+was first seen moving: a static object at rest before it is carried is as rigid as after. Opt-in
+(`segment.permanence`): on held-out scenes it halved the box's static leak but hardly moved its IoU
+(docs/BENCH_PRECOMPUTE.md, "object permanence").
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ class PermanenceParams:
     min_px: int = 30           # ... with at least this many pixels at the working size; a smaller kept mask is dropped
     moving_share: float = 0.5  # share of a region's pixels seen moving for it to count as moving
     band_px: int = 2           # colour refinement band along a carried mask's outline, px at the working size
-    colour_margin: float = 10.0 # Lab units: in the band, colour decides only where it is this much nearer one side
+    colour_margin: float = 10.0  # Lab units: in the band, colour decides only where it is this much nearer one side
     reach_px: int = 8          # a region seen moving within this many px of a carried mask renews it (the flow lags a
     # small object carried fast: 12 px between keyframes)
     grow: float = 2.0          # ... unless those regions hold more than this many times the carried mask's pixels

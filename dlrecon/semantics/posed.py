@@ -23,6 +23,8 @@ poses for every frame and a dense BA depth per keyframe; this pass segments each
 3. Segmentation: the graph segmenter (dlrecon/semantics/graph.py) on colour + that depth, with the cue as its
    motion (a feature, a cut along the moving pixels, moving regions kept from still ones, co-moving neighbours
    merged); depth edges forbid merges there.
+   With `permanence` (opt-in), small regions once seen moving keep a segment of their own in the keyframes where
+   they are still, carried by flow both ways over the keyframes (dlrecon/semantics/permanence.py: a box put down).
 4. Ids: the keyframes in order through the same temporal association as precompute (flow-warped overlap and
    appearance; its own id bar `tau_sim`, keyframes lying further apart than frames), so ids are stable over the
    keyframes; they are this pass's own, not precompute's.
