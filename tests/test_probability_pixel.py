@@ -252,6 +252,28 @@ def test_rigid_error_scale_follows_the_residuals_robust_spread_with_reprojection
     np.testing.assert_allclose(small, rigid_error(res * 0.1, use, 1.0, 1.0))   # 0.2 px spread: the fixed sigma holds
 
 
+def test_rigid_error_scale_from_the_static_cells_per_edge_is_not_inflated_by_movers_filling_the_view():
+    """A crowd: movers at 10 px fill 60 of 100 cells; the static cells' residual is 2 px on edge 0 and 3 px on
+    the long-baseline edge 1. The whole-keyframe MAD floor reads its sigma off the movers and calls them 0.34
+    sigma; the floor from the static cells, per edge, keeps them at 10 / (2 x 1.4826 x 3) = 1.12 sigma (edge 1's,
+    the second largest) and puts the static cells at 0.34 on both edges (each edge's own noise, 2 and 3 px)."""
+    res = np.empty((2, 100))
+    res[0], res[1] = 2.0, 3.0
+    res[:, :60] = 10.0
+    use = np.ones_like(res, bool)
+    static = np.arange(100) >= 60
+    whole = rigid_error(res, use, 1.0, 1.0, sigma_mad=2.0)
+    assert whole[0] == pytest.approx(10.0 / (2 * 1.4826 * 10.0))
+    per_edge = rigid_error(res, use, 1.0, 1.0, static=static, static_mad=2.0)
+    assert per_edge[0] == pytest.approx(10.0 / (2 * 1.4826 * 3.0))      # 1.69 (edge 0), 1.12 (edge 1): the second
+    assert per_edge[99] == pytest.approx(2.0 / (2 * 1.4826 * 2.0))
+    # under min_pixels static cells, or a spread under the fixed sigma: the fixed sigma holds
+    np.testing.assert_allclose(rigid_error(res, use, 1.0, 1.0, static=np.arange(100) >= 90, static_mad=2.0),
+                               rigid_error(res, use, 1.0, 1.0))
+    np.testing.assert_allclose(rigid_error(res * 0.1, use, 1.0, 1.0, static=static, static_mad=2.0),
+                               rigid_error(res * 0.1, use, 1.0, 1.0))
+
+
 def test_grid_spread_writes_each_cell_over_its_pixels():
     g = Grid(10, 7, 3)                                 # 3 x 2 cells; one ragged column and row
     cells = np.arange(6, dtype=np.float32)

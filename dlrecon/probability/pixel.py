@@ -234,7 +234,8 @@ def keyframe_probability(error: np.ndarray, confidence: np.ndarray, sigma: float
 
 
 def rigid_error(residuals: np.ndarray, use: np.ndarray, scale: float, reprojection_sigma: float,
-                sigma_mad: float = 0.0, min_pixels: int = 20) -> np.ndarray:
+                sigma_mad: float = 0.0, min_pixels: int = 20, static: np.ndarray | None = None,
+                static_mad: float = 0.0) -> np.ndarray:
     """How rigidly inconsistent each grid pixel is, in units of `reprojection_sigma`, from its flow's residuals
     against the rigid prediction over E edges (residuals [E, P] in flow pixels, use [E, P] bool, as from
     `dlrecon.tracking.ba.rigid_residual`; `scale`: flow -> ingest pixels, where the sigma is defined) -> [P].
@@ -243,16 +244,25 @@ def rigid_error(residuals: np.ndarray, use: np.ndarray, scale: float, reprojecti
     where only one edge is usable. One occluded or long-baseline edge with bad flow alone called static
     floors dynamic, and with (1 - P) that fed back into scale drift.
 
-    With `sigma_mad` > 0 the sigma is at least `sigma_mad` x the robust spread (`MAD_TO_STD` x median) of
-    that residual over the usable pixels, as `noise_sigma` does for the Sampson error: the BA's rigid
-    prediction of real flow misses static pixels by more than a render's, and a fixed sigma calls that motion."""
-    srt = np.sort(residuals, 0)
+    With `static_mad` > 0 and `static` [P] bool (the cells another cue calls static), each edge's sigma is at
+    least `static_mad` x the robust spread (`MAD_TO_STD` x median) of that edge's residual over its usable
+    static cells (`min_pixels` of them, else the fixed sigma): the noise is read where no mover inflates it, per
+    edge, since the long-baseline edges carry more blur. With `sigma_mad` > 0 the sigma is then at least
+    `sigma_mad` x the robust spread of the (second-largest) residual over all usable pixels, as `noise_sigma`
+    does for the Sampson error: the BA's rigid prediction of real flow misses static pixels by more than a
+    render's, and a fixed sigma calls that motion."""
+    sigmas = np.full(len(residuals), reprojection_sigma)
+    if static_mad > 0 and static is not None:
+        for e in range(len(residuals)):
+            ok = use[e] & static
+            if ok.sum() >= min_pixels:
+                sigmas[e] = max(reprojection_sigma, static_mad * MAD_TO_STD * float(np.median(residuals[e][ok])) * scale)
+    srt = np.sort(residuals * (scale / sigmas)[:, None], 0)
     worst = np.where(use.sum(0) >= 2, srt[-2], srt[-1]) if len(srt) >= 2 else srt[-1]
-    sigma = reprojection_sigma
     usable = use.any(0)
     if sigma_mad > 0 and usable.sum() >= min_pixels:
-        sigma = max(sigma, sigma_mad * MAD_TO_STD * float(np.median(worst[usable])) * scale)
-    return worst * scale / sigma
+        worst = worst / max(1.0, sigma_mad * MAD_TO_STD * float(np.median(worst[usable])))
+    return worst
 
 
 def larger_error(error: np.ndarray, rigid: np.ndarray, sigma: float) -> np.ndarray:

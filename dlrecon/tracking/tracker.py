@@ -74,6 +74,7 @@ from dlrecon.probability.pixel import (
     aperture_metric,
     aperture_sampson_error,
     block_labels,
+    chi2_probability,
     dilate_probability,
     flow_sampson_error,
     guarded_weight,
@@ -433,10 +434,13 @@ class Tracker:
                                     torch.from_numpy(np.stack([e.confidence for e in edges])),
                                     metric=None if cells is None else torch.from_numpy(cells))
         # [P] in units of its own sigma (the Sampson errors' ingest pixels: tracking -> ingest)
-        sig = rigid_error(err_e.numpy(), use.numpy(), self.W / self.tw, self.cfg.reprojection_sigma,
-                          self.cfg.reprojection_mad)
-        dense = self.grid.spread(sig.astype(np.float32), self.th, self.tw)
         err, conf = self.sampson[k]
+        static = None
+        if self.cfg.reprojection_static_mad > 0:   # the cells k's Sampson cue calls static
+            static = self.grid.pool(chi2_probability(err, self.sigmas[k])) < self.cfg.reprojection_static_p
+        sig = rigid_error(err_e.numpy(), use.numpy(), self.W / self.tw, self.cfg.reprojection_sigma,
+                          self.cfg.reprojection_mad, static=static, static_mad=self.cfg.reprojection_static_mad)
+        dense = self.grid.spread(sig.astype(np.float32), self.th, self.tw)
         self._set_probability(k, larger_error(err, dense, self.cfg.sigma), conf)
 
     def _dilated(self, prob: np.ndarray) -> np.ndarray:
