@@ -19,7 +19,7 @@ the pixels is printed per scene. `--set KEY=VALUE` sets a track key for every dl
 (a) with `track.rolling_shutter` at each value and the estimate off (a fixed readout), `est` for
 `track.rs_estimate=true` (the default), `off` for the estimate off at readout 0 (the global shutter), and (b)
 with each with `--rs-unweighted`, in the same run; the readout used is printed. `--variant KEYS` adds (a) with
-those track keys on top of `--set` (e.g. `--variant rs_sampson=true`), in the same run.
+those track keys on top of `--set` (e.g. `--variant reprojection_mad=2`), in the same run.
 
 Scenes: generator presets x seeds x --realism levels (rendered into --cache once; tune on seeds 1-6, report
 on 11-14), the bundled sample with --sample, and any TUM-layout folder with groundtruth.txt with --real
