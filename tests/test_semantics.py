@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+
 import cv2
 import numpy as np
 import pytest
@@ -534,3 +536,16 @@ def test_shared_library_builds_once_loads_from_the_cache_and_reports_compiler_er
     monkeypatch.setenv("CXX", "no-such-compiler-here")
     with pytest.raises(RuntimeError, match=r"no C\+\+ compiler found \(set CXX\)"):
         SharedLibrary("good", good, "test library").load()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mediapipe") is None, reason="mediapipe is not installed (make setup installs it)")
+def test_installed_mediapipe_runs_the_selfie_model():
+    """Installed, mediapipe must import and run its bundled model beside the rest: its wheel goes in without its
+    requirements, so nothing else checks that it still runs (the person channel would go missing, warned once)."""
+    from dlrecon.semantics import person as P
+    model = P._selfie()
+    assert model is not None, P._why
+    rgb = np.zeros((120, 160, 3), np.uint8)
+    rgb[20:110, 60:100] = (200, 160, 140)
+    mask = model.process(rgb).segmentation_mask
+    assert mask.shape == (120, 160) and np.isfinite(mask).all() and mask.min() >= 0 and mask.max() <= 1
