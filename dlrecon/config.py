@@ -148,6 +148,7 @@ class TrackConfig:
     reprojection_mad: float = param(0.0, min=0.0)  # ours, off: that scale is at least this x the residual's robust spread over the keyframe's usable pixels (as sigma_mad for the Sampson error; 0: the fixed scale)
     reprojection_static_mad: float = param(0.0, min=0.0)  # ours, off: each edge's scale is at least this x that edge's residual's robust spread over the cells whose Sampson P~ is under reprojection_static_p (0: the fixed scale)
     reprojection_static_p: float = param(0.1, min=0.0, max=1.0)  # ours: a grid cell's mean Sampson P~ under this counts as static for reprojection_static_mad
+    reprojection_consensus: bool = False          # ours, off: each grid pixel's depth for that residual is the one (least squares over its edges, or the fit to one edge alone) whose second-largest edge residual is smallest, not the least-squares fit alone (one bad edge pulled a static pixel's depth off the others)
     weight_power: float = param(4.0, min=0.0)    # ours (paper: 1): BA weight (1 - P)^power (Eq. 10: 1 - P); higher silences half-trusted movers (p_o 0.8 keeps 0.2 of its weight at 1, 0.002 at 4)
     min_weight_share: float = param(0.1, min=0.0, max=1.0)  # ours (paper: 0): a keyframe whose (1 - P)^power weight sums under this share of its cells keeps its lowest-P cells of that share at full weight
     prob_dilation: float = param(8.0, min=0.0)   # ours (paper: 0): the BA weight's P is grown (max filter) by this radius in tracking pixels: flow smears a mover's motion onto its surroundings

@@ -301,6 +301,43 @@ def test_rigid_residual_sees_motion_along_the_epipolar_line(backend):
     assert err.shape == (0, P)
 
 
+def test_rigid_residual_consensus_depth_spares_a_static_pixel_with_one_bad_edge_and_still_sees_a_mover():
+    from dlrecon.probability.pixel import rigid_error
+    from dlrecon.tracking.ba import rigid_residual
+    rays, poses, disps, _, _, _ = _scene(K=5)
+    P = rays.shape[0]
+    others = [0, 1, 3, 4]
+    src, dst = torch.full((4,), 2), torch.tensor(others)
+    targets = reproject(poses, disps, rays, src, dst, CAM, False).uv.clone()
+    bad = torch.zeros(P, dtype=torch.bool)
+    bad[40:80] = True
+    mover = torch.zeros(P, dtype=torch.bool)
+    mover[200:240] = True
+    # static pixels whose flow on edge 2 -> 4 matched another surface (an occlusion): along the epipolar line,
+    # as a point at 2.5x the inverse depth would land
+    other = disps.clone()
+    other[2] *= 2.5
+    targets[3, bad] = reproject(poses, other, rays, src[3:], dst[3:], CAM, False).uv[0, bad]
+    # a mover whose flow strays 3 px a different way on each edge: no single depth explains two of them
+    targets[:, mover] += torch.tensor([[3.0, 0.0], [0.0, 3.0], [-3.0, 0.0], [0.0, -3.0]], dtype=torch.float64)[:, None]
+    conf = torch.ones(4, P, dtype=torch.float64)
+    clean = ~(bad | mover)
+    out = {}
+    for consensus in (False, True):
+        err, use = rigid_residual(poses, disps, rays, CAM, 2, others, targets, conf, backend="torch", consensus=consensus)
+        out[consensus] = torch.from_numpy(rigid_error(err.numpy(), use.numpy(), 1.0, 1.0))
+    # least squares over all four edges: the bad edge pulls the depth off the three good ones (> 5 px on two)
+    assert float(out[False][bad].min()) > 5.0
+    # the depth fitted to one good edge alone explains all three good edges exactly
+    assert float(out[True][bad].max()) < 1e-6
+    assert float(out[True][clean].max()) < 1e-6 and float(out[False][clean].max()) < 1e-6
+    assert float(out[True][mover].min()) > 2.5
+    # without consensus, the same as before (and the C++ kernel)
+    err, use = rigid_residual(poses, disps, rays, CAM, 2, others, targets, conf, backend="cpp")
+    torch.testing.assert_close(torch.from_numpy(rigid_error(err.numpy(), use.numpy(), 1.0, 1.0)), out[False],
+                               rtol=1e-9, atol=1e-9)
+
+
 def test_rigid_residual_kernel_matches_the_torch_code():
     from dlrecon.tracking.ba import rigid_residual
     rays, poses, disps, ii, jj, targets, weights = _awkward_state(torch.float64)

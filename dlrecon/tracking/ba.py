@@ -120,7 +120,7 @@ def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor,
                    others: list[int], targets: torch.Tensor, confidence: torch.Tensor,
                    min_confidence: float = 0.5, depth_iters: int = 3,
                    min_disp: float = 1e-6, backend: str = "auto",
-                   metric: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                   metric: torch.Tensor | None = None, consensus: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """How far the flow of keyframe `source`'s grid pixels strays from the best rigid-motion prediction.
 
     poses [K, 4, 4] (world-to-camera), disps [K, P]; for each keyframe j in `others`, targets[n] [P, 2] is
@@ -135,6 +135,10 @@ def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor,
     With `metric` [P, 3] (each pixel's flow precision (Mxx, Mxy, Myy), `dlrecon.probability.pixel.aperture_metric`;
     torch code) the depth re-fit and err measure the residual r as sqrt(r^T M r): a 1-D texture's flow, arbitrary
     along its stripes, neither moves the depth nor counts as motion there.
+    With `consensus` (torch code), each pixel's depth is instead the one, among the least-squares fit over all its
+    edges and the fit to each edge alone, whose second-largest residual (the largest with one usable edge) is
+    smallest: one bad edge (an occlusion, a smeared flow) pulls a least-squares depth off the good edges and makes a
+    static pixel look moving on all of them, while a mover's flow fits no single depth on two edges either way.
     """
     P = disps.shape[1]
     if not others:
@@ -142,7 +146,7 @@ def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor,
     ii = torch.full((len(others),), source, dtype=torch.long)
     jj = torch.tensor(others, dtype=torch.long)
     f64 = torch.float64
-    if metric is None and (backend == "cpp" or (backend == "auto" and EXTENSION.available())) and disps.dtype == f64:
+    if metric is None and not consensus and (backend == "cpp" or (backend == "auto" and EXTENSION.available())) and disps.dtype == f64:
         T_ji = poses[jj] @ se3.inverse(poses[ii])
         return EXTENSION.load().rigid_residual(_rt(T_ji), disps[source].contiguous(), rays.to(f64).contiguous(),
                                                targets.to(f64).contiguous(), confidence.to(f64).contiguous(),
@@ -153,21 +157,50 @@ def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor,
         m = metric.to(v.dtype)
         return torch.stack([m[:, 0] * v[..., 0] + m[:, 1] * v[..., 1], m[:, 1] * v[..., 0] + m[:, 2] * v[..., 1]], -1)
 
-    d = disps.clone()
-    for _ in range(depth_iters):
-        rep = reproject(poses, d, rays, ii, jj, cam, jacobians="depth")
-        use = (rep.valid & (confidence > min_confidence)).to(d.dtype)              # [E, P]
-        r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
-        mj = apply(rep.Jd)
-        h = (use * (rep.Jd * mj).sum(-1)).sum(0)                                    # [P]
-        g = (use * (mj * r).sum(-1)).sum(0)
-        step = torch.where(h > 1e-12, g / h.clamp(min=1e-12), torch.zeros_like(g))
-        d[source] = (d[source] + step).clamp(min=min_disp)
-    rep = reproject(poses, d, rays, ii, jj, cam, jacobians=False)
-    res = targets - rep.uv
-    err = res.norm(dim=-1) if metric is None else (res * apply(res)).sum(-1).clamp(min=0).sqrt()   # [E, P]
-    use = rep.valid & (confidence > min_confidence) & torch.isfinite(err)
-    return torch.where(use, err, torch.zeros_like(err)), use
+    def fit(edges: torch.Tensor) -> torch.Tensor:   # source's depths [P] fitted to the edges where edges [E, P]
+        d = disps.clone()
+        for _ in range(depth_iters):
+            rep = reproject(poses, d, rays, ii, jj, cam, jacobians="depth")
+            use = (rep.valid & (confidence > min_confidence) & edges).to(d.dtype)      # [E, P]
+            r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
+            mj = apply(rep.Jd)
+            h = (use * (rep.Jd * mj).sum(-1)).sum(0)                                    # [P]
+            g = (use * (mj * r).sum(-1)).sum(0)
+            step = torch.where(h > 1e-12, g / h.clamp(min=1e-12), torch.zeros_like(g))
+            d[source] = (d[source] + step).clamp(min=min_disp)
+        return d[source]
+
+    def residual(d_source: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:   # (err [E, P], use [E, P])
+        d = disps.clone()
+        d[source] = d_source
+        rep = reproject(poses, d, rays, ii, jj, cam, jacobians=False)
+        res = targets - rep.uv
+        err = res.norm(dim=-1) if metric is None else (res * apply(res)).sum(-1).clamp(min=0).sqrt()
+        use = rep.valid & (confidence > min_confidence) & torch.isfinite(err)
+        return torch.where(use, err, torch.zeros_like(err)), use
+
+    every = torch.ones(len(others), P, dtype=torch.bool)
+    err, use = residual(fit(every))
+    if not consensus or len(others) < 2:
+        return err, use
+    best = _second_largest(err, use)
+    for n in range(len(others)):
+        alone = torch.zeros_like(every)
+        alone[n] = True
+        e_n, u_n = residual(fit(alone))
+        s_n = _second_largest(e_n, u_n)
+        better = s_n < best
+        err, use, best = torch.where(better, e_n, err), torch.where(better, u_n, use), torch.where(better, s_n, best)
+    return err, use
+
+
+def _second_largest(err: torch.Tensor, use: torch.Tensor) -> torch.Tensor:
+    """Per pixel, the second-largest of its usable residuals err [E, P] (use [E, P]; the largest with one usable,
+    inf with none) -> [P]: the statistic `dlrecon.probability.pixel.rigid_error` reads."""
+    srt = torch.sort(torch.where(use, err, torch.full_like(err, -1.0)), 0).values
+    count = use.sum(0)
+    value = torch.where(count >= 2, srt[-2], srt[-1]) if len(srt) >= 2 else srt[-1]
+    return torch.where(count > 0, value, torch.full_like(value, float("inf")))
 
 
 def cauchy_cost(r: torch.Tensor, w: torch.Tensor, width: float) -> torch.Tensor:

@@ -432,7 +432,8 @@ class Tracker:
         err_e, use = rigid_residual(torch.stack(self.poses), torch.stack(self.disps), self.rays, self.camera, k, others,
                                     targets,
                                     torch.from_numpy(np.stack([e.confidence for e in edges])),
-                                    metric=None if cells is None else torch.from_numpy(cells))
+                                    metric=None if cells is None else torch.from_numpy(cells),
+                                    consensus=self.cfg.reprojection_consensus)
         # [P] in units of its own sigma (the Sampson errors' ingest pixels: tracking -> ingest)
         err, conf = self.sampson[k]
         static = None
