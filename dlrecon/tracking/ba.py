@@ -135,18 +135,85 @@ def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor,
     With `metric` [P, 3] (each pixel's flow precision (Mxx, Mxy, Myy), `dlrecon.probability.pixel.aperture_metric`;
     torch code) the depth re-fit and err measure the residual r as sqrt(r^T M r): a 1-D texture's flow, arbitrary
     along its stripes, neither moves the depth nor counts as motion there.
-    With `consensus` (torch code), each pixel's depth is instead the one, among the least-squares fit over all its
-    edges and the fit to each edge alone, whose second-largest residual (the largest with one usable edge) is
-    smallest: one bad edge (an occlusion, a smeared flow) pulls a least-squares depth off the good edges and makes a
-    static pixel look moving on all of them, while a mover's flow fits no single depth on two edges either way.
+    With `consensus`, each pixel's depth is then the one, among that least-squares fit, disps[source] and the depth
+    that explains each edge alone (`single_edge_depths`), whose second-largest residual (the largest with one usable
+    edge) is smallest: one bad edge (an occlusion, a smeared flow) pulls a least-squares depth off the good edges
+    and makes a static pixel look moving on all of them, while a mover's flow fits no single depth on two edges.
     """
     P = disps.shape[1]
     if not others:
         return torch.zeros(0, P, dtype=disps.dtype), torch.zeros(0, P, dtype=torch.bool)
+    err, use = _least_squares_residual(poses, disps, rays, cam, source, others, targets, confidence, min_confidence,
+                                       depth_iters, min_disp, backend, metric)
+    if not consensus or len(others) < 2:
+        return err, use
+    # the candidates' residuals in one projection: keyframe `source` once per candidate depth map, to every edge
+    cand = torch.cat([disps[source][None], single_edge_depths(poses, rays, cam, source, others, targets, disps[source],
+                                                              min_disp)])                               # [C, P]
+    C, E, K = len(cand), len(others), len(poses)
+    ii = (K + torch.arange(C)).repeat_interleave(E)
+    jj = torch.tensor(others, dtype=torch.long).repeat(C)
+    rep = reproject(torch.cat([poses, poses[source].expand(C, 4, 4)]), torch.cat([disps, cand.to(disps.dtype)]),
+                    rays, ii, jj, cam, jacobians=False)
+    res = targets.repeat(C, 1, 1) - rep.uv
+    e_c = _residual_norm(res, metric)
+    u_c = rep.valid & (confidence.repeat(C, 1) > min_confidence) & torch.isfinite(e_c)
+    e_c = torch.where(u_c, e_c, torch.zeros_like(e_c)).view(C, E, P)
+    u_c = u_c.view(C, E, P)
+    score = torch.stack([_second_largest(err, use)] + [_second_largest(e_c[c], u_c[c]) for c in range(C)])  # [C + 1, P]
+    best = score.argmin(0)
+    pick = best - 1
+    keep = best == 0
+    cols = torch.arange(P)
+    chosen_e = e_c[pick.clamp(min=0), :, cols].T                                                          # [E, P]
+    chosen_u = u_c[pick.clamp(min=0), :, cols].T
+    return torch.where(keep, err, chosen_e), torch.where(keep, use, chosen_u)
+
+
+def single_edge_depths(poses: torch.Tensor, rays: torch.Tensor, cam: Camera, source: int, others: list[int],
+                       targets: torch.Tensor, fallback: torch.Tensor, min_disp: float = 1e-6) -> torch.Tensor:
+    """For each edge source -> j of `others`, the inverse depth [E, P] of source's grid pixels (rays [P, 3]) that
+    puts them where that edge's flow does (targets [E, P, 2], pixels), in closed form: the flow end x~ (normalised)
+    = (R r + t d)_xy / (R r + t d)_z is linear in d, d (x~ t_z - t_xy) = (R r)_xy - x~ (R r)_z, solved by least
+    squares over its two rows. Where the edge has no translation to speak of, `fallback` [P]; at least `min_disp`."""
+    jj = torch.tensor(others, dtype=torch.long)
+    T_ji = poses[jj] @ se3.inverse(poses[source]).expand(len(others), 4, 4)
+    R, t = T_ji[:, :3, :3].to(rays.dtype), T_ji[:, :3, 3].to(rays.dtype)
+    Rr = rays[None] @ R.transpose(1, 2)                                                  # [E, P, 3]
+    x = torch.stack([(targets[..., 0] - cam.cx) / cam.fx, (targets[..., 1] - cam.cy) / cam.fy], -1).to(rays.dtype)
+    a = x * t[:, None, 2:3] - t[:, None, :2]                                             # [E, P, 2]
+    b = Rr[..., :2] - x * Rr[..., 2:3]
+    aa = (a * a).sum(-1)
+    d = torch.where(aa > 1e-12, (a * b).sum(-1) / aa.clamp(min=1e-12), fallback.to(rays.dtype).expand_as(aa))
+    return d.clamp(min=min_disp)
+
+
+def _second_largest(err: torch.Tensor, use: torch.Tensor) -> torch.Tensor:
+    """Per pixel, the second-largest of its usable residuals err [E, P] (use [E, P]; the largest with one usable,
+    inf with none) -> [P]: the statistic `dlrecon.probability.pixel.rigid_error` reads."""
+    srt = torch.sort(torch.where(use, err, torch.full_like(err, -1.0)), 0).values
+    count = use.sum(0)
+    value = torch.where(count >= 2, srt[-2], srt[-1]) if len(srt) >= 2 else srt[-1]
+    return torch.where(count > 0, value, torch.full_like(value, float("inf")))
+
+
+def _residual_norm(res: torch.Tensor, metric: torch.Tensor | None) -> torch.Tensor:
+    """|r| of residuals [E, P, 2], or sqrt(r^T M r) with a flow precision metric [P, 3] (Mxx, Mxy, Myy)."""
+    if metric is None:
+        return res.norm(dim=-1)
+    m = metric.to(res.dtype)
+    return (m[:, 0] * res[..., 0] ** 2 + 2 * m[:, 1] * res[..., 0] * res[..., 1] + m[:, 2] * res[..., 1] ** 2).clamp(min=0).sqrt()
+
+
+def _least_squares_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, cam: Camera, source: int,
+                            others: list[int], targets: torch.Tensor, confidence: torch.Tensor, min_confidence: float,
+                            depth_iters: int, min_disp: float, backend: str,
+                            metric: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """`rigid_residual` with the depth fitted by least squares over every usable edge (its arguments)."""
     ii = torch.full((len(others),), source, dtype=torch.long)
     jj = torch.tensor(others, dtype=torch.long)
     f64 = torch.float64
-    if metric is None and not consensus and (backend == "cpp" or (backend == "auto" and EXTENSION.available())) and disps.dtype == f64:
+    if metric is None and (backend == "cpp" or (backend == "auto" and EXTENSION.available())) and disps.dtype == f64:
         T_ji = poses[jj] @ se3.inverse(poses[ii])
         return EXTENSION.load().rigid_residual(_rt(T_ji), disps[source].contiguous(), rays.to(f64).contiguous(),
                                                targets.to(f64).contiguous(), confidence.to(f64).contiguous(),
@@ -157,50 +224,21 @@ def rigid_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor,
         m = metric.to(v.dtype)
         return torch.stack([m[:, 0] * v[..., 0] + m[:, 1] * v[..., 1], m[:, 1] * v[..., 0] + m[:, 2] * v[..., 1]], -1)
 
-    def fit(edges: torch.Tensor) -> torch.Tensor:   # source's depths [P] fitted to the edges where edges [E, P]
-        d = disps.clone()
-        for _ in range(depth_iters):
-            rep = reproject(poses, d, rays, ii, jj, cam, jacobians="depth")
-            use = (rep.valid & (confidence > min_confidence) & edges).to(d.dtype)      # [E, P]
-            r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
-            mj = apply(rep.Jd)
-            h = (use * (rep.Jd * mj).sum(-1)).sum(0)                                    # [P]
-            g = (use * (mj * r).sum(-1)).sum(0)
-            step = torch.where(h > 1e-12, g / h.clamp(min=1e-12), torch.zeros_like(g))
-            d[source] = (d[source] + step).clamp(min=min_disp)
-        return d[source]
-
-    def residual(d_source: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:   # (err [E, P], use [E, P])
-        d = disps.clone()
-        d[source] = d_source
-        rep = reproject(poses, d, rays, ii, jj, cam, jacobians=False)
-        res = targets - rep.uv
-        err = res.norm(dim=-1) if metric is None else (res * apply(res)).sum(-1).clamp(min=0).sqrt()
-        use = rep.valid & (confidence > min_confidence) & torch.isfinite(err)
-        return torch.where(use, err, torch.zeros_like(err)), use
-
-    every = torch.ones(len(others), P, dtype=torch.bool)
-    err, use = residual(fit(every))
-    if not consensus or len(others) < 2:
-        return err, use
-    best = _second_largest(err, use)
-    for n in range(len(others)):
-        alone = torch.zeros_like(every)
-        alone[n] = True
-        e_n, u_n = residual(fit(alone))
-        s_n = _second_largest(e_n, u_n)
-        better = s_n < best
-        err, use, best = torch.where(better, e_n, err), torch.where(better, u_n, use), torch.where(better, s_n, best)
-    return err, use
-
-
-def _second_largest(err: torch.Tensor, use: torch.Tensor) -> torch.Tensor:
-    """Per pixel, the second-largest of its usable residuals err [E, P] (use [E, P]; the largest with one usable,
-    inf with none) -> [P]: the statistic `dlrecon.probability.pixel.rigid_error` reads."""
-    srt = torch.sort(torch.where(use, err, torch.full_like(err, -1.0)), 0).values
-    count = use.sum(0)
-    value = torch.where(count >= 2, srt[-2], srt[-1]) if len(srt) >= 2 else srt[-1]
-    return torch.where(count > 0, value, torch.full_like(value, float("inf")))
+    d = disps.clone()
+    for _ in range(depth_iters):
+        rep = reproject(poses, d, rays, ii, jj, cam, jacobians="depth")
+        use = (rep.valid & (confidence > min_confidence)).to(d.dtype)              # [E, P]
+        r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
+        mj = apply(rep.Jd)
+        h = (use * (rep.Jd * mj).sum(-1)).sum(0)                                    # [P]
+        g = (use * (mj * r).sum(-1)).sum(0)
+        step = torch.where(h > 1e-12, g / h.clamp(min=1e-12), torch.zeros_like(g))
+        d[source] = (d[source] + step).clamp(min=min_disp)
+    rep = reproject(poses, d, rays, ii, jj, cam, jacobians=False)
+    res = targets - rep.uv
+    err = _residual_norm(res, metric)                                             # [E, P]
+    use = rep.valid & (confidence > min_confidence) & torch.isfinite(err)
+    return torch.where(use, err, torch.zeros_like(err)), use
 
 
 def cauchy_cost(r: torch.Tensor, w: torch.Tensor, width: float) -> torch.Tensor:
