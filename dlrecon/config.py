@@ -246,6 +246,7 @@ class MapConfig:
     far_quantile: float = param(0.9, min=0.0, max=1.0)  # (paper: 1.0) depths beyond far_factor x this quantile of a keyframe's depths are clamped there (1: off)
     hidden_margin: float = param(0.3, min=0.0)         # (paper: 0) Gaussians more than this fraction behind the map's own rendered surface at every keyframe (and no pixel's top contributor) go (0: keep them; dlrecon/mapping/cleanup.py:hidden)
     free_space_margin: float = param(0.2, min=0.0)     # (paper: 0) Gaussians that static keyframes see through (their depth > (1 + this) x the centre's) in >= 2 views and in more than agree go (0: keep; dlrecon/mapping/cleanup.py:free_space)
+    free_space_vacated: bool = param(False)         # ours (issue 22): free space ignores the agreement of views with P_k above static_max_prob there, and takes a Gaussian seen through in >= 2 keyframes before the first or after the last that agree (a surface that stood there for a while: dlrecon/mapping/cleanup.py:free_space)
     see_through: float = param(0.3, min=0.0)           # (paper: 0) a view's pixels whose depth lies more than this fraction behind the map's opaque surface weigh 0 (0: off; dlrecon/mapping/transient.py)
     see_through_color: float = param(0.1, min=0.0, max=1.0)  # ours: and only where the colour differs by more than this (mean abs, 5x5 box; 0: depth alone)
     # coarse to fine and exposure (issue 22, ours; docs/BENCH_MAP.md "Coarse to fine" and "The final pass at the working resolution"): the fine pass on, exposure off

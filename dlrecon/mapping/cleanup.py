@@ -12,6 +12,11 @@
   observed along its ray (they see through it to a farther surface) in at least two keyframes, and in more of
   them than agree with it, sits where no static surface is: a mover's wake. Views carve such Gaussians nearly
   transparent but never quite away; this test needs no opacity.
+  With `vacated` (ours, issue 22): a view that calls the pixel moving (P_k above max_prob) does not agree either
+  (a walker seen in his own frames agrees with himself), and a Gaussian seen through in >= 2 keyframes before the
+  first keyframe that agrees with it, or in >= 2 after the last one, goes however many agree in between: a
+  surface that stood there for a while only (a walker the tracker missed, a box carried away). A static surface
+  agrees with the views of every time that look at it.
 - Dynamic split (no ghosts): Gaussians whose dynamic probability p_i stays above a threshold (objects
   the map never confirmed as dynamic, or fragments of them) leave the static map for their own file.
 """
@@ -113,16 +118,20 @@ def hidden(means: Tensor, views, intr: Intrinsics, margin: float, min_alpha: flo
 
 
 def free_space(means: Tensor, keyframes: list[Keyframe], intr: Intrinsics, margin: float, max_prob: float = 0.5,
-               grow_px: int = 2) -> Tensor:
+               grow_px: int = 2, vacated: bool = False) -> Tensor:
     """[N] bool: Gaussians that static observations see through. At keyframe k a centre (depth z, pixel (u, v)) is
     seen through when even the nearest observed depth within `grow_px` pixels lies beyond (1 + margin) z and
     P_k there is at most max_prob; it agrees with k when z lies within [d_min / (1 + margin), d_max (1 + margin)]
     of the depths observed there. Seen through in >= 2 keyframes and in more than agree: free space.
+    vacated: agreement needs P_k <= max_prob too, and >= 2 see-through keyframes before the first agreeing one or
+    after the last one are free space as well (keyframes in time order; see the module's docstring).
     intr: the keyframes' (mapping) intrinsics; depth 0 = no observation (says nothing)."""
     assert means.dim() == 2 and means.shape[1] == 3, f"means must be [N, 3], got {list(means.shape)}"
     n = means.shape[0]
     through = torch.zeros(n, dtype=torch.int32)
     agree = torch.zeros(n, dtype=torch.int32)
+    before = torch.zeros(n, dtype=torch.int32)  # see-throughs before the first agreeing keyframe
+    since = torch.zeros(n, dtype=torch.int32)  # see-throughs since the last agreeing keyframe
     pts = means.detach().double()
     k = 2 * grow_px + 1
     for kf in keyframes:
@@ -135,8 +144,17 @@ def free_space(means: Tensor, keyframes: list[Keyframe], intr: Intrinsics, margi
         idx, u, v, z = project_centres(pts, kf.c2w, intr, depth.shape)
         observed = depth[v, u] > 0
         lo, hi = d_min[v, u], d_max[v, u]
-        seen_through = observed & (lo > (1.0 + margin) * z) & (kf.prob[v, u].double() <= max_prob)
+        static = kf.prob[v, u].double() <= max_prob
+        seen_through = observed & (lo > (1.0 + margin) * z) & static
         agrees = observed & (z >= lo / (1.0 + margin)) & (z <= hi * (1.0 + margin))
+        if vacated:
+            agrees &= static
+            before[idx[seen_through & (agree[idx] == 0)]] += 1
+            since[idx[seen_through]] += 1
+            since[idx[agrees]] = 0
         through[idx[seen_through]] += 1
         agree[idx[agrees]] += 1
-    return (through >= 2) & (through > agree)
+    out = (through >= 2) & (through > agree)
+    if vacated:
+        out |= (before >= 2) | (since >= 2)
+    return out
