@@ -13,10 +13,11 @@
   them than agree with it, sits where no static surface is: a mover's wake. Views carve such Gaussians nearly
   transparent but never quite away; this test needs no opacity.
   With `vacated` (ours, issue 22): a view that calls the pixel moving (P_k above max_prob) does not agree either
-  (a walker seen in his own frames agrees with himself), and a Gaussian seen through in >= 2 keyframes before the
-  first keyframe that agrees with it, or in >= 2 after the last one, goes however many agree in between: a
-  surface that stood there for a while only (a walker the tracker missed, a box carried away). A static surface
-  agrees with the views of every time that look at it.
+  (a walker seen in his own frames agrees with himself), and a Gaussian seen through in >= 2 keyframes after the
+  last keyframe that agrees with it goes however many agreed before: a surface that stood there for a while and
+  left (a walker the tracker missed, a box carried away). A static surface agrees with the views of every time
+  that look at it. (Not before the first agreement: the earliest keyframes' monocular depth can lie beyond a
+  surface that every later keyframe agrees on; docs/BENCH_MAP.md, 2026-12-18 `ghost`.)
 - Dynamic split (no ghosts): Gaussians whose dynamic probability p_i stays above a threshold (objects
   the map never confirmed as dynamic, or fragments of them) leave the static map for their own file.
 """
@@ -123,14 +124,13 @@ def free_space(means: Tensor, keyframes: list[Keyframe], intr: Intrinsics, margi
     seen through when even the nearest observed depth within `grow_px` pixels lies beyond (1 + margin) z and
     P_k there is at most max_prob; it agrees with k when z lies within [d_min / (1 + margin), d_max (1 + margin)]
     of the depths observed there. Seen through in >= 2 keyframes and in more than agree: free space.
-    vacated: agreement needs P_k <= max_prob too, and >= 2 see-through keyframes before the first agreeing one or
-    after the last one are free space as well (keyframes in time order; see the module's docstring).
+    vacated: agreement needs P_k <= max_prob too, and >= 2 see-through keyframes after the last agreeing one are
+    free space as well (keyframes in time order; see the module's docstring).
     intr: the keyframes' (mapping) intrinsics; depth 0 = no observation (says nothing)."""
     assert means.dim() == 2 and means.shape[1] == 3, f"means must be [N, 3], got {list(means.shape)}"
     n = means.shape[0]
     through = torch.zeros(n, dtype=torch.int32)
     agree = torch.zeros(n, dtype=torch.int32)
-    before = torch.zeros(n, dtype=torch.int32)  # see-throughs before the first agreeing keyframe
     since = torch.zeros(n, dtype=torch.int32)  # see-throughs since the last agreeing keyframe
     pts = means.detach().double()
     k = 2 * grow_px + 1
@@ -149,12 +149,11 @@ def free_space(means: Tensor, keyframes: list[Keyframe], intr: Intrinsics, margi
         agrees = observed & (z >= lo / (1.0 + margin)) & (z <= hi * (1.0 + margin))
         if vacated:
             agrees &= static
-            before[idx[seen_through & (agree[idx] == 0)]] += 1
             since[idx[seen_through]] += 1
             since[idx[agrees]] = 0
         through[idx[seen_through]] += 1
         agree[idx[agrees]] += 1
     out = (through >= 2) & (through > agree)
     if vacated:
-        out |= (before >= 2) | (since >= 2)
+        out |= since >= 2
     return out
