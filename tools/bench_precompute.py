@@ -23,7 +23,8 @@ channel); --homography adds the monocular path with the homography motion cue (p
 RUNS/SCENE (reused when complete); then on track's keyframes: "precompute (mono)" = that run's labels, "segment
 (BA rigid cue)" = the segment pass (dlrecon/semantics/posed.py) on track's poses and BA depth, and "GT depth
 (diagnostic)" = the precompute segmenter with the scene's depth run on every frame, scored on the keyframes.
-Switches are then per 100 keyframes.
+Switches are then per 100 keyframes. --permanence / --change add the pass with segment.permanence / segment.change
+on, beside the pass without it (their ablation) on the same tracked runs.
 """
 
 from __future__ import annotations
@@ -179,7 +180,7 @@ def tracked_run(scene: Path, runs: Path, frames: int) -> Path:
 
 
 def after_track(root: Path, runs: Path, frames: list, movers: dict, world: str, K: np.ndarray, n: int,
-                gt_depth: bool, permanence: bool = False) -> list[dict]:
+                gt_depth: bool, permanence: bool = False, change: bool = False) -> list[dict]:
     """The --after-track variants of one scene (module docstring): rows as main's."""
     from dlrecon.config import SegmentConfig
     from dlrecon.io.artifacts import PrecomputeArtifact, TrackArtifact
@@ -196,14 +197,19 @@ def after_track(root: Path, runs: Path, frames: list, movers: dict, world: str, 
                                        posed_params(SegmentConfig()))
     wall = time.perf_counter() - t
     variants = {"precompute (mono)": [pre.labels(f) for f in kfs], "segment (BA rigid cue)": [ids[f] for f in kfs]}
-    if permanence:  # the pass again with segment.permanence on: its ablation is the row above, in the same run
+    extra = {}  # the pass again with one opt-in part on: its ablation is the row above, in the same run
+    if permanence:
+        extra["segment + permanence"] = (SegmentConfig(permanence=True), "permanence_ms_per_keyframe")
+    if change:
+        extra["segment + change"] = (SegmentConfig(change=True), "change_ms_per_keyframe")
+    for name, (cfg, part) in extra.items():
         t = time.perf_counter()
-        kept, _, kept_timing = segment_keyframes(fs, traj, track.depth, track_intrinsics(track, fs).K,
-                                                 PrecomputeConfig(), posed_params(SegmentConfig(permanence=True)))
-        print(f"  segment + permanence: {1000 * (time.perf_counter() - t) / len(kfs):.0f} ms/keyframe "
-              f"({kept_timing['permanence_ms_per_keyframe']:.0f} of it permanence) against {1000 * wall / len(kfs):.0f} "
+        more, _, more_timing = segment_keyframes(fs, traj, track.depth, track_intrinsics(track, fs).K,
+                                                 PrecomputeConfig(), posed_params(cfg))
+        print(f"  {name}: {1000 * (time.perf_counter() - t) / len(kfs):.0f} ms/keyframe "
+              f"({more_timing[part]:.0f} of it {name.split()[-1]}) against {1000 * wall / len(kfs):.0f} "
               f"without, in the same run")
-        variants["segment + permanence"] = [kept[f] for f in kfs]
+        variants[name] = [more[f] for f in kfs]
     if gt_depth:
         cfg = PrecomputeConfig()
         source = types.SimpleNamespace(count=len(frames), intrinsics=types.SimpleNamespace(K=K),
@@ -257,6 +263,8 @@ def main() -> int:
                     help="the keyframe variants after track (module docstring), run folders under RUNS")
     ap.add_argument("--permanence", action="store_true",
                     help="with --after-track, also the pass with segment.permanence=true (kept objects)")
+    ap.add_argument("--change", action="store_true",
+                    help="with --after-track, also the pass with segment.change=true (the long-baseline change cue)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     # as the stage's worker processes do, so that the timings here are theirs
@@ -290,7 +298,7 @@ def main() -> int:
             print(f"  {name:24s} segment {median_ms(lambda f: pack(seg(f[0]), f[0].shape[:2]), frames):6.1f} ms/frame")
         if args.after_track:
             rows += after_track(root, args.after_track, frames, movers, world, K, args.frames,
-                                not args.no_depth_diagnostic, args.permanence)
+                                not args.no_depth_diagnostic, args.permanence, args.change)
             continue
         source = types.SimpleNamespace(count=len(frames), intrinsics=types.SimpleNamespace(K=K),
                                        rgb=lambda i: frames[i][0])

@@ -47,6 +47,7 @@ from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.artifacts import TrackArtifact
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.batch import _count, _id_counts, make_embedder
+from dlrecon.semantics.change import ChangeParams, change_cue, changed_objects
 from dlrecon.semantics.graph import GraphParams, GraphSegmenter, _lab
 from dlrecon.semantics.instances import Packed
 from dlrecon.semantics.permanence import PermanenceParams, both_ways, cut_out
@@ -87,12 +88,21 @@ class PosedParams:
     permanence: bool = False     # small regions once seen moving keep a segment of their own, carried by flow over the
     # keyframes both ways (dlrecon/semantics/permanence.py: a carried box after it is put down)
     keep: PermanenceParams = field(default_factory=PermanenceParams)  # ... its settings
+    change: bool = False         # the change cue over long baselines joins the motion cue (dlrecon/semantics/change.py:
+    # a moved object at rest, before it is picked up and after it is put down)
+    change_share: float = 0.5    # ... a pixel that changed in this share of the compared keyframes counts as moving
+    change_cut: bool = True      # ... its connected parts are cut out as segments of their own (`change.changed_objects`)
+    # where the flow cue sees no motion, else the cue is raised to it for the graph segmenter (which then merges a box
+    # at rest into the walker beside it as co-moving: measured on room moved_box s61)
+    change_max_share: float = 0.05  # ... parts larger than this share of the image are not cut out
+    changes: ChangeParams = field(default_factory=ChangeParams)  # ... its settings
 
 
 def posed_params(cfg) -> PosedParams:
     """The pass's parameters from the config's `segment` section (dlrecon.config.SegmentConfig)."""
     return PosedParams(offsets=tuple(cfg.offsets), min_px=cfg.min_px, relative=cfg.relative, tau_sim=cfg.tau_sim,
-                       contact=cfg.contact, contact_behind=cfg.contact_behind, permanence=cfg.permanence)
+                       contact=cfg.contact, contact_behind=cfg.contact_behind, permanence=cfg.permanence,
+                       change=cfg.change, change_share=cfg.change_share)
 
 
 def _clean_depth(depth: np.ndarray, quantile: float, factor: float) -> Optional[np.ndarray]:
@@ -303,6 +313,29 @@ class PosedSegmenter:
             self._last = (gray, cue[0])
         return cue, depths[0]
 
+    def change_cues(self, keyframes: list[int], ba_depth: Callable[[int], Optional[np.ndarray]]) -> dict[int, np.ndarray]:
+        """{keyframe: float32 [h, w] at the working size}: the change cue (dlrecon/semantics/change.py) over the
+        keyframes with a BA depth, on their upsampled depths and the track stage's poses."""
+        rgbs, depths, frames = [], [], []
+        for f in keyframes:
+            d = ba_depth(f)
+            clean = None if d is None else _clean_depth(d, self.p.far_quantile, self.p.far_factor)
+            if clean is None:
+                continue
+            small = self._small(self.rgb(f))
+            rgbs.append(small)
+            depths.append(upsample_depth(clean, cv2.cvtColor(small, cv2.COLOR_RGB2GRAY), self.p)[0])
+            frames.append(f)
+        if not frames:
+            return {}
+        H, W = self.rgb(frames[0]).shape[:2]
+        h, w = depths[0].shape
+        Ks = self.K.copy()
+        Ks[0] *= w / W
+        Ks[1] *= h / H
+        cues = change_cue(rgbs, depths, frames, self.poses[frames], Ks, self.p.changes)
+        return dict(zip(frames, cues))
+
     def keep_objects(self, keyframes: list[int], packs: list[Packed]) -> list[Packed]:
         """The keyframes' packed regions with the kept objects of `permanence.both_ways` cut out as segments of
         their own, at the working size."""
@@ -318,8 +351,11 @@ class PosedSegmenter:
         masks = both_ways(grays, labs, regions, moving, self.p.keep, self._flow)
         return [cut_out(p, m) for p, m in zip(packs, masks)]
 
-    def packed(self, frame: int, depth: np.ndarray) -> Packed:
-        """The keyframe's regions (the graph segmenter's packed label map at the frame's size)."""
+    def packed(self, frame: int, depth: np.ndarray, change: Optional[np.ndarray] = None) -> Packed:
+        """The keyframe's regions (the graph segmenter's packed label map at the frame's size). `change` (float
+        [h, w] at the working size, optional: the keyframe's `change_cues`) raises the soft cue to its share over
+        `change_share` for the segmentation; the regions' moving shares stay the flow cue's, so the association
+        groups with a walker only what moves with him now (a box at rest beside him changed, it does not move)."""
         t = time.perf_counter()
         rgb = self.rgb(frame)
         cue, dsmall = self.motion(frame, depth)
@@ -327,7 +363,24 @@ class PosedSegmenter:
         dfull = cv2.resize(dsmall, (W, H), interpolation=cv2.INTER_LINEAR) if dsmall.shape != (H, W) else dsmall
         if cue is not None and not self.p.cut:
             cue = (cue[0], None)
+        rigid = None
+        if cue is not None and change is not None and not self.p.change_cut:
+            rigid = cue[0]
+            cue = (np.maximum(rigid, np.minimum(change / self.p.change_share, 2.0)), cue[1])
         out = self.graph.packed(rgb, dfull if dfull.any() else None, frame, cue)
+        if rigid is not None and len(out):
+            lab = out.labels if out.labels.shape == rigid.shape else cv2.resize(
+                out.labels, rigid.shape[::-1], interpolation=cv2.INTER_NEAREST)
+            mv = 0.5 * np.clip(rigid, 0.0, 2.0) if self.p.cut else (rigid > 1.0).astype(np.float32)
+            share = np.bincount(lab.ravel(), mv.ravel(), len(out) + 1) / np.maximum(
+                np.bincount(lab.ravel(), minlength=len(out) + 1), 1)
+            out = Packed(out.labels, out.classes, out.scores, share[1:].tolist())
+        if change is not None and self.p.change_cut:
+            lab = out.labels if out.labels.shape == change.shape else cv2.resize(
+                out.labels, change.shape[::-1], interpolation=cv2.INTER_NEAREST)
+            in_motion = (np.asarray([0.0] + list(out.moving)) > self.graph.p.motion_share)[lab]
+            out = cut_out(out, changed_objects(change, self.p.change_share, in_motion, self.p.keep.min_px,
+                                               self.p.change_max_share))
         self.seconds.append(time.perf_counter() - t)
         return out
 
@@ -351,9 +404,12 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
     assoc_s = []
     keyframes = [int(f) for f in trajectory.keyframes]
     packs = []
+    t = time.perf_counter()
+    changes = seg.change_cues(keyframes, ba_depth) if params.change else {}
+    change_s = time.perf_counter() - t
     for f in progress(keyframes, len(keyframes), "segment"):
         depth = ba_depth(f)
-        packs.append(seg.graph.packed(frames.rgb(f), None, f) if depth is None else seg.packed(f, depth))
+        packs.append(seg.graph.packed(frames.rgb(f), None, f) if depth is None else seg.packed(f, depth, changes.get(f)))
     keep_s = 0.0
     if params.permanence:
         t = time.perf_counter()
@@ -375,7 +431,8 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
         _count(table, f, *_id_counts(ids[f]), lambda oid: assoc.tracks[oid].cls)
     timing = {"segment_ms_per_keyframe": round(1000 * float(np.mean(seg.seconds)), 1) if seg.seconds else 0.0,
               "associate_ms_per_keyframe": round(1000 * float(np.mean(assoc_s)), 1) if assoc_s else 0.0,
-              "permanence_ms_per_keyframe": round(1000 * keep_s / max(len(keyframes), 1), 1)}
+              "permanence_ms_per_keyframe": round(1000 * keep_s / max(len(keyframes), 1), 1),
+              "change_ms_per_keyframe": round(1000 * change_s / max(len(keyframes), 1), 1)}
     return ids, {str(k): table[k] for k in sorted(table)}, timing
 
 
