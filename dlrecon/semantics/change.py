@@ -26,6 +26,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+CHANGED = "unknown (changed)"  # the association's class of a part found by the cue (written out as "unknown"): it
+# matches only its own kind, so a box at rest is never grouped into the walker whose region held it while carried
+
 
 @dataclass
 class ChangeParams:

@@ -25,6 +25,9 @@ poses for every frame and a dense BA depth per keyframe; this pass segments each
    merged); depth edges forbid merges there.
    With `permanence` (opt-in), small regions once seen moving keep a segment of their own in the keyframes where
    they are still, carried by flow both ways over the keyframes (dlrecon/semantics/permanence.py: a box put down).
+   With `change` (opt-in), the change cue over long baselines (dlrecon/semantics/change.py: keyframe k's surface,
+   carried into keyframes >= 10 frames away, contradicted by what they see) finds a moved object at rest before it
+   is picked up and after it is put down; its parts where the flow cue sees no motion are cut out as segments.
 4. Ids: the keyframes in order through the same temporal association as precompute (flow-warped overlap and
    appearance; its own id bar `tau_sim`, keyframes lying further apart than frames), so ids are stable over the
    keyframes; they are this pass's own, not precompute's.
@@ -47,7 +50,7 @@ from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.artifacts import TrackArtifact
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.batch import _count, _id_counts, make_embedder
-from dlrecon.semantics.change import ChangeParams, change_cue, changed_objects
+from dlrecon.semantics.change import CHANGED, ChangeParams, change_cue, changed_objects
 from dlrecon.semantics.graph import GraphParams, GraphSegmenter, _lab
 from dlrecon.semantics.instances import Packed
 from dlrecon.semantics.permanence import PermanenceParams, both_ways, cut_out
@@ -379,8 +382,12 @@ class PosedSegmenter:
             lab = out.labels if out.labels.shape == change.shape else cv2.resize(
                 out.labels, change.shape[::-1], interpolation=cv2.INTER_NEAREST)
             in_motion = (np.asarray([0.0] + list(out.moving)) > self.graph.p.motion_share)[lab]
-            out = cut_out(out, changed_objects(change, self.p.change_share, in_motion, self.p.keep.min_px,
-                                               self.p.change_max_share))
+            parts = changed_objects(change, self.p.change_share, in_motion, self.p.keep.min_px, self.p.change_max_share)
+            out = cut_out(out, parts)
+            if parts:  # (cut_out puts them last) their own kind, still by construction
+                m = len(out) - len(parts)
+                out = Packed(out.labels, out.classes[:m] + [CHANGED] * len(parts), out.scores,
+                             out.moving[:m] + [0.0] * len(parts))
         self.seconds.append(time.perf_counter() - t)
         return out
 
@@ -428,7 +435,8 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
     table: dict[int, dict] = {}
     for f in keyframes:
         ids[f] = rename[ids[f]]
-        _count(table, f, *_id_counts(ids[f]), lambda oid: assoc.tracks[oid].cls)
+        _count(table, f, *_id_counts(ids[f]), lambda oid: "unknown" if assoc.tracks[oid].cls == CHANGED
+               else assoc.tracks[oid].cls)
     timing = {"segment_ms_per_keyframe": round(1000 * float(np.mean(seg.seconds)), 1) if seg.seconds else 0.0,
               "associate_ms_per_keyframe": round(1000 * float(np.mean(assoc_s)), 1) if assoc_s else 0.0,
               "permanence_ms_per_keyframe": round(1000 * keep_s / max(len(keyframes), 1), 1),
