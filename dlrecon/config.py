@@ -200,7 +200,7 @@ class SegmentConfig:
     contact_behind: float = param(0.0, min=0.0)  # ... and regions this many times behind their ring (0: off)
     permanence: bool = False                     # small regions once seen moving keep their own segment, carried by flow both ways over the keyframes (semantics/permanence.py; opt-in: docs/BENCH_PRECOMPUTE.md)
     change: bool = False                         # the change cue over long baselines (keyframes >= 10 frames apart) joins the motion cue: a moved object at rest (semantics/change.py; opt-in: docs/BENCH_PRECOMPUTE.md)
-    change_share: float = param(0.5, min=0.0, max=1.0)  # ... a pixel changed in this share of the compared keyframes counts as moving
+    change_share: float = param(0.5, min=0.0, max=1.0)  # ... a pixel changed in this share of the compared keyframes is changed; its parts where the flow cue sees no motion are cut out as segments
 
 
 @dataclass

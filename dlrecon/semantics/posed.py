@@ -91,12 +91,10 @@ class PosedParams:
     permanence: bool = False     # small regions once seen moving keep a segment of their own, carried by flow over the
     # keyframes both ways (dlrecon/semantics/permanence.py: a carried box after it is put down)
     keep: PermanenceParams = field(default_factory=PermanenceParams)  # ... its settings
-    change: bool = False         # the change cue over long baselines joins the motion cue (dlrecon/semantics/change.py:
-    # a moved object at rest, before it is picked up and after it is put down)
-    change_share: float = 0.5    # ... a pixel that changed in this share of the compared keyframes counts as moving
-    change_cut: bool = True      # ... its connected parts are cut out as segments of their own (`change.changed_objects`)
-    # where the flow cue sees no motion, else the cue is raised to it for the graph segmenter (which then merges a box
-    # at rest into the walker beside it as co-moving: measured on room moved_box s61)
+    change: bool = False         # the change cue over long baselines: its parts where the flow cue sees no motion are
+    # cut out as segments (dlrecon/semantics/change.py: a moved object at rest, before the pick-up, after the set-down;
+    # raised into the flow cue instead, the graph and the association merged the box into the walker beside it)
+    change_share: float = 0.5    # ... a pixel that changed in this share of the compared keyframes is changed
     change_max_share: float = 0.05  # ... parts larger than this share of the image are not cut out
     changes: ChangeParams = field(default_factory=ChangeParams)  # ... its settings
 
@@ -355,10 +353,10 @@ class PosedSegmenter:
         return [cut_out(p, m) for p, m in zip(packs, masks)]
 
     def packed(self, frame: int, depth: np.ndarray, change: Optional[np.ndarray] = None) -> Packed:
-        """The keyframe's regions (the graph segmenter's packed label map at the frame's size). `change` (float
-        [h, w] at the working size, optional: the keyframe's `change_cues`) raises the soft cue to its share over
-        `change_share` for the segmentation; the regions' moving shares stay the flow cue's, so the association
-        groups with a walker only what moves with him now (a box at rest beside him changed, it does not move)."""
+        """The keyframe's regions (the graph segmenter's packed label map at the frame's size). With `change` (float
+        [h, w] at the working size: the keyframe's `change_cues`), its parts at `change_share` outside the regions
+        the flow cue sees moving are cut out as segments of their own kind (`change.CHANGED`, moving share 0), so
+        the association never groups a box at rest into the walker whose region held it while he carried it."""
         t = time.perf_counter()
         rgb = self.rgb(frame)
         cue, dsmall = self.motion(frame, depth)
@@ -366,19 +364,8 @@ class PosedSegmenter:
         dfull = cv2.resize(dsmall, (W, H), interpolation=cv2.INTER_LINEAR) if dsmall.shape != (H, W) else dsmall
         if cue is not None and not self.p.cut:
             cue = (cue[0], None)
-        rigid = None
-        if cue is not None and change is not None and not self.p.change_cut:
-            rigid = cue[0]
-            cue = (np.maximum(rigid, np.minimum(change / self.p.change_share, 2.0)), cue[1])
         out = self.graph.packed(rgb, dfull if dfull.any() else None, frame, cue)
-        if rigid is not None and len(out):
-            lab = out.labels if out.labels.shape == rigid.shape else cv2.resize(
-                out.labels, rigid.shape[::-1], interpolation=cv2.INTER_NEAREST)
-            mv = 0.5 * np.clip(rigid, 0.0, 2.0) if self.p.cut else (rigid > 1.0).astype(np.float32)
-            share = np.bincount(lab.ravel(), mv.ravel(), len(out) + 1) / np.maximum(
-                np.bincount(lab.ravel(), minlength=len(out) + 1), 1)
-            out = Packed(out.labels, out.classes, out.scores, share[1:].tolist())
-        if change is not None and self.p.change_cut:
+        if change is not None:
             lab = out.labels if out.labels.shape == change.shape else cv2.resize(
                 out.labels, change.shape[::-1], interpolation=cv2.INTER_NEAREST)
             in_motion = (np.asarray([0.0] + list(out.moving)) > self.graph.p.motion_share)[lab]
