@@ -25,6 +25,9 @@ poses for every frame and a dense BA depth per keyframe; this pass segments each
    merged); depth edges forbid merges there.
    With `permanence` (opt-in), small regions once seen moving keep a segment of their own in the keyframes where
    they are still, carried by flow both ways over the keyframes (dlrecon/semantics/permanence.py: a box put down).
+   With `change` (opt-in), the change cue over long baselines (dlrecon/semantics/change.py: keyframe k's surface,
+   carried into keyframes >= 10 frames away, contradicted by what they see) finds a moved object at rest before it
+   is picked up and after it is put down; its parts where the flow cue sees no motion are cut out as segments.
 4. Ids: the keyframes in order through the same temporal association as precompute (flow-warped overlap and
    appearance; its own id bar `tau_sim`, keyframes lying further apart than frames), so ids are stable over the
    keyframes; they are this pass's own, not precompute's.
@@ -47,6 +50,7 @@ from dlrecon.geometry.camera import Intrinsics
 from dlrecon.io.artifacts import TrackArtifact
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.batch import _count, _id_counts, make_embedder
+from dlrecon.semantics.change import CHANGED, ChangeParams, change_cue, changed_objects
 from dlrecon.semantics.graph import GraphParams, GraphSegmenter, _lab
 from dlrecon.semantics.instances import Packed
 from dlrecon.semantics.permanence import PermanenceParams, both_ways, cut_out
@@ -87,12 +91,19 @@ class PosedParams:
     permanence: bool = False     # small regions once seen moving keep a segment of their own, carried by flow over the
     # keyframes both ways (dlrecon/semantics/permanence.py: a carried box after it is put down)
     keep: PermanenceParams = field(default_factory=PermanenceParams)  # ... its settings
+    change: bool = False         # the change cue over long baselines: its parts where the flow cue sees no motion are
+    # cut out as segments (dlrecon/semantics/change.py: a moved object at rest, before the pick-up, after the set-down;
+    # raised into the flow cue instead, the graph and the association merged the box into the walker beside it)
+    change_share: float = 0.5    # ... a pixel that changed in this share of the compared keyframes is changed
+    change_max_share: float = 0.05  # ... parts larger than this share of the image are not cut out
+    changes: ChangeParams = field(default_factory=ChangeParams)  # ... its settings
 
 
 def posed_params(cfg) -> PosedParams:
     """The pass's parameters from the config's `segment` section (dlrecon.config.SegmentConfig)."""
     return PosedParams(offsets=tuple(cfg.offsets), min_px=cfg.min_px, relative=cfg.relative, tau_sim=cfg.tau_sim,
-                       contact=cfg.contact, contact_behind=cfg.contact_behind, permanence=cfg.permanence)
+                       contact=cfg.contact, contact_behind=cfg.contact_behind, permanence=cfg.permanence,
+                       change=cfg.change, change_share=cfg.change_share)
 
 
 def _clean_depth(depth: np.ndarray, quantile: float, factor: float) -> Optional[np.ndarray]:
@@ -303,6 +314,29 @@ class PosedSegmenter:
             self._last = (gray, cue[0])
         return cue, depths[0]
 
+    def change_cues(self, keyframes: list[int], ba_depth: Callable[[int], Optional[np.ndarray]]) -> dict[int, np.ndarray]:
+        """{keyframe: float32 [h, w] at the working size}: the change cue (dlrecon/semantics/change.py) over the
+        keyframes with a BA depth, on their upsampled depths and the track stage's poses."""
+        rgbs, depths, frames = [], [], []
+        for f in keyframes:
+            d = ba_depth(f)
+            clean = None if d is None else _clean_depth(d, self.p.far_quantile, self.p.far_factor)
+            if clean is None:
+                continue
+            small = self._small(self.rgb(f))
+            rgbs.append(small)
+            depths.append(upsample_depth(clean, cv2.cvtColor(small, cv2.COLOR_RGB2GRAY), self.p)[0])
+            frames.append(f)
+        if not frames:
+            return {}
+        H, W = self.rgb(frames[0]).shape[:2]
+        h, w = depths[0].shape
+        Ks = self.K.copy()
+        Ks[0] *= w / W
+        Ks[1] *= h / H
+        cues = change_cue(rgbs, depths, frames, self.poses[frames], Ks, self.p.changes)
+        return dict(zip(frames, cues))
+
     def keep_objects(self, keyframes: list[int], packs: list[Packed]) -> list[Packed]:
         """The keyframes' packed regions with the kept objects of `permanence.both_ways` cut out as segments of
         their own, at the working size."""
@@ -318,8 +352,11 @@ class PosedSegmenter:
         masks = both_ways(grays, labs, regions, moving, self.p.keep, self._flow)
         return [cut_out(p, m) for p, m in zip(packs, masks)]
 
-    def packed(self, frame: int, depth: np.ndarray) -> Packed:
-        """The keyframe's regions (the graph segmenter's packed label map at the frame's size)."""
+    def packed(self, frame: int, depth: np.ndarray, change: Optional[np.ndarray] = None) -> Packed:
+        """The keyframe's regions (the graph segmenter's packed label map at the frame's size). With `change` (float
+        [h, w] at the working size: the keyframe's `change_cues`), its parts at `change_share` outside the regions
+        the flow cue sees moving are cut out as segments of their own kind (`change.CHANGED`, moving share 0), so
+        the association never groups a box at rest into the walker whose region held it while he carried it."""
         t = time.perf_counter()
         rgb = self.rgb(frame)
         cue, dsmall = self.motion(frame, depth)
@@ -328,6 +365,16 @@ class PosedSegmenter:
         if cue is not None and not self.p.cut:
             cue = (cue[0], None)
         out = self.graph.packed(rgb, dfull if dfull.any() else None, frame, cue)
+        if change is not None:
+            lab = out.labels if out.labels.shape == change.shape else cv2.resize(
+                out.labels, change.shape[::-1], interpolation=cv2.INTER_NEAREST)
+            in_motion = (np.asarray([0.0] + list(out.moving)) > self.graph.p.motion_share)[lab]
+            parts = changed_objects(change, self.p.change_share, in_motion, self.p.keep.min_px, self.p.change_max_share)
+            out = cut_out(out, parts)
+            if parts:  # (cut_out puts them last) their own kind, still by construction
+                m = len(out) - len(parts)
+                out = Packed(out.labels, out.classes[:m] + [CHANGED] * len(parts), out.scores,
+                             out.moving[:m] + [0.0] * len(parts))
         self.seconds.append(time.perf_counter() - t)
         return out
 
@@ -351,9 +398,12 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
     assoc_s = []
     keyframes = [int(f) for f in trajectory.keyframes]
     packs = []
+    t = time.perf_counter()
+    changes = seg.change_cues(keyframes, ba_depth) if params.change else {}
+    change_s = time.perf_counter() - t
     for f in progress(keyframes, len(keyframes), "segment"):
         depth = ba_depth(f)
-        packs.append(seg.graph.packed(frames.rgb(f), None, f) if depth is None else seg.packed(f, depth))
+        packs.append(seg.graph.packed(frames.rgb(f), None, f) if depth is None else seg.packed(f, depth, changes.get(f)))
     keep_s = 0.0
     if params.permanence:
         t = time.perf_counter()
@@ -372,10 +422,12 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
     table: dict[int, dict] = {}
     for f in keyframes:
         ids[f] = rename[ids[f]]
-        _count(table, f, *_id_counts(ids[f]), lambda oid: assoc.tracks[oid].cls)
+        _count(table, f, *_id_counts(ids[f]), lambda oid: "unknown" if assoc.tracks[oid].cls == CHANGED
+               else assoc.tracks[oid].cls)
     timing = {"segment_ms_per_keyframe": round(1000 * float(np.mean(seg.seconds)), 1) if seg.seconds else 0.0,
               "associate_ms_per_keyframe": round(1000 * float(np.mean(assoc_s)), 1) if assoc_s else 0.0,
-              "permanence_ms_per_keyframe": round(1000 * keep_s / max(len(keyframes), 1), 1)}
+              "permanence_ms_per_keyframe": round(1000 * keep_s / max(len(keyframes), 1), 1),
+              "change_ms_per_keyframe": round(1000 * change_s / max(len(keyframes), 1), 1)}
     return ids, {str(k): table[k] for k in sorted(table)}, timing
 
 
