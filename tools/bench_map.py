@@ -12,6 +12,11 @@ reach any stage; the stages ingest, precompute, track, map, refine with default 
 has within 1.5x its farthest observed depth (its frustum, behind no far plane); "bbox x": the diagonal of the
 Gaussian centres' box over that of the observed scene (every keyframe's BA depth back-projected). "inside %"
 places the map in the ground truth's frame first (Sim(3) of the keyframe positions onto the true ones).
+The movers' pixels now ("PSNR now"), by class (dlrecon/eval/behind_movers.py), shares of those pixels: "hole %": the
+export renders alpha < 0.5 there; "ghost %": opaque, and nearer the frame's colour (the mover's) than the clean
+plate's where the two differ; "unseen %" (ground truth, a diagnostic: the static scene's depth and the true poses):
+the background point there is free of movers in no other keyframe, so no map can know it; "PSNR seen": "PSNR now"
+over the rest, what a map can be asked to reach (the static ref row: the same pixels).
 
 --path oracle (the default, a diagnostic): the track input is the ground truth (poses, depth, labels, and P_k = 0.95 on objects that moved since
 the previous keyframe, else 0.05: dlrecon/scenes/oracle.py), so the figures measure mapping alone.
@@ -49,8 +54,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import machine_speed  # noqa: E402  (tools/, beside this script)
 
 from dlrecon.config import Config, apply_overrides  # noqa: E402
+from dlrecon.eval.behind_movers import background_points, free_view_counts, render_classes  # noqa: E402
 from dlrecon.eval.map_checks import seen_within_far_plane  # noqa: E402
-from dlrecon.eval.renders import render_run  # noqa: E402
+from dlrecon.eval.renders import render_run_alpha  # noqa: E402
 from dlrecon.eval.trajectory import align  # noqa: E402
 from dlrecon.io.frames import FrameSet  # noqa: E402
 from dlrecon.io.tum import read_trajectory  # noqa: E402
@@ -152,6 +158,34 @@ def run_default(video: Path, work: Path, overrides: list[str]) -> tuple[dict, fl
     return manifest, cpu
 
 
+def truth_frames(scene: Path) -> FrameSet:
+    """The scene's ground truth (frames, clean plates, labels, depth, poses) as an ingest folder beside it, for
+    scoring only."""
+    truth_run = scene.parent / "truth"
+    if not (truth_run / "ingest" / "frames.json").is_file():
+        folder = RunFolder(truth_run, [ingest.STAGE])
+        folder.create()
+        folder.set_source(scene)
+        with folder.lock():
+            folder.run_stage(ingest.STAGE, Config())
+    return FrameSet(truth_run / "ingest")
+
+
+def unseen_behind(truth: FrameSet, static: FrameSet, keyframes: list[int]) -> dict[int, np.ndarray]:
+    """{keyframe: [M] bool over its movers' pixels (ground-truth labels, in row-major order)}: the background point
+    there (the static scene's depth, true pose) is free in no other keyframe (`free_view_counts`): ground truth, a
+    diagnostic that no stage sees."""
+    objects = truth.objects() or {}
+    movers = [int(k) for k, v in objects.items() if v.get("motion") in ("moving", "moved")]
+    poses = truth.ground_truth()[0]
+    views = {f: (poses[f], static.depth(f), truth.depth(f), np.isin(truth.label(f), movers)) for f in keyframes}
+    out = {}
+    for f in keyframes:
+        pts = background_points(views[f][1], poses[f], truth.intrinsics, views[f][3])
+        out[f] = free_view_counts(pts, [v for j, v in views.items() if j != f], truth.intrinsics) == 0
+    return out
+
+
 def export_checks(run: Path, scene: Path, far_factor: float = 1.5) -> dict:
     """The static export against what the keyframes observed, and (aligned to the truth) the movers' volumes."""
     g = np.load(run / "refine" / "gaussians.npz")
@@ -173,17 +207,20 @@ def export_checks(run: Path, scene: Path, far_factor: float = 1.5) -> dict:
 
 
 def evaluate(scene: Path, run: Path, manifest: dict, cpu_s: float, covered: dict[int, np.ndarray],
-             moved: dict[int, np.ndarray], truth: FrameSet | None = None, default_path: bool = False) -> dict:
+             moved: dict[int, np.ndarray], truth: FrameSet | None = None, default_path: bool = False,
+             unseen: dict[int, np.ndarray] | None = None) -> dict:
     """Scores of the map in `run`; `truth`: the frames whose clean plates and labels score it (default: the run's own).
-    default_path: score the static export rendered at the tracked poses (else map/renders)."""
+    default_path: score the static export rendered at the tracked poses (else map/renders), with the classes of
+    the movers' pixels now (`render_classes`; unseen: `unseen_behind`, for "unseen %" and "PSNR seen")."""
     frames = FrameSet(run / "ingest")
     truth = truth or frames
     objects = truth.objects() or {}
     movers = [int(k) for k, v in objects.items() if v.get("motion") in ("moving", "moved")]
     all_p, mov_p, now_p, rest_p, moved_p, share = [], [], [], [], [], []
-    renders = render_run(run, sorted(covered)) if default_path else {}
+    seen_p, classes = [], {"hole": [], "ghost": [], "unseen": []}
+    renders = render_run_alpha(run, sorted(covered)) if default_path else {}
     for f, mask in covered.items():
-        render = renders[f] if default_path else cv2.imread(str(run / "map" / "renders" / f"{f:06d}.png"))[:, :, ::-1]
+        render = renders[f][0] if default_path else cv2.imread(str(run / "map" / "renders" / f"{f:06d}.png"))[:, :, ::-1]
         clean = truth.clean(f)
         all_p.append(psnr(render, clean))
         share.append(mask.mean())
@@ -196,11 +233,22 @@ def evaluate(scene: Path, run: Path, manifest: dict, cpu_s: float, covered: dict
         now = np.isin(truth.label(f), movers)
         if now.any():
             now_p.append(psnr(render, clean, now))
+            if default_path:
+                for k, v in render_classes(render, renders[f][1], truth.rgb(f), clean, now).items():
+                    classes[k].append(v)
+            if unseen is not None:
+                classes["unseen"].append(unseen[f])
+                seen = now.copy()
+                seen[now] = ~unseen[f]
+                if seen.any():
+                    seen_p.append(psnr(render, clean, seen))
     g = np.load(run / ("refine" if default_path else "map") / "gaussians.npz")
     extra = export_checks(run, scene) if default_path else \
         {"inside_share": float(points_inside_dynamic(g["means"], scene).mean())}
     s = manifest["summary"]
+    extra.update({f"{k}_share": float(np.concatenate(v).mean()) if v else float("nan") for k, v in classes.items()})
     return {**extra,
+        "psnr_clean_seen": float(np.mean(seen_p)) if seen_p else float("nan"),
         "psnr_clean": float(np.mean(all_p)),
         "psnr_clean_moving": float(np.mean(mov_p)) if mov_p else float("nan"),
         "psnr_clean_now": float(np.mean(now_p)) if now_p else float("nan"),
@@ -249,16 +297,12 @@ def main(argv=None) -> int:
         scene = args.work / f"{preset}_{size}" / "scene"
         if not scene.exists():
             write_scene(scene, preset, args.width, args.height, args.frames, 15.0, args.seed, video=default)
-        covered = moved = frames = truth = None
+        covered = moved = frames = truth = unseen = None
+        ref = args.work / f"static_{size}"
         if default:  # the scene's ground truth (clean plates, labels, poses) as an ingest folder, for scoring only
-            truth_run = scene.parent / "truth"
-            if not (truth_run / "ingest" / "frames.json").is_file():
-                folder = RunFolder(truth_run, [ingest.STAGE])
-                folder.create()
-                folder.set_source(scene)
-                with folder.lock():
-                    folder.run_stage(ingest.STAGE, Config())
-            truth = FrameSet(truth_run / "ingest")
+            truth = truth_frames(scene)
+            if not (ref / "scene").exists():
+                write_scene(ref / "scene", "static", args.width, args.height, args.frames, 15.0, args.seed, video=True)
         for name, extra in variants.items():
             run = scene.parent / f"run_{name}_{tag}"
             t0 = time.perf_counter()
@@ -268,13 +312,13 @@ def main(argv=None) -> int:
                 kfs = np.load(run / "track" / "poses.npz")["keyframes"].tolist()
                 covered = {f: ever_covered(scene, frames, f) for f in kfs}
                 moved = {f: ever_covered(scene, frames, f, motions=("moved",)) for f in kfs}
+                unseen = unseen_behind(truth, truth_frames(ref / "scene"), kfs) if default else None
             row = {"preset": preset, "variant": name,
-                   **evaluate(scene, run, manifest, cpu, covered, moved, truth=truth, default_path=default)}
+                   **evaluate(scene, run, manifest, cpu, covered, moved, truth=truth, default_path=default, unseen=unseen)}
             row["wall_s"] = time.perf_counter() - t0
             rows.append(row)
             print(json.dumps(row), flush=True)
         if args.reference or default:
-            ref = args.work / f"static_{size}"
             if not (ref / "scene").exists():
                 write_scene(ref / "scene", "static", args.width, args.height, args.frames, 15.0, args.seed, video=default)
             run = ref / f"run_full_{tag}"
@@ -283,7 +327,7 @@ def main(argv=None) -> int:
                 reference.extend(run_one(ref / "scene", run, []))
             row = {"preset": preset, "variant": "static ref",
                    **evaluate(ref / "scene" if default else scene, run, *reference, covered, moved, truth=frames,
-                              default_path=default)}
+                              default_path=default, unseen=unseen)}
             row["wall_s"] = time.perf_counter() - t0
             rows.append(row)
             print(json.dumps(row), flush=True)
@@ -296,9 +340,11 @@ def main(argv=None) -> int:
               f"keyframe every {args.stride}, seed {args.seed}, oracle P on movers {args.p_moving:g}")
     print(f"{'preset':<10}{'variant':<12}{'PSNR clean':>11}{'PSNR moving':>12}{'PSNR now':>9}{'PSNR rest':>10}"
           f"{'PSNR moved':>11}{'cov %':>6}{'inside %':>9}{'Gaussians':>10}{'MB':>7}{'s/kf':>7}{'ms/frame':>9}"
-          f"{'cpu ms':>7}" + (f"{'p>.5':>6}{'beyond %':>9}{'bbox x':>7}" if default else "") + "  removed")
+          f"{'cpu ms':>7}" + (f"{'p>.5':>6}{'beyond %':>9}{'bbox x':>7}{'hole %':>7}{'ghost %':>8}{'unseen %':>9}"
+                              f"{'PSNR seen':>10}" if default else "") + "  removed")
     for r in rows:
-        extra = f"{r['high_p']:>6d}{100 * r['beyond_share']:>9.2f}{r['bbox_ratio']:>7.2f}" if default else ""
+        extra = (f"{r['high_p']:>6d}{100 * r['beyond_share']:>9.2f}{r['bbox_ratio']:>7.2f}{100 * r['hole_share']:>7.1f}"
+                 f"{100 * r['ghost_share']:>8.1f}{100 * r['unseen_share']:>9.1f}{r['psnr_clean_seen']:>10.2f}") if default else ""
         print(f"{r['preset']:<10}{r['variant']:<12}{r['psnr_clean']:>11.2f}{r['psnr_clean_moving']:>12.2f}"
               f"{r['psnr_clean_now']:>9.2f}{r['psnr_clean_rest']:>10.2f}{r['psnr_clean_moved']:>11.2f}"
               f"{100 * r['covered_share']:>6.0f}{100 * r['inside_share']:>9.2f}{r['gaussians']:>10d}{r['model_mb']:>7.2f}"
