@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from dlrecon.errors import DlreconError
 from dlrecon.eval import associate, ate, evaluate_run, lpips, plot_trajectory, psnr, rpe, ssim
+from dlrecon.eval.renders import render_run, render_run_alpha
 from dlrecon.io.tum import poses_to_tum, read_trajectory, write_trajectory
 
 
@@ -290,3 +291,15 @@ def test_clean_plates_are_found_by_the_names_in_rgb_txt(tmp_path):
     assert res["rendered_frames"] == 2 and res["clean_psnr_db"] > 35 and "clean_plates_note" not in res
     res = evaluate_run(run, gt_dir=gt, time_offset=0.0)  # unshifted: no frame pairs with an rgb.txt line
     assert "clean_psnr_db" not in res and "exists but none" in res["clean_plates_note"]
+
+
+def test_render_run_alpha_is_opaque_on_the_wall_and_empty_behind_the_camera(tmp_path):
+    run = _run_with_frames(tmp_path, n=1)
+    _wall_map(run / "refine" / "gaussians.npz", [0.0, 0.5, 0.0])
+    (color, alpha), plain = render_run_alpha(run)[0], render_run(run)[0]
+    assert np.array_equal(color, plain)  # the same render as eval scores
+    assert alpha.shape == (24, 32) and alpha[12, 16] > 0.95
+    g = dict(np.load(run / "refine" / "gaussians.npz"))
+    g["means"][:, 2] = -2.0  # the wall moved behind the camera: nothing in view
+    np.savez(run / "refine" / "gaussians.npz", **g)
+    assert float(render_run_alpha(run)[0][1].max()) < 1e-3
