@@ -167,12 +167,12 @@ def test_a_gaussian_static_views_see_through_is_free_space():
     assert done["free_space"] == len(extra["means"]) and done["floaters"] == 0 and len(m.gmap) == n_wall
 
 
-def test_a_walkers_ghost_that_agrees_with_himself_is_vacated_free_space():
+def test_a_walkers_ghost_that_agrees_with_himself_is_free_space_under_each_vote():
     """A wall at 2 m seen from six keyframes in time order. A walker stands 1 m in front of it in keyframes 1-3:
     there the views observe him (depth 1 m) on the ray of his Gaussians; the tracker called him moving in keyframe 1
-    only. Keyframes 0, 4 and 5 see the wall through those Gaussians. The old vote counts three agreeing views
-    against three see-throughs and keeps the ghost; with `vacated` the moving view says nothing and two
-    see-throughs come after the last agreeing view: the ghost goes, and the wall stays either way."""
+    only. Keyframes 0, 4 and 5 see the wall through those Gaussians. The count vote sets three agreeing views
+    against three see-throughs and keeps the ghost; `static_views` drops the moving view's agreement (2 < 3): the
+    ghost goes; `vacated` also takes it (two see-throughs after the last agreeing view); the wall stays always."""
     walker = (slice(10, 20), slice(15, 25))
     kfs = []
     for k in range(6):
@@ -185,21 +185,24 @@ def test_a_walkers_ghost_that_agrees_with_himself_is_vacated_free_space():
     wall = torch.tensor([[0.02, 0.0, 2.0], [-0.3, 0.2, 2.0]])
     pts = torch.cat([ghost, wall])
     assert free_space(pts, kfs, INTR, 0.2).tolist() == [False, False, False, False]  # 3 see-throughs, 3 agree
-    assert free_space(pts, kfs, INTR, 0.2, vacated=True).tolist() == [True, True, False, False]
-    # a Gaussian he stood on before the views that saw through it (a box at rest, then carried away) goes too
+    assert free_space(pts, kfs, INTR, 0.2, vote="static_views").tolist() == [True, True, False, False]
+    assert free_space(pts, kfs, INTR, 0.2, vote="vacated").tolist() == [True, True, False, False]
+    # a surface at rest in keyframes 0-2 (static views), then carried away: only `vacated`'s temporal part takes it
     early = [_kf(k, 0.01 * k) for k in range(6)]
     for kf in early[:3]:
         kf.depth[walker] = 1.0
-    assert free_space(ghost, early, INTR, 0.2).tolist() == [False, False]
-    assert free_space(ghost, early, INTR, 0.2, vacated=True).tolist() == [True, True]
+    for vote, gone in (("count", False), ("static_views", False), ("vacated", True)):
+        assert free_space(ghost, early, INTR, 0.2, vote=vote).tolist() == [gone, gone], vote
     # one see-through after the last agreeing view is no evidence that it left
     once = [_kf(k, 0.01 * k) for k in range(4)]
     for kf in once[:3]:
         kf.depth[walker] = 1.0
-    assert free_space(ghost, once, INTR, 0.2, vacated=True).tolist() == [False, False]
-    # through the mapper's clean-up: the wall's own Gaussians stay, the ghost goes only with the key on
-    for key, gone in (("false", 0), ("true", len(ghost))):
-        m = _wall_mapper(kfs, _cfg("map.free_space_margin=0.2", "map.hidden_margin=0", f"map.free_space_vacated={key}"))
+    assert free_space(ghost, once, INTR, 0.2, vote="vacated").tolist() == [False, False]
+    with pytest.raises(AssertionError, match="unknown free-space vote"):
+        free_space(ghost, once, INTR, 0.2, vote="both")
+    # through the mapper's clean-up: the wall's own Gaussians stay, the ghost goes only with a static vote
+    for vote, gone in (("count", 0), ("static_views", len(ghost)), ("vacated", len(ghost))):
+        m = _wall_mapper(kfs, _cfg("map.free_space_margin=0.2", "map.hidden_margin=0", f"map.free_space_vote={vote}"))
         n_wall = len(m.gmap)
         two = torch.zeros(30, 40, dtype=torch.bool)
         two[0, :2] = True

@@ -12,9 +12,9 @@
   observed along its ray (they see through it to a farther surface) in at least two keyframes, and in more of
   them than agree with it, sits where no static surface is: a mover's wake. Views carve such Gaussians nearly
   transparent but never quite away; this test needs no opacity.
-  With `vacated` (ours, issue 22): a view that calls the pixel moving (P_k above max_prob) does not agree either
-  (a walker seen in his own frames agrees with himself), and a Gaussian seen through in >= 2 keyframes after the
-  last keyframe that agrees with it goes however many agreed before: a surface that stood there for a while and
+  With the vote `static_views` (ours, issue 22): a view that calls the pixel moving (P_k above max_prob) does not
+  agree either (a walker seen in his own frames agrees with himself). With `vacated`, that and a Gaussian seen
+  through in >= 2 keyframes after the last keyframe that agrees with it goes however many agreed before: a surface that stood there for a while and
   left (a walker the tracker missed, a box carried away). A static surface agrees with the views of every time
   that look at it. (Not before the first agreement: the earliest keyframes' monocular depth can lie beyond a
   surface that every later keyframe agrees on; docs/BENCH_MAP.md, 2026-12-18 `ghost`.)
@@ -119,15 +119,17 @@ def hidden(means: Tensor, views, intr: Intrinsics, margin: float, min_alpha: flo
 
 
 def free_space(means: Tensor, keyframes: list[Keyframe], intr: Intrinsics, margin: float, max_prob: float = 0.5,
-               grow_px: int = 2, vacated: bool = False) -> Tensor:
+               grow_px: int = 2, vote: str = "count") -> Tensor:
     """[N] bool: Gaussians that static observations see through. At keyframe k a centre (depth z, pixel (u, v)) is
     seen through when even the nearest observed depth within `grow_px` pixels lies beyond (1 + margin) z and
     P_k there is at most max_prob; it agrees with k when z lies within [d_min / (1 + margin), d_max (1 + margin)]
     of the depths observed there. Seen through in >= 2 keyframes and in more than agree: free space.
-    vacated: agreement needs P_k <= max_prob too, and >= 2 see-through keyframes after the last agreeing one are
-    free space as well (keyframes in time order; see the module's docstring).
+    vote: count = any agreeing depth counts; static_views = agreement needs P_k <= max_prob too; vacated = that, and
+    >= 2 see-through keyframes after the last agreeing one are free space as well (keyframes in time order; see the
+    module's docstring).
     intr: the keyframes' (mapping) intrinsics; depth 0 = no observation (says nothing)."""
     assert means.dim() == 2 and means.shape[1] == 3, f"means must be [N, 3], got {list(means.shape)}"
+    assert vote in ("count", "static_views", "vacated"), f"unknown free-space vote {vote!r}"
     n = means.shape[0]
     through = torch.zeros(n, dtype=torch.int32)
     agree = torch.zeros(n, dtype=torch.int32)
@@ -147,13 +149,14 @@ def free_space(means: Tensor, keyframes: list[Keyframe], intr: Intrinsics, margi
         static = kf.prob[v, u].double() <= max_prob
         seen_through = observed & (lo > (1.0 + margin) * z) & static
         agrees = observed & (z >= lo / (1.0 + margin)) & (z <= hi * (1.0 + margin))
-        if vacated:
+        if vote != "count":
             agrees &= static
+        if vote == "vacated":
             since[idx[seen_through]] += 1
             since[idx[agrees]] = 0
         through[idx[seen_through]] += 1
         agree[idx[agrees]] += 1
     out = (through >= 2) & (through > agree)
-    if vacated:
+    if vote == "vacated":
         out |= since >= 2
     return out

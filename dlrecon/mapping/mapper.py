@@ -459,7 +459,7 @@ class Mapper:
         if cfg.free_space_margin > 0 and len(self.gmap):
             out["free_space"] = self.gmap.remove(free_space(self.gmap.params["means"], self.inputs.keyframes, self.intr,
                                                             cfg.free_space_margin, cfg.static_max_prob,
-                                                            vacated=cfg.free_space_vacated))
+                                                            vote=cfg.free_space_vote))
         if cfg.hidden_margin > 0 and len(self.gmap):
             out["hidden"] = self.gmap.remove(self.hidden(cfg.hidden_margin))
         return out
