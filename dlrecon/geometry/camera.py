@@ -42,3 +42,17 @@ class Intrinsics:
     def from_dict(d: dict) -> "Intrinsics":
         return Intrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
                           int(d["width"]), int(d["height"]), str(d.get("source", "dataset")))
+
+
+def project_depth(depth: np.ndarray, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u, v, z), each [h, w]: where the camera motion T (4x4, other <- this camera) takes every pixel of depth
+    [h, w] (K 3x3 at that size): its pixel in the other view and its depth there. u, v mean nothing where z is not
+    positive: callers mask those with their own test of z."""
+    h, w = depth.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    x, y = (xs - cx) / fx * depth, (ys - cy) / fy * depth
+    R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
+    cam = [R[r, 0] * x + R[r, 1] * y + R[r, 2] * depth + t[r] for r in range(3)]
+    zc = np.where(cam[2] > 1e-12, cam[2], 1.0)
+    return fx * cam[0] / zc + cx, fy * cam[1] / zc + cy, cam[2]

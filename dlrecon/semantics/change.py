@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from dlrecon.geometry.camera import project_depth
+
 CHANGED = "unknown (changed)"  # the association's class of a part found by the cue (written out as "unknown"): it
 # matches only its own kind, so a box at rest is never grouped into the walker whose region held it while carried
 
@@ -47,18 +49,11 @@ class ChangeParams:
 def _warp_to(k_depth: np.ndarray, K: np.ndarray, T: np.ndarray):
     """(map_x, map_y float32 [h, w]: where each pixel of depth k_depth [h, w] lands in the other view; z' float32
     [h, w] its depth there, NaN behind the camera) for T 4x4 (other <- this camera), K 3x3 at this size."""
-    h, w = k_depth.shape
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    fx, fy, cx, cy = (np.float32(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-    z = k_depth.astype(np.float32)
-    x, y = (xs - cx) / fx * z, (ys - cy) / fy * z
-    R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
-    cam = [R[r, 0] * x + R[r, 1] * y + R[r, 2] * z + t[r] for r in range(3)]
-    front = cam[2] > 1e-6
-    zc = np.where(front, cam[2], 1.0)
-    mx = np.where(front, fx * cam[0] / zc + cx, -1e6).astype(np.float32)
-    my = np.where(front, fy * cam[1] / zc + cy, -1e6).astype(np.float32)
-    return mx, my, np.where(front, cam[2], np.nan).astype(np.float32)
+    u, v, z = project_depth(k_depth.astype(np.float32), K, T)
+    front = z > 1e-6
+    mx = np.where(front, u, -1e6).astype(np.float32)
+    my = np.where(front, v, -1e6).astype(np.float32)
+    return mx, my, np.where(front, z, np.nan).astype(np.float32)
 
 
 def local_colour(rgb: np.ndarray, blur: float) -> np.ndarray:

@@ -46,7 +46,7 @@ import numpy as np
 from dlrecon.config import PrecomputeConfig
 from dlrecon.errors import DlreconError
 from dlrecon.flow.dis import DisFlow, warp
-from dlrecon.geometry.camera import Intrinsics
+from dlrecon.geometry.camera import Intrinsics, project_depth
 from dlrecon.io.artifacts import TrackArtifact
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.batch import _count, _id_counts, make_embedder
@@ -191,15 +191,9 @@ def rigid_flow(depth: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
     [h, w] (K 3x3 at that size), minus the pixel; pixels behind the neighbour camera get NaN."""
     h, w = depth.shape
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    z = depth
-    x, y = (xs - cx) / fx * z, (ys - cy) / fy * z
-    R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
-    cam = [R[r, 0] * x + R[r, 1] * y + R[r, 2] * z + t[r] for r in range(3)]
-    front = cam[2] > 1e-6 * np.maximum(z, 1e-6)
-    zc = np.where(front, cam[2], 1.0)
-    flow = np.stack([fx * cam[0] / zc + cx - xs, fy * cam[1] / zc + cy - ys], -1)
-    flow[~front] = np.nan
+    u, v, z = project_depth(depth, K, T)
+    flow = np.stack([u - xs, v - ys], -1)
+    flow[~(z > 1e-6 * np.maximum(depth, 1e-6))] = np.nan
     return flow
 
 

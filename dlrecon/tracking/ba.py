@@ -197,12 +197,17 @@ def _second_largest(err: torch.Tensor, use: torch.Tensor) -> torch.Tensor:
     return torch.where(count > 0, value, torch.full_like(value, float("inf")))
 
 
-def _residual_norm(res: torch.Tensor, metric: torch.Tensor | None) -> torch.Tensor:
-    """|r| of residuals [E, P, 2], or sqrt(r^T M r) with a flow precision metric [P, 3] (Mxx, Mxy, Myy)."""
+def _metric_apply(v: torch.Tensor, metric: torch.Tensor | None) -> torch.Tensor:
+    """M v per pixel for vectors v [E, P, 2] and a flow precision metric [P, 3] (Mxx, Mxy, Myy); v without one."""
     if metric is None:
-        return res.norm(dim=-1)
-    m = metric.to(res.dtype)
-    return (m[:, 0] * res[..., 0] ** 2 + 2 * m[:, 1] * res[..., 0] * res[..., 1] + m[:, 2] * res[..., 1] ** 2).clamp(min=0).sqrt()
+        return v
+    m = metric.to(v.dtype)
+    return torch.stack([m[:, 0] * v[..., 0] + m[:, 1] * v[..., 1], m[:, 1] * v[..., 0] + m[:, 2] * v[..., 1]], -1)
+
+
+def _residual_norm(res: torch.Tensor, metric: torch.Tensor | None) -> torch.Tensor:
+    """|r| of residuals [E, P, 2], or sqrt(r^T M r) with a flow precision metric [P, 3]."""
+    return res.norm(dim=-1) if metric is None else (res * _metric_apply(res, metric)).sum(-1).clamp(min=0).sqrt()
 
 
 def _least_squares_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torch.Tensor, cam: Camera, source: int,
@@ -218,18 +223,12 @@ def _least_squares_residual(poses: torch.Tensor, disps: torch.Tensor, rays: torc
         return EXTENSION.load().rigid_residual(_rt(T_ji), disps[source].contiguous(), rays.to(f64).contiguous(),
                                                targets.to(f64).contiguous(), confidence.to(f64).contiguous(),
                                                min_confidence, depth_iters, min_disp, cam.fx, cam.fy, cam.cx, cam.cy)
-    def apply(v: torch.Tensor) -> torch.Tensor:   # M v per pixel, v [E, P, 2]
-        if metric is None:
-            return v
-        m = metric.to(v.dtype)
-        return torch.stack([m[:, 0] * v[..., 0] + m[:, 1] * v[..., 1], m[:, 1] * v[..., 0] + m[:, 2] * v[..., 1]], -1)
-
     d = disps.clone()
     for _ in range(depth_iters):
         rep = reproject(poses, d, rays, ii, jj, cam, jacobians="depth")
         use = (rep.valid & (confidence > min_confidence)).to(d.dtype)              # [E, P]
         r = torch.where(rep.valid[..., None], targets - rep.uv, torch.zeros_like(rep.uv))
-        mj = apply(rep.Jd)
+        mj = _metric_apply(rep.Jd, metric)
         h = (use * (rep.Jd * mj).sum(-1)).sum(0)                                    # [P]
         g = (use * (mj * r).sum(-1)).sum(0)
         step = torch.where(h > 1e-12, g / h.clamp(min=1e-12), torch.zeros_like(g))
