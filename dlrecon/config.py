@@ -202,6 +202,7 @@ class SegmentConfig:
     permanence: bool = False                     # small regions once seen moving keep their own segment, carried by flow both ways over the keyframes (semantics/permanence.py; opt-in: docs/BENCH_PRECOMPUTE.md)
     change: bool = False                         # the change cue over long baselines (keyframes >= 10 frames apart) joins the motion cue: a moved object at rest (semantics/change.py; opt-in: docs/BENCH_PRECOMPUTE.md)
     change_share: float = param(0.5, min=0.0, max=1.0)  # ... a pixel changed in this share of the compared keyframes is changed; its parts where the flow cue sees no motion are cut out as segments
+    relink: bool = False                         # the pieces of one moved object (change parts at rest, regions seen moving) under one id over the clip (semantics/relink.py; opt-in: docs/BENCH_PRECOMPUTE.md)
 
 
 @dataclass

@@ -13,7 +13,9 @@ of the image):
 - "switches/100": changes of its best-matching id (IoU >= 0.3) between consecutive matched frames, per 100 frames;
 - "static leak": the mean over frames of the share of the static scene's pixels that the ids holding the mover
   (its best-matching id, and any id whose pixels are mostly the mover's) hold, and the share of frames where
-  that exceeds 5 % (the target: a label that holds a mover holds no more than 5 % of the static scene).
+  that exceeds 5 % (the target: a label that holds a mover holds no more than 5 % of the static scene);
+- "dominant id static": over all frames, the share of the pixels of its dominant id that lie on the static scene
+  (an id that holds the box in some frames and the floor in others: the map prunes both with it).
 Variants: "mono" = the stage's default without depth (no motion cue; --person adds the mediapipe person
 channel); --homography adds the monocular path with the homography motion cue (precompute.motion=homography); "GT depth" = the default with the scene's depth (rigid cue), a diagnostic. The world is scene.json's
 `world` (else "room"). --table prints markdown rows per world, variant and class, averaged over objects.
@@ -69,6 +71,7 @@ def evaluate(preds: list[np.ndarray], gts: list[np.ndarray], movers: dict[int, s
     best: dict[int, list] = {o: [] for o in movers}
     leak: dict[int, list] = {o: [] for o in movers}
     moving_ids = list(movers)
+    held: list[tuple[np.ndarray, np.ndarray]] = []  # per frame: pixels of each predicted id, and its static ones
     for pred, gt in zip(preds, gts):
         p = pred.astype(np.int64); g = gt.astype(np.int64)
         n, m = int(p.max()) + 1, int(max(g.max(), max(moving_ids))) + 1
@@ -80,6 +83,7 @@ def evaluate(preds: list[np.ndarray], gts: list[np.ndarray], movers: dict[int, s
         static_rows[moving_ids] = False
         static_rows[0] = True  # unlabelled ground truth counts as static scene
         static_px = joint[static_rows].sum(0)  # [n] static pixels per predicted id
+        held.append((pa, static_px))
         for o in movers:
             if ga[o] < 0.001 * g.size:
                 continue
@@ -96,9 +100,12 @@ def evaluate(preds: list[np.ndarray], gts: list[np.ndarray], movers: dict[int, s
         dom = max(set(ids), key=ids.count)
         matched = [j for v, j in seq if v >= 0.3]
         switches = sum(a != b for a, b in zip(matched, matched[1:]))
+        px = sum(float(pa[dom]) for pa, _ in held if dom < len(pa))
+        static = sum(float(st[dom]) for _, st in held if dom < len(st))
         out[o] = {"class": movers[o], "iou": float(np.mean([v for v, _ in seq])), "dominant": ids.count(dom) / len(ids),
                   "switches_per_100": 100.0 * switches / len(preds), "leak": float(np.mean(leak[o])),
-                  "leak_frames": float(np.mean(np.asarray(leak[o]) > 0.05)), "visible": len(seq)}
+                  "leak_frames": float(np.mean(np.asarray(leak[o]) > 0.05)), "visible": len(seq),
+                  "id_static": static / max(px, 1.0)}
     return out
 
 
@@ -233,7 +240,8 @@ def after_track(root: Path, runs: Path, frames: list, movers: dict, world: str, 
         for o, r in per.items():
             print(f"    {r['class']:8s} #{o:<3d} IoU {r['iou']:.2f}  dominant {r['dominant']:.2f}  "
                   f"switches/100 kf {r['switches_per_100']:5.1f}  static leak {r['leak']:.3f} "
-                  f"(> 5 %: {r['leak_frames']:.2f} of keyframes)  visible {r['visible']}")
+                  f"(> 5 %: {r['leak_frames']:.2f} of keyframes)  visible {r['visible']}  dominant id static "
+                  f"{r['id_static']:.3f}")
             rows.append(dict(r, world=world, variant=name, scene=root.name, ms=1000 * wall / fs.count))
     return rows
 
@@ -333,17 +341,20 @@ def main() -> int:
                 for o, r in per.items():
                     print(f"    {r['class']:8s} #{o:<3d} IoU {r['iou']:.2f}  dominant {r['dominant']:.2f}  "
                           f"switches/100 {r['switches_per_100']:5.1f}  static leak {r['leak']:.3f} "
-                          f"(> 5 %: {r['leak_frames']:.2f} of frames)  visible {r['visible']}")
+                          f"(> 5 %: {r['leak_frames']:.2f} of frames)  visible {r['visible']}  dominant id static "
+                          f"{r['id_static']:.3f}")
                     rows.append(dict(r, world=world, variant=label, scene=root.name,
                                      ms=1000 * (np.median(t_seg) + np.median(t_emb) + np.median(t_assoc))))
     if args.table and rows:
-        print("\n| world | variant | class | objects | IoU | dominant | switches/100 | static leak | frames leak > 5 % |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        print("\n| world | variant | class | objects | IoU | dominant | switches/100 | static leak | frames leak > 5 % | "
+              "dominant id static |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for key in sorted({(r["world"], r["variant"], r["class"]) for r in rows}, key=lambda k: (k[0], k[1] not in ("mono", "precompute (mono)"), k[2])):
             sel = [r for r in rows if (r["world"], r["variant"], r["class"]) == key]
             mean = lambda f: float(np.mean([r[f] for r in sel]))
             print(f"| {key[0]} | {key[1]} | {key[2]} | {len(sel)} | {mean('iou'):.2f} (min {min(r['iou'] for r in sel):.2f}) | "
-                  f"{mean('dominant'):.2f} | {mean('switches_per_100'):.1f} | {mean('leak'):.3f} | {mean('leak_frames'):.2f} |")
+                  f"{mean('dominant'):.2f} | {mean('switches_per_100'):.1f} | {mean('leak'):.3f} | {mean('leak_frames'):.2f} | "
+                  f"{mean('id_static'):.3f} |")
     print(machine_speed.line("after"))
     return 0
 

@@ -69,6 +69,9 @@ class AssociationParams:
     embedding_momentum: float = 0.7  # an object's embedding keeps this share of its past on each update
     long_side: int = 160       # working size of flow and overlaps, pixels
     flow_preset: str = "medium"  # DIS preset of the warp (dlrecon.flow.dis)
+    overlap_only: tuple[str, ...] = ()  # classes of parts at rest (change.CHANGED): they keep an id only where they
+    # overlap its warped object, never by appearance alone (a floor patch that changed looks like any other) ...
+    still_sim: float = 0.7     # ... and look like it (the floor where a box will be put down, then the box on it)
 
 
 class Associator:
@@ -242,6 +245,8 @@ class Associator:
             sim[better, owner[c]] = part_sim[better, c]
             best_part[better, owner[c]] = flat_parts[c]
         same = np.array([[c == self.tracks[t].cls for t in in_view] for c in classes], bool)
+        still = np.array([c in self.p.overlap_only for c in classes], bool)
+        same[still] &= (inter[still] > 0) & (sim[still] >= self.p.still_sim)
         return _Candidates(in_view, inter, area_new, area_old, sim, best_part, same)
 
     def _match(self, cand: "_Candidates", lut: np.ndarray, matched: np.ndarray) -> set[int]:
@@ -306,6 +311,8 @@ class Associator:
         for k in np.argsort(-g_sim.max(1)):
             if matched[k + 1]:
                 continue
+            if classes[k] in self.p.overlap_only:
+                continue
             ok = [j for j in np.argsort(-g_sim[k]) if gallery[j] not in taken
                   and self.tracks[gallery[j]].cls == classes[k] and g_sim[k, j] >= self.p.tau_reid]
             if ok:
@@ -338,7 +345,7 @@ class Associator:
         mom = self.p.embedding_momentum
         for tid, k in best_piece.items():
             t = self.tracks[tid]
-            if t.frames > 0:
+            if t.frames > 0 and t.cls not in self.p.overlap_only:  # a part at rest keeps its first look (still_sim)
                 e = mom * t.embedding + (1 - mom) * embeddings[k]
                 t.embedding = e / max(np.linalg.norm(e), 1e-12)
             t.last_frame = index

@@ -54,6 +54,7 @@ from dlrecon.semantics.change import CHANGED, ChangeParams, change_cue, changed_
 from dlrecon.semantics.graph import GraphParams, GraphSegmenter, _lab
 from dlrecon.semantics.instances import Packed
 from dlrecon.semantics.permanence import PermanenceParams, both_ways, cut_out
+from dlrecon.semantics.relink import RelinkParams, relink
 
 
 @dataclass
@@ -97,13 +98,16 @@ class PosedParams:
     change_share: float = 0.5    # ... a pixel that changed in this share of the compared keyframes is changed
     change_max_share: float = 0.05  # ... parts larger than this share of the image are not cut out
     changes: ChangeParams = field(default_factory=ChangeParams)  # ... its settings
+    relink: bool = False         # the pieces of one moved object (its change parts at rest, its regions seen moving)
+    # linked under one id over the clip (dlrecon/semantics/relink.py); change parts then keep an id by overlap only
+    relinks: RelinkParams = field(default_factory=RelinkParams)  # ... its settings
 
 
 def posed_params(cfg) -> PosedParams:
     """The pass's parameters from the config's `segment` section (dlrecon.config.SegmentConfig)."""
     return PosedParams(offsets=tuple(cfg.offsets), min_px=cfg.min_px, relative=cfg.relative, tau_sim=cfg.tau_sim,
                        contact=cfg.contact, contact_behind=cfg.contact_behind, permanence=cfg.permanence,
-                       change=cfg.change, change_share=cfg.change_share)
+                       change=cfg.change, change_share=cfg.change_share, relink=cfg.relink)
 
 
 def _clean_depth(depth: np.ndarray, quantile: float, factor: float) -> Optional[np.ndarray]:
@@ -346,6 +350,14 @@ class PosedSegmenter:
         masks = both_ways(grays, labs, regions, moving, self.p.keep, self._flow)
         return [cut_out(p, m) for p, m in zip(packs, masks)]
 
+    def relinked(self, keyframes: list[int], ids: list[np.ndarray], movable: set[int], size: int) -> np.ndarray:
+        """int64 [size]: `relink.relink`'s renaming of the keyframes' id maps (int [H, W] each, ids < size) at the
+        working size, for the ids that can be a moved object (`movable`)."""
+        smalls = [self._small(self.rgb(f)) for f in keyframes]
+        maps = [cv2.resize(m.astype(np.int32), s.shape[1::-1], interpolation=cv2.INTER_NEAREST)
+                if m.shape != s.shape[:2] else m for m, s in zip(ids, smalls)]
+        return relink([m.astype(np.int64) for m in maps], [_lab(s) for s in smalls], movable, self.p.relinks, size)
+
     def packed(self, frame: int, depth: np.ndarray, change: Optional[np.ndarray] = None) -> Packed:
         """The keyframe's regions (the graph segmenter's packed label map at the frame's size). With `change` (float
         [h, w] at the working size: the keyframe's `change_cues`), its parts at `change_share` outside the regions
@@ -387,8 +399,10 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
     emb = make_embedder(pre)
     assoc = Associator(AssociationParams(tau_sim=params.tau_sim, iou_weight=pre.iou_weight, tau_reid=pre.tau_reid,
                                          group_after=pre.group_after, motion_group_after=pre.motion_group_after,
-                                         long_side=params.assoc_long_side))
+                                         long_side=params.assoc_long_side,
+                                         overlap_only=(CHANGED,) if params.relink else ()))
     ids: dict[int, np.ndarray] = {}
+    seen_moving: set[int] = set()
     assoc_s = []
     keyframes = [int(f) for f in trajectory.keyframes]
     packs = []
@@ -411,8 +425,16 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
         if lut.max() > np.iinfo(np.uint16).max:
             raise DlreconError("segment: more than 65535 objects; raise precompute.graph_merge")
         ids[f] = lut.astype(np.uint16)[p.labels]
+        seen_moving.update(int(lut[k + 1]) for k in range(len(p)) if p.moving[k] > assoc.p.moving_share)
         assoc_s.append(time.perf_counter() - t)
-    rename = assoc.renaming().astype(np.uint16)
+    rename = assoc.renaming()
+    relink_s = 0.0
+    if params.relink:  # the pieces of one moved object (change parts, regions seen moving) under one id
+        t = time.perf_counter()
+        movable = {int(rename[tid]) for tid, tr in assoc.tracks.items() if tr.cls == CHANGED or tid in seen_moving}
+        rename = seg.relinked(keyframes, [rename[ids[f]] for f in keyframes], movable, len(rename))[rename]
+        relink_s = time.perf_counter() - t
+    rename = rename.astype(np.uint16)
     table: dict[int, dict] = {}
     for f in keyframes:
         ids[f] = rename[ids[f]]
@@ -421,7 +443,8 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
     timing = {"segment_ms_per_keyframe": round(1000 * float(np.mean(seg.seconds)), 1) if seg.seconds else 0.0,
               "associate_ms_per_keyframe": round(1000 * float(np.mean(assoc_s)), 1) if assoc_s else 0.0,
               "permanence_ms_per_keyframe": round(1000 * keep_s / max(len(keyframes), 1), 1),
-              "change_ms_per_keyframe": round(1000 * change_s / max(len(keyframes), 1), 1)}
+              "change_ms_per_keyframe": round(1000 * change_s / max(len(keyframes), 1), 1),
+              "relink_ms_per_keyframe": round(1000 * relink_s / max(len(keyframes), 1), 1)}
     return ids, {str(k): table[k] for k in sorted(table)}, timing
 
 
