@@ -10,17 +10,18 @@ from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.change import CHANGED
 from dlrecon.semantics.graph import _lab
 from dlrecon.semantics.posed import posed_params
-from dlrecon.semantics.relink import RelinkParams, pieces, relink
+from dlrecon.semantics.relink import RelinkParams, pieces, relink, swapped
 
 H, W = 60, 80
 RED = (190, 60, 50)
-FLOOR, BOX_A, CARRIED, BOX_B, STATIC_RED, SPECK, VACATED = 1, 5, 9, 12, 3, 7, 15
+FLOOR, BOX_A, CARRIED, BOX_B, STATIC_RED, SPECK, VACATED, FILLED = 1, 5, 9, 12, 3, 7, 15, 16
 
 
 def clip(n=12):
     """(id maps int [H, W], rgb uint8 [H, W, 3]) per keyframe: a grey floor; a red box at rest at A (keyframes 0-3),
     carried (4-5, hidden by the walker in 6), at rest at B (7-11), each stage a piece of its own id; a static red
-    region and a red change speck elsewhere in every keyframe; the floor where the box stood (4-11) changed too."""
+    region and a red change speck elsewhere in every keyframe; the floor where the box stood (4-11) and where it
+    will be put (0-6) changed too."""
     rng = np.random.default_rng(0)
     ids, rgbs = [], []
     for k in range(n):
@@ -37,6 +38,8 @@ def clip(n=12):
             m[15:25, x:x + 10], rgb[15:25, x:x + 10] = CARRIED, RED
         if k >= 7:
             m[25:35, 55:65], rgb[25:35, 55:65] = BOX_B, RED
+        else:
+            m[25:35, 55:65] = FILLED
         ids.append(m)
         rgbs.append(rgb.astype(np.uint8))
     return ids, rgbs
@@ -44,14 +47,15 @@ def clip(n=12):
 
 def test_a_box_at_rest_carried_and_at_rest_again_is_one_id_and_static_red_never_takes_it():
     ids, rgbs = clip()
-    movable = {BOX_A, CARRIED, BOX_B, SPECK, VACATED}  # the static red region is no change part and never moved
-    lut = relink(ids, [_lab(c) for c in rgbs], movable, RelinkParams(), size=16)
+    movable = {BOX_A, CARRIED, BOX_B, SPECK, VACATED, FILLED}  # the static red region is no change part and never moved
+    lut = relink(ids, [_lab(c) for c in rgbs], movable, RelinkParams(), size=17)
     assert lut[BOX_A] == lut[CARRIED] == lut[BOX_B] == BOX_A  # under the oldest id
     box_ids = {int(lut[m[r]].max()) for m, r in zip(ids, [np.isin(m, (BOX_A, CARRIED, BOX_B)) for m in ids]) if r.any()}
     assert box_ids == {BOX_A}  # one id in every keyframe where the box is visible (all but keyframe 6)
     assert lut[STATIC_RED] == STATIC_RED   # the box's colour, but not a piece that can move
     assert lut[SPECK] == SPECK             # the box's colour and a change part, but seen beside the box all along
     assert lut[VACATED] == VACATED         # the floor where the box stood: it looks like the floor around it
+    assert lut[FILLED] == FILLED
     assert lut[FLOOR] == FLOOR
 
 
@@ -67,11 +71,24 @@ def test_a_far_gap_or_another_colour_or_size_is_not_linked():
     ids, rgbs = clip()
     labs = [_lab(c) for c in rgbs]
     movable = {BOX_A, BOX_B}
-    assert relink(ids, labs, movable, RelinkParams(max_gap=3), size=16)[BOX_B] == BOX_B    # 4 keyframes apart
-    assert relink(ids, labs, movable, RelinkParams(max_area_ratio=0.9), size=16)[BOX_B] == BOX_B
+    assert relink(ids, labs, movable, RelinkParams(max_gap=3), size=17)[BOX_B] == BOX_B    # 4 keyframes apart
+    assert relink(ids, labs, movable, RelinkParams(max_area_ratio=0.9), size=17)[BOX_B] == BOX_B
     for m, c in zip(ids[7:], rgbs[7:]):
         c[m == BOX_B] = (60, 80, 190)  # a blue box at B is another object
-    assert relink(ids, [_lab(c) for c in rgbs], movable, RelinkParams(), size=16)[BOX_B] == BOX_B
+    assert relink(ids, [_lab(c) for c in rgbs], movable, RelinkParams(), size=17)[BOX_B] == BOX_B
+
+
+def test_a_box_that_left_one_place_and_came_to_another_may_look_less_alike():
+    ids, rgbs = clip()
+    for m, c in zip(ids[7:], rgbs[7:]):
+        c[m == BOX_B] = (190, 90, 50)  # in other light at B: 20 Lab units from A's red
+    labs = [_lab(c) for c in rgbs]
+    every = {BOX_A, BOX_B, VACATED, FILLED, SPECK}
+    found = pieces(ids, labs, every, RelinkParams())
+    assert swapped(found, RelinkParams()) == ({BOX_A}, {BOX_B})  # the floor seen again at A, covered at B
+    assert relink(ids, labs, every, RelinkParams(max_colour_moved=30), size=17)[BOX_B] == BOX_A
+    assert relink(ids, labs, every, RelinkParams(max_colour_moved=12), size=17)[BOX_B] == BOX_B
+    assert relink(ids, labs, {BOX_A, BOX_B}, RelinkParams(max_colour_moved=30), size=17)[BOX_B] == BOX_B  # no swap seen
 
 
 def _step(assoc, k, labels, emb):

@@ -26,7 +26,8 @@ RUNS/SCENE (reused when complete); then on track's keyframes: "precompute (mono)
 (BA rigid cue)" = the segment pass (dlrecon/semantics/posed.py) on track's poses and BA depth, and "GT depth
 (diagnostic)" = the precompute segmenter with the scene's depth run on every frame, scored on the keyframes.
 Switches are then per 100 keyframes. --permanence / --change add the pass with segment.permanence / segment.change
-on, beside the pass without it (their ablation) on the same tracked runs.
+on, beside the pass without it (their ablation) on the same tracked runs; --relink the pass with segment.change and
+segment.relink on (its ablation: --change's row).
 """
 
 from __future__ import annotations
@@ -187,7 +188,7 @@ def tracked_run(scene: Path, runs: Path, frames: int) -> Path:
 
 
 def after_track(root: Path, runs: Path, frames: list, movers: dict, world: str, K: np.ndarray, n: int,
-                gt_depth: bool, permanence: bool = False, change: bool = False) -> list[dict]:
+                gt_depth: bool, permanence: bool = False, change: bool = False, relink: bool = False) -> list[dict]:
     """The --after-track variants of one scene (module docstring): rows as main's."""
     from dlrecon.config import SegmentConfig
     from dlrecon.io.artifacts import PrecomputeArtifact, TrackArtifact
@@ -209,6 +210,8 @@ def after_track(root: Path, runs: Path, frames: list, movers: dict, world: str, 
         extra["segment + permanence"] = (SegmentConfig(permanence=True), "permanence_ms_per_keyframe")
     if change:
         extra["segment + change"] = (SegmentConfig(change=True), "change_ms_per_keyframe")
+    if relink:
+        extra["segment + change + relink"] = (SegmentConfig(change=True, relink=True), "relink_ms_per_keyframe")
     for name, (cfg, part) in extra.items():
         t = time.perf_counter()
         more, _, more_timing = segment_keyframes(fs, traj, track.depth, track_intrinsics(track, fs).K,
@@ -273,6 +276,9 @@ def main() -> int:
                     help="with --after-track, also the pass with segment.permanence=true (kept objects)")
     ap.add_argument("--change", action="store_true",
                     help="with --after-track, also the pass with segment.change=true (the long-baseline change cue)")
+    ap.add_argument("--relink", action="store_true",
+                    help="with --after-track, also the pass with segment.change and segment.relink on (one id per moved "
+                         "object over the clip), beside the pass with the change cue alone (--change)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     # as the stage's worker processes do, so that the timings here are theirs
@@ -306,7 +312,7 @@ def main() -> int:
             print(f"  {name:24s} segment {median_ms(lambda f: pack(seg(f[0]), f[0].shape[:2]), frames):6.1f} ms/frame")
         if args.after_track:
             rows += after_track(root, args.after_track, frames, movers, world, K, args.frames,
-                                not args.no_depth_diagnostic, args.permanence, args.change)
+                                not args.no_depth_diagnostic, args.permanence, args.change, args.relink)
             continue
         source = types.SimpleNamespace(count=len(frames), intrinsics=types.SimpleNamespace(K=K),
                                        rgb=lambda i: frames[i][0])
