@@ -10,7 +10,7 @@ from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.change import CHANGED
 from dlrecon.semantics.graph import _lab
 from dlrecon.semantics.posed import posed_params
-from dlrecon.semantics.relink import RelinkParams, pieces, relink, swapped
+from dlrecon.semantics.relink import RelinkParams, pieces, relink
 
 H, W = 60, 80
 RED = (190, 60, 50)
@@ -76,19 +76,6 @@ def test_a_far_gap_or_another_colour_or_size_is_not_linked():
     for m, c in zip(ids[7:], rgbs[7:]):
         c[m == BOX_B] = (60, 80, 190)  # a blue box at B is another object
     assert relink(ids, [_lab(c) for c in rgbs], movable, RelinkParams(), size=17)[BOX_B] == BOX_B
-
-
-def test_a_box_that_left_one_place_and_came_to_another_may_look_less_alike():
-    ids, rgbs = clip()
-    for m, c in zip(ids[7:], rgbs[7:]):
-        c[m == BOX_B] = (190, 90, 50)  # in other light at B: 20 Lab units from A's red
-    labs = [_lab(c) for c in rgbs]
-    every = {BOX_A, BOX_B, VACATED, FILLED, SPECK}
-    found = pieces(ids, labs, every, RelinkParams())
-    assert swapped(found, RelinkParams()) == ({BOX_A}, {BOX_B})  # the floor seen again at A, covered at B
-    assert relink(ids, labs, every, RelinkParams(max_colour_moved=30), size=17)[BOX_B] == BOX_A
-    assert relink(ids, labs, every, RelinkParams(max_colour_moved=12), size=17)[BOX_B] == BOX_B
-    assert relink(ids, labs, {BOX_A, BOX_B}, RelinkParams(max_colour_moved=30), size=17)[BOX_B] == BOX_B  # no swap seen
 
 
 def _step(assoc, k, labels, emb):

@@ -36,9 +36,6 @@ class RelinkParams:
     max_colour: float = 12.0     # Lab units: largest distance between two linked pieces' median colours
     max_area_ratio: float = 2.5  # ... and largest ratio of their median areas
     max_gap: int = 12            # keyframes: largest gap between one piece's last keyframe and the next one's first
-    max_colour_moved: float = 12.0  # Lab units: ... between a piece that left its place and one that came to another
-    swap_keyframes: int = 2      # keyframes: a surface seen again (or covered) this soon after (before) a piece
-    swap_px: int = 6             # px: ... within this of its place
 
 
 @dataclass
@@ -50,8 +47,6 @@ class Piece:
     area: float                  # median pixels
     colour: np.ndarray           # [3] median Lab
     contrast: float              # median Lab distance of its colour from its ring's
-    first_mask: np.ndarray       # bool [h, w]: its pixels in its first keyframe
-    last_mask: np.ndarray        # ... and in its last
 
 
 def pieces(ids: list[np.ndarray], labs: list[np.ndarray], candidates: set[int], p: RelinkParams) -> dict[int, Piece]:
@@ -77,43 +72,14 @@ def pieces(ids: list[np.ndarray], labs: list[np.ndarray], candidates: set[int], 
     out = {}
     for k, rows in seen.items():
         out[k] = Piece(rows[0][0], rows[-1][0], float(np.median([r[1] for r in rows])),
-                       np.median(np.stack([r[2] for r in rows]), axis=0), float(np.median([r[3] for r in rows])),
-                       ids[rows[0][0]] == k, ids[rows[-1][0]] == k)
+                       np.median(np.stack([r[2] for r in rows]), axis=0), float(np.median([r[3] for r in rows])))
     return out
-
-
-def _near(a: np.ndarray, b: np.ndarray, px: int) -> bool:
-    """Whether half the smaller of masks a and b (bool [h, w]) lies within `px` of the other."""
-    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1,) * 2)
-    grown = cv2.dilate(a.astype(np.uint8), disk).astype(bool)
-    return np.count_nonzero(grown & b) >= 0.5 * min(np.count_nonzero(a), np.count_nonzero(b))
-
-
-def swapped(found: dict[int, Piece], p: RelinkParams) -> tuple[set[int], set[int]]:
-    """(the pieces that left their place, the pieces that came to theirs). Where a piece that stands out from its
-    ring (`min_contrast`) ends, and within `swap_keyframes` a piece of another colour (beyond `max_colour`) that does
-    not starts at its place (within `swap_px`), the object left and the surface it stood on is seen again; the
-    other way round, an object was put down on a surface. The change cue finds both: what keyframe k saw there is
-    gone (or new) to the keyframes on the other side in time."""
-    left, came = set(), set()
-    for a, x in found.items():
-        for b, y in found.items():
-            if a == b or not 0 < y.first - x.last <= p.swap_keyframes:
-                continue
-            if float(np.linalg.norm(x.colour - y.colour)) <= p.max_colour:
-                continue
-            if (x.contrast >= p.min_contrast) == (y.contrast >= p.min_contrast):
-                continue
-            if _near(x.last_mask, y.first_mask, p.swap_px):
-                (left if x.contrast >= p.min_contrast else came).add(a if x.contrast >= p.min_contrast else b)
-    return left, came
 
 
 def links(found: dict[int, Piece], p: RelinkParams, size: int) -> list[tuple[int, int]]:
     """The (earlier id, later id) pairs linked (the module docstring), best first; size: the pixels of an image
     at the working size."""
     ok = {k: q for k, q in found.items() if q.contrast >= p.min_contrast and q.area >= p.min_share * size}
-    left, came = swapped(found, p)
     pairs = []
     for a, x in ok.items():
         for b, y in ok.items():
@@ -122,8 +88,7 @@ def links(found: dict[int, Piece], p: RelinkParams, size: int) -> list[tuple[int
                 continue
             dist = float(np.linalg.norm(x.colour - y.colour))
             ratio = max(x.area, y.area) / max(min(x.area, y.area), 1.0)
-            moved = a in left and b in came  # the same object, seen at two places under other light
-            if dist <= (p.max_colour_moved if moved else p.max_colour) and ratio <= p.max_area_ratio:
+            if dist <= p.max_colour and ratio <= p.max_area_ratio:
                 pairs.append((dist / p.max_colour + gap / p.max_gap, a, b))
     after, before, out = set(), set(), []
     for _, a, b in sorted(pairs):
