@@ -26,6 +26,9 @@ two more grouping rules use it, since a walker's torso, legs and head keep apart
 two small objects that both move, share a boundary and move alike (mean flows within `comoving_flow`) in
 `motion_group_after` frames are grouped, and two that both moved in the frame before are grouped after
 `moving_group_after` frames of the covering rule above.
+Parts at rest (`overlap_only` classes: the change cue's parts, dlrecon/semantics/change.py) keep an id only where
+they overlap it and still look as it first did (`still_sim`), and never come back by appearance alone: a floor
+patch that changed looks like any other, and the floor where a box will be put down is one with the box on it.
 """
 
 from __future__ import annotations
