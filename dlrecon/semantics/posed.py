@@ -31,6 +31,9 @@ poses for every frame and a dense BA depth per keyframe; this pass segments each
 4. Ids: the keyframes in order through the same temporal association as precompute (flow-warped overlap and
    appearance; its own id bar `tau_sim`, keyframes lying further apart than frames), so ids are stable over the
    keyframes; they are this pass's own, not precompute's.
+   With `relink` (opt-in), the change parts keep an id by overlap only, and afterwards the pieces of one moved object
+   (its change parts at rest at A and at B, its regions seen moving while carried) are linked under one id over the
+   clip (dlrecon/semantics/relink.py: one after the other in time, alike in colour and size).
 """
 
 from __future__ import annotations
