@@ -4,12 +4,16 @@ are linked (dlrecon/semantics/relink.py); change parts keep an id by overlap onl
 from __future__ import annotations
 
 import numpy as np
+from test_change import BOX, K, N, Z, box_frame, slow
+from test_change import H as FH
+from test_change import W as FW
+from test_segment_posed import iou
 
-from dlrecon.config import Config, apply_overrides
+from dlrecon.config import Config, PrecomputeConfig, apply_overrides
 from dlrecon.semantics.association import AssociationParams, Associator
 from dlrecon.semantics.change import CHANGED
 from dlrecon.semantics.graph import _lab
-from dlrecon.semantics.posed import posed_params
+from dlrecon.semantics.posed import PosedParams, posed_params, segment_keyframes
 from dlrecon.semantics.relink import RelinkParams, pieces, relink
 
 H, W = 60, 80
@@ -104,3 +108,37 @@ def test_the_segment_section_sets_relink():
     assert posed_params(cfg.segment).relink is False
     apply_overrides(cfg, ["segment.relink=true"])
     assert posed_params(cfg.segment).relink is True
+
+
+def _with_static_box(t):
+    """test_change's frame t (a box of the wall's texture, redder, at rest at A, carried, at rest at B) with a static
+    patch of the box's own texture on the wall elsewhere: (rgb, box mask, static patch mask)."""
+    img, _, mask = box_frame(t)
+    x = 110 - t  # on the wall: 1 px left per frame
+    lo, hi = max(x, 0), min(x + 24, FW)
+    static = np.zeros((FH, FW), bool)
+    if hi > lo:
+        img[80:104, lo:hi] = BOX[:24, lo - x:hi - x]
+        static[80:104, lo:hi] = True
+    return img, mask, static
+
+
+def test_through_the_pass_the_box_is_one_id_where_visible_and_the_static_patch_of_its_colour_never_takes_it():
+    frames = [_with_static_box(t) for t in range(N)]
+    keyframes = list(range(0, N, 2))
+    traj = type("T", (), {"poses": np.stack([slow(t) for t in range(N)]), "keyframes": np.array(keyframes)})
+    fs = type("F", (), {"rgb": lambda self, i: frames[i][0], "count": N})()
+    flat = lambda f: np.full((FH // 8, FW // 8), Z, np.float32)  # noqa: E731  (a small box's BA depth: the wall's)
+    held = {}
+    for linked in (False, True):
+        ids, _, _ = segment_keyframes(fs, traj, flat, K, PrecomputeConfig(), PosedParams(change=True, relink=linked))
+        best = {}
+        for f in keyframes:
+            box, static = frames[f][1], frames[f][2]
+            cand = [int(k) for k in np.unique(ids[f][box]) if k]
+            k = max(cand, key=lambda k: iou(ids[f] == k, box))
+            best[f] = (k, iou(ids[f] == k, box), float((ids[f][static] == k).mean()) if static.any() else 0.0)
+        held[linked] = best
+    assert len({k for k, _, _ in held[False].values()}) >= 2  # without relink: an id at A, another once moved
+    assert len({k for k, _, _ in held[True].values()}) == 1, held[True]  # one id in every keyframe
+    assert all(v > 0.3 and s == 0.0 for _, v, s in held[True].values()), held[True]

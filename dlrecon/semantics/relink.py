@@ -10,12 +10,13 @@ pieces are linked afterwards, as tracklets:
   seen moving), it is small (`max_share` of the image), and its colour stands out from the ring around it by
   `min_contrast` (the floor where the box stood also changes once the box is gone, but looks like the floor
   around it);
-- piece X links to piece Y when X's last keyframe lies before Y's first (one object is not in two places at once:
+- piece X links to piece Y when X's last keyframe lies before Y's first (its span: the keyframes where it has
+  `span_share` of its median area, so that a remnant does not stretch it) (one object is not in two places at once:
   a static part of the box's colour, seen in the keyframes where the box is, never takes its id), at most
   `max_gap` keyframes before it, their median colours lie within `max_colour` Lab units and their median areas
   within a factor `max_area_ratio`;
-- links are taken best first (colour distance, plus the gap as a share of `max_gap`), each piece with at most one
-  piece before and one after it, so that a linked object is a chain of pieces in time.
+- links are taken nearest in time first (then by colour distance), each piece with at most one piece before and
+  one after it, so that a linked object is a chain of pieces in time (A, carried, B: not A to B past the carry).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ class RelinkParams:
     max_share: float = 0.05      # pieces larger than this share of the image (median over their keyframes) never link
     min_share: float = 0.002     # ... nor smaller ones (the change cue's specks on textured static surfaces)
     min_px: int = 30             # a piece counts in a keyframe where it has at least this many pixels (working size)
+    span_share: float = 0.5      # ... and its time span is the keyframes where it has this share of its median area
     min_contrast: float = 15.0   # Lab units (8-bit scale): its median colour against that of its ring
     ring_px: int = 4             # width of that ring, px
     max_colour: float = 12.0     # Lab units: largest distance between two linked pieces' median colours
@@ -71,7 +73,9 @@ def pieces(ids: list[np.ndarray], labs: list[np.ndarray], candidates: set[int], 
             seen.setdefault(int(k), []).append((i, float(area[k]), colour, contrast))
     out = {}
     for k, rows in seen.items():
-        out[k] = Piece(rows[0][0], rows[-1][0], float(np.median([r[1] for r in rows])),
+        area = float(np.median([r[1] for r in rows]))
+        span = [r[0] for r in rows if r[1] >= p.span_share * area]  # a remnant of it does not stretch its time
+        out[k] = Piece(span[0], span[-1], area,
                        np.median(np.stack([r[2] for r in rows]), axis=0), float(np.median([r[3] for r in rows])))
     return out
 
@@ -89,9 +93,9 @@ def links(found: dict[int, Piece], p: RelinkParams, size: int) -> list[tuple[int
             dist = float(np.linalg.norm(x.colour - y.colour))
             ratio = max(x.area, y.area) / max(min(x.area, y.area), 1.0)
             if dist <= p.max_colour and ratio <= p.max_area_ratio:
-                pairs.append((dist / p.max_colour + gap / p.max_gap, a, b))
+                pairs.append((gap, dist, a, b))
     after, before, out = set(), set(), []
-    for _, a, b in sorted(pairs):
+    for _, _, a, b in sorted(pairs):
         if a in after or b in before:
             continue
         after.add(a)
