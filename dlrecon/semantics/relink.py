@@ -7,7 +7,7 @@ nothing overlaps from one to the next, so each starts an id of its own. Offline 
 pieces are linked afterwards, as tracklets:
 
 - a piece is a candidate when it can be a moved object: the caller says which ids are (a change part, or a region
-  seen moving), it is small (`max_share` of the image), and its colour stands out from the ring around it by
+  seen moving), it is small (`min_share` to `max_share` of the image), and its colour stands out from the ring around it by
   `min_contrast` (the floor where the box stood also changes once the box is gone, but looks like the floor
   around it);
 - piece X links to piece Y when X's last keyframe lies before Y's first (its span: the keyframes where it has
@@ -44,8 +44,8 @@ class RelinkParams:
 class Piece:
     """One id's summary over the keyframes where it has `min_px` pixels."""
 
-    first: int                   # index of its first keyframe (in the order given)
-    last: int
+    first: int                   # index of the first keyframe of its span (`span_share`; in the order given)
+    last: int                    # ... and of the last
     area: float                  # median pixels
     colour: np.ndarray           # [3] median Lab
     contrast: float              # median Lab distance of its colour from its ring's
@@ -81,8 +81,8 @@ def pieces(ids: list[np.ndarray], labs: list[np.ndarray], candidates: set[int], 
 
 
 def links(found: dict[int, Piece], p: RelinkParams, size: int) -> list[tuple[int, int]]:
-    """The (earlier id, later id) pairs linked (the module docstring), best first; size: the pixels of an image
-    at the working size."""
+    """The (earlier id, later id) pairs linked (the module docstring), nearest in time first; size: the pixels of
+    an image at the working size."""
     ok = {k: q for k, q in found.items() if q.contrast >= p.min_contrast and q.area >= p.min_share * size}
     pairs = []
     for a, x in ok.items():
