@@ -125,6 +125,8 @@ class TrackConfig:
     flow_threads: int = param(0, min=0)          # ours: DIS flows on this many worker threads, beside the BA (0: one per core, at most 4)
     fb_tau: float = param(1.0, min=1e-3)         # ours: forward-backward error scale (pixels) of the flow confidence (Eq. 10's Sigma_ij; the paper's comes from ConvGRU)
     photo_tau: float = param(12.0, min=1e-3)     # ours: grey-level error scale of the one-way confidence of non-keyframes
+    fill_preset: str = param("", choices=("", "ultrafast", "fast", "medium", "fine"))  # ours, off (""): the non-keyframes' final fits read new flows at this DIS preset, both ways to the keyframes around them, with forward-backward confidence
+    fill_keyframes: int = param(1, min=1)        # ours: with fill_preset, the keyframes on each side of a non-keyframe it is fitted against (1: the one before and the one after)
     keyframe_flow: float = param(8.0, min=0.0)   # ours: median flow (pixels at tracking resolution) that makes a keyframe
     keyframe_max_gap: int = param(10, min=1)     # ours: frames after which a keyframe is made regardless of flow
     keyframe_min_confident: float = param(0.6, min=0.0, max=1.0)  # ours: a keyframe when less of the image has confident flow
@@ -136,6 +138,7 @@ class TrackConfig:
     window: int = param(8, min=2)                # ours: keyframes in the sliding local BA window
     window_iters: int = param(4, min=1)          # ours: LM iterations per local window BA (each stops early once the cost falls by < 1e-6 relative)
     global_iters: int = param(20, min=0)         # ours: LM iterations of the final global BA
+    global_refresh: int = param(0, min=0)        # ours, off: after the global BA, every keyframe's P_k is refreshed by the reprojection cue at its converged state (all its edges) and the global BA runs again, this many times
     global_threads: int = param(0, min=0)        # ours: torch threads of the final global BA (0: one per core; the window BAs run on one, beside the flow workers)
     cauchy_width: float = param(0.5, min=1e-3)   # ours: Cauchy robust loss width c in pixels (tracking resolution); Eq. 10 is a plain weighted square, which no value here gives
     init_width: float = param(4.0, min=1e-3)     # ours: a new keyframe's pose is first fitted under this wider Cauchy width (pixels)

@@ -3,7 +3,7 @@
     python tools/bench_track.py [--presets moved_box,crowd,walk] [--seeds 11,12] [--frames 100] [--realism 0,2]
         [--real DIR ...] [--sample] [--cache DIR] [--colmap-frames 50] [--colmap-seconds 300] [--no-colmap]
         [--no-oracle] [--paper] [--depth] [--set KEY=VALUE ...] [--rs 0.25,0.5 [--rs-unweighted]]
-        [--variant KEY=VALUE[,KEY=VALUE] ...]
+        [--variant KEY=VALUE[,KEY=VALUE] ... [--variant-unweighted]]
 
 Headline columns run the default monocular path, with nothing from the ground truth reaching tracking:
   (a) dlrecon          `dlrecon process --until precompute` (segmenter graph, no labels from the data set),
@@ -19,7 +19,8 @@ the pixels is printed per scene. `--set KEY=VALUE` sets a track key for every dl
 (a) with `track.rolling_shutter` at each value and the estimate off (a fixed readout), `est` for
 `track.rs_estimate=true` (the default), `off` for the estimate off at readout 0 (the global shutter), and (b)
 with each with `--rs-unweighted`, in the same run; the readout used is printed. `--variant KEYS` adds (a) with
-those track keys on top of `--set` (e.g. `--variant reprojection_mad=2`), in the same run.
+those track keys on top of `--set` (e.g. `--variant reprojection_mad=2`), in the same run, and (b) with them
+with `--variant-unweighted`.
 
 Scenes: generator presets x seeds x --realism levels (rendered into --cache once; tune on seeds 1-6, report
 on 11-14), the bundled sample with --sample, and any TUM-layout folder with groundtruth.txt with --real
@@ -215,6 +216,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rs-unweighted", action="store_true", help="... and (b) with each")
     ap.add_argument("--variant", action="append", default=[], metavar="KEY=VALUE[,KEY=VALUE]",
                     help="also (a) with these track keys on top of --set (an ablation beside the default; repeatable)")
+    ap.add_argument("--variant-unweighted", action="store_true", help="... and (b) with each --variant's keys")
     args = ap.parse_args(argv)
     sets = tuple(args.set)
     readouts = [x if x in ("est", "off") else f"{float(x):g}" for x in args.rs.split(",") if x]
@@ -260,6 +262,8 @@ def main(argv=None) -> int:
         for v in args.variant:
             keys = sets + tuple(x for x in v.split(",") if x)
             methods.append((f"(a) {v}", lambda keys=keys: run_dlrecon(fs, labels, True, False, overrides=keys)))
+            if args.variant_unweighted:
+                methods.append((f"(b) {v}", lambda keys=keys: run_dlrecon(fs, labels, False, False, overrides=keys)))
         if not args.no_colmap:
             methods.append(("(c) pycolmap SfM", lambda: run_colmap(fs, args.colmap_frames, args.colmap_seconds)))
         if generated and not args.no_oracle and fs.label(0) is not None:

@@ -408,12 +408,13 @@ class Tracker:
     def _labels_of(self, frame: int) -> LabelGroups | None:
         """The label groups of a keyframe, kept for the newest `window` keyframes (P_k is set again after
         each of their window BAs); None without labels."""
-        if frame not in self._groups:
-            labels = block_labels(self.inputs.labels(frame), (self.H, self.W), self.cfg.unlabelled_blocks)
-            self._groups[frame] = None if labels is None else LabelGroups(labels)
-            for old in sorted(self._groups)[:-self.cfg.window]:
-                del self._groups[old]
-        return self._groups[frame]
+        if frame in self._groups:
+            return self._groups[frame]
+        labels = block_labels(self.inputs.labels(frame), (self.H, self.W), self.cfg.unlabelled_blocks)
+        groups = self._groups[frame] = None if labels is None else LabelGroups(labels)
+        for old in sorted(self._groups)[:-self.cfg.window]:   # an older keyframe's (the global refresh) goes at once
+            del self._groups[old]
+        return groups
 
     def _reprojection_probability(self, k: int, members: list[int]) -> None:
         """Refresh P_k once a window BA has given keyframe k depths and poses: the error per pixel is the
@@ -679,6 +680,11 @@ class Tracker:
                     self._solve_choosing_readout(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
                 else:
                     self._solve(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
+                for _ in range(self.cfg.global_refresh if self.cfg.use_probability and self.cfg.reprojection_cue else 0):
+                    # every keyframe's P_k again from the converged poses and depths, over all its edges
+                    for k in range(K):
+                        self._reprojection_probability(k, list(range(K)))
+                    self._solve(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
             finally:
                 torch.set_num_threads(threads)
 
@@ -691,12 +697,13 @@ class Tracker:
         weight_of = self._weight_of()
         out = np.zeros((self.inputs.count, 4, 4))
         fallbacks = 0
+        fresh = self._fill_links([t for t in range(self.inputs.count) if t not in kf_index])
         for t in range(self.inputs.count):
             if t in kf_index:
                 out[t] = se3.inverse(self.poses[kf_index[t]]).numpy()
                 continue
             init = interpolated_world_to_cam(stamps, self.kf_frames, kf_poses, t)
-            links = self.links[t]   # the keyframe before t and, unless t is past the last one, the one after
+            links = fresh.get(t, self.links[t])   # the keyframe before t and, unless t is past the last one, the one after
             src = [a for a, _, _ in links]
             w = torch.from_numpy(np.stack([conf * weight_of[a] for a, _, conf in links]))
             T = init
@@ -718,6 +725,31 @@ class Tracker:
                 fallbacks += 1
             out[t] = se3.inverse(T).numpy()
         return out, fallbacks
+
+    def _fill_links(self, frames: list[int]) -> dict[int, list[tuple[int, np.ndarray, np.ndarray]]]:
+        """With `fill_preset`, the links of each non-keyframe in `frames` made again for the fill: flows at that
+        preset both ways between the frame and each keyframe it was linked to, with their forward-backward
+        confidence (the tracking pass's links are `flow_preset` flows with a one-way photometric confidence);
+        {} without it."""
+        if not self.cfg.fill_preset:
+            return {}
+        preset, tau, n = self.cfg.fill_preset, self.cfg.fb_tau, self.cfg.fill_keyframes
+        jobs = {}
+        for t in frames:
+            gray = self._gray(t)
+            linked = [a for a, _, _ in self.links[t]]
+            # `fill_keyframes` on each side: the longer baselines pin the frame's translation down better
+            near = sorted(set(range(max(0, linked[0] - n + 1), min(len(self.kf_frames), linked[-1] + n))) |
+                          set(linked)) if n > 1 else linked
+            jobs[t] = [(a, self.pool.submit_flow(preset, self.kf_gray[a], gray),
+                        self.pool.submit_flow(preset, gray, self.kf_gray[a])) for a in near]
+        out = {}
+        for t, flows in jobs.items():
+            out[t] = []
+            for a, fut_f, fut_b in flows:
+                f, b = fut_f.result(), fut_b.result()
+                out[t].append((a, self.grid.targets(f), self.grid.pool(forward_backward_confidence(f, b, tau))))
+        return out
 
     def _rs_fill_correction(self, t: int, src: list[int], src_disps: torch.Tensor, T: torch.Tensor,
                             targets: torch.Tensor, poses: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
