@@ -733,16 +733,12 @@ class Tracker:
         {} without it."""
         if not self.cfg.fill_preset:
             return {}
-        preset, tau, n = self.cfg.fill_preset, self.cfg.fb_tau, self.cfg.fill_keyframes
+        preset, tau = self.cfg.fill_preset, self.cfg.fb_tau
         jobs = {}
         for t in frames:
             gray = self._gray(t)
-            linked = [a for a, _, _ in self.links[t]]
-            # `fill_keyframes` on each side: the longer baselines pin the frame's translation down better
-            near = sorted(set(range(max(0, linked[0] - n + 1), min(len(self.kf_frames), linked[-1] + n))) |
-                          set(linked)) if n > 1 else linked
             jobs[t] = [(a, self.pool.submit_flow(preset, self.kf_gray[a], gray),
-                        self.pool.submit_flow(preset, gray, self.kf_gray[a])) for a in near]
+                        self.pool.submit_flow(preset, gray, self.kf_gray[a])) for a, _, _ in self.links[t]]
         out = {}
         for t, flows in jobs.items():
             out[t] = []
