@@ -137,7 +137,6 @@ class TrackConfig:
     window: int = param(8, min=2)                # ours: keyframes in the sliding local BA window
     window_iters: int = param(4, min=1)          # ours: LM iterations per local window BA (each stops early once the cost falls by < 1e-6 relative)
     global_iters: int = param(20, min=0)         # ours: LM iterations of the final global BA
-    global_refresh: int = param(0, min=0)        # ours, off: after the global BA, every keyframe's P_k is refreshed by the reprojection cue at its converged state (all its edges) and the global BA runs again, this many times
     global_threads: int = param(0, min=0)        # ours: torch threads of the final global BA (0: one per core; the window BAs run on one, beside the flow workers)
     cauchy_width: float = param(0.5, min=1e-3)   # ours: Cauchy robust loss width c in pixels (tracking resolution); Eq. 10 is a plain weighted square, which no value here gives
     init_width: float = param(4.0, min=1e-3)     # ours: a new keyframe's pose is first fitted under this wider Cauchy width (pixels)

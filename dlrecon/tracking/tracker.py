@@ -408,13 +408,12 @@ class Tracker:
     def _labels_of(self, frame: int) -> LabelGroups | None:
         """The label groups of a keyframe, kept for the newest `window` keyframes (P_k is set again after
         each of their window BAs); None without labels."""
-        if frame in self._groups:
-            return self._groups[frame]
-        labels = block_labels(self.inputs.labels(frame), (self.H, self.W), self.cfg.unlabelled_blocks)
-        groups = self._groups[frame] = None if labels is None else LabelGroups(labels)
-        for old in sorted(self._groups)[:-self.cfg.window]:   # an older keyframe's (the global refresh) goes at once
-            del self._groups[old]
-        return groups
+        if frame not in self._groups:
+            labels = block_labels(self.inputs.labels(frame), (self.H, self.W), self.cfg.unlabelled_blocks)
+            self._groups[frame] = None if labels is None else LabelGroups(labels)
+            for old in sorted(self._groups)[:-self.cfg.window]:
+                del self._groups[old]
+        return self._groups[frame]
 
     def _reprojection_probability(self, k: int, members: list[int]) -> None:
         """Refresh P_k once a window BA has given keyframe k depths and poses: the error per pixel is the
@@ -679,11 +678,6 @@ class Tracker:
                 if self.cfg.rs_estimate and not self.rolling:   # too few keyframes for a window: estimate here
                     self._solve_choosing_readout(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
                 else:
-                    self._solve(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
-                for _ in range(self.cfg.global_refresh if self.cfg.use_probability and self.cfg.reprojection_cue else 0):
-                    # every keyframe's P_k again from the converged poses and depths, over all its edges
-                    for k in range(K):
-                        self._reprojection_probability(k, list(range(K)))
                     self._solve(list(range(K)), self.cfg.global_iters, "global", self.kf_frames[-1])
             finally:
                 torch.set_num_threads(threads)
