@@ -125,7 +125,7 @@ class TrackConfig:
     flow_threads: int = param(0, min=0)          # ours: DIS flows on this many worker threads, beside the BA (0: one per core, at most 4)
     fb_tau: float = param(1.0, min=1e-3)         # ours: forward-backward error scale (pixels) of the flow confidence (Eq. 10's Sigma_ij; the paper's comes from ConvGRU)
     photo_tau: float = param(12.0, min=1e-3)     # ours: grey-level error scale of the one-way confidence of non-keyframes
-    fill_preset: str = param("", choices=("", "ultrafast", "fast", "medium", "fine"))  # ours, off (""): the non-keyframes' final fits read new flows at this DIS preset, both ways to the keyframes around them, with forward-backward confidence
+    fill_preset: str = param("fine", choices=("", "ultrafast", "fast", "medium", "fine"))  # ours: the non-keyframes' final fits read new flows at this DIS preset, both ways to the keyframes around them, with forward-backward confidence ("": the tracking pass's flow_preset flows with photo_tau confidence); docs/BENCH_TRACK.md, helper trk
     keyframe_flow: float = param(8.0, min=0.0)   # ours: median flow (pixels at tracking resolution) that makes a keyframe
     keyframe_max_gap: int = param(10, min=1)     # ours: frames after which a keyframe is made regardless of flow
     keyframe_min_confident: float = param(0.6, min=0.0, max=1.0)  # ours: a keyframe when less of the image has confident flow

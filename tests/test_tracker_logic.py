@@ -201,7 +201,7 @@ def test_read_ahead_waits_for_p_k_then_starts_the_guessed_keyframes_flows_once()
 
 def test_fill_preset_links_each_non_keyframe_again_by_flows_both_ways_with_their_forward_backward_confidence():
     inputs = _inputs(16)
-    tr = Tracker(TrackConfig(long_side=W, keyframe_max_gap=5, global_iters=0, fill_preset="fine"), inputs)
+    tr = Tracker(TrackConfig(long_side=W, keyframe_max_gap=5, global_iters=0), inputs)   # fill_preset fine
     res = tr.run()
     assert np.isfinite(res.cam_to_world).all()
     kf = res.keyframes
@@ -216,4 +216,4 @@ def test_fill_preset_links_each_non_keyframe_again_by_flows_both_ways_with_their
             # the texture slides 3 px a frame to the left: keyframe a's pixels sit 3 (t - f_a) px further left in t
             shift = np.median(target[inner, 0] - tr.grid.coords[inner, 0])
             assert shift == pytest.approx(-3.0 * (t - kf[a]), abs=0.25), (t, a, shift)
-    assert Tracker(TrackConfig(long_side=W), inputs)._fill_links(frames) == {}   # off: the tracking pass's links
+    assert Tracker(TrackConfig(long_side=W, fill_preset=""), inputs)._fill_links(frames) == {}   # off: the pass's links
