@@ -206,8 +206,8 @@ def test_fill_preset_links_each_non_keyframe_again_by_flows_both_ways_with_their
     assert np.isfinite(res.cam_to_world).all()
     kf = res.keyframes
     frames = [t for t in range(inputs.count) if t not in kf]
-    fresh = tr._fill_links(frames)
-    assert sorted(fresh) == frames
+    fresh = dict(tr._fill_links(frames))
+    assert list(fresh) == frames
     for t in frames:
         assert [a for a, _, _ in fresh[t]] == [a for a, _, _ in tr.links[t]]   # the same keyframes as before
         for a, target, conf in fresh[t]:
@@ -216,4 +216,4 @@ def test_fill_preset_links_each_non_keyframe_again_by_flows_both_ways_with_their
             # the texture slides 3 px a frame to the left: keyframe a's pixels sit 3 (t - f_a) px further left in t
             shift = np.median(target[inner, 0] - tr.grid.coords[inner, 0])
             assert shift == pytest.approx(-3.0 * (t - kf[a]), abs=0.25), (t, a, shift)
-    assert Tracker(TrackConfig(long_side=W, fill_preset=""), inputs)._fill_links(frames) == {}   # off: the pass's links
+    assert list(Tracker(TrackConfig(long_side=W, fill_preset=""), inputs)._fill_links(frames)) == []   # off: the pass's links

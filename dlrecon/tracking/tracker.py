@@ -13,7 +13,9 @@ against the rigid prediction of the BA depths and poses (which sees motion along
 BA weight of a pixel is flow confidence x (1 - P)^`weight_power`, with P grown by `prob_dilation` pixels
 (flow smears a mover's motion onto its surroundings); a keyframe that P leaves almost without weight keeps
 its stillest `min_weight_share` of cells (`guarded_weight`). At the end: proximity edges between close keyframes,
-a global BA, and motion-only BA for every non-keyframe against the keyframes before and after it.
+a global BA, and motion-only BA for every non-keyframe against the keyframes before and after it, on flows made
+again for it at `fill_preset` both ways (forward-backward confidence): the tracking pass's one-way `flow_preset`
+links left the non-keyframes with more error than the keyframes (docs/BENCH_TRACK.md, helper trk).
 
 Real video (issue 20): the tracking resolution keeps about `pixels` pixels whatever the aspect ratio
 (`tracking_size`); a keyframe pair whose DIS flow fails its forward-backward check over much of the image is
@@ -51,8 +53,9 @@ first keyframe's camera, in metres when the depth prior was used, else with |t| 
 from __future__ import annotations
 
 import os
+from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Optional
+from typing import Callable, Iterable, Iterator, Optional
 
 import cv2
 import numpy as np
@@ -102,6 +105,7 @@ from dlrecon.tracking.readahead import URGENT, ReadAhead
 from dlrecon.tracking.rolling import choose_readout, keyframe_twists, rs_delta
 
 FOCAL_SPAN = 2.5          # the focal estimate searches [guess / span, guess * span] (a 65 deg guess: lenses of 29-116 deg)
+FILL_AHEAD = 8           # non-keyframes whose `fill_preset` flows run ahead of the one being fitted (memory stays bounded)
 MIN_FILL_WEIGHT = 20.0   # summed weight (about confident grid cells) below which a frame's pose is interpolated
 
 
@@ -691,13 +695,14 @@ class Tracker:
         weight_of = self._weight_of()
         out = np.zeros((self.inputs.count, 4, 4))
         fallbacks = 0
-        fresh = self._fill_links([t for t in range(self.inputs.count) if t not in kf_index])
+        fresh = self._fill_links([t for t in range(self.inputs.count) if t not in kf_index])   # in frame order
         for t in range(self.inputs.count):
             if t in kf_index:
                 out[t] = se3.inverse(self.poses[kf_index[t]]).numpy()
                 continue
             init = interpolated_world_to_cam(stamps, self.kf_frames, kf_poses, t)
-            links = fresh.get(t, self.links[t])   # the keyframe before t and, unless t is past the last one, the one after
+            # the keyframe before t and, unless t is past the last one, the one after
+            links = next(fresh)[1] if self.cfg.fill_preset else self.links[t]
             src = [a for a, _, _ in links]
             w = torch.from_numpy(np.stack([conf * weight_of[a] for a, _, conf in links]))
             T = init
@@ -720,26 +725,32 @@ class Tracker:
             out[t] = se3.inverse(T).numpy()
         return out, fallbacks
 
-    def _fill_links(self, frames: list[int]) -> dict[int, list[tuple[int, np.ndarray, np.ndarray]]]:
-        """With `fill_preset`, the links of each non-keyframe in `frames` made again for the fill: flows at that
-        preset both ways between the frame and each keyframe it was linked to, with their forward-backward
-        confidence (the tracking pass's links are `flow_preset` flows with a one-way photometric confidence);
-        {} without it."""
+    def _fill_links(self, frames: list[int]) -> Iterator[tuple[int, list[tuple[int, np.ndarray, np.ndarray]]]]:
+        """With `fill_preset`, (frame, links) for each non-keyframe in `frames`, in that order, its links made again
+        for the fill: flows at that preset both ways between the frame and each keyframe it was linked to, with
+        their forward-backward confidence (the tracking pass's links are `flow_preset` flows with a one-way
+        photometric confidence); nothing without it. At most `FILL_AHEAD` frames' flows are in flight or held."""
         if not self.cfg.fill_preset:
-            return {}
+            return
         preset, tau = self.cfg.fill_preset, self.cfg.fb_tau
-        jobs = {}
-        for t in frames:
+
+        def submit(t: int):
             gray = self._gray(t)
-            jobs[t] = [(a, self.pool.submit_flow(preset, self.kf_gray[a], gray),
+            return t, [(a, self.pool.submit_flow(preset, self.kf_gray[a], gray),
                         self.pool.submit_flow(preset, gray, self.kf_gray[a])) for a, _, _ in self.links[t]]
-        out = {}
-        for t, flows in jobs.items():
-            out[t] = []
+
+        queue = deque(submit(t) for t in frames[:FILL_AHEAD])
+        rest = iter(frames[FILL_AHEAD:])
+        while queue:
+            t, flows = queue.popleft()
+            nxt = next(rest, None)
+            if nxt is not None:
+                queue.append(submit(nxt))
+            links = []
             for a, fut_f, fut_b in flows:
                 f, b = fut_f.result(), fut_b.result()
-                out[t].append((a, self.grid.targets(f), self.grid.pool(forward_backward_confidence(f, b, tau))))
-        return out
+                links.append((a, self.grid.targets(f), self.grid.pool(forward_backward_confidence(f, b, tau))))
+            yield t, links
 
     def _rs_fill_correction(self, t: int, src: list[int], src_disps: torch.Tensor, T: torch.Tensor,
                             targets: torch.Tensor, poses: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
