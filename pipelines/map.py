@@ -12,7 +12,7 @@ from dlrecon.gaussians.backend import cpp_available
 from dlrecon.io.artifacts import IngestArtifact, MapArtifact, PrecomputeArtifact, SegmentArtifact, TrackArtifact
 from dlrecon.io.frames import FrameSet
 from dlrecon.mapping.artifacts import write_map_artifacts
-from dlrecon.mapping.keyframes import load_inputs
+from dlrecon.mapping.keyframes import load_inputs, segment_sources
 from dlrecon.mapping.mapper import Mapper
 from dlrecon.progress import progress
 from dlrecon.semantics.refine import LoopRefiner
@@ -24,9 +24,10 @@ log = logging.getLogger("dlrecon")
 def run(ctx: StageContext) -> dict:
     cfg = ctx.config.map
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
-    seg = ctx.read(SegmentArtifact)  # its labels when the segment stage made any (segment.enabled), else precompute's
+    # the segment stage's labels when it made any (segment.enabled), else precompute's; its P_seg with prob_source=fused
+    sources = segment_sources(ctx.read(SegmentArtifact), cfg.prob_source)
     inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], cfg.resolution_scale,
-                         cfg.depth_source, cfg.far_quantile, cfg.far_factor, seg if seg.has_labels else None)
+                         cfg.depth_source, cfg.far_quantile, cfg.far_factor, *sources)
     mi = inputs.map_intrinsics
     log.info("map: %d keyframes at %dx%d (mapping resolution), depth from %s%s", len(inputs.keyframes), mi.width,
              mi.height, inputs.depth_source, "" if inputs.metric else " (poses up to scale)")
@@ -36,7 +37,7 @@ def run(ctx: StageContext) -> dict:
     fine = None
     if cfg.fine_scale > cfg.resolution_scale:  # coarse to fine: the fine pass's keyframes (Mapper.fine_pass)
         fine = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], cfg.fine_scale,
-                           cfg.depth_source, cfg.far_quantile, cfg.far_factor, seg if seg.has_labels else None)
+                           cfg.depth_source, cfg.far_quantile, cfg.far_factor, *sources)
     mapper = Mapper(inputs, cfg, refiner=refiner, fine=fine)
     result = mapper.run(progress)
     frames = FrameSet(ctx.inputs["ingest"])

@@ -19,7 +19,7 @@ from dlrecon.io.artifacts import (
     SegmentArtifact,
     TrackArtifact,
 )
-from dlrecon.mapping.keyframes import load_inputs
+from dlrecon.mapping.keyframes import load_inputs, segment_sources
 from dlrecon.mapping.mapper import Mapper
 from dlrecon.semantics.refine import refine_map
 from pipelines.runner import StageContext, declare
@@ -44,10 +44,10 @@ def run(ctx: StageContext) -> dict:
         return {"enabled": True, "in_loop": True, "merges": len(merges),
                 "densified": int(summary.get("refine_densified", 0))}
     torch.set_num_threads(mcfg.threads or os.cpu_count() or 1)
-    seg = ctx.read(SegmentArtifact)  # the labels the map was made with
+    sources = segment_sources(ctx.read(SegmentArtifact), mcfg.prob_source)  # the labels and P the map was made with
     scale = max(mcfg.fine_scale, mcfg.resolution_scale)  # the resolution the map ended at (the fine pass's when on)
     inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], scale,
-                         mcfg.depth_source, mcfg.far_quantile, mcfg.far_factor, seg if seg.has_labels else None)
+                         mcfg.depth_source, mcfg.far_quantile, mcfg.far_factor, *sources)
     removed = source.dynamic_objects()
     dynamic = {int(r["id"]) for r in removed}
     # the removed objects keep their loss mask, as in the map stage: refine must not repaint where they stood

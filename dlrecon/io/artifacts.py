@@ -309,14 +309,29 @@ class TrackArtifact(Artifact):
 class SegmentArtifact(PrecomputeArtifact):
     """segment.json (`{"enabled": bool, "keyframes": [frames labelled]}`), and with `segment.enabled`
     labels/NNNNNN.png (uint16 object ids, keyframes only), objects.json, preview.png: precompute's layout, from
-    the rigid cue of the track stage's poses and BA depth (dlrecon/semantics/posed.py)."""
+    the rigid cue of the track stage's poses and BA depth (dlrecon/semantics/posed.py); prob/NNNNNN.exr (P_seg,
+    channel P, + .png previews): the pass's own dynamic probability per keyframe (posed.dynamic_probability)."""
 
     STAGE = "segment"
-    RECORD = "segment.json"
+    RECORD, PROB = "segment.json", "prob"
     OUTPUTS = (RECORD,)
+
+    @property
+    def has_prob(self) -> bool:
+        return (self.folder / self.PROB).is_dir()
+
+    def prob(self, index: int) -> Optional[np.ndarray]:
+        """P_seg of keyframe `index` float32 [H, W], None where the pass wrote none."""
+        return self._plane(self.PROB, "P", index)
 
     def write_record(self, enabled: bool, keyframes: list[int]) -> None:
         write_json(self.folder / self.RECORD, {"enabled": enabled, "keyframes": keyframes})
+
+    def write_prob(self, index: int, prob: np.ndarray, rgb: np.ndarray) -> None:
+        """P_seg float32 [H, W] of keyframe `index` as EXR, and its preview beside the frame rgb uint8 [H, W, 3]."""
+        (self.folder / self.PROB).mkdir(exist_ok=True)
+        write_exr(self._frame(self.PROB, index, "exr"), {"P": prob})
+        write_png(self._frame(self.PROB, index, "png"), np.concatenate([rgb, probability_picture(prob)], 1))
 
 
 # ----------------------------------------------------------------------------------------------- map

@@ -20,7 +20,7 @@ from torch import Tensor
 from dlrecon.errors import DlreconError
 from dlrecon.gaussians import Camera
 from dlrecon.geometry.camera import Intrinsics
-from dlrecon.io.artifacts import PrecomputeArtifact, TrackArtifact
+from dlrecon.io.artifacts import PrecomputeArtifact, SegmentArtifact, TrackArtifact
 from dlrecon.io.frames import FrameSet
 
 log = logging.getLogger("dlrecon")
@@ -86,12 +86,28 @@ def far_plane(depth: np.ndarray, quantile: float, factor: float) -> float:
     return float(factor * np.quantile(valid, quantile)) if valid.size else 0.0
 
 
+def segment_sources(seg: SegmentArtifact, prob_source: str) -> tuple[Optional[SegmentArtifact], Optional[SegmentArtifact]]:
+    """(labels, prob) arguments of `load_inputs` from the segment stage's artifact: its labels when it made any,
+    and its P_seg when `prob_source` (map.prob_source) is "fused"; that needs the stage to have written P_seg."""
+    if prob_source == "fused" and not seg.has_prob:
+        raise DlreconError("map.prob_source=fused needs the segment stage's P_seg: set segment.enabled=true")
+    return (seg if seg.has_labels else None), (seg if prob_source == "fused" else None)
+
+
+def fuse_probability(p_track: np.ndarray, p_seg: Optional[np.ndarray]) -> np.ndarray:
+    """The map's P float32 [H, W] from track's P_k and the segment stage's P_seg (both [H, W] in [0, 1]; None: P_k
+    alone): their maximum. P_seg is 0 where no cue of the pass flagged a pixel, so there P_k stands; where the pass
+    found a mover that track's flow missed (a walker P_k called static, a box at rest) its evidence is kept."""
+    return p_track if p_seg is None else np.maximum(p_track, p_seg).astype(np.float32)
+
+
 def load_inputs(ingest_dir: Path, precompute_dir: Path, track_dir: Path, scale: float,
                 depth_source: str = "auto", far_quantile: float = 0.9, far_factor: float = 1.5,
-                labels: Optional[PrecomputeArtifact] = None) -> MapInputs:
+                labels: Optional[PrecomputeArtifact] = None, seg_prob: Optional[SegmentArtifact] = None) -> MapInputs:
     """Read every keyframe, resized to `scale` x the working resolution; depths beyond the keyframe's
     `far_plane(depth, far_quantile, far_factor)` are clamped to it (far_quantile 1: no clamp). Labels and
-    classes come from `labels` (the segment stage's artifact) when given, else from precompute."""
+    classes come from `labels` (the segment stage's artifact) when given, else from precompute. P is track's
+    P_k, fused with `seg_prob`'s P_seg when given (`fuse_probability`; a keyframe without P_seg keeps P_k)."""
     frames = FrameSet(ingest_dir)
     pre, track = PrecomputeArtifact(precompute_dir), TrackArtifact(track_dir)
     lab = pre if labels is None else labels
@@ -122,7 +138,9 @@ def load_inputs(ingest_dir: Path, precompute_dir: Path, track_dir: Path, scale: 
             depth = np.minimum(depth, far_plane(depth, far_quantile, far_factor)).astype(np.float32)
         prob_full = track.prob(f)
         prob_full = np.zeros((frames.height, frames.width), np.float32) if prob_full is None else prob_full
-        prob_full = np.clip(np.nan_to_num(prob_full), 0.0, 1.0).astype(np.float32)
+        p_seg = None if seg_prob is None else seg_prob.prob(f)
+        p_seg = None if p_seg is None else np.clip(np.nan_to_num(p_seg), 0.0, 1.0)
+        prob_full = fuse_probability(np.clip(np.nan_to_num(prob_full), 0.0, 1.0).astype(np.float32), p_seg)
         label_full = lab.labels(f)
         label_full = (np.zeros((frames.height, frames.width), np.int64) if label_full is None
                       else label_full.astype(np.int64))

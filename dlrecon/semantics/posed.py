@@ -373,14 +373,41 @@ class PosedSegmenter:
         return out
 
 
+def dynamic_probability(packed: Packed, change: Optional[np.ndarray], motion_share: float,
+                        change_share: float) -> np.ndarray:
+    """P_seg float32 [H, W] of one keyframe: each region of `packed` (labels [H, W]) gets the evidence of the cue
+    that flagged it, and 0 where none did. A region the flow cue calls moving (moving share above `motion_share`)
+    gets its moving share (the mean over its pixels of residual / threshold, halved and clipped to [0, 1]: 0.5 at
+    the threshold); a part the change cue cut out (class `change.CHANGED`) gets the mean over its pixels of
+    `change` (float [h, w] at any size: the share of compared keyframes in which the pixel changed), when that is
+    at least `change_share`. Both are >= 0.5 wherever they are not 0."""
+    labels = packed.labels.astype(np.int64)
+    value = np.zeros(len(packed) + 1, np.float32)
+    moving = np.asarray(packed.moving, np.float32)
+    value[1:] = np.where(moving > motion_share, moving, 0.0)
+    changed = [k + 1 for k, c in enumerate(packed.classes) if c == CHANGED]
+    if change is not None and changed:
+        H, W = labels.shape
+        cue = change if change.shape == (H, W) else cv2.resize(change.astype(np.float32), (W, H),
+                                                                interpolation=cv2.INTER_LINEAR)
+        area = np.bincount(labels.ravel(), minlength=len(value))
+        mean = np.bincount(labels.ravel(), cue.ravel(), len(value)) / np.maximum(area, 1)
+        for k in changed:
+            if mean[k] >= change_share:
+                value[k] = max(value[k], float(mean[k]))
+    return value[labels]
+
+
 def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.ndarray]], K: np.ndarray,
                       pre: PrecomputeConfig, params: PosedParams = PosedParams(),
-                      progress: Callable = lambda it, total, desc: it) -> tuple[dict[int, np.ndarray], dict, dict]:
+                      progress: Callable = lambda it, total, desc: it,
+                      probs: Optional[dict[int, np.ndarray]] = None) -> tuple[dict[int, np.ndarray], dict, dict]:
     """({keyframe: uint16 [H, W] object ids}, objects.json's table, timings) for the track stage's keyframes.
 
     frames: a FrameSet (rgb(i), count); trajectory: track's (poses, keyframes); ba_depth(frame) its BA depth (None
     where missing: that keyframe is segmented on colour alone); K 3x3 at the frames' size (the intrinsics track
-    used); pre: precompute's config, whose graph and association settings this pass shares."""
+    used); pre: precompute's config, whose graph and association settings this pass shares. `probs`, when given,
+    is filled with {keyframe: P_seg float32 [H, W]} (`dynamic_probability`)."""
     graph = GraphParams(k=pre.graph_k, merge_threshold=pre.graph_merge, min_area=pre.graph_min_area,
                         max_share=pre.max_share, motion_depth_jump=params.moving_depth_jump)
     seg = PosedSegmenter(frames.rgb, trajectory.poses, K, frames.count, params, graph)
@@ -404,6 +431,8 @@ def segment_keyframes(frames, trajectory, ba_depth: Callable[[int], Optional[np.
         packs = seg.keep_objects(keyframes, packs)
         keep_s = time.perf_counter() - t
     for f, p in zip(keyframes, packs):
+        if probs is not None:
+            probs[f] = dynamic_probability(p, changes.get(f), graph.motion_share, params.change_share)
         rgb = frames.rgb(f)
         t = time.perf_counter()
         e = emb(rgb, p.labels, len(p))
