@@ -181,7 +181,7 @@ def removed_static(run: Path, scene: Path) -> int | float:
 
 
 UPSTREAM = ("run.json", "config.yaml", "ingest", "precompute", "track")  # what a row may take from the full row
-SHARED_SECTIONS = ("map.", "refine.")  # rows that change only these take the full row's tracking
+SHARED_SECTIONS = ("segment.", "map.", "refine.")  # rows that change only these (stages after track) take the full row's tracking
 
 
 def shares_track(preset: str, overrides) -> bool:
