@@ -131,8 +131,52 @@ def class_view(scene: Path, motion: str, cache: Path) -> Path | None:
     return out
 
 
+PHASES = ("start", "carried", "end")  # a moved object at rest where it started, on its way, at rest where it ended
+
+
+def moved_phases(scene: Path) -> dict[int, list[str]]:
+    """{object id: the phase of each frame} for the scene's "moved" objects (dynamic_poses.json): "start" while
+    its volume is where it was at the first frame, "end" once it is where it is at the last, "carried" between."""
+    path = scene / "dynamic_poses.json"
+    objects = json.loads(path.read_text()).get("objects", {}) if path.is_file() else {}
+    out = {}
+    for o, rec in objects.items():
+        if rec.get("motion") != "moved":
+            continue
+        boxes = [np.asarray(f["aabb"], float) for f in rec["frames"]]
+        out[int(o)] = ["start" if np.allclose(b, boxes[0], atol=1e-6) else "end" if np.allclose(b, boxes[-1], atol=1e-6)
+                       else "carried" for b in boxes]
+    return out
+
+
+def phase_psnrs(frames: dict[int, np.ndarray], scene: Path) -> dict[str, float]:
+    """Clean-plate PSNR over the moved objects' pixels (ground-truth labels) in the frames of each phase
+    (`moved_phases`), frames: {frame index: uint8 RGB render}. Where the box ends, removing it is what the map
+    gains; where it started, the map must paint what the box hid, seen only after the carry."""
+    phases = moved_phases(scene)
+    stems = [line.split()[1].rsplit("/", 1)[-1].rsplit(".", 1)[0] for line in (scene / "rgb.txt").read_text().splitlines()
+             if line.strip() and not line.startswith("#")]
+    sq, n = dict.fromkeys(PHASES, 0.0), dict.fromkeys(PHASES, 0)
+    for f, render in sorted(frames.items()):
+        label_path = scene / "labels" / f"{stems[f]}.png" if f < len(stems) else None
+        clean_path = next(iter(sorted((scene / "clean").glob(f"{stems[f]}.*"))), None) if label_path else None
+        if render is None or clean_path is None or not label_path.is_file():
+            continue
+        h, w = render.shape[:2]
+        labels = cv2.resize(cv2.imread(str(label_path), cv2.IMREAD_UNCHANGED), (w, h), interpolation=cv2.INTER_NEAREST)
+        clean = cv2.resize(cv2.cvtColor(cv2.imread(str(clean_path)), cv2.COLOR_BGR2RGB), (w, h), interpolation=cv2.INTER_AREA)
+        diff = (render.astype(np.float64) - clean.astype(np.float64)) / 255.0
+        for o, ph in phases.items():
+            m = labels == o
+            if f < len(ph) and m.any():
+                sq[ph[f]] += float((diff[m] ** 2).sum())
+                n[ph[f]] += int(m.sum()) * 3
+    return {f"clean_psnr_moved_{p}_db": -10.0 * math.log10(max(sq[p] / n[p], 1e-12)) if n[p] else math.nan for p in PHASES}
+
+
 def class_psnrs(run: Path, scene: Path, cache: Path) -> dict[str, float]:
-    """Clean-plate PSNR over the pixels of the "moving" and of the "moved" objects, one class at a time."""
+    """Clean-plate PSNR over the pixels of the "moving" and of the "moved" objects, one class at a time, and over
+    the moved objects' pixels by phase (`phase_psnrs`)."""
     from dlrecon.eval.renders import render_run
     from dlrecon.eval.report import evaluate_run
 
@@ -145,6 +189,7 @@ def class_psnrs(run: Path, scene: Path, cache: Path) -> dict[str, float]:
             continue
         frames = render_run(run) if frames is None else frames
         out[f"clean_psnr_only_{motion}_db"] = evaluate_run(run, view, renders=frames).get("clean_psnr_moving_db", math.nan)
+    out.update(phase_psnrs(frames, scene) if frames is not None else {f"clean_psnr_moved_{p}_db": math.nan for p in PHASES})
     return out
 
 
@@ -220,7 +265,8 @@ def run_row(name: str, source: Path, gt: Path, work: Path, synthetic: bool, over
     for key in ("psnr_db", "ssim", "clean_psnr_db", "clean_psnr_moving_db"):
         row[key] = result.get(key, math.nan)
     row.update(class_psnrs(run, gt, work.parent.parent / "views") if synthetic else
-               {"clean_psnr_only_moving_db": math.nan, "clean_psnr_only_moved_db": math.nan})
+               {"clean_psnr_only_moving_db": math.nan, "clean_psnr_only_moved_db": math.nan,
+                **{f"clean_psnr_moved_{p}_db": math.nan for p in PHASES}})
     row["inside_pct"] = 100 * inside_share(run, gt, result.get("alignment", "sim3")) if synthetic else math.nan
     summary = json.loads((run / "map" / "manifest.json").read_text()).get("summary", {})
     row["removed"] = summary.get("dynamic_objects", "-")
@@ -239,16 +285,17 @@ def removed_cell(r: dict) -> str:
 
 def table(scene: str, rows: list[dict]) -> str:
     head = ("| scene | row | ATE cm | ATE S.D. cm | PSNR dB | SSIM | clean PSNR dB | clean PSNR movers dB | "
-            "moving only dB | moved only dB | inside % | removed (static) | ms/frame |")
-    lines = [head, "|" + "---|" * 13]
+            "moving only dB | moved only dB | moved start / carried / end dB | inside % | removed (static) | ms/frame |")
+    lines = [head, "|" + "---|" * 14]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {scene} | {r['row']} | error: {r['error']} |||||||||||")
+            lines.append(f"| {scene} | {r['row']} | error: {r['error']} ||||||||||||")
             continue
         lines.append(f"| {scene} | {r['row']} | {fmt(r['ate_cm'], '.3f')} | {fmt(r['ate_sd_cm'], '.3f')} | "
                      f"{fmt(r['psnr_db'], '.2f')} | {fmt(r['ssim'], '.3f')} | {fmt(r['clean_psnr_db'], '.2f')} | "
                      f"{fmt(r['clean_psnr_moving_db'], '.2f')} | {fmt(r['clean_psnr_only_moving_db'], '.2f')} | "
-                     f"{fmt(r['clean_psnr_only_moved_db'], '.2f')} | {fmt(r['inside_pct'], '.2f')} | {removed_cell(r)} | {r['ms_per_frame']:.0f}{'*' if r.get('shared_track') else ''} |")
+                     f"{fmt(r['clean_psnr_only_moved_db'], '.2f')} | "
+                     f"{' / '.join(fmt(r.get(f'clean_psnr_moved_{p}_db', math.nan), '.2f') for p in PHASES)} | {fmt(r['inside_pct'], '.2f')} | {removed_cell(r)} | {r['ms_per_frame']:.0f}{'*' if r.get('shared_track') else ''} |")
     return "\n".join(lines)
 
 
