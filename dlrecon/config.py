@@ -227,7 +227,6 @@ class MapConfig:
     seed_depth_ratio: float = param(0.9, min=0.0, max=1.0)  # ... or where the observed depth < ratio x rendered depth
     init_opacity: float = param(0.5, min=0.01, max=0.99)
     reseed_after_removal: bool = True                  # (paper: false) after a pruning, earlier keyframes seed again where the map is empty
-    reseed_empty_only: bool = False                    # ours (issue 23), off: that reseed seeds only where the map renders alpha below seed_alpha, not where an earlier view's depth lies in front of the map (the box at rest where it started, seen so in the early keyframes, seeded back there; docs/BENCH_ABLATION.md)
     window_size: int = param(3, min=1)                 # covisible keyframes optimised together
     min_iters: int = param(5, min=1)                   # per window, before the tau_var stop may fire
     max_iters: int = param(20, min=1)                  # per window: iteration cap

@@ -186,14 +186,13 @@ class Mapper:
                              labels=self.gmap.attrs["label"] if labels else None, light=light)
 
     # ----- steps
-    def grow(self, kf: Keyframe, max_prob: float | None = None, empty_only: bool = False) -> int:
-        """Seed kf's pixels where the map is empty or (empty_only False) lies behind kf's depth; returns how many."""
+    def grow(self, kf: Keyframe, max_prob: float | None = None) -> int:
         alpha = depth = None
         if len(self.gmap):
             out = self.render(kf)
             alpha, depth = out.alpha, out.depth
-        ratio = 0.0 if empty_only else self.cfg.seed_depth_ratio  # 0: no depth lies in front of ratio x the surface
-        mask = seed_mask(kf, alpha, depth, self.cfg.seed_stride, self.cfg.seed_alpha, ratio, set(), max_prob)
+        mask = seed_mask(kf, alpha, depth, self.cfg.seed_stride, self.cfg.seed_alpha, self.cfg.seed_depth_ratio, set(),
+                         max_prob)
         if self.cfg.use_pruning and self.dynamic.confirmed:  # the removed objects' pixels seed nothing
             mask &= ~self.owned(kf)
         new = seed_gaussians(kf, self.intr, mask, self.cfg.seed_stride, self.cfg.init_opacity)
@@ -441,7 +440,7 @@ class Mapper:
             # what the removed object hid from later views was not seeded then (the map rendered it
             # opaque there): the keyframes so far seed again where the map is now empty
             for earlier in self.inputs.keyframes[: kf.ordinal + 1]:
-                self.grow(earlier, empty_only=self.cfg.reseed_empty_only)
+                self.grow(earlier)
 
     def clean(self) -> dict[str, int]:
         """Take the high-p_i Gaussians out of the static map (into result.dynamic) and drop the floaters."""
