@@ -228,8 +228,9 @@ def tracked(tmp_path_factory):
     return root / "scene"
 
 
-@pytest.mark.parametrize("enabled", [False, True])
-def test_the_segment_stage_gives_the_map_its_labels_when_enabled(tmp_path, tracked, enabled):
+def run_to_segment(tmp_path, tracked, enabled: bool):
+    """A run folder through ingest, precompute and track (the dataset's), then the segment stage; (folder, the
+    segment stage's manifest)."""
     stages = [ingest.STAGE, _from_dataset("precompute", _precompute), _from_dataset("track", _track), segment.STAGE]
     folder = RunFolder(tmp_path / "run", stages)
     folder.create()
@@ -237,6 +238,12 @@ def test_the_segment_stage_gives_the_map_its_labels_when_enabled(tmp_path, track
     config = apply_overrides(Config(), [f"segment.enabled={str(enabled).lower()}"])
     for s in stages:
         manifest = folder.run_stage(s, config)
+    return folder, manifest
+
+
+@pytest.mark.parametrize("enabled", [False, True])
+def test_the_segment_stage_gives_the_map_its_labels_when_enabled(tmp_path, tracked, enabled):
+    folder, manifest = run_to_segment(tmp_path, tracked, enabled)
     run = folder.path
     assert manifest["summary"]["enabled"] is enabled
     seg = SegmentArtifact(run / "segment")

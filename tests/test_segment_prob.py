@@ -5,9 +5,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from test_segment_posed import H, K, W, Z, _from_dataset, _precompute, _track, frame, pose, tracked  # noqa: F401
+from test_segment_posed import H, K, W, Z, frame, pose, run_to_segment, tracked  # noqa: F401
 
-from dlrecon.config import Config, PrecomputeConfig, apply_overrides
+from dlrecon.config import PrecomputeConfig
 from dlrecon.errors import DlreconError
 from dlrecon.io.artifacts import SegmentArtifact, TrackArtifact, frame_name
 from dlrecon.io.exr import write_exr
@@ -15,8 +15,6 @@ from dlrecon.mapping.keyframes import fuse_probability, load_inputs, segment_sou
 from dlrecon.semantics.change import CHANGED
 from dlrecon.semantics.instances import Packed
 from dlrecon.semantics.posed import PosedParams, dynamic_probability, segment_keyframes
-from pipelines import ingest, segment
-from pipelines.runner import RunFolder
 
 
 def test_p_seg_is_each_flagged_regions_evidence_and_zero_elsewhere():
@@ -67,14 +65,7 @@ def test_fuse_probability_is_the_maximum():
 
 @pytest.mark.parametrize("enabled", [False, True])
 def test_the_maps_p_is_track_alone_or_the_fused_one(tmp_path, tracked, enabled):  # noqa: F811
-    stages = [ingest.STAGE, _from_dataset("precompute", _precompute), _from_dataset("track", _track), segment.STAGE]
-    folder = RunFolder(tmp_path / "run", stages)
-    folder.create()
-    folder.set_source(tracked)
-    config = apply_overrides(Config(), [f"segment.enabled={str(enabled).lower()}"])
-    for s in stages:
-        folder.run_stage(s, config)
-    run = folder.path
+    run = run_to_segment(tmp_path, tracked, enabled)[0].path
     track = TrackArtifact(run / "track")
     kfs = [int(f) for f in track.trajectory().keyframes]
     (run / "track" / TrackArtifact.PROB).mkdir()
