@@ -224,7 +224,7 @@ class MapConfig:
     # --- ours from here on: how this CPU implementation runs the map stage (the paper gives none of these)
     resolution_scale: float = param(0.5, min=0.05, max=1.0)  # mapping resolution as a share of the working resolution
     depth_source: str = param("auto", choices=("auto", "ingest", "precompute", "track"))  # auto: metric first, else BA depth
-    prob_source: str = param("track", choices=("track", "fused"))  # ours (issues 22/23): the map's P (loss weight, p_i, pruning, free space): track = track's P_k; fused = max(P_k, the segment stage's P_seg) (needs segment.enabled; opt-in: docs/BENCH_MAP.md)
+    prob_source: str = param("track", choices=("track", "fused", "fused_loss"))  # ours (issues 22/23): the map's P (loss weight, p_i, pruning, free space): track = track's P_k; fused = max(P_k, the segment stage's P_seg) (needs segment.enabled; opt-in: docs/BENCH_MAP.md); fused_loss = the max in the loss weight, free-space vote and densify gate only, P_k for p_i, pruning and the export split
     seed_stride: int = param(2, min=1)                 # new Gaussians on every n-th mapping pixel
     seed_alpha: float = param(0.5, min=0.0, max=1.0)   # seed where the map renders alpha below this ...
     seed_depth_ratio: float = param(0.9, min=0.0, max=1.0)  # ... or where the observed depth < ratio x rendered depth

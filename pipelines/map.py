@@ -24,7 +24,7 @@ log = logging.getLogger("dlrecon")
 def run(ctx: StageContext) -> dict:
     cfg = ctx.config.map
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
-    # the segment stage's labels when it made any (segment.enabled), else precompute's; its P_seg with prob_source=fused
+    # the segment stage's labels when it made any (segment.enabled), else precompute's; its P_seg with prob_source=fused(_loss)
     sources = segment_sources(ctx.read(SegmentArtifact), cfg.prob_source)
     inputs = load_inputs(ctx.inputs["ingest"], ctx.inputs["precompute"], ctx.inputs["track"], cfg.resolution_scale,
                          cfg.depth_source, cfg.far_quantile, cfg.far_factor, *sources)

@@ -351,3 +351,22 @@ def test_later_windows_weigh_a_keyframe_by_its_post(use_post):
         assert float(after[12:18, 17:23].max()) < 0.6 and float(after[:5].min()) > 0.95  # object down, wall up
     else:
         assert torch.equal(after, before)
+
+
+def test_fused_loss_weighs_by_the_fused_p_while_p_i_reads_p_k():
+    """map.prob_source=fused_loss: a keyframe's loss weight is 1 - loss_prob (the fused P, 0.9 on the object's
+    patch here), while the Gaussians it seeds and its feedback's p_i update read P_k (0.05), as does pruning."""
+    intr = Intrinsics(50.0, 50.0, 19.5, 14.5, 40, 30)
+    kfs = _wall_keyframes(intr)
+    fused = kfs[0].prob.clone()
+    fused[10:20, 15:25] = 0.9
+    kfs[0].loss_prob = fused
+    assert torch.equal(kfs[1].weight_prob, kfs[1].prob)  # no loss_prob: P_k
+    cfg = apply_overrides(Config(), ["map.densify_every=1000"]).map
+    m = Mapper(MapInputs(kfs, intr, intr, "ingest", True), cfg)
+    w = m._weight(kfs[0])
+    assert torch.allclose(w[10:20, 15:25], torch.full((10, 10), 0.1)) and torch.allclose(w[:10], torch.full((10, 40), 0.95))
+    m.gmap.add(**seed_gaussians(kfs[0], intr, seed_mask(kfs[0], None, None, 1, 0.5, 0.9, set()), 1, 0.5))
+    assert torch.allclose(m.gmap.attrs["prob"], torch.full((1200,), 0.05))  # p_i seeded from P_k
+    m.feedback(kfs[0])
+    assert float(m.gmap.attrs["prob"].max()) < 0.1  # p_i <- P_post of P_k: the object is not called dynamic

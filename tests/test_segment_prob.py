@@ -5,6 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+import torch
 from test_segment_posed import H, K, W, Z, _from_dataset, _precompute, _track, frame, pose, tracked  # noqa: F401
 
 from dlrecon.config import Config, PrecomputeConfig, apply_overrides
@@ -84,8 +85,8 @@ def test_the_maps_p_is_track_alone_or_the_fused_one(tmp_path, tracked, enabled):
         write_exr(run / "track" / TrackArtifact.PROB / frame_name(f, "exr"), {"P": pk})
     seg = SegmentArtifact(run / "segment")
     args = (run / "ingest", run / "precompute", run / "track", 1.0)
-    labels, prob = segment_sources(seg, "track")
-    assert prob is None
+    labels, prob, loss_only = segment_sources(seg, "track")
+    assert prob is None and not loss_only
     alone = load_inputs(*args, labels=labels)
     for k in alone.keyframes:  # prob_source=track: P_k as track wrote it
         np.testing.assert_array_equal(k.prob_full, track.prob(k.frame))
@@ -93,15 +94,26 @@ def test_the_maps_p_is_track_alone_or_the_fused_one(tmp_path, tracked, enabled):
         assert not seg.has_prob
         with pytest.raises(DlreconError, match="segment.enabled"):
             segment_sources(seg, "fused")
+        with pytest.raises(DlreconError, match="segment.enabled"):
+            segment_sources(seg, "fused_loss")
         return
     assert sorted(p.name for p in (run / "segment" / SegmentArtifact.PROB).glob("*.exr")) == \
         [frame_name(f, "exr") for f in kfs]
-    labels, prob = segment_sources(seg, "fused")
+    labels, prob, loss_only = segment_sources(seg, "fused")
+    assert not loss_only
     fused = load_inputs(*args, labels=labels, seg_prob=prob)
+    labels_l, prob_l, loss_only = segment_sources(seg, "fused_loss")
+    assert loss_only and prob_l is prob
+    loss = load_inputs(*args, labels=labels_l, seg_prob=prob_l, loss_only=True)
     flagged = 0
-    for k, a in zip(fused.keyframes, alone.keyframes):
+    for k, a, q in zip(fused.keyframes, alone.keyframes, loss.keyframes):
         ps = seg.prob(k.frame)
         np.testing.assert_allclose(k.prob_full, np.maximum(track.prob(k.frame), ps), atol=1e-6)
         np.testing.assert_array_equal(k.label_full, a.label_full)  # the labels do not depend on prob_source
+        assert k.loss_prob is None and torch.equal(k.weight_prob, k.prob)
+        # fused_loss: P_k for p_i and pruning, the fused P in the loss weight alone
+        np.testing.assert_array_equal(q.prob_full, a.prob_full)
+        torch.testing.assert_close(q.prob, a.prob)
+        torch.testing.assert_close(q.weight_prob, k.prob)
         flagged += int((ps > 0.5).any())
     assert flagged > 0  # the carried box or the walker: the pass flagged something in some keyframe

@@ -146,7 +146,7 @@ def free_space(means: Tensor, keyframes: list[Keyframe], intr: Intrinsics, margi
         idx, u, v, z = project_centres(pts, kf.c2w, intr, depth.shape)
         observed = depth[v, u] > 0
         lo, hi = d_min[v, u], d_max[v, u]
-        static = kf.prob[v, u].double() <= max_prob
+        static = kf.weight_prob[v, u].double() <= max_prob
         seen_through = observed & (lo > (1.0 + margin) * z) & static
         agrees = observed & (z >= lo / (1.0 + margin)) & (z <= hi * (1.0 + margin))
         if vote != "count":

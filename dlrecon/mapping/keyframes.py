@@ -39,6 +39,14 @@ class Keyframe:
     label: Tensor  # [h, w] int64 L_k (0 = none)
     prob_full: np.ndarray  # [H, W] float32 P_k
     label_full: np.ndarray  # [H, W] int64
+    # [h, w] float32: the P of the loss weight, the free-space vote and the densify gate, where a false dynamic
+    # costs little (map.prob_source=fused_loss: max(P_k, P_seg)); None: P_k, as p_i and pruning read
+    loss_prob: Optional[Tensor] = None
+
+    @property
+    def weight_prob(self) -> Tensor:
+        """[h, w] P of the loss weight 1 - P, the free-space vote and the densify gate: loss_prob, else P_k."""
+        return self.prob if self.loss_prob is None else self.loss_prob
 
 
 @dataclass
@@ -86,12 +94,14 @@ def far_plane(depth: np.ndarray, quantile: float, factor: float) -> float:
     return float(factor * np.quantile(valid, quantile)) if valid.size else 0.0
 
 
-def segment_sources(seg: SegmentArtifact, prob_source: str) -> tuple[Optional[SegmentArtifact], Optional[SegmentArtifact]]:
-    """(labels, prob) arguments of `load_inputs` from the segment stage's artifact: its labels when it made any,
-    and its P_seg when `prob_source` (map.prob_source) is "fused"; that needs the stage to have written P_seg."""
-    if prob_source == "fused" and not seg.has_prob:
-        raise DlreconError("map.prob_source=fused needs the segment stage's P_seg: set segment.enabled=true")
-    return (seg if seg.has_labels else None), (seg if prob_source == "fused" else None)
+def segment_sources(seg: SegmentArtifact, prob_source: str) -> tuple[Optional[SegmentArtifact], Optional[SegmentArtifact], bool]:
+    """(labels, seg_prob, loss_only) arguments of `load_inputs` from the segment stage's artifact: its labels when
+    it made any, its P_seg when `prob_source` (map.prob_source) is "fused" or "fused_loss" (that needs the stage to
+    have written P_seg), and whether P_seg reaches only the loss weight, free space and densify (fused_loss)."""
+    fuse = prob_source in ("fused", "fused_loss")
+    if fuse and not seg.has_prob:
+        raise DlreconError(f"map.prob_source={prob_source} needs the segment stage's P_seg: set segment.enabled=true")
+    return (seg if seg.has_labels else None), (seg if fuse else None), prob_source == "fused_loss"
 
 
 def fuse_probability(p_track: np.ndarray, p_seg: Optional[np.ndarray]) -> np.ndarray:
@@ -103,11 +113,13 @@ def fuse_probability(p_track: np.ndarray, p_seg: Optional[np.ndarray]) -> np.nda
 
 def load_inputs(ingest_dir: Path, precompute_dir: Path, track_dir: Path, scale: float,
                 depth_source: str = "auto", far_quantile: float = 0.9, far_factor: float = 1.5,
-                labels: Optional[PrecomputeArtifact] = None, seg_prob: Optional[SegmentArtifact] = None) -> MapInputs:
+                labels: Optional[PrecomputeArtifact] = None, seg_prob: Optional[SegmentArtifact] = None,
+                loss_only: bool = False) -> MapInputs:
     """Read every keyframe, resized to `scale` x the working resolution; depths beyond the keyframe's
     `far_plane(depth, far_quantile, far_factor)` are clamped to it (far_quantile 1: no clamp). Labels and
     classes come from `labels` (the segment stage's artifact) when given, else from precompute. P is track's
-    P_k, fused with `seg_prob`'s P_seg when given (`fuse_probability`; a keyframe without P_seg keeps P_k)."""
+    P_k, fused with `seg_prob`'s P_seg when given (`fuse_probability`; a keyframe without P_seg keeps P_k); with
+    `loss_only` the fused P goes to `Keyframe.loss_prob` alone and `prob` / `prob_full` stay P_k."""
     frames = FrameSet(ingest_dir)
     pre, track = PrecomputeArtifact(precompute_dir), TrackArtifact(track_dir)
     lab = pre if labels is None else labels
@@ -140,14 +152,18 @@ def load_inputs(ingest_dir: Path, precompute_dir: Path, track_dir: Path, scale: 
         prob_full = np.zeros((frames.height, frames.width), np.float32) if prob_full is None else prob_full
         p_seg = None if seg_prob is None else seg_prob.prob(f)
         p_seg = None if p_seg is None else np.clip(np.nan_to_num(p_seg), 0.0, 1.0)
-        prob_full = fuse_probability(np.clip(np.nan_to_num(prob_full), 0.0, 1.0).astype(np.float32), p_seg)
+        prob_full = np.clip(np.nan_to_num(prob_full), 0.0, 1.0).astype(np.float32)
+        fused = fuse_probability(prob_full, p_seg)
+        if not loss_only:
+            prob_full = fused
         label_full = lab.labels(f)
         label_full = (np.zeros((frames.height, frames.width), np.int64) if label_full is None
                       else label_full.astype(np.int64))
         prob = cv2.resize(prob_full, (w, h), interpolation=cv2.INTER_LINEAR)
+        loss_prob = torch.from_numpy(cv2.resize(fused, (w, h), interpolation=cv2.INTER_LINEAR)) if loss_only else None
         label = cv2.resize(label_full.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST).astype(np.int64)
         kfs.append(Keyframe(k, f, poses[f].astype(np.float64), torch.from_numpy(rgb), torch.from_numpy(depth),
-                            torch.from_numpy(prob), torch.from_numpy(label), prob_full, label_full))
+                            torch.from_numpy(prob), torch.from_numpy(label), prob_full, label_full, loss_prob))
     if not kfs:
         raise DlreconError(f"{track.poses_file} lists no keyframes")
     return MapInputs(kfs, intr, mintr, source, metric, classes)

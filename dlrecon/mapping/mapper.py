@@ -210,7 +210,7 @@ class Mapper:
         """[h, w] loss weight 1 - P of a keyframe; 0 on the pixels of objects in the global dynamic set, in
         every keyframe (the map removed them: P = 1 there, as in the written P_post). Otherwise an earlier
         view that saw the object standing still (P low) would paint it back onto the Gaussians behind it."""
-        prob = self.post.get(kf.ordinal, kf.prob) if self.cfg.loss_uses_post else kf.prob
+        prob = self.post.get(kf.ordinal, kf.weight_prob) if self.cfg.loss_uses_post else kf.weight_prob
         w = (1.0 - prob) if self.cfg.use_pixel_probability else torch.ones_like(kf.prob)
         if self.cfg.use_pruning and self.dynamic.confirmed:
             w = w.masked_fill(self.removed_mask(kf), 0.0)
