@@ -89,6 +89,14 @@ class Artifact:
         p = self._frame(sub, index, "exr")
         return read_exr_channel(p, channel) if p.is_file() else None
 
+    def _write_probability(self, sub: str, index: int, prob: np.ndarray, rgb: Optional[np.ndarray] = None) -> None:
+        """A probability plane float32 [H, W] as sub/NNNNNN.exr (channel P) and its picture as .png, beside the
+        frame rgb uint8 [H, W, 3] when given."""
+        (self.folder / sub).mkdir(exist_ok=True)
+        write_exr(self._frame(sub, index, "exr"), {"P": prob})
+        pic = probability_picture(prob)
+        write_png(self._frame(sub, index, "png"), pic if rgb is None else np.concatenate([rgb, pic], 1))
+
     def write_gaussian_rows(self, name: str, parts: list[dict]) -> None:
         """Rows of Gaussians (dicts of arrays in the gaussians.npz layout), concatenated, compressed."""
         np.savez_compressed(self.folder / name, **{k: np.concatenate([p[k] for p in parts]) for k in parts[0]})
@@ -295,8 +303,7 @@ class TrackArtifact(Artifact):
         (out / self.PROB).mkdir()
         (out / self.DEPTH).mkdir()
         for f in result.keyframes:
-            write_exr(self._frame(self.PROB, f, "exr"), {"P": result.prob[f]})
-            write_png(self._frame(self.PROB, f, "png"), np.concatenate([rgb(f), probability_picture(result.prob[f])], 1))
+            self._write_probability(self.PROB, f, result.prob[f], rgb(f))
             if result.depth.get(f) is not None:
                 write_exr(self._frame(self.DEPTH, f, "exr"), {"Z": result.depth[f]})
         write_json(out / self.RESIDUALS, result.residuals)
@@ -329,9 +336,7 @@ class SegmentArtifact(PrecomputeArtifact):
 
     def write_prob(self, index: int, prob: np.ndarray, rgb: np.ndarray) -> None:
         """P_seg float32 [H, W] of keyframe `index` as EXR, and its preview beside the frame rgb uint8 [H, W, 3]."""
-        (self.folder / self.PROB).mkdir(exist_ok=True)
-        write_exr(self._frame(self.PROB, index, "exr"), {"P": prob})
-        write_png(self._frame(self.PROB, index, "png"), np.concatenate([rgb, probability_picture(prob)], 1))
+        self._write_probability(self.PROB, index, prob, rgb)
 
 
 # ----------------------------------------------------------------------------------------------- map
@@ -383,9 +388,7 @@ class MapArtifact(Artifact):
 
 
     def write_post(self, index: int, post: np.ndarray) -> None:
-        (self.folder / self.PROB_POST).mkdir(exist_ok=True)
-        write_exr(self._frame(self.PROB_POST, index, "exr"), {"P": post})
-        write_png(self._frame(self.PROB_POST, index, "png"), probability_picture(post))
+        self._write_probability(self.PROB_POST, index, post)
 
     def render_path(self, index: int) -> Path:
         (self.folder / self.RENDERS).mkdir(exist_ok=True)
